@@ -1,0 +1,1 @@
+//! Board daemon: 1 kHz synchronised PID over the FPGA registers, safety supervision, network server

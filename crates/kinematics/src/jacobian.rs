@@ -1,0 +1,50 @@
+//! The analytic geometric Jacobian.
+//!
+//! Column `i` for joint `i` with axis `z_i` and origin `o_i` (frame `i` of the modified
+//! DH chain, in the base frame), at the point `p`:
+//! revolute `[z_i x (p - o_i); z_i]`, prismatic `[z_i; 0]`. Joints after the point's
+//! frame have zero columns. `v = J qdot` gives the linear velocity of `p` and the angular
+//! velocity of its frame, both in the base frame.
+
+use crate::fk::fk_all;
+use crate::math::{Jacobian, JointVector, N_JOINTS, Pose, Vector3};
+use crate::model::{JointKind, RobotModel};
+
+/// Where the Jacobian's linear part is taken.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum JacobianPoint {
+    /// At the needle tip (frame 8).
+    Tip,
+    /// At the origin of frame 6 (column 7 is zero).
+    Frame6,
+}
+
+/// Geometric Jacobian at `point` for configuration `q`.
+pub fn jacobian(model: &RobotModel, q: &JointVector, point: JacobianPoint) -> Jacobian {
+    jacobian_from_frames(model, &fk_all(model, q), point)
+}
+
+/// Geometric Jacobian from frames already computed by [`fk_all`] (saves a second FK when
+/// the caller needs both).
+pub fn jacobian_from_frames(model: &RobotModel, frames: &[Pose; 8], point: JacobianPoint) -> Jacobian {
+    let (p, n) = match point {
+        JacobianPoint::Tip => (frames[7].translation.vector, N_JOINTS),
+        JacobianPoint::Frame6 => (frames[5].translation.vector, 6),
+    };
+    let mut j = Jacobian::zeros();
+    for i in 0..n {
+        let f = &frames[i];
+        let z: Vector3 = f.rotation.matrix().column(2).into_owned();
+        match model.joint(i).kind {
+            JointKind::Revolute => {
+                let v = z.cross(&(p - f.translation.vector));
+                j.fixed_view_mut::<3, 1>(0, i).copy_from(&v);
+                j.fixed_view_mut::<3, 1>(3, i).copy_from(&z);
+            }
+            JointKind::Prismatic => {
+                j.fixed_view_mut::<3, 1>(0, i).copy_from(&z);
+            }
+        }
+    }
+    j
+}

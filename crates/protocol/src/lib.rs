@@ -1,0 +1,1 @@
+//! no_std wire protocol between the host and the board daemon

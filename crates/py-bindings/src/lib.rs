@@ -1,0 +1,1 @@
+//! Python module for analysis scripts

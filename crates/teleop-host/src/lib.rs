@@ -1,0 +1,1 @@
+//! Teleoperation host: input devices, 400 Hz loop, controller link, simulation, recording
