@@ -13,27 +13,52 @@ use crate::math::{JointVector, Matrix3, N_FRAMES, N_JOINTS, Pose, Real, Rotation
 use crate::model::{JointKind, RobotModel};
 use nalgebra::Translation3;
 
-/// Applies one DH row to the running rotation `r` and position `p` in place.
+/// One DH row with its trigonometry evaluated.
+struct Row {
+    a: Real,
+    ca: Real,
+    sa: Real,
+    ct: Real,
+    st: Real,
+    d: Real,
+}
+
+/// Applies one DH row to the running rotation `r` and position `p` in place, column
+/// by column: with `u = ca r1 + sa r2`, the new columns are `ct r0 + st u`,
+/// `ct u - st r0`, `ca r2 - sa r1`, and the origin moves by `a r0 + d z'`.
 #[inline(always)]
-fn apply_row(r: &mut Matrix3, p: &mut Vector3, a: Real, ca: Real, sa: Real, ct: Real, st: Real, d: Real) {
-    // Local frame: rotation columns and origin, expressed in the parent frame.
-    let x = Vector3::new(ct, st * ca, st * sa);
-    let y = Vector3::new(-st, ct * ca, ct * sa);
-    let z = Vector3::new(0.0, -sa, ca);
-    let o = Vector3::new(a, -sa * d, ca * d);
-    *p += *r * o;
-    *r = Matrix3::from_columns(&[*r * x, *r * y, *r * z]);
+fn apply_row(r: &mut Matrix3, p: &mut Vector3, row: Row) {
+    let Row { a, ca, sa, ct, st, d } = row;
+    let r0 = r.column(0).into_owned();
+    let r1 = r.column(1).into_owned();
+    let r2 = r.column(2).into_owned();
+    let u = r1 * ca + r2 * sa;
+    let z = r2 * ca - r1 * sa;
+    *p += r0 * a + z * d;
+    r.set_column(0, &(r0 * ct + u * st));
+    r.set_column(1, &(u * ct - r0 * st));
+    r.set_column(2, &z);
 }
 
 #[inline(always)]
-fn joint_row(model: &RobotModel, i: usize, q: Real) -> (Real, Real, Real, Real, Real, Real) {
+fn joint_row(model: &RobotModel, i: usize, q: Real) -> Row {
     let j = model.joint(i);
-    let (theta, d) = match j.kind {
-        JointKind::Revolute => (j.dh.theta + q, j.dh.d),
-        JointKind::Prismatic => (j.dh.theta, j.dh.d + q),
+    let (ct, st, d) = match j.kind {
+        JointKind::Revolute => {
+            let (st, ct) = libm::sincos(j.dh.theta + q);
+            (ct, st, j.dh.d)
+        }
+        // theta is constant: its cosine and sine were computed with the model.
+        JointKind::Prismatic => (model.cos_theta[i], model.sin_theta[i], j.dh.d + q),
     };
-    let (st, ct) = libm::sincos(theta);
-    (j.dh.a, model.cos_alpha[i], model.sin_alpha[i], ct, st, d)
+    Row {
+        a: j.dh.a,
+        ca: model.cos_alpha[i],
+        sa: model.sin_alpha[i],
+        ct,
+        st,
+        d,
+    }
 }
 
 #[inline(always)]
@@ -44,22 +69,34 @@ fn pose(r: Matrix3, p: Vector3) -> Pose {
 /// Runs the chain up to and including joint frame `n_joints` (1..=7), calling `visit`
 /// with each frame's rotation and origin.
 #[inline(always)]
-fn chain(model: &RobotModel, q: &JointVector, n_joints: usize, mut visit: impl FnMut(usize, &Matrix3, &Vector3)) -> (Matrix3, Vector3) {
+pub(crate) fn chain(
+    model: &RobotModel,
+    q: &JointVector,
+    n_joints: usize,
+    mut visit: impl FnMut(usize, &Matrix3, &Vector3),
+) -> (Matrix3, Vector3) {
     let mut r = Matrix3::identity();
     let mut p = Vector3::zeros();
     for i in 0..n_joints {
-        let (a, ca, sa, ct, st, d) = joint_row(model, i, q[i]);
-        apply_row(&mut r, &mut p, a, ca, sa, ct, st, d);
+        apply_row(&mut r, &mut p, joint_row(model, i, q[i]));
         visit(i, &r, &p);
     }
     (r, p)
 }
 
 #[inline(always)]
-fn apply_tool(model: &RobotModel, r: &mut Matrix3, p: &mut Vector3) {
+pub(crate) fn apply_tool(model: &RobotModel, r: &mut Matrix3, p: &mut Vector3) {
     let t = &model.params().tool;
     let (ct, st) = model.tool_cs;
-    apply_row(r, p, t.a, model.cos_alpha[7], model.sin_alpha[7], ct, st, t.d);
+    let row = Row {
+        a: t.a,
+        ca: model.cos_alpha[7],
+        sa: model.sin_alpha[7],
+        ct,
+        st,
+        d: t.d,
+    };
+    apply_row(r, p, row);
 }
 
 /// All eight frames in one pass: index `k` holds frame `k+1` in the base frame
@@ -95,7 +132,10 @@ mod tests {
         let m = RobotModel::paper();
         let tip = fk_tip(&m, &JointVector::zeros());
         let t = tip.translation.vector;
-        assert!((t - Vector3::new(-0.0557, 0.0, 0.3024)).norm() < 1e-12, "{t}");
+        assert!(
+            (t - Vector3::new(-0.0557, 0.0, 0.3024)).norm() < 1e-12,
+            "{t}"
+        );
         let expected = Matrix3::new(0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
         assert!((tip.rotation.matrix() - expected).norm() < 1e-12);
         let f6 = fk_frame6(&m, &JointVector::zeros());

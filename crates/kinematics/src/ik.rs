@@ -22,7 +22,9 @@
 
 use crate::fk::fk_all;
 use crate::jacobian::{JacobianPoint, jacobian_from_frames};
-use crate::math::{Jacobian, JointVector, Matrix3, N_JOINTS, Pose, Real, Vector3, Vector6};
+use crate::math::{
+    Jacobian, JointVector, Matrix3, N_JOINTS, Pose, Real, Vector3, Vector6, rotation_vector,
+};
 use crate::model::{JointKind, RobotModel};
 use crate::rng::SplitMix64;
 use core::f64::consts::PI;
@@ -65,6 +67,8 @@ pub struct IkOptions {
     pub orientation_scale: Real,
     /// Constant damping `lambda_bar` (keeps H positive definite).
     pub damping: Real,
+    /// Weight of the error-dependent damping `E = e^T e / 2` (Sugihara's term).
+    pub error_damping: Real,
     /// Manipulability below which singularity damping starts (`w_0`).
     pub manipulability_threshold: Real,
     /// Maximum extra damping at a singularity (`lambda_0`).
@@ -84,6 +88,7 @@ impl Default for IkOptions {
         Self {
             orientation_scale: 0.1,
             damping: 1e-9,
+            error_damping: 0.03,
             manipulability_threshold: 1e-5,
             singular_damping: 1e-4,
             max_step_revolute: 0.3,
@@ -219,7 +224,10 @@ impl fmt::Display for IkError {
                 orientation_error.to_degrees()
             ),
             IkError::Singular { manipulability, .. } => {
-                write!(f, "inverse kinematics stopped at a singular configuration (manipulability {manipulability:.3e})")
+                write!(
+                    f,
+                    "inverse kinematics stopped at a singular configuration (manipulability {manipulability:.3e})"
+                )
             }
         }
     }
@@ -237,7 +245,8 @@ enum Goal {
 fn validate(target: &Target) -> Result<Goal, IkError> {
     match *target {
         Target::Pose { frame, pose } => {
-            let ok = pose.translation.vector.iter().all(|v| v.is_finite()) && pose.rotation.matrix().iter().all(|v| v.is_finite());
+            let ok = pose.translation.vector.iter().all(|v| v.is_finite())
+                && pose.rotation.matrix().iter().all(|v| v.is_finite());
             if !ok {
                 return Err(IkError::InvalidInput("target pose is not finite"));
             }
@@ -265,13 +274,27 @@ fn validate(target: &Target) -> Result<Goal, IkError> {
 }
 
 fn validate_options(o: &IkOptions) -> Result<(), IkError> {
-    let positive = [o.orientation_scale, o.damping, o.max_step_revolute, o.max_step_prismatic];
+    let positive = [
+        o.orientation_scale,
+        o.damping,
+        o.max_step_revolute,
+        o.max_step_prismatic,
+    ];
     if positive.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
-        return Err(IkError::InvalidInput("options: scale, damping and step limits must be positive"));
+        return Err(IkError::InvalidInput(
+            "options: scale, damping and step limits must be positive",
+        ));
     }
-    let non_negative = [o.manipulability_threshold, o.singular_damping, o.null_space_gain];
+    let non_negative = [
+        o.manipulability_threshold,
+        o.singular_damping,
+        o.null_space_gain,
+        o.error_damping,
+    ];
     if non_negative.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
-        return Err(IkError::InvalidInput("options: thresholds and gains must be non-negative"));
+        return Err(IkError::InvalidInput(
+            "options: thresholds and gains must be non-negative",
+        ));
     }
     Ok(())
 }
@@ -297,7 +320,7 @@ fn linearise(model: &RobotModel, q: &JointVector, goal: &Goal, o: &IkOptions) ->
             };
             let mut j = jacobian_from_frames(model, &frames, point);
             let ep = pose.translation.vector - f.translation.vector;
-            let ew = (pose.rotation * f.rotation.inverse()).scaled_axis();
+            let ew = rotation_vector(&(pose.rotation * f.rotation.inverse()).into_inner());
             let mut e = Vector6::zeros();
             e.fixed_rows_mut::<3>(0).copy_from(&ep);
             e.fixed_rows_mut::<3>(3).copy_from(&(ew * s));
@@ -379,6 +402,10 @@ fn limit_gradient(model: &RobotModel, q: &JointVector, gain: Real, locked: u8) -
     })
 }
 
+/// Task error increase (m, or scaled m for orientation) an iteration may cause and still
+/// be accepted.
+const ACCEPT_SLACK: Real = 1e-7;
+
 /// One accepted iteration: new configuration, its linearisation, and limit flags.
 struct Iterate {
     q: JointVector,
@@ -387,9 +414,14 @@ struct Iterate {
     improved: bool,
 }
 
-fn iterate(model: &RobotModel, q: &JointVector, lin: &Linearised, goal: &Goal, o: &IkOptions, w: Real) -> Result<Iterate, IkError> {
-    let mut j = lin.j;
-    locked_columns(&mut j, o.locked);
+fn iterate(
+    model: &RobotModel,
+    q: &JointVector,
+    lin: &Linearised,
+    goal: &Goal,
+    o: &IkOptions,
+    w: Real,
+) -> Result<Iterate, IkError> {
     let energy = 0.5 * lin.e.norm_squared();
     let lambda_w = if w < o.manipulability_threshold && o.manipulability_threshold > 0.0 {
         let r = 1.0 - w / o.manipulability_threshold;
@@ -397,13 +429,36 @@ fn iterate(model: &RobotModel, q: &JointVector, lin: &Linearised, goal: &Goal, o
     } else {
         0.0
     };
-    let jtj = j.transpose() * j;
-    let g = j.transpose() * lin.e;
-    let z = limit_gradient(model, q, o.null_space_gain, o.locked);
+    let z_all = limit_gradient(model, q, o.null_space_gain, o.locked);
+    // Active set: joints resting on a bound whose gradient pushes outward are held, so the
+    // free joints take over instead of the step being clipped away.
+    let g_all = lin.j.transpose() * lin.e;
+    let mut active = o.locked;
+    for i in 0..N_JOINTS {
+        let jt = model.joint(i);
+        if (q[i] >= jt.upper && g_all[i] > 0.0) || (q[i] <= jt.lower && g_all[i] < 0.0) {
+            active |= 1 << i;
+        }
+    }
     let mut extra = 1.0;
     let mut last = None;
     for _ in 0..4 {
-        let h = jtj + SMatrix::<Real, N_JOINTS, N_JOINTS>::identity() * ((energy + o.damping + lambda_w) * extra);
+        let mut j = lin.j;
+        locked_columns(&mut j, active);
+        let jtj = j.transpose() * j;
+        let g = j.transpose() * lin.e;
+        // A retry shrinks the null-space motion faster than the damping grows, since its
+        // second-order drift of the task is what got the step refused.
+        let z = JointVector::from_fn(|i, _| {
+            if active & (1 << i) != 0 {
+                0.0
+            } else {
+                z_all[i] / (extra * extra)
+            }
+        });
+        let h = jtj
+            + SMatrix::<Real, N_JOINTS, N_JOINTS>::identity()
+                * ((energy * o.error_damping + o.damping + lambda_w) * extra);
         let Some(chol) = Cholesky::new(h) else {
             return Err(IkError::Singular {
                 manipulability: w,
@@ -433,31 +488,30 @@ fn iterate(model: &RobotModel, q: &JointVector, lin: &Linearised, goal: &Goal, o
         }
         let raw = q + dq;
         let q_new = model.clamp(&raw);
-        let mut at_limit = 0u8;
+        let mut at_limit = active & !o.locked;
         for i in 0..N_JOINTS {
             if raw[i] != q_new[i] {
                 at_limit |= 1 << i;
             }
         }
         let lin_new = linearise(model, &q_new, goal, o);
-        let improved = lin_new.e.norm_squared() <= lin.e.norm_squared();
-        if improved {
-            return Ok(Iterate {
-                q: q_new,
-                lin: lin_new,
-                at_limit,
-                improved,
-            });
-        }
-        last = Some(Iterate {
+        // Accept no increase beyond `ACCEPT_SLACK`: null-space motion at an exact solution
+        // drifts the task to second order, and the next iteration removes that drift.
+        let improved = lin_new.e.norm_squared()
+            <= lin.e.norm_squared() * (1.0 + 1e-9) + ACCEPT_SLACK * ACCEPT_SLACK;
+        let it = Iterate {
             q: q_new,
             lin: lin_new,
             at_limit,
             improved,
-        });
+        };
+        if improved {
+            return Ok(it);
+        }
+        last = Some(it);
         extra *= 10.0;
     }
-    // Never reached without `last` being set: the loop runs at least once.
+    // The loop above runs at least once, so `last` is set.
     last.ok_or(IkError::Singular {
         manipulability: w,
         best: *q,
@@ -475,7 +529,13 @@ fn check_q(q: &JointVector) -> Result<(), IkError> {
 /// One teleoperation step: up to `iterations` IK iterations from `q` toward `target`,
 /// each of which never increases the task error. The result is within limits; joints
 /// that were stopped by a limit are flagged in [`IkStep::at_limit`].
-pub fn step(model: &RobotModel, q: &JointVector, target: &Target, opts: &IkOptions, iterations: u32) -> Result<IkStep, IkError> {
+pub fn step(
+    model: &RobotModel,
+    q: &JointVector,
+    target: &Target,
+    opts: &IkOptions,
+    iterations: u32,
+) -> Result<IkStep, IkError> {
     check_q(q)?;
     validate_options(opts)?;
     let goal = validate(target)?;
@@ -507,7 +567,12 @@ pub fn step(model: &RobotModel, q: &JointVector, target: &Target, opts: &IkOptio
 
 /// Full solve from `seed` to the tolerances of `opts`, restarting from deterministic
 /// random configurations within the limits when an attempt stalls.
-pub fn solve(model: &RobotModel, seed: &JointVector, target: &Target, opts: &SolveOptions) -> Result<IkSolution, IkError> {
+pub fn solve(
+    model: &RobotModel,
+    seed: &JointVector,
+    target: &Target,
+    opts: &SolveOptions,
+) -> Result<IkSolution, IkError> {
     check_q(seed)?;
     validate_options(&opts.ik)?;
     if !(opts.tol_position > 0.0 && opts.tol_orientation > 0.0) {
@@ -538,7 +603,9 @@ pub fn solve(model: &RobotModel, seed: &JointVector, target: &Target, opts: &Sol
         let mut at_limit = 0;
         let mut stall = 0;
         for _ in 0..opts.max_iterations {
-            if lin.position_error <= opts.tol_position && lin.orientation_error <= opts.tol_orientation {
+            if lin.position_error <= opts.tol_position
+                && lin.orientation_error <= opts.tol_orientation
+            {
                 break;
             }
             let w = manipulability(&lin);
@@ -561,7 +628,8 @@ pub fn solve(model: &RobotModel, seed: &JointVector, target: &Target, opts: &Sol
                 stall = 0;
             }
         }
-        if lin.position_error <= opts.tol_position && lin.orientation_error <= opts.tol_orientation {
+        if lin.position_error <= opts.tol_position && lin.orientation_error <= opts.tol_orientation
+        {
             return Ok(IkSolution {
                 q,
                 position_error: lin.position_error,
@@ -574,7 +642,12 @@ pub fn solve(model: &RobotModel, seed: &JointVector, target: &Target, opts: &Sol
         if cost < best_cost {
             best_cost = cost;
             best_q = q;
-            best = (lin.position_error, lin.orientation_error, at_limit, manipulability(&lin));
+            best = (
+                lin.position_error,
+                lin.orientation_error,
+                at_limit,
+                manipulability(&lin),
+            );
         }
     }
     let (position_error, orientation_error, at_limit, w) = best;

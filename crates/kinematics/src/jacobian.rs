@@ -6,7 +6,7 @@
 //! frame have zero columns. `v = J qdot` gives the linear velocity of `p` and the angular
 //! velocity of its frame, both in the base frame.
 
-use crate::fk::fk_all;
+use crate::fk::{apply_tool, chain};
 use crate::math::{Jacobian, JointVector, N_JOINTS, Pose, Vector3};
 use crate::model::{JointKind, RobotModel};
 
@@ -21,30 +21,55 @@ pub enum JacobianPoint {
 
 /// Geometric Jacobian at `point` for configuration `q`.
 pub fn jacobian(model: &RobotModel, q: &JointVector, point: JacobianPoint) -> Jacobian {
-    jacobian_from_frames(model, &fk_all(model, q), point)
+    // One pass of the chain keeping only each joint's axis and origin.
+    let mut axes = [Vector3::zeros(); N_JOINTS];
+    let mut origins = [Vector3::zeros(); N_JOINTS];
+    let (n, stop) = match point {
+        JacobianPoint::Tip => (N_JOINTS, N_JOINTS),
+        JacobianPoint::Frame6 => (6, 6),
+    };
+    let (mut r, mut p) = chain(model, q, stop, |i, r, p| {
+        axes[i] = r.column(2).into_owned();
+        origins[i] = *p;
+    });
+    if point == JacobianPoint::Tip {
+        apply_tool(model, &mut r, &mut p);
+    }
+    let mut j = Jacobian::zeros();
+    for i in 0..n {
+        fill_column(&mut j, i, model.joint(i).kind, &axes[i], &(p - origins[i]));
+    }
+    j
 }
 
-/// Geometric Jacobian from frames already computed by [`fk_all`] (saves a second FK when
+#[inline(always)]
+fn fill_column(j: &mut Jacobian, i: usize, kind: JointKind, z: &Vector3, lever: &Vector3) {
+    match kind {
+        JointKind::Revolute => {
+            j.fixed_view_mut::<3, 1>(0, i).copy_from(&z.cross(lever));
+            j.fixed_view_mut::<3, 1>(3, i).copy_from(z);
+        }
+        JointKind::Prismatic => {
+            j.fixed_view_mut::<3, 1>(0, i).copy_from(z);
+        }
+    }
+}
+
+/// Geometric Jacobian from frames already computed by [`crate::fk_all`] (saves a second FK when
 /// the caller needs both).
-pub fn jacobian_from_frames(model: &RobotModel, frames: &[Pose; 8], point: JacobianPoint) -> Jacobian {
+pub fn jacobian_from_frames(
+    model: &RobotModel,
+    frames: &[Pose; 8],
+    point: JacobianPoint,
+) -> Jacobian {
     let (p, n) = match point {
         JacobianPoint::Tip => (frames[7].translation.vector, N_JOINTS),
         JacobianPoint::Frame6 => (frames[5].translation.vector, 6),
     };
     let mut j = Jacobian::zeros();
-    for i in 0..n {
-        let f = &frames[i];
+    for (i, f) in frames.iter().enumerate().take(n) {
         let z: Vector3 = f.rotation.matrix().column(2).into_owned();
-        match model.joint(i).kind {
-            JointKind::Revolute => {
-                let v = z.cross(&(p - f.translation.vector));
-                j.fixed_view_mut::<3, 1>(0, i).copy_from(&v);
-                j.fixed_view_mut::<3, 1>(3, i).copy_from(&z);
-            }
-            JointKind::Prismatic => {
-                j.fixed_view_mut::<3, 1>(0, i).copy_from(&z);
-            }
-        }
+        fill_column(&mut j, i, model.joint(i).kind, &z, &(p - f.translation.vector));
     }
     j
 }

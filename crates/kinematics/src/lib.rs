@@ -27,7 +27,7 @@ pub mod model;
 mod rng;
 
 pub use fk::{fk_all, fk_frame6, fk_tip};
-pub use ik::{IkError, IkOptions, IkSolution, IkStep, SolveOptions, TaskFrame, Target};
+pub use ik::{IkError, IkOptions, IkSolution, IkStep, SolveOptions, Target, TaskFrame};
 pub use jacobian::{JacobianPoint, jacobian};
 pub use math::*;
-pub use model::{Drive, DhRow, Joint, JointKind, ModelError, ModelParams, RobotModel};
+pub use model::{DhRow, Drive, Joint, JointKind, ModelError, ModelParams, RobotModel};

@@ -38,3 +38,89 @@ pub type Matrix7 = nalgebra::SMatrix<Real, N_JOINTS, N_JOINTS>;
 pub type Counts = i64;
 /// Encoder counts of the seven actuators.
 pub type CountVector = [Counts; N_JOINTS];
+
+/// The rotation vector (axis * angle, angle in [0, pi]) of `r`, robust everywhere:
+/// the angle comes from `atan2(|skew part|, trace part)`, so it is exact for small angles
+/// and never NaN for slightly non-orthonormal input; near pi the axis is taken from the
+/// symmetric part. (nalgebra's `scaled_axis` uses `acos` and returns zero when the
+/// trace rounds above 3.)
+pub fn rotation_vector(r: &Matrix3) -> Vector3 {
+    let v = Vector3::new(
+        r[(2, 1)] - r[(1, 2)],
+        r[(0, 2)] - r[(2, 0)],
+        r[(1, 0)] - r[(0, 1)],
+    ) * 0.5;
+    let s = v.norm();
+    let c = 0.5 * (r[(0, 0)] + r[(1, 1)] + r[(2, 2)] - 1.0);
+    let angle = libm::atan2(s, c);
+    if c > -0.9 {
+        // sin(angle) is not small relative to the rounding of v.
+        if s < 1e-300 {
+            return Vector3::zeros();
+        }
+        return v * (angle / s);
+    }
+    // Near pi: R + R^T = 2 cos(a) I + 2 (1 - cos(a)) n n^T; take the largest diagonal.
+    let one_minus_c = 1.0 - c;
+    let mut k = 0;
+    for i in 1..3 {
+        if r[(i, i)] > r[(k, k)] {
+            k = i;
+        }
+    }
+    let mut n = Vector3::zeros();
+    n[k] = libm::sqrt(((r[(k, k)] - c) / one_minus_c).max(0.0));
+    for i in 0..3 {
+        if i != k {
+            n[i] = (r[(i, k)] + r[(k, i)]) / (2.0 * one_minus_c * n[k]);
+        }
+    }
+    let n = n.normalize();
+    // Orient the axis so that sin(angle) n matches the skew part.
+    let n = if n.dot(&v) < 0.0 { -n } else { n };
+    n * angle
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_vector_is_exact_at_small_angles_and_near_pi() {
+        let axis = nalgebra::Unit::new_normalize(Vector3::new(0.3, -0.5, 0.8));
+        for angle in [
+            0.0,
+            1e-9,
+            1e-5,
+            0.3,
+            2.0,
+            3.1,
+            core::f64::consts::PI - 1e-7,
+            core::f64::consts::PI,
+        ] {
+            let r = Rotation3::from_axis_angle(&axis, angle);
+            let v = rotation_vector(r.matrix());
+            assert!(
+                (v.norm() - angle).abs() < 1e-12,
+                "angle {angle}: {}",
+                v.norm()
+            );
+            if angle > 1e-6 && angle < core::f64::consts::PI {
+                assert!(
+                    (v / v.norm() - axis.into_inner()).norm() < 1e-6,
+                    "axis at {angle}"
+                );
+            }
+            // The result turns back into the same rotation.
+            let back = Rotation3::from_scaled_axis(v);
+            assert!(
+                (back.matrix() - r.matrix()).norm() < 1e-9,
+                "round trip at {angle}"
+            );
+        }
+        // Slightly non-orthonormal input never gives NaN.
+        let mut m = Matrix3::identity();
+        m[(0, 0)] = 1.0 + 1e-15;
+        assert!(rotation_vector(&m).iter().all(|x| x.is_finite()));
+    }
+}

@@ -24,12 +24,18 @@ pub fn actuators_from_joints(model: &RobotModel, q: &JointVector) -> ActuatorVec
 }
 
 /// Actuator torques from joint efforts (Nm or N): `tau_m = M^T tau_q`.
-pub fn actuator_efforts_from_joint_efforts(model: &RobotModel, tau_q: &JointVector) -> ActuatorVector {
+pub fn actuator_efforts_from_joint_efforts(
+    model: &RobotModel,
+    tau_q: &JointVector,
+) -> ActuatorVector {
     model.mixing.tr_mul(tau_q)
 }
 
 /// Joint efforts from actuator torques: `tau_q = M^-T tau_m`.
-pub fn joint_efforts_from_actuator_efforts(model: &RobotModel, tau_m: &ActuatorVector) -> JointVector {
+pub fn joint_efforts_from_actuator_efforts(
+    model: &RobotModel,
+    tau_m: &ActuatorVector,
+) -> JointVector {
     model.mixing_inv.tr_mul(tau_m)
 }
 
@@ -40,14 +46,31 @@ pub fn actuators_from_counts(model: &RobotModel, counts: &CountVector) -> Actuat
 
 /// A conversion to counts that cannot be represented.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct CountsError {
-    /// The 0-based actuator whose value was NaN, infinite or beyond +-2^53 counts.
-    pub actuator: usize,
+pub enum CountsError {
+    /// Joint `joint` (0-based) is NaN or infinite.
+    NonFiniteJoint {
+        /// 0-based joint index.
+        joint: usize,
+    },
+    /// Actuator `actuator` (0-based) is NaN, infinite or beyond +-2^53 counts.
+    Unrepresentable {
+        /// 0-based actuator index.
+        actuator: usize,
+    },
 }
 
 impl fmt::Display for CountsError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "actuator m{}: value cannot be expressed in encoder counts (not finite or out of range)", self.actuator + 1)
+        match self {
+            CountsError::NonFiniteJoint { joint } => {
+                write!(f, "joint q{}: value is not a finite number", joint + 1)
+            }
+            CountsError::Unrepresentable { actuator } => write!(
+                f,
+                "actuator m{}: value cannot be expressed in encoder counts (not finite or beyond 2^53 counts)",
+                actuator + 1
+            ),
+        }
     }
 }
 
@@ -58,12 +81,15 @@ const MAX_COUNTS: Real = 9_007_199_254_740_992.0;
 
 /// Motor encoder counts (nearest) from actuator angles. Fails on NaN, infinity or a
 /// value beyond +-2^53 counts instead of producing a wrong count.
-pub fn counts_from_actuators(model: &RobotModel, m: &ActuatorVector) -> Result<CountVector, CountsError> {
+pub fn counts_from_actuators(
+    model: &RobotModel,
+    m: &ActuatorVector,
+) -> Result<CountVector, CountsError> {
     let mut out = [0 as Counts; N_JOINTS];
     for i in 0..N_JOINTS {
         let c = libm::round(m[i] / model.params().drives[i].rad_per_count());
         if !c.is_finite() || c.abs() > MAX_COUNTS {
-            return Err(CountsError { actuator: i });
+            return Err(CountsError::Unrepresentable { actuator: i });
         }
         out[i] = c as Counts;
     }
@@ -77,6 +103,10 @@ pub fn joints_from_counts(model: &RobotModel, counts: &CountVector) -> JointVect
 
 /// Motor encoder counts (nearest) that realise joint positions `q`.
 pub fn counts_from_joints(model: &RobotModel, q: &JointVector) -> Result<CountVector, CountsError> {
+    // Checked first: the matrix product would spread one NaN over every actuator.
+    if let Some(joint) = q.iter().position(|v| !v.is_finite()) {
+        return Err(CountsError::NonFiniteJoint { joint });
+    }
     counts_from_actuators(model, &actuators_from_joints(model, q))
 }
 

@@ -99,7 +99,15 @@ pub struct ModelParams {
     pub drives: [Drive; N_JOINTS],
 }
 
-const fn joint(kind: JointKind, a: Real, alpha: Real, d: Real, theta: Real, lo: Real, hi: Real) -> Joint {
+const fn joint(
+    kind: JointKind,
+    a: Real,
+    alpha: Real,
+    d: Real,
+    theta: Real,
+    lo: Real,
+    hi: Real,
+) -> Joint {
     Joint {
         kind,
         dh: DhRow { a, alpha, d, theta },
@@ -120,10 +128,42 @@ impl ModelParams {
             joint(JointKind::Prismatic, 0.0, FRAC_PI_2, 0.0, 0.0, -0.15, 0.15),
             joint(JointKind::Prismatic, 0.0, -FRAC_PI_2, 0.0, 0.0, -0.15, 0.15),
             joint(JointKind::Revolute, 0.0, 0.0, 0.0, 0.0, -PI, PI),
-            joint(JointKind::Revolute, 0.0, FRAC_PI_2, 0.0, FRAC_PI_2, -ARM_LIMIT, ARM_LIMIT),
-            joint(JointKind::Revolute, 0.08, FRAC_PI_2, 0.0, 0.0, -ARM_LIMIT, ARM_LIMIT),
-            joint(JointKind::Revolute, 0.08, FRAC_PI_2, 0.0, -FRAC_PI_2, -ARM_LIMIT, ARM_LIMIT),
-            joint(JointKind::Prismatic, 0.0557, -FRAC_PI_2, 0.0274, 0.0, 0.0, 0.10),
+            joint(
+                JointKind::Revolute,
+                0.0,
+                FRAC_PI_2,
+                0.0,
+                FRAC_PI_2,
+                -ARM_LIMIT,
+                ARM_LIMIT,
+            ),
+            joint(
+                JointKind::Revolute,
+                0.08,
+                FRAC_PI_2,
+                0.0,
+                0.0,
+                -ARM_LIMIT,
+                ARM_LIMIT,
+            ),
+            joint(
+                JointKind::Revolute,
+                0.08,
+                FRAC_PI_2,
+                0.0,
+                -FRAC_PI_2,
+                -ARM_LIMIT,
+                ARM_LIMIT,
+            ),
+            joint(
+                JointKind::Prismatic,
+                0.0557,
+                -FRAC_PI_2,
+                0.0274,
+                0.0,
+                0.0,
+                0.10,
+            ),
         ],
         tool: DhRow {
             a: 0.0,
@@ -182,9 +222,15 @@ pub enum ModelError {
 impl fmt::Display for ModelError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            ModelError::NotFinite(field) => write!(f, "robot model: {field} is not a finite number"),
+            ModelError::NotFinite(field) => {
+                write!(f, "robot model: {field} is not a finite number")
+            }
             ModelError::LimitsReversed { joint } => {
-                write!(f, "robot model: joint q{} has lower limit above upper limit", joint + 1)
+                write!(
+                    f,
+                    "robot model: joint q{} has lower limit above upper limit",
+                    joint + 1
+                )
             }
             ModelError::MixingNotLowerTriangular { row, col } => write!(
                 f,
@@ -220,6 +266,9 @@ pub struct RobotModel {
     pub(crate) sin_alpha: [Real; 8],
     /// cos/sin of the tool row's theta.
     pub(crate) tool_cs: (Real, Real),
+    /// cos/sin of the constant theta of each joint row (used for prismatic joints).
+    pub(crate) cos_theta: [Real; N_JOINTS],
+    pub(crate) sin_theta: [Real; N_JOINTS],
 }
 
 impl Default for RobotModel {
@@ -281,13 +330,26 @@ impl RobotModel {
         let mut cos_alpha = [0.0; 8];
         let mut sin_alpha = [0.0; 8];
         for i in 0..8 {
-            let alpha = if i < N_JOINTS { params.joints[i].dh.alpha } else { t.alpha };
+            let alpha = if i < N_JOINTS {
+                params.joints[i].dh.alpha
+            } else {
+                t.alpha
+            };
             let (s, c) = libm::sincos(alpha);
             cos_alpha[i] = snap(c);
             sin_alpha[i] = snap(s);
         }
+        let mut cos_theta = [0.0; N_JOINTS];
+        let mut sin_theta = [0.0; N_JOINTS];
+        for i in 0..N_JOINTS {
+            let (s, c) = libm::sincos(params.joints[i].dh.theta);
+            cos_theta[i] = snap(c);
+            sin_theta[i] = snap(s);
+        }
         let (s, c) = libm::sincos(t.theta);
         Ok(Self {
+            cos_theta,
+            sin_theta,
             params,
             mixing,
             mixing_inv,
@@ -349,7 +411,9 @@ impl RobotModel {
     }
 }
 
-const JOINT_FIELDS: [&str; N_JOINTS] = ["joint q1", "joint q2", "joint q3", "joint q4", "joint q5", "joint q6", "joint q7"];
+const JOINT_FIELDS: [&str; N_JOINTS] = [
+    "joint q1", "joint q2", "joint q3", "joint q4", "joint q5", "joint q6", "joint q7",
+];
 
 #[cold]
 fn unreachable_paper() -> ! {
@@ -401,15 +465,24 @@ mod tests {
         );
         let mut p = ModelParams::PAPER;
         p.mixing[4][4] = 0.0;
-        assert_eq!(RobotModel::new(p), Err(ModelError::MixingSingular { row: 4 }));
+        assert_eq!(
+            RobotModel::new(p),
+            Err(ModelError::MixingSingular { row: 4 })
+        );
         let mut p = ModelParams::PAPER;
         p.joints[3].lower = 1.0;
-        assert_eq!(RobotModel::new(p), Err(ModelError::LimitsReversed { joint: 3 }));
+        assert_eq!(
+            RobotModel::new(p),
+            Err(ModelError::LimitsReversed { joint: 3 })
+        );
         let mut p = ModelParams::PAPER;
         p.joints[6].dh.d = f64::NAN;
         assert_eq!(RobotModel::new(p), Err(ModelError::NotFinite("joint q7")));
         let mut p = ModelParams::PAPER;
         p.drives[2].gear_ratio = 0.0;
-        assert_eq!(RobotModel::new(p), Err(ModelError::BadDrive { actuator: 2 }));
+        assert_eq!(
+            RobotModel::new(p),
+            Err(ModelError::BadDrive { actuator: 2 })
+        );
     }
 }
