@@ -1,0 +1,210 @@
+//! `ctbot`: the command-line program of the teleoperation host.
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use teleop_host::config::{Config, load_config};
+use teleop_host::input::keyboard::KeyboardSource;
+use teleop_host::input::script::ScriptRecorder;
+use teleop_host::input::spacenav::SpacenavClient;
+use teleop_host::input::{InputEvent, InputSource, KeyAction};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "ctbot",
+    version,
+    about = "Teleoperation host of the CT-bore needle robot"
+)]
+struct Cli {
+    /// Configuration file (TOML); defaults apply when omitted.
+    #[arg(long, short = 'c', global = true)]
+    config: Option<PathBuf>,
+    /// Override a configuration key, e.g. --set devices.spacenav.deadzone=0.1 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", global = true)]
+    set: Vec<String>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Print the documented default configuration, or check a configuration (--check).
+    Config {
+        /// Validate the configuration given with --config (and --set) instead of printing.
+        #[arg(long)]
+        check: bool,
+    },
+    /// Record live input into a script file (the scripted-input format).
+    RecordInput {
+        /// Device to record.
+        #[arg(long, value_enum, default_value_t = RecordDevice::Spacenav)]
+        input: RecordDevice,
+        /// Also read command keys from the terminal (raw mode).
+        #[arg(long)]
+        keys: bool,
+        /// Output script file ("-" for standard output).
+        #[arg(long, short = 'o')]
+        out: PathBuf,
+        /// Stop after this many seconds (default: until the stop key or the device is gone).
+        #[arg(long)]
+        duration: Option<f64>,
+    },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum RecordDevice {
+    /// spacenavd socket.
+    Spacenav,
+    /// Direct HID.
+    Hid,
+    /// Keyboard only.
+    Keyboard,
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Config { check } => {
+            if check {
+                load_config(cli.config.as_deref(), &cli.set)?;
+                println!(
+                    "configuration OK{}",
+                    cli.config
+                        .as_ref()
+                        .map(|p| format!(": {}", p.display()))
+                        .unwrap_or_default()
+                );
+            } else {
+                print!("{}", teleop_host::config::default_toml());
+            }
+            Ok(())
+        }
+        Command::RecordInput {
+            input,
+            keys,
+            out,
+            duration,
+        } => {
+            let cfg = load_config(cli.config.as_deref(), &cli.set)?;
+            record_input(&cfg, input, keys, &out, duration)
+        }
+    }
+}
+
+fn open_device(cfg: &Config, input: RecordDevice) -> Result<Option<Box<dyn InputSource>>> {
+    Ok(match input {
+        RecordDevice::Spacenav => {
+            let c = SpacenavClient::connect(&cfg.spacenav_options())
+                .context("connecting to spacenavd (is it running? see devices.spacenav.socket)")?;
+            let info = c.info();
+            eprintln!(
+                "spacenavd protocol {}, device {:?}, {} axes, {} buttons",
+                c.protocol(),
+                info.name.as_deref().unwrap_or("unknown"),
+                info.axes
+                    .map(|a| a.to_string())
+                    .unwrap_or_else(|| "?".into()),
+                info.buttons
+                    .map(|a| a.to_string())
+                    .unwrap_or_else(|| "?".into()),
+            );
+            Some(Box::new(c))
+        }
+        RecordDevice::Hid => Some(open_hid(cfg)?),
+        RecordDevice::Keyboard => None,
+    })
+}
+
+#[cfg(feature = "hid")]
+fn open_hid(cfg: &Config) -> Result<Box<dyn InputSource>> {
+    use teleop_host::input::hid::{HidOptions, HidSource};
+    let h = &cfg.devices.hid;
+    let opts = HidOptions {
+        usb_id: (h.vendor_id != 0).then_some((h.vendor_id, h.product_id)),
+    };
+    let src = HidSource::open(&opts)?;
+    eprintln!("HID device: {}", src.spec().name);
+    Ok(Box::new(src))
+}
+
+#[cfg(not(feature = "hid"))]
+fn open_hid(_cfg: &Config) -> Result<Box<dyn InputSource>> {
+    bail!("this ctbot was built without the `hid` feature")
+}
+
+fn record_input(
+    cfg: &Config,
+    input: RecordDevice,
+    keys: bool,
+    out: &PathBuf,
+    duration: Option<f64>,
+) -> Result<()> {
+    if let Some(d) = duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        bail!("--duration must be a positive number of seconds, got {d}");
+    }
+    let writer: Box<dyn Write> = if out.as_os_str() == "-" {
+        Box::new(std::io::stdout())
+    } else {
+        Box::new(std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?)
+    };
+    let mut device = open_device(cfg, input)?;
+    let mut keyboard = if keys || input == RecordDevice::Keyboard {
+        Some(KeyboardSource::open(
+            cfg.key_map()?,
+            cfg.devices.keyboard.hold_s,
+        )?)
+    } else {
+        None
+    };
+    let clock = Instant::now();
+    let now = || clock.elapsed().as_secs_f64();
+    let mut rec = ScriptRecorder::new(writer, now())?;
+    eprint!(
+        "recording input to {}; {}\r\n",
+        out.display(),
+        if keyboard.is_some() {
+            "press Esc/Space/Ctrl-C to stop"
+        } else {
+            "Ctrl-C or --duration to stop"
+        }
+    );
+    let mut events = Vec::new();
+    let mut count = 0usize;
+    'outer: loop {
+        let t = now();
+        if duration.is_some_and(|d| t >= d) {
+            break;
+        }
+        events.clear();
+        if let Some(d) = device.as_mut() {
+            d.poll(t, &mut events)?;
+        }
+        if let Some(k) = keyboard.as_mut() {
+            k.poll(t, &mut events)?;
+        }
+        for ev in &events {
+            rec.record(t, ev)?;
+            count += 1;
+            if matches!(
+                ev,
+                InputEvent::KeyDown(KeyAction::Stop) | InputEvent::Disconnected { .. }
+            ) {
+                rec.flush()?;
+                break 'outer;
+            }
+        }
+        if !events.is_empty() {
+            // Flush per batch: a Ctrl-C (SIGINT) without a keyboard loses nothing.
+            rec.flush()?;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    rec.finish(now())?;
+    drop(keyboard);
+    eprintln!("recorded {count} events to {}", out.display());
+    Ok(())
+}

@@ -1,0 +1,8 @@
+//! Integration tests of teleop-host (one binary, one module per area).
+
+mod common;
+mod config_cli;
+mod hid_reports;
+mod recording;
+mod script;
+mod spacenav_server;
