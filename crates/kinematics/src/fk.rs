@@ -28,7 +28,14 @@ struct Row {
 /// `ct u - st r0`, `ca r2 - sa r1`, and the origin moves by `a r0 + d z'`.
 #[inline(always)]
 fn apply_row(r: &mut Matrix3, p: &mut Vector3, row: Row) {
-    let Row { a, ca, sa, ct, st, d } = row;
+    let Row {
+        a,
+        ca,
+        sa,
+        ct,
+        st,
+        d,
+    } = row;
     let r0 = r.column(0).into_owned();
     let r1 = r.column(1).into_owned();
     let r2 = r.column(2).into_owned();

@@ -69,7 +69,13 @@ pub fn jacobian_from_frames(
     let mut j = Jacobian::zeros();
     for (i, f) in frames.iter().enumerate().take(n) {
         let z: Vector3 = f.rotation.matrix().column(2).into_owned();
-        fill_column(&mut j, i, model.joint(i).kind, &z, &(p - f.translation.vector));
+        fill_column(
+            &mut j,
+            i,
+            model.joint(i).kind,
+            &z,
+            &(p - f.translation.vector),
+        );
     }
     j
 }

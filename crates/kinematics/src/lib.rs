@@ -25,6 +25,7 @@ pub mod math;
 pub mod mixing;
 pub mod model;
 mod rng;
+pub mod urdf;
 
 pub use fk::{fk_all, fk_frame6, fk_tip};
 pub use ik::{IkError, IkOptions, IkSolution, IkStep, SolveOptions, Target, TaskFrame};
