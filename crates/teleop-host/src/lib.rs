@@ -15,3 +15,4 @@
 pub mod config;
 pub mod input;
 pub mod recording;
+pub mod teleop;

@@ -1,0 +1,528 @@
+//! The 400 Hz teleoperation law, independent of devices, network and clocks.
+//!
+//! Each cycle ([`Teleop::cycle`]) takes the guarded input (a twist in m/s and rad/s, gamma,
+//! and the momentary actions) and the commanded configuration, and returns the next
+//! commanded configuration and a status a person can read:
+//!
+//! 1. The frame-6 target moves as in the paper: `p += gamma v dt`,
+//!    `R = euler2mat(gamma r dt) R` (base frame), after a Cartesian speed limit.
+//!    Insertion (q7) moves by `insertion_step_m` per insert/retract action.
+//! 2. When the needle tip is inside the patient, only motion along the needle axis is
+//!    allowed: the twist is projected onto the axis and rotation is dropped.
+//! 3. One IK step (kinematics, damped least squares, q7 locked) toward the target.
+//! 4. Singularity scaling: the step is scaled down linearly as the condition number of the
+//!    frame-6 Jacobian grows from `decelerate_condition` to `halt_condition`, unless the
+//!    step lowers the condition number (moving away is always allowed).
+//! 5. Collision scaling: as the clearance `d` to the bore, table or patient falls below
+//!    `slow_distance`, the step is scaled by `1 - exp(-k (d - stop_distance))` (zero at
+//!    `stop_distance`), unless the step increases the clearance.
+//! 6. The final candidate is checked by the [`Gate`]; a configuration that collides is
+//!    never commanded: the previous command is held.
+//!
+//! The target is re-seeded from the commanded configuration whenever motion is held, so
+//! the arm never jumps to catch up with a target that moved while it could not follow.
+
+use kinematics::ik::{self, IkOptions, Target, TaskFrame};
+use kinematics::{
+    JacobianPoint, JointVector, Pose, Real, RobotModel, Rotation3, Vector3, fk_frame6, fk_tip,
+    jacobian,
+};
+
+/// What the collision scene says about one configuration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Clearance {
+    /// Smallest distance (m) between a robot part and anything it must not touch (the
+    /// needle inside the patient's skin does not count); negative when penetrating.
+    pub distance: Real,
+    /// Whether the configuration violates the margin (collision).
+    pub collides: bool,
+    /// Names of the closest (or colliding) pair, for the operator.
+    pub pair: String,
+    /// Depth of the needle tip below the skin (m), when it is inside the patient.
+    pub needle_depth: Option<Real>,
+}
+
+/// The collision scene as the loop sees it.
+pub trait Gate {
+    /// Clearance of configuration `q`.
+    fn clearance(&mut self, q: &JointVector) -> Clearance;
+}
+
+/// Tuning of the loop (from the host configuration's `limits`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TeleopParams {
+    /// Loop period (s): 1/400.
+    pub dt: Real,
+    /// Largest tip linear speed commanded (m/s).
+    pub max_speed: Real,
+    /// Largest angular speed commanded (rad/s).
+    pub max_angular_speed: Real,
+    /// Needle insertion per key action (m).
+    pub insertion_step: Real,
+    /// Condition number at which motion starts to slow.
+    pub decelerate_condition: Real,
+    /// Condition number at which motion toward the singularity stops.
+    pub halt_condition: Real,
+    /// Clearance below which motion slows (m).
+    pub slow_distance: Real,
+    /// Clearance at which motion toward the obstacle stops (m).
+    pub stop_distance: Real,
+    /// Exponential rate of the collision scaling (1/m).
+    pub collision_rate: Real,
+}
+
+impl Default for TeleopParams {
+    fn default() -> Self {
+        Self {
+            dt: 1.0 / 400.0,
+            max_speed: 0.01,
+            max_angular_speed: 0.2,
+            insertion_step: 1e-4,
+            decelerate_condition: 17.0,
+            halt_condition: 30.0,
+            slow_distance: 0.02,
+            stop_distance: 0.002,
+            collision_rate: 300.0,
+        }
+    }
+}
+
+/// Why the loop slowed or held the motion in a cycle (MoveIt Servo's status codes).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MotionStatus {
+    /// Following the input freely.
+    Following,
+    /// No motion requested (or motion inhibited by the input guard).
+    Idle,
+    /// Slowed because an obstacle is near.
+    DecelerateForCollision,
+    /// The candidate would collide: the previous command is held.
+    HaltForCollision,
+    /// Slowed near a singularity.
+    DecelerateForSingularity,
+    /// Stopped at a singularity (moving away is allowed).
+    HaltForSingularity,
+    /// A joint is held at its limit.
+    JointBound,
+    /// The needle is in the patient: only motion along its axis is allowed.
+    InsertionLocked,
+}
+
+impl MotionStatus {
+    /// A short upper-case label for the status line.
+    pub fn label(self) -> &'static str {
+        match self {
+            MotionStatus::Following => "FOLLOWING",
+            MotionStatus::Idle => "IDLE",
+            MotionStatus::DecelerateForCollision => "DECELERATE_FOR_COLLISION",
+            MotionStatus::HaltForCollision => "HALT_FOR_COLLISION",
+            MotionStatus::DecelerateForSingularity => "DECELERATE_FOR_SINGULARITY",
+            MotionStatus::HaltForSingularity => "HALT_FOR_SINGULARITY",
+            MotionStatus::JointBound => "JOINT_BOUND",
+            MotionStatus::InsertionLocked => "INSERTION_LOCKED",
+        }
+    }
+}
+
+/// The request of one cycle.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CycleInput {
+    /// `[vx vy vz wx wy wz]` in m/s and rad/s (base frame), before gamma.
+    pub twist: [Real; 6],
+    /// Gamma in (0, 1].
+    pub gamma: Real,
+    /// Net insertion steps this cycle (+ insert, - retract).
+    pub insert_steps: i32,
+    /// False when the input guard inhibits motion (no deadman, clutch, stop...).
+    pub enabled: bool,
+}
+
+/// What one cycle produced.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CycleOutput {
+    /// The configuration to command (equal to the previous one when held).
+    pub q: JointVector,
+    /// Status of this cycle.
+    pub status: MotionStatus,
+    /// Product of the collision and singularity scalings applied (0..1).
+    pub scale: Real,
+    /// Clearance of the commanded configuration.
+    pub clearance: Clearance,
+    /// Condition number of the frame-6 Jacobian at the commanded configuration.
+    pub condition: Real,
+    /// The frame-6 target after this cycle.
+    pub target: Pose,
+}
+
+/// The teleoperation state: the commanded configuration and the frame-6 target.
+#[derive(Clone, Debug)]
+pub struct Teleop {
+    model: RobotModel,
+    params: TeleopParams,
+    ik: IkOptions,
+    q: JointVector,
+    target: Pose,
+}
+
+/// Condition number of the 6x6 frame-6 Jacobian (joints 1..6), orientation rows scaled by
+/// 0.1 m/rad, from its singular values.
+pub fn condition_number(model: &RobotModel, q: &JointVector) -> Real {
+    let j = jacobian(model, q, JacobianPoint::Frame6);
+    let mut m = j.fixed_columns::<6>(0).into_owned();
+    for r in 3..6 {
+        for c in 0..6 {
+            m[(r, c)] *= 0.1;
+        }
+    }
+    let sv = m.singular_values();
+    let (mut lo, mut hi): (Real, Real) = (Real::INFINITY, 0.0);
+    for s in sv.iter() {
+        lo = lo.min(*s);
+        hi = hi.max(*s);
+    }
+    if lo <= 0.0 { Real::INFINITY } else { hi / lo }
+}
+
+/// `euler2mat(roll, pitch, yaw)`: rotation about x, then y, then z (fixed axes).
+pub fn euler2mat(r: &Vector3) -> Rotation3 {
+    Rotation3::from_euler_angles(r.x, r.y, r.z)
+}
+
+impl Teleop {
+    /// Starts at the commanded configuration `q` (within limits).
+    pub fn new(model: RobotModel, params: TeleopParams, q: JointVector) -> Self {
+        let q = model.clamp(&q);
+        let target = fk_frame6(&model, &q);
+        Self {
+            model,
+            params,
+            ik: IkOptions {
+                locked: 1 << 6,
+                ..IkOptions::default()
+            },
+            q,
+            target,
+        }
+    }
+
+    /// The commanded configuration.
+    pub fn q(&self) -> &JointVector {
+        &self.q
+    }
+
+    /// The frame-6 target.
+    pub fn target(&self) -> &Pose {
+        &self.target
+    }
+
+    /// Re-seeds the loop from a configuration (after arming, a fault, a clutch release):
+    /// the target becomes the frame-6 pose of `q`, so nothing jumps.
+    pub fn reseed(&mut self, q: &JointVector) {
+        self.q = self.model.clamp(q);
+        self.target = fk_frame6(&self.model, &self.q);
+    }
+
+    /// The needle axis (tip z) at the commanded configuration.
+    pub fn needle_axis(&self) -> Vector3 {
+        fk_tip(&self.model, &self.q)
+            .rotation
+            .matrix()
+            .column(2)
+            .into_owned()
+    }
+
+    fn step_to(&self, target: &Pose, q7: Real) -> Option<(JointVector, u8)> {
+        let mut q = self.q;
+        q[6] = q7;
+        let t = Target::Pose {
+            frame: TaskFrame::Frame6,
+            pose: *target,
+        };
+        ik::step(&self.model, &q, &t, &self.ik, 2)
+            .ok()
+            .map(|s| (s.q, s.at_limit))
+    }
+
+    /// One cycle of the loop. See the module documentation for the law.
+    pub fn cycle(&mut self, input: &CycleInput, gate: &mut dyn Gate) -> CycleOutput {
+        let p = self.params;
+        let here = gate.clearance(&self.q);
+        let cond_here = condition_number(&self.model, &self.q);
+        let hold = |s: &mut Self, status, clearance: Clearance, cond| {
+            s.target = fk_frame6(&s.model, &s.q);
+            CycleOutput {
+                q: s.q,
+                status,
+                scale: 0.0,
+                clearance,
+                condition: cond,
+                target: s.target,
+            }
+        };
+        let valid = input.twist.iter().all(|v| v.is_finite())
+            && input.gamma.is_finite()
+            && input.gamma > 0.0
+            && input.gamma <= 1.0;
+        if !input.enabled || !valid {
+            return hold(self, MotionStatus::Idle, here, cond_here);
+        }
+        let gamma = input.gamma;
+        let mut v = Vector3::new(input.twist[0], input.twist[1], input.twist[2]) * gamma;
+        let mut w = Vector3::new(input.twist[3], input.twist[4], input.twist[5]) * gamma;
+        if v.norm() > p.max_speed {
+            v *= p.max_speed / v.norm();
+        }
+        if w.norm() > p.max_angular_speed {
+            w *= p.max_angular_speed / w.norm();
+        }
+        let mut status = MotionStatus::Following;
+        let inside = here.needle_depth.is_some();
+        if inside {
+            // The needle is in tissue: no sideways motion, no rotation.
+            let a = self.needle_axis();
+            v = a * v.dot(&a);
+            w = Vector3::zeros();
+            status = MotionStatus::InsertionLocked;
+        }
+        let j = self.model.joint(6);
+        let q7 =
+            (self.q[6] + input.insert_steps as Real * p.insertion_step).clamp(j.lower, j.upper);
+        if v.norm() == 0.0 && w.norm() == 0.0 && q7 == self.q[6] {
+            return hold(
+                self,
+                if inside { status } else { MotionStatus::Idle },
+                here,
+                cond_here,
+            );
+        }
+        let candidate_target = |scale: Real, base: &Pose| -> Pose {
+            let dp = v * (p.dt * scale);
+            let dr = euler2mat(&(w * (p.dt * scale)));
+            Pose::from_parts((base.translation.vector + dp).into(), dr * base.rotation)
+        };
+        let base = self.target;
+        let Some((q_full, _)) = self.step_to(&candidate_target(1.0, &base), q7) else {
+            return hold(self, MotionStatus::HaltForSingularity, here, cond_here);
+        };
+        // Singularity scaling (always allow moving away).
+        let mut scale: Real = 1.0;
+        let cond_full = condition_number(&self.model, &q_full);
+        if cond_full > cond_here && cond_here > p.decelerate_condition {
+            let s = ((p.halt_condition - cond_here) / (p.halt_condition - p.decelerate_condition))
+                .clamp(0.0, 1.0);
+            scale = scale.min(s);
+            status = if s == 0.0 {
+                MotionStatus::HaltForSingularity
+            } else {
+                MotionStatus::DecelerateForSingularity
+            };
+        }
+        // Collision scaling (always allow moving away).
+        let full = gate.clearance(&q_full);
+        if full.distance < here.distance && here.distance < p.slow_distance {
+            let s = if here.distance <= p.stop_distance {
+                0.0
+            } else {
+                (1.0 - (-p.collision_rate * (here.distance - p.stop_distance)).exp())
+                    .clamp(0.0, 1.0)
+            };
+            if s < scale {
+                scale = s;
+                status = if s == 0.0 {
+                    MotionStatus::HaltForCollision
+                } else {
+                    MotionStatus::DecelerateForCollision
+                };
+            }
+        }
+        let (q_new, at_limit, clearance) = if scale >= 1.0 {
+            let (qn, lim) = self
+                .step_to(&candidate_target(1.0, &base), q7)
+                .unwrap_or((self.q, 0));
+            (qn, lim, full)
+        } else if scale > 0.0 {
+            let q7s = self.q[6] + (q7 - self.q[6]) * scale;
+            match self.step_to(&candidate_target(scale, &base), q7s) {
+                Some((qn, lim)) => {
+                    let c = gate.clearance(&qn);
+                    (qn, lim, c)
+                }
+                None => return hold(self, MotionStatus::HaltForSingularity, here, cond_here),
+            }
+        } else {
+            return hold(self, status, here, cond_here);
+        };
+        if clearance.collides {
+            return hold(self, MotionStatus::HaltForCollision, here, cond_here);
+        }
+        if at_limit != 0 && status == MotionStatus::Following {
+            status = MotionStatus::JointBound;
+        }
+        self.q = q_new;
+        self.target = candidate_target(scale, &base);
+        if at_limit != 0 {
+            // The arm could not follow: re-seed so the target does not run away.
+            self.target = fk_frame6(&self.model, &self.q);
+        }
+        CycleOutput {
+            q: self.q,
+            status,
+            scale,
+            clearance,
+            condition: condition_number(&self.model, &self.q),
+            target: self.target,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kinematics::fk_all;
+
+    /// A wall `x = wall_x` that no robot frame origin may pass, and a "skin" plane
+    /// `z = skin_z` beyond which the needle tip counts as inside the patient.
+    struct Wall {
+        wall_x: Real,
+        skin_z: Real,
+        model: RobotModel,
+    }
+
+    impl Gate for Wall {
+        fn clearance(&mut self, q: &JointVector) -> Clearance {
+            let frames = fk_all(&self.model, q);
+            let d = frames
+                .iter()
+                .map(|f| self.wall_x - f.translation.vector.x)
+                .fold(Real::INFINITY, Real::min);
+            let tip_z = frames[7].translation.vector.z;
+            Clearance {
+                distance: d,
+                collides: d < 0.001,
+                pair: "robot-wall".into(),
+                needle_depth: (tip_z > self.skin_z).then_some(tip_z - self.skin_z),
+            }
+        }
+    }
+
+    fn start() -> (RobotModel, JointVector) {
+        (
+            RobotModel::paper(),
+            JointVector::from_column_slice(&[0.0, 0.0, 0.2, 0.1, -0.2, 0.15, 0.01]),
+        )
+    }
+
+    fn input(twist: [Real; 6], gamma: Real) -> CycleInput {
+        CycleInput {
+            twist,
+            gamma,
+            insert_steps: 0,
+            enabled: true,
+        }
+    }
+
+    #[test]
+    fn follows_the_papers_law_and_the_speed_limit() {
+        let (m, q) = start();
+        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let mut gate = Wall {
+            wall_x: 10.0,
+            skin_z: 10.0,
+            model: m,
+        };
+        let p0 = fk_frame6(&m, &q).translation.vector;
+        // 0.008 m/s at gamma 0.5 for one second: 4 mm along y.
+        for _ in 0..400 {
+            let o = t.cycle(&input([0.0, 0.008, 0.0, 0.0, 0.0, 0.0], 0.5), &mut gate);
+            assert_eq!(o.status, MotionStatus::Following);
+        }
+        let moved = fk_frame6(&m, t.q()).translation.vector - p0;
+        assert!(
+            (moved - Vector3::new(0.0, 0.004, 0.0)).norm() < 2e-5,
+            "{moved}"
+        );
+        // A full-scale 1 m/s request is limited to max_speed.
+        let before = fk_frame6(&m, t.q()).translation.vector;
+        t.cycle(&input([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], 1.0), &mut gate);
+        let step = (fk_frame6(&m, t.q()).translation.vector - before).norm();
+        assert!((step - 0.01 / 400.0).abs() < 1e-7, "{step}");
+    }
+
+    #[test]
+    fn disabled_input_holds_and_reseeds_the_target() {
+        let (m, q) = start();
+        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let mut gate = Wall {
+            wall_x: 10.0,
+            skin_z: 10.0,
+            model: m,
+        };
+        let o = t.cycle(
+            &CycleInput {
+                enabled: false,
+                ..input([0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 1.0)
+            },
+            &mut gate,
+        );
+        assert_eq!(o.status, MotionStatus::Idle);
+        assert_eq!(o.q, q);
+        assert_eq!(o.target, fk_frame6(&m, &q));
+    }
+
+    #[test]
+    fn approaching_a_wall_slows_and_never_commands_contact() {
+        let (m, q) = start();
+        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let x0 = fk_all(&m, &q)
+            .iter()
+            .map(|f| f.translation.vector.x)
+            .fold(Real::NEG_INFINITY, Real::max);
+        let mut gate = Wall {
+            wall_x: x0 + 0.01,
+            skin_z: 10.0,
+            model: m,
+        };
+        let mut statuses = Vec::new();
+        for _ in 0..4000 {
+            let o = t.cycle(&input([0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 1.0), &mut gate);
+            assert!(
+                !gate.clearance(&o.q).collides,
+                "a colliding configuration was commanded"
+            );
+            statuses.push(o.status);
+        }
+        assert!(statuses.contains(&MotionStatus::DecelerateForCollision));
+        let d = gate.clearance(t.q()).distance;
+        assert!(d > 0.001 && d < 0.004, "stops near the stop distance: {d}");
+        // Moving away is always allowed.
+        let o = t.cycle(&input([-0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 1.0), &mut gate);
+        assert_eq!(o.status, MotionStatus::Following);
+        assert!(gate.clearance(&o.q).distance > d);
+    }
+
+    #[test]
+    fn insertion_lock_allows_only_motion_along_the_needle() {
+        let (m, q) = start();
+        let tip0 = fk_tip(&m, &q);
+        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let mut gate = Wall {
+            wall_x: 10.0,
+            skin_z: tip0.translation.vector.z - 0.005,
+            model: m,
+        };
+        let axis = tip0.rotation.matrix().column(2).into_owned();
+        for k in 0..200 {
+            let mut inp = input([0.01, -0.01, 0.005, 0.2, 0.1, -0.1], 1.0);
+            inp.insert_steps = if k % 2 == 0 { 1 } else { 0 };
+            let o = t.cycle(&inp, &mut gate);
+            assert_eq!(o.status, MotionStatus::InsertionLocked);
+            let tip = fk_tip(&m, &o.q);
+            let d = tip.translation.vector - tip0.translation.vector;
+            let lateral = (d - axis * d.dot(&axis)).norm();
+            assert!(lateral < 2e-6, "sideways motion {lateral} at cycle {k}");
+            assert!(tip.rotation.matrix().column(2).into_owned().angle(&axis) < 1e-5);
+        }
+        // 100 insertion steps of 0.1 mm.
+        assert!((t.q()[6] - (q[6] + 100.0 * 1e-4)).abs() < 1e-12);
+    }
+}
