@@ -32,6 +32,15 @@ create_exception!(
     "A robot model or configuration file was refused."
 );
 
+create_exception!(
+    ctbot,
+    LogError,
+    CtbotError,
+    "A session recording could not be read, or a field is not numeric."
+);
+
+mod log;
+
 fn invalid(msg: impl Into<String>) -> PyErr {
     InvalidInputError::new_err(msg.into())
 }
@@ -672,5 +681,9 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("CtbotError", m.py().get_type::<CtbotError>())?;
     m.add("InvalidInputError", m.py().get_type::<InvalidInputError>())?;
     m.add("ModelError", m.py().get_type::<ModelError>())?;
+    m.add("LogError", m.py().get_type::<LogError>())?;
+    m.add_class::<log::Log>()?;
+    m.add_class::<log::LogChannel>()?;
+    m.add_function(wrap_pyfunction!(log::read_log, m)?)?;
     Ok(())
 }

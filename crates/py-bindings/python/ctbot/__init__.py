@@ -10,6 +10,16 @@ is a :class:`CtbotError`; bad shapes, dtypes and non-finite inputs raise
 array([-0.0557,  0.    ,  0.3024])
 """
 
-from ._ctbot import CtbotError, IkResult, InvalidInputError, Model, ModelError
+from ._ctbot import CtbotError, IkResult, InvalidInputError, Log, LogChannel, LogError, Model, ModelError, read_log
 
-__all__ = ["CtbotError", "IkResult", "InvalidInputError", "Model", "ModelError"]
+__all__ = [
+    "CtbotError",
+    "IkResult",
+    "InvalidInputError",
+    "Log",
+    "LogChannel",
+    "LogError",
+    "Model",
+    "ModelError",
+    "read_log",
+]
