@@ -39,6 +39,7 @@ create_exception!(
     "A session recording could not be read, or a field is not numeric."
 );
 
+mod controller;
 mod log;
 
 fn invalid(msg: impl Into<String>) -> PyErr {
@@ -685,5 +686,7 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<log::Log>()?;
     m.add_class::<log::LogChannel>()?;
     m.add_function(wrap_pyfunction!(log::read_log, m)?)?;
+    m.add_class::<controller::Controller>()?;
+    m.add("LinkError", m.py().get_type::<controller::LinkError>())?;
     Ok(())
 }
