@@ -1,0 +1,154 @@
+//! `hps-controller`: the board daemon.
+//!
+//! ```text
+//! hps-controller print-default-config > /etc/ctbot/hps.toml
+//! hps-controller --config /etc/ctbot/hps.toml --fpga devmem
+//! hps-controller --fpga mock --key-hex 00112233445566778899aabbccddeeff   # laptop sim
+//! ```
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use hps_controller::config::{Config, RtPolicy};
+use hps_controller::daemon::{DaemonHandle, SimParts, sim_board, start};
+use hps_controller::fpga::FpgaBoard;
+use hps_controller::fpga::mmap::MappedRegisters;
+use hps_controller::hal::Board;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "hps-controller",
+    version,
+    about = "Board daemon of the CT-bore needle robot"
+)]
+struct Cli {
+    /// TOML configuration (defaults apply to missing fields).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Register backend: devmem, file:PATH or mock.
+    #[arg(long, default_value = "devmem")]
+    fpga: String,
+    /// Listen address (overrides server.bind).
+    #[arg(long)]
+    bind: Option<String>,
+    /// Pre-shared key as hex (overrides the config; prefer server.key_file).
+    #[arg(long)]
+    key_hex: Option<String>,
+    /// Real-time policy (overrides rt.policy).
+    #[arg(long, value_enum)]
+    rt: Option<RtArg>,
+    /// Write the bound address to this file once listening (for scripts and tests).
+    #[arg(long)]
+    addr_file: Option<PathBuf>,
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum RtArg {
+    Enforce,
+    BestEffort,
+    Off,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Print the default configuration as TOML and exit.
+    PrintDefaultConfig,
+}
+
+fn run<B: Board + Send + 'static>(
+    cfg: &Config,
+    key: Vec<u8>,
+    board: B,
+    sim: Option<SimParts>,
+    cli: &Cli,
+) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    // The handlers only set a flag (async-signal-safe); all work happens below.
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())
+        .context("SIGINT handler")?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())
+        .context("SIGTERM handler")?;
+    let handle: DaemonHandle<B> = start(cfg, key, board, sim).context("starting the daemon")?;
+    let rt = handle.rt();
+    eprintln!(
+        "hps-controller: listening on {} (SCHED_FIFO {}, mlockall {}, affinity {})",
+        handle.local_addr(),
+        rt.fifo,
+        rt.mlock,
+        rt.affinity
+    );
+    if let Some(p) = &cli.addr_file {
+        std::fs::write(p, handle.local_addr().to_string())
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    eprintln!("hps-controller: signal received, shutting down");
+    let exit = handle
+        .shutdown()
+        .context("control loop did not exit cleanly")?;
+    let s = &exit.stats;
+    eprintln!(
+        "hps-controller: stopped after {} cycles; mean period {:.1} us, p99 lateness {} us, max lateness {} us, {} overruns; final state {:?}, PWM {:?}",
+        s.cycles(),
+        s.mean_period_ns() / 1e3,
+        s.lateness_quantile_ns(0.99) / 1000,
+        s.lateness_max_ns() / 1000,
+        s.overruns(),
+        exit.last.status.state,
+        exit.last.status.pwm
+    );
+    // Registers are unmapped here, after every thread has been joined.
+    drop(exit);
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    if let Some(Cmd::PrintDefaultConfig) = cli.cmd {
+        print!("{}", Config::default_toml());
+        return Ok(());
+    }
+    let mut cfg = match &cli.config {
+        Some(p) => Config::load(p)?,
+        None => Config::default(),
+    };
+    if let Some(b) = &cli.bind {
+        cfg.server.bind = b.clone();
+    }
+    if let Some(k) = &cli.key_hex {
+        cfg.server.key_hex = Some(k.clone());
+    }
+    if let Some(r) = cli.rt {
+        cfg.rt.policy = match r {
+            RtArg::Enforce => RtPolicy::Enforce,
+            RtArg::BestEffort => RtPolicy::BestEffort,
+            RtArg::Off => RtPolicy::Off,
+        };
+    }
+    cfg.validate()?;
+    let key = cfg.load_key()?;
+    match cli.fpga.as_str() {
+        "devmem" => {
+            let board = FpgaBoard::new(MappedRegisters::devmem()?, true)?;
+            run(&cfg, key, board, None, &cli)
+        }
+        "mock" => {
+            let (board, sim) = sim_board(&cfg);
+            run(&cfg, key, board, Some(sim), &cli)
+        }
+        other => match other.strip_prefix("file:") {
+            Some(path) => {
+                let board = FpgaBoard::new(MappedRegisters::file(path.as_ref())?, false)?;
+                run(&cfg, key, board, None, &cli)
+            }
+            None => bail!("--fpga must be devmem, file:PATH or mock (got {other:?})"),
+        },
+    }
+}

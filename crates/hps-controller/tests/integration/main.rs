@@ -1,0 +1,33 @@
+//! Integration tests of the board daemon, all against the mock plant.
+//!
+//! - `control`: step response, setpoint shaping, homing, re-arming, in simulated time.
+//! - `faults`: every supervisor fault: safe state, how fast (simulated time), what was
+//!   reported, and that the encoder positions survived.
+//! - `server`: the network server in-process (real time, loopback): handshake,
+//!   authentication, lease, malformed input.
+
+// Per-axis checks index status and plant arrays side by side.
+#![allow(clippy::needless_range_loop)]
+
+mod control;
+mod faults;
+mod server;
+
+use hps_controller::config::{Config, RtPolicy};
+
+/// The default configuration, made deterministic for tests.
+pub fn test_config() -> Config {
+    let mut c = Config::default();
+    c.rt.policy = RtPolicy::Off;
+    c.server.bind = "127.0.0.1:0".into();
+    c.server.key_hex = Some(KEY_HEX.into());
+    c
+}
+
+/// The test pre-shared key.
+pub const KEY_HEX: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
+
+/// The key as bytes.
+pub fn key() -> Vec<u8> {
+    (0..32u8).collect()
+}

@@ -1,0 +1,871 @@
+//! Message types and their payload encodings.
+
+use crate::wire::{Reader, Writer};
+use crate::{DecodeError, EncodeError, MAX_SETPOINT_COUNTS, MAX_SETPOINT_JOINT, N_AUX, N_AXES};
+
+/// Declares a `u8`-backed enum with checked conversion from the wire.
+macro_rules! wire_enum {
+    ($(#[$m:meta])* $name:ident, $field:literal { $($(#[$vm:meta])* $v:ident = $n:literal),+ $(,)? }) => {
+        $(#[$m])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+        #[repr(u8)]
+        pub enum $name { $($(#[$vm])* $v = $n),+ }
+        impl $name {
+            /// Every variant, in wire order.
+            pub const ALL: &'static [$name] = &[$($name::$v),+];
+            /// Decodes the wire byte.
+            pub fn from_u8(value: u8) -> Result<Self, DecodeError> {
+                match value {
+                    $($n => Ok($name::$v),)+
+                    _ => Err(DecodeError::InvalidEnum { field: $field, value }),
+                }
+            }
+            /// The wire byte.
+            pub fn as_u8(self) -> u8 { self as u8 }
+        }
+    };
+}
+
+wire_enum!(
+    /// Message type byte of a frame.
+    MsgType, "msg_type" {
+        /// Host -> board: open a session.
+        Hello = 0x01,
+        /// Host -> board: HMAC proof of the pre-shared key.
+        Auth = 0x02,
+        /// Host -> board: enable the drives and hold the measured position.
+        Arm = 0x10,
+        /// Host -> board: disable the drives.
+        Disarm = 0x11,
+        /// Host -> board: clear a latched fault (-> Disabled).
+        ResetFault = 0x12,
+        /// Host -> board: run the homing procedure on a set of axes.
+        Home = 0x13,
+        /// Host -> board: position setpoints for the 8 axes.
+        Setpoints = 0x14,
+        /// Host -> board: keep the communication watchdog alive.
+        Heartbeat = 0x15,
+        /// Host -> board: read a parameter.
+        GetParam = 0x16,
+        /// Host -> board: write a parameter.
+        SetParam = 0x17,
+        /// Board -> host: handshake accepted, carries the challenge.
+        Welcome = 0x81,
+        /// Board -> host: handshake refused.
+        Reject = 0x82,
+        /// Board -> host: result of authentication.
+        AuthResult = 0x83,
+        /// Board -> host: a request succeeded.
+        Ack = 0x90,
+        /// Board -> host: a request was refused.
+        Nack = 0x91,
+        /// Board -> host: a parameter value.
+        ParamValue = 0x92,
+        /// Board -> host: the periodic status.
+        Status = 0xA0,
+    }
+);
+
+wire_enum!(
+    /// Role a client asks for or is granted.
+    Role, "role" {
+        /// Receives status only.
+        Observer = 0,
+        /// Holds the single command lease.
+        Commander = 1,
+    }
+);
+
+wire_enum!(
+    /// Units of [`Setpoints::values`].
+    Units, "units" {
+        /// Motor encoder counts for all 8 axes.
+        Counts = 0,
+        /// Joint units q1..q7 (m for prismatic, rad for revolute); the 8th (spare) axis
+        /// stays in counts.
+        Joint = 1,
+    }
+);
+
+wire_enum!(
+    /// Operating state of the board.
+    State, "state" {
+        /// Drives disabled (disable mask applied, PWM zero). Initial state.
+        Disabled = 0,
+        /// Drives enabled, holding the position measured at arming.
+        Enabled = 1,
+        /// Homing procedure running.
+        Homing = 2,
+        /// Following host setpoints.
+        Active = 3,
+        /// A latched fault; drives disabled until `ResetFault`.
+        Fault = 4,
+    }
+);
+
+wire_enum!(
+    /// Reason code of a latched fault.
+    FaultCode, "fault" {
+        /// No fault.
+        None = 0,
+        /// Emergency-stop input active.
+        EStop = 1,
+        /// Filtered motor current above its limit for too many consecutive cycles.
+        OverCurrent = 2,
+        /// |setpoint - position| above the axis limit.
+        FollowingError = 3,
+        /// Measured position outside the soft limits.
+        SoftLimit = 4,
+        /// Encoder count changed by more than physically possible in one cycle.
+        EncoderJump = 5,
+        /// The FPGA watchdog fired (encoder counters reset observed, or the loop stalled
+        /// beyond the watchdog period).
+        Watchdog = 6,
+        /// No valid command or heartbeat within the timeout plus grace period, or the
+        /// commanding host disconnected.
+        CommTimeout = 7,
+        /// Too many consecutive control-loop overruns.
+        LoopOverrun = 8,
+        /// Homing did not find a limit switch in time.
+        HomingTimeout = 9,
+        /// A limit switch tripped outside homing.
+        LimitSwitch = 10,
+        /// The register backend reported an error.
+        BoardIo = 11,
+        /// The daemon is shutting down.
+        Shutdown = 12,
+    }
+);
+
+wire_enum!(
+    /// Why the board refused a handshake.
+    RejectReason, "reject_reason" {
+        /// Major protocol versions differ.
+        VersionMismatch = 1,
+        /// Too many sessions are open.
+        TooManyClients = 2,
+        /// The first frame was not a `Hello`.
+        ExpectedHello = 3,
+    }
+);
+
+wire_enum!(
+    /// Why the board refused a request.
+    NackCode, "nack_code" {
+        /// The session is not authenticated.
+        NotAuthenticated = 1,
+        /// Another client holds the command lease.
+        NotLeaseHolder = 2,
+        /// The request is not allowed in the current state.
+        InvalidState = 3,
+        /// A setpoint lies outside the soft limits or cannot be converted.
+        OutOfRange = 4,
+        /// A parameter value is invalid.
+        InvalidValue = 5,
+        /// A fault condition is still present (e.g. e-stop pressed).
+        FaultActive = 6,
+        /// The frame could not be decoded.
+        Malformed = 7,
+        /// The control loop did not answer in time.
+        Timeout = 8,
+        /// The message type is not accepted from a host.
+        Unsupported = 9,
+        /// Homing required before following setpoints.
+        NotHomed = 10,
+    }
+);
+
+wire_enum!(
+    /// Parameter identifiers for [`ParamRef`] / [`ParamValue`]. Per-axis parameters use
+    /// [`ParamRef::axis`]; global ones ignore it.
+    ParamId, "param_id" {
+        /// Proportional gain, PWM duty per count.
+        Kp = 0,
+        /// Integral gain, duty per (count * s).
+        Ki = 1,
+        /// Derivative gain, duty per (count / s).
+        Kd = 2,
+        /// Derivative filter time constant, s.
+        DerivativeFilter = 3,
+        /// Velocity feed-forward, duty per (count / s).
+        Kff = 4,
+        /// Integrator clamp, duty.
+        IntegratorLimit = 5,
+        /// Largest PWM duty magnitude (<= 2047).
+        MaxDuty = 6,
+        /// Setpoint velocity limit, counts/s.
+        VelocityLimit = 7,
+        /// Setpoint acceleration limit, counts/s^2.
+        AccelerationLimit = 8,
+        /// Lower soft limit, counts.
+        SoftMin = 9,
+        /// Upper soft limit, counts.
+        SoftMax = 10,
+        /// Following-error limit, counts.
+        FollowingErrorLimit = 11,
+        /// Current limit, A.
+        CurrentLimit = 12,
+        /// Global: communication timeout before holding, s.
+        CommTimeout = 13,
+        /// Global: grace period after the timeout before disabling, s.
+        CommGrace = 14,
+    }
+);
+
+/// A protocol version.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Version {
+    /// Incompatible changes.
+    pub major: u16,
+    /// Compatible additions.
+    pub minor: u16,
+}
+
+/// Host -> board: open a session.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Hello {
+    /// The host's protocol version.
+    pub version: Version,
+    /// Requested role.
+    pub role: Role,
+    /// Requested status rate, Hz (0: no stream; the board caps it at 1000).
+    pub status_rate_hz: u16,
+    /// Host nonce, mixed into both authentication MACs.
+    pub client_nonce: [u8; 16],
+}
+
+/// Board -> host: handshake accepted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Welcome {
+    /// The board's protocol version.
+    pub version: Version,
+    /// Random challenge the host must MAC.
+    pub challenge: [u8; 32],
+    /// Number of axes on the board.
+    pub n_axes: u8,
+    /// Bit mask of the axes in use.
+    pub enabled_mask: u8,
+}
+
+/// Board -> host: handshake refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Reject {
+    /// Why.
+    pub reason: RejectReason,
+    /// The board's protocol version.
+    pub version: Version,
+}
+
+/// Host -> board: the authentication proof, see [`crate::auth::host_mac`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Auth {
+    /// HMAC-SHA256 tag.
+    pub mac: [u8; 32],
+}
+
+/// Board -> host: result of [`Auth`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AuthResult {
+    /// Whether the proof was valid. On `false` the board closes the connection.
+    pub ok: bool,
+    /// The role granted (Observer if the lease is taken).
+    pub granted: Role,
+    /// The board's own proof, see [`crate::auth::board_mac`] (zero when `ok` is false).
+    pub board_mac: [u8; 32],
+}
+
+/// Host -> board: run homing on the axes of `axis_mask`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Home {
+    /// Bit i = axis i.
+    pub axis_mask: u8,
+}
+
+/// Host -> board: position setpoints.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Setpoints {
+    /// Host's setpoint sequence number (echoed in [`Status::last_setpoint_seq`]).
+    pub seq: u32,
+    /// Host time stamp, ns (for latency measurement; the board does not interpret it).
+    pub host_time_ns: u64,
+    /// Units of `values`.
+    pub units: Units,
+    /// Axes to command (bit i = axis i); the others keep their previous target.
+    pub axis_mask: u8,
+    /// Targets; finite, |counts| <= 2^53, |joint| <= 1000.
+    pub values: [f64; N_AXES],
+}
+
+/// Host -> board: heartbeat.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Heartbeat {
+    /// Host time stamp, ns.
+    pub host_time_ns: u64,
+}
+
+/// Which parameter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ParamRef {
+    /// Axis 0..7 (ignored by global parameters).
+    pub axis: u8,
+    /// Parameter.
+    pub id: ParamId,
+}
+
+/// A parameter and its value (SetParam request, or the reply to GetParam/SetParam).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ParamValue {
+    /// Which parameter.
+    pub param: ParamRef,
+    /// Value in the unit documented on [`ParamId`]; finite.
+    pub value: f64,
+}
+
+/// Board -> host: request `request_seq` succeeded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ack {
+    /// Frame sequence number of the request.
+    pub request_seq: u32,
+    /// Message type of the request.
+    pub request: MsgType,
+}
+
+/// Board -> host: request `request_seq` was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Nack {
+    /// Frame sequence number of the request (0 if it could not be decoded).
+    pub request_seq: u32,
+    /// Message type of the request (Nack itself when unknown).
+    pub request: MsgType,
+    /// Why.
+    pub code: NackCode,
+}
+
+/// Number of lateness histogram bins in [`LoopTiming`]; bin edges in
+/// [`LATENESS_BIN_EDGES_NS`].
+pub const N_HIST_BINS: usize = 8;
+
+/// Upper edges of the lateness histogram bins (ns); the last bin is open-ended.
+pub const LATENESS_BIN_EDGES_NS: [u32; N_HIST_BINS - 1] =
+    [10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000];
+
+/// Real-time loop timing statistics since start-up.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LoopTiming {
+    /// Completed cycles.
+    pub cycles: u64,
+    /// Cycles whose wake-up was later than one period after the deadline.
+    pub overruns: u32,
+    /// Mean period between wake-ups, ns.
+    pub period_mean_ns: u32,
+    /// Largest wake-up lateness, ns.
+    pub lateness_max_ns: u32,
+    /// 99th percentile of lateness (upper bin edge of the histogram), ns.
+    pub lateness_p99_ns: u32,
+    /// Largest cycle computation time, ns.
+    pub compute_max_ns: u32,
+    /// Histogram of lateness (see [`LATENESS_BIN_EDGES_NS`]).
+    pub histogram: [u32; N_HIST_BINS],
+}
+
+/// Board -> host: the periodic status.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Status {
+    /// Board monotonic time, ns.
+    pub board_time_ns: u64,
+    /// Operating state.
+    pub state: State,
+    /// Latched fault (None unless state is Fault).
+    pub fault: FaultCode,
+    /// Axis of the fault, 0xFF when not axis-specific.
+    pub fault_axis: u8,
+    /// The value that tripped the fault (counts, A, ns... per code).
+    pub fault_value: f64,
+    /// Axes in use.
+    pub enabled_mask: u8,
+    /// Axes homed (positions referenced to their switches).
+    pub homed_mask: u8,
+    /// Limit switches active (decoded: bit i = switch of axis i).
+    pub limit_switches: u8,
+    /// Emergency stop input active.
+    pub estop: bool,
+    /// Drives powered (disable mask cleared).
+    pub outputs_enabled: bool,
+    /// A commander holds the lease.
+    pub lease_held: bool,
+    /// Last accepted [`Setpoints::seq`].
+    pub last_setpoint_seq: u32,
+    /// FPGA counter resets observed (watchdog or e-stop), positions re-established.
+    pub encoder_resets: u32,
+    /// Measured motor positions (extended to 64 bit), counts.
+    pub position: [i64; N_AXES],
+    /// Shaped (rate-limited) setpoint, counts.
+    pub setpoint: [i64; N_AXES],
+    /// Host target, counts.
+    pub target: [i64; N_AXES],
+    /// Signed PWM duty written, -2047..2047.
+    pub pwm: [i16; N_AXES],
+    /// Filtered motor current, A.
+    pub current: [f32; N_AXES],
+    /// Auxiliary encoders (raw 32-bit counts).
+    pub aux: [i32; N_AUX],
+    /// Loop timing.
+    pub timing: LoopTiming,
+}
+
+impl Default for Status {
+    fn default() -> Self {
+        Status {
+            board_time_ns: 0,
+            state: State::Disabled,
+            fault: FaultCode::None,
+            fault_axis: 0xFF,
+            fault_value: 0.0,
+            enabled_mask: 0,
+            homed_mask: 0,
+            limit_switches: 0,
+            estop: false,
+            outputs_enabled: false,
+            lease_held: false,
+            last_setpoint_seq: 0,
+            encoder_resets: 0,
+            position: [0; N_AXES],
+            setpoint: [0; N_AXES],
+            target: [0; N_AXES],
+            pwm: [0; N_AXES],
+            current: [0.0; N_AXES],
+            aux: [0; N_AUX],
+            timing: LoopTiming::default(),
+        }
+    }
+}
+
+/// Every message of the protocol.
+// Status is large, but boxing needs alloc; messages live on the stack for one frame.
+#[allow(clippy::large_enum_variant)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Message {
+    /// See [`Hello`].
+    Hello(Hello),
+    /// See [`Auth`].
+    Auth(Auth),
+    /// Enable drives (Disabled -> Enabled).
+    Arm,
+    /// Disable drives (-> Disabled).
+    Disarm,
+    /// Clear a latched fault (Fault -> Disabled).
+    ResetFault,
+    /// See [`Home`].
+    Home(Home),
+    /// See [`Setpoints`].
+    Setpoints(Setpoints),
+    /// See [`Heartbeat`].
+    Heartbeat(Heartbeat),
+    /// Read a parameter.
+    GetParam(ParamRef),
+    /// Write a parameter.
+    SetParam(ParamValue),
+    /// See [`Welcome`].
+    Welcome(Welcome),
+    /// See [`Reject`].
+    Reject(Reject),
+    /// See [`AuthResult`].
+    AuthResult(AuthResult),
+    /// See [`Ack`].
+    Ack(Ack),
+    /// See [`Nack`].
+    Nack(Nack),
+    /// A parameter value.
+    ParamValue(ParamValue),
+    /// See [`Status`].
+    Status(Status),
+}
+
+const STATUS_LEN: usize = 8
+    + 1
+    + 1
+    + 1
+    + 8
+    + 1
+    + 1
+    + 1
+    + 1
+    + 1
+    + 1
+    + 4
+    + 4
+    + 8 * 8 * 3
+    + 2 * 8
+    + 4 * 8
+    + 4 * 4
+    + (8 + 4 * 5 + 4 * N_HIST_BINS);
+
+impl MsgType {
+    /// Exact payload length of this message type.
+    pub fn payload_len(self) -> usize {
+        match self {
+            MsgType::Hello => 4 + 1 + 2 + 16,
+            MsgType::Auth => 32,
+            MsgType::Arm | MsgType::Disarm | MsgType::ResetFault => 0,
+            MsgType::Home => 1,
+            MsgType::Setpoints => 4 + 8 + 1 + 1 + 8 * N_AXES,
+            MsgType::Heartbeat => 8,
+            MsgType::GetParam => 2,
+            MsgType::SetParam | MsgType::ParamValue => 2 + 8,
+            MsgType::Welcome => 4 + 32 + 1 + 1,
+            MsgType::Reject => 1 + 4,
+            MsgType::AuthResult => 1 + 1 + 32,
+            MsgType::Ack => 4 + 1,
+            MsgType::Nack => 4 + 1 + 1,
+            MsgType::Status => STATUS_LEN,
+        }
+    }
+}
+
+fn check_setpoints(sp: &Setpoints) -> Result<(), DecodeError> {
+    let max = match sp.units {
+        Units::Counts => MAX_SETPOINT_COUNTS,
+        Units::Joint => MAX_SETPOINT_JOINT,
+    };
+    for (i, v) in sp.values.iter().enumerate() {
+        if !v.is_finite() {
+            return Err(DecodeError::NotFinite { field: "setpoint" });
+        }
+        // The spare axis (index 7) is always in counts.
+        let lim = if i == N_AXES - 1 {
+            MAX_SETPOINT_COUNTS
+        } else {
+            max
+        };
+        if v.abs() > lim {
+            return Err(DecodeError::OutOfRange { field: "setpoint" });
+        }
+    }
+    Ok(())
+}
+
+impl Message {
+    /// The type byte of this message.
+    pub fn msg_type(&self) -> MsgType {
+        match self {
+            Message::Hello(_) => MsgType::Hello,
+            Message::Auth(_) => MsgType::Auth,
+            Message::Arm => MsgType::Arm,
+            Message::Disarm => MsgType::Disarm,
+            Message::ResetFault => MsgType::ResetFault,
+            Message::Home(_) => MsgType::Home,
+            Message::Setpoints(_) => MsgType::Setpoints,
+            Message::Heartbeat(_) => MsgType::Heartbeat,
+            Message::GetParam(_) => MsgType::GetParam,
+            Message::SetParam(_) => MsgType::SetParam,
+            Message::Welcome(_) => MsgType::Welcome,
+            Message::Reject(_) => MsgType::Reject,
+            Message::AuthResult(_) => MsgType::AuthResult,
+            Message::Ack(_) => MsgType::Ack,
+            Message::Nack(_) => MsgType::Nack,
+            Message::ParamValue(_) => MsgType::ParamValue,
+            Message::Status(_) => MsgType::Status,
+        }
+    }
+
+    /// Checks the fields the decoder would reject, so that no unreadable frame is sent.
+    pub(crate) fn validate(&self) -> Result<(), EncodeError> {
+        match self {
+            Message::Setpoints(sp) => {
+                check_setpoints(sp).map_err(|_| EncodeError::InvalidField("setpoint"))
+            }
+            Message::SetParam(p) | Message::ParamValue(p) if !p.value.is_finite() => {
+                Err(EncodeError::InvalidField("param value"))
+            }
+            Message::Status(s) => {
+                if !s.fault_value.is_finite() {
+                    return Err(EncodeError::InvalidField("fault_value"));
+                }
+                if s.current.iter().any(|c| !c.is_finite()) {
+                    return Err(EncodeError::InvalidField("current"));
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Writes the payload (exactly `msg_type().payload_len()` bytes).
+    pub(crate) fn write_payload(&self, w: &mut Writer<'_>) {
+        match self {
+            Message::Hello(h) => {
+                w.u16(h.version.major);
+                w.u16(h.version.minor);
+                w.u8(h.role.as_u8());
+                w.u16(h.status_rate_hz);
+                w.bytes(&h.client_nonce);
+            }
+            Message::Auth(a) => w.bytes(&a.mac),
+            Message::Arm | Message::Disarm | Message::ResetFault => {}
+            Message::Home(h) => w.u8(h.axis_mask),
+            Message::Setpoints(sp) => {
+                w.u32(sp.seq);
+                w.u64(sp.host_time_ns);
+                w.u8(sp.units.as_u8());
+                w.u8(sp.axis_mask);
+                for v in sp.values {
+                    w.f64(v);
+                }
+            }
+            Message::Heartbeat(h) => w.u64(h.host_time_ns),
+            Message::GetParam(p) => {
+                w.u8(p.axis);
+                w.u8(p.id.as_u8());
+            }
+            Message::SetParam(p) | Message::ParamValue(p) => {
+                w.u8(p.param.axis);
+                w.u8(p.param.id.as_u8());
+                w.f64(p.value);
+            }
+            Message::Welcome(m) => {
+                w.u16(m.version.major);
+                w.u16(m.version.minor);
+                w.bytes(&m.challenge);
+                w.u8(m.n_axes);
+                w.u8(m.enabled_mask);
+            }
+            Message::Reject(r) => {
+                w.u8(r.reason.as_u8());
+                w.u16(r.version.major);
+                w.u16(r.version.minor);
+            }
+            Message::AuthResult(a) => {
+                w.bool(a.ok);
+                w.u8(a.granted.as_u8());
+                w.bytes(&a.board_mac);
+            }
+            Message::Ack(a) => {
+                w.u32(a.request_seq);
+                w.u8(a.request.as_u8());
+            }
+            Message::Nack(n) => {
+                w.u32(n.request_seq);
+                w.u8(n.request.as_u8());
+                w.u8(n.code.as_u8());
+            }
+            Message::Status(s) => write_status(w, s),
+        }
+    }
+
+    /// Parses a payload of the given type (its length already checked).
+    pub(crate) fn read_payload(t: MsgType, r: &mut Reader<'_>) -> Result<Message, DecodeError> {
+        Ok(match t {
+            MsgType::Hello => Message::Hello(Hello {
+                version: Version {
+                    major: r.u16()?,
+                    minor: r.u16()?,
+                },
+                role: Role::from_u8(r.u8()?)?,
+                status_rate_hz: r.u16()?,
+                client_nonce: r.array()?,
+            }),
+            MsgType::Auth => Message::Auth(Auth { mac: r.array()? }),
+            MsgType::Arm => Message::Arm,
+            MsgType::Disarm => Message::Disarm,
+            MsgType::ResetFault => Message::ResetFault,
+            MsgType::Home => Message::Home(Home { axis_mask: r.u8()? }),
+            MsgType::Setpoints => {
+                let seq = r.u32()?;
+                let host_time_ns = r.u64()?;
+                let units = Units::from_u8(r.u8()?)?;
+                let axis_mask = r.u8()?;
+                let mut values = [0.0; N_AXES];
+                for v in &mut values {
+                    *v = r.f64("setpoint")?;
+                }
+                let sp = Setpoints {
+                    seq,
+                    host_time_ns,
+                    units,
+                    axis_mask,
+                    values,
+                };
+                check_setpoints(&sp)?;
+                Message::Setpoints(sp)
+            }
+            MsgType::Heartbeat => Message::Heartbeat(Heartbeat {
+                host_time_ns: r.u64()?,
+            }),
+            MsgType::GetParam => Message::GetParam(read_param_ref(r)?),
+            MsgType::SetParam | MsgType::ParamValue => {
+                let p = ParamValue {
+                    param: read_param_ref(r)?,
+                    value: r.f64("param value")?,
+                };
+                if t == MsgType::SetParam {
+                    Message::SetParam(p)
+                } else {
+                    Message::ParamValue(p)
+                }
+            }
+            MsgType::Welcome => Message::Welcome(Welcome {
+                version: Version {
+                    major: r.u16()?,
+                    minor: r.u16()?,
+                },
+                challenge: r.array()?,
+                n_axes: r.u8()?,
+                enabled_mask: r.u8()?,
+            }),
+            MsgType::Reject => Message::Reject(Reject {
+                reason: RejectReason::from_u8(r.u8()?)?,
+                version: Version {
+                    major: r.u16()?,
+                    minor: r.u16()?,
+                },
+            }),
+            MsgType::AuthResult => Message::AuthResult(AuthResult {
+                ok: r.bool("ok")?,
+                granted: Role::from_u8(r.u8()?)?,
+                board_mac: r.array()?,
+            }),
+            MsgType::Ack => Message::Ack(Ack {
+                request_seq: r.u32()?,
+                request: MsgType::from_u8(r.u8()?)?,
+            }),
+            MsgType::Nack => Message::Nack(Nack {
+                request_seq: r.u32()?,
+                request: MsgType::from_u8(r.u8()?)?,
+                code: NackCode::from_u8(r.u8()?)?,
+            }),
+            MsgType::Status => Message::Status(read_status(r)?),
+        })
+    }
+}
+
+fn read_param_ref(r: &mut Reader<'_>) -> Result<ParamRef, DecodeError> {
+    let axis = r.u8()?;
+    if axis as usize >= N_AXES {
+        return Err(DecodeError::OutOfRange { field: "axis" });
+    }
+    Ok(ParamRef {
+        axis,
+        id: ParamId::from_u8(r.u8()?)?,
+    })
+}
+
+fn write_status(w: &mut Writer<'_>, s: &Status) {
+    w.u64(s.board_time_ns);
+    w.u8(s.state.as_u8());
+    w.u8(s.fault.as_u8());
+    w.u8(s.fault_axis);
+    w.f64(s.fault_value);
+    w.u8(s.enabled_mask);
+    w.u8(s.homed_mask);
+    w.u8(s.limit_switches);
+    w.bool(s.estop);
+    w.bool(s.outputs_enabled);
+    w.bool(s.lease_held);
+    w.u32(s.last_setpoint_seq);
+    w.u32(s.encoder_resets);
+    for a in [&s.position, &s.setpoint, &s.target] {
+        for v in a {
+            w.i64(*v);
+        }
+    }
+    for v in s.pwm {
+        w.i16(v);
+    }
+    for v in s.current {
+        w.f32(v);
+    }
+    for v in s.aux {
+        w.i32(v);
+    }
+    let t = &s.timing;
+    w.u64(t.cycles);
+    w.u32(t.overruns);
+    w.u32(t.period_mean_ns);
+    w.u32(t.lateness_max_ns);
+    w.u32(t.lateness_p99_ns);
+    w.u32(t.compute_max_ns);
+    for v in t.histogram {
+        w.u32(v);
+    }
+}
+
+fn read_i64s(r: &mut Reader<'_>) -> Result<[i64; N_AXES], DecodeError> {
+    let mut a = [0; N_AXES];
+    for v in &mut a {
+        *v = r.i64()?;
+    }
+    Ok(a)
+}
+
+fn read_status(r: &mut Reader<'_>) -> Result<Status, DecodeError> {
+    let board_time_ns = r.u64()?;
+    let state = State::from_u8(r.u8()?)?;
+    let fault = FaultCode::from_u8(r.u8()?)?;
+    let fault_axis = r.u8()?;
+    if fault_axis as usize >= N_AXES && fault_axis != 0xFF {
+        return Err(DecodeError::OutOfRange {
+            field: "fault_axis",
+        });
+    }
+    let fault_value = r.f64("fault_value")?;
+    let enabled_mask = r.u8()?;
+    let homed_mask = r.u8()?;
+    let limit_switches = r.u8()?;
+    let estop = r.bool("estop")?;
+    let outputs_enabled = r.bool("outputs_enabled")?;
+    let lease_held = r.bool("lease_held")?;
+    let last_setpoint_seq = r.u32()?;
+    let encoder_resets = r.u32()?;
+    let position = read_i64s(r)?;
+    let setpoint = read_i64s(r)?;
+    let target = read_i64s(r)?;
+    let mut pwm = [0i16; N_AXES];
+    for v in &mut pwm {
+        *v = r.i16()?;
+        if !(-2047..=2047).contains(v) {
+            return Err(DecodeError::OutOfRange { field: "pwm" });
+        }
+    }
+    let mut current = [0f32; N_AXES];
+    for v in &mut current {
+        *v = r.f32("current")?;
+    }
+    let mut aux = [0i32; N_AUX];
+    for v in &mut aux {
+        *v = r.i32()?;
+    }
+    let mut timing = LoopTiming {
+        cycles: r.u64()?,
+        overruns: r.u32()?,
+        period_mean_ns: r.u32()?,
+        lateness_max_ns: r.u32()?,
+        lateness_p99_ns: r.u32()?,
+        compute_max_ns: r.u32()?,
+        histogram: [0; N_HIST_BINS],
+    };
+    for v in &mut timing.histogram {
+        *v = r.u32()?;
+    }
+    Ok(Status {
+        board_time_ns,
+        state,
+        fault,
+        fault_axis,
+        fault_value,
+        enabled_mask,
+        homed_mask,
+        limit_switches,
+        estop,
+        outputs_enabled,
+        lease_held,
+        last_setpoint_seq,
+        encoder_resets,
+        position,
+        setpoint,
+        target,
+        pwm,
+        current,
+        aux,
+        timing,
+    })
+}

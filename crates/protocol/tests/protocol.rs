@@ -1,0 +1,393 @@
+//! Round-trip properties and malformed-input handling of the wire protocol.
+
+use proptest::prelude::*;
+use protocol::*;
+
+fn arb_enum<T: Copy + core::fmt::Debug + 'static>(all: &'static [T]) -> impl Strategy<Value = T> {
+    proptest::sample::select(all)
+}
+
+fn arb_version() -> impl Strategy<Value = Version> {
+    (any::<u16>(), any::<u16>()).prop_map(|(major, minor)| Version { major, minor })
+}
+
+fn arb_setpoints() -> impl Strategy<Value = Setpoints> {
+    (
+        any::<u32>(),
+        any::<u64>(),
+        arb_enum(Units::ALL),
+        any::<u8>(),
+        prop::array::uniform8(-1.0e3f64..1.0e3),
+    )
+        .prop_map(|(seq, host_time_ns, units, axis_mask, values)| Setpoints {
+            seq,
+            host_time_ns,
+            units,
+            axis_mask,
+            values,
+        })
+}
+
+fn arb_param_ref() -> impl Strategy<Value = ParamRef> {
+    (0u8..8, arb_enum(ParamId::ALL)).prop_map(|(axis, id)| ParamRef { axis, id })
+}
+
+fn arb_status() -> impl Strategy<Value = Status> {
+    (
+        (
+            any::<u64>(),
+            arb_enum(State::ALL),
+            arb_enum(FaultCode::ALL),
+            prop_oneof![0u8..8, Just(0xFFu8)],
+            -1e9f64..1e9,
+        ),
+        (
+            any::<u8>(),
+            any::<u8>(),
+            any::<u8>(),
+            any::<bool>(),
+            any::<bool>(),
+            any::<bool>(),
+            any::<u32>(),
+            any::<u32>(),
+        ),
+        (
+            prop::array::uniform8(any::<i64>()),
+            prop::array::uniform8(any::<i64>()),
+            prop::array::uniform8(any::<i64>()),
+        ),
+        (
+            prop::array::uniform8(-2047i16..=2047),
+            prop::array::uniform8(-10.0f32..10.0),
+            prop::array::uniform4(any::<i32>()),
+        ),
+        (
+            any::<u64>(),
+            prop::array::uniform6(any::<u32>()),
+            prop::array::uniform8(any::<u32>()),
+        ),
+    )
+        .prop_map(|(a, b, c, d, e)| Status {
+            board_time_ns: a.0,
+            state: a.1,
+            fault: a.2,
+            fault_axis: a.3,
+            fault_value: a.4,
+            enabled_mask: b.0,
+            homed_mask: b.1,
+            limit_switches: b.2,
+            estop: b.3,
+            outputs_enabled: b.4,
+            lease_held: b.5,
+            last_setpoint_seq: b.6,
+            encoder_resets: b.7,
+            position: c.0,
+            setpoint: c.1,
+            target: c.2,
+            pwm: d.0,
+            current: d.1,
+            aux: d.2,
+            timing: LoopTiming {
+                cycles: e.0,
+                overruns: e.1[0],
+                period_mean_ns: e.1[1],
+                lateness_max_ns: e.1[2],
+                lateness_p99_ns: e.1[3],
+                compute_max_ns: e.1[4],
+                histogram: e.2,
+            },
+        })
+}
+
+fn arb_message() -> impl Strategy<Value = Message> {
+    prop_oneof![
+        (
+            arb_version(),
+            arb_enum(Role::ALL),
+            any::<u16>(),
+            any::<[u8; 16]>()
+        )
+            .prop_map(
+                |(version, role, status_rate_hz, client_nonce)| Message::Hello(Hello {
+                    version,
+                    role,
+                    status_rate_hz,
+                    client_nonce
+                })
+            ),
+        any::<[u8; 32]>().prop_map(|mac| Message::Auth(Auth { mac })),
+        Just(Message::Arm),
+        Just(Message::Disarm),
+        Just(Message::ResetFault),
+        any::<u8>().prop_map(|axis_mask| Message::Home(Home { axis_mask })),
+        arb_setpoints().prop_map(Message::Setpoints),
+        any::<u64>().prop_map(|host_time_ns| Message::Heartbeat(Heartbeat { host_time_ns })),
+        arb_param_ref().prop_map(Message::GetParam),
+        (arb_param_ref(), -1e12f64..1e12)
+            .prop_map(|(param, value)| Message::SetParam(ParamValue { param, value })),
+        (arb_param_ref(), -1e12f64..1e12)
+            .prop_map(|(param, value)| Message::ParamValue(ParamValue { param, value })),
+        (arb_version(), any::<[u8; 32]>(), any::<u8>(), any::<u8>()).prop_map(
+            |(version, challenge, n_axes, enabled_mask)| Message::Welcome(Welcome {
+                version,
+                challenge,
+                n_axes,
+                enabled_mask
+            })
+        ),
+        (arb_enum(RejectReason::ALL), arb_version())
+            .prop_map(|(reason, version)| Message::Reject(Reject { reason, version })),
+        (any::<bool>(), arb_enum(Role::ALL), any::<[u8; 32]>()).prop_map(
+            |(ok, granted, board_mac)| Message::AuthResult(AuthResult {
+                ok,
+                granted,
+                board_mac
+            })
+        ),
+        (any::<u32>(), arb_enum(MsgType::ALL)).prop_map(|(request_seq, request)| Message::Ack(
+            Ack {
+                request_seq,
+                request
+            }
+        )),
+        (
+            any::<u32>(),
+            arb_enum(MsgType::ALL),
+            arb_enum(NackCode::ALL)
+        )
+            .prop_map(|(request_seq, request, code)| Message::Nack(Nack {
+                request_seq,
+                request,
+                code
+            })),
+        arb_status().prop_map(Message::Status),
+    ]
+}
+
+fn encode(seq: u32, m: &Message) -> Vec<u8> {
+    let mut buf = [0u8; MAX_FRAME];
+    let n = encode_frame(seq, m, &mut buf).expect("valid message encodes");
+    buf[..n].to_vec()
+}
+
+/// Re-seals a frame whose header or payload was modified so that only the semantic
+/// checks can reject it.
+fn reseal(frame: &mut [u8]) {
+    let n = frame.len() - CRC_LEN;
+    let crc = crc32fast::hash(&frame[..n]);
+    frame[n..].copy_from_slice(&crc.to_le_bytes());
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    #[test]
+    fn decode_encode_roundtrip(seq in any::<u32>(), m in arb_message()) {
+        let bytes = encode(seq, &m);
+        prop_assert_eq!(frame_len_from_header(&bytes), Ok(bytes.len()));
+        let (f, used) = decode_frame(&bytes).expect("decodes");
+        prop_assert_eq!(used, bytes.len());
+        prop_assert_eq!(f.seq, seq);
+        prop_assert_eq!(f.message, m);
+    }
+
+    #[test]
+    fn every_truncation_is_incomplete(m in arb_message(), cut in 0usize..600) {
+        let bytes = encode(1, &m);
+        let cut = cut % bytes.len();
+        let incomplete = matches!(decode_frame(&bytes[..cut]), Err(DecodeError::Incomplete { .. }));
+        prop_assert!(incomplete, "cut at {}", cut);
+    }
+
+    #[test]
+    fn any_single_bit_flip_is_rejected(m in arb_message(), bit in 0usize..5000) {
+        let mut bytes = encode(9, &m);
+        let bit = bit % (bytes.len() * 8);
+        bytes[bit / 8] ^= 1 << (bit % 8);
+        prop_assert!(decode_frame(&bytes).is_err(), "flipped bit {} accepted", bit);
+    }
+
+    #[test]
+    fn resealed_garbage_payload_never_panics(t in any::<u8>(), payload in prop::collection::vec(any::<u8>(), 0..400)) {
+        let mut f = Vec::new();
+        f.extend_from_slice(&MAGIC);
+        f.push(WIRE_VERSION);
+        f.push(t);
+        f.extend_from_slice(&7u32.to_le_bytes());
+        f.extend_from_slice(&(payload.len() as u16).to_le_bytes());
+        f.extend_from_slice(&payload);
+        f.extend_from_slice(&[0; 4]);
+        reseal(&mut f);
+        // Either a valid message of exactly that layout or a typed error; never a panic.
+        if let Ok((frame, used)) = decode_frame(&f) {
+            prop_assert_eq!(used, f.len());
+            prop_assert_eq!(frame.message.msg_type().payload_len(), payload.len());
+        }
+    }
+
+    #[test]
+    fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..700)) {
+        let _ = decode_frame(&bytes);
+    }
+}
+
+fn setpoint_frame(values: [f64; 8], units: Units) -> Vec<u8> {
+    // Encode a valid frame, then patch the raw f64s (the encoder refuses invalid values).
+    let sp = Setpoints {
+        seq: 1,
+        host_time_ns: 2,
+        units,
+        axis_mask: 0xFF,
+        values: [0.0; 8],
+    };
+    let mut f = encode(3, &Message::Setpoints(sp));
+    for (i, v) in values.iter().enumerate() {
+        let o = HEADER_LEN + 14 + 8 * i;
+        f[o..o + 8].copy_from_slice(&v.to_le_bytes());
+    }
+    reseal(&mut f);
+    f
+}
+
+#[test]
+fn nan_and_infinite_setpoints_are_typed_errors() {
+    for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+        let mut v = [0.0; 8];
+        v[3] = bad;
+        assert_eq!(
+            decode_frame(&setpoint_frame(v, Units::Counts)),
+            Err(DecodeError::NotFinite { field: "setpoint" })
+        );
+    }
+}
+
+#[test]
+fn out_of_range_setpoints_are_typed_errors() {
+    let mut v = [0.0; 8];
+    v[0] = 2.0e16;
+    assert_eq!(
+        decode_frame(&setpoint_frame(v, Units::Counts)),
+        Err(DecodeError::OutOfRange { field: "setpoint" })
+    );
+    let mut v = [0.0; 8];
+    v[6] = 1.0e4;
+    assert_eq!(
+        decode_frame(&setpoint_frame(v, Units::Joint)),
+        Err(DecodeError::OutOfRange { field: "setpoint" })
+    );
+    // The spare axis stays in counts even in joint units.
+    let mut v = [0.0; 8];
+    v[7] = 1.0e6;
+    assert!(decode_frame(&setpoint_frame(v, Units::Joint)).is_ok());
+    // The encoder refuses to produce such frames in the first place.
+    let sp = Setpoints {
+        seq: 1,
+        host_time_ns: 0,
+        units: Units::Counts,
+        axis_mask: 1,
+        values: [f64::NAN; 8],
+    };
+    assert_eq!(
+        encode_frame(1, &Message::Setpoints(sp), &mut [0u8; MAX_FRAME]),
+        Err(EncodeError::InvalidField("setpoint"))
+    );
+}
+
+#[test]
+fn header_errors_are_typed() {
+    let good = encode(5, &Message::Arm);
+    let mut f = good.clone();
+    f[0] = b'X';
+    assert_eq!(decode_frame(&f), Err(DecodeError::BadMagic));
+    let mut f = good.clone();
+    f[2] = 9;
+    assert_eq!(
+        decode_frame(&f),
+        Err(DecodeError::UnsupportedWireVersion(9))
+    );
+    let mut f = good.clone();
+    f[8..10].copy_from_slice(&600u16.to_le_bytes());
+    assert_eq!(frame_len_from_header(&f), Err(DecodeError::Oversized(600)));
+    let mut f = good.clone();
+    f[3] = 0x55;
+    reseal(&mut f);
+    assert_eq!(decode_frame(&f), Err(DecodeError::UnknownType(0x55)));
+    let mut f = good.clone();
+    let n = f.len();
+    f[n - 1] ^= 0xFF;
+    assert!(matches!(decode_frame(&f), Err(DecodeError::BadCrc { .. })));
+    // A known type with the wrong payload length.
+    let mut f = encode(5, &Message::Home(Home { axis_mask: 3 }));
+    f[3] = MsgType::Arm.as_u8();
+    reseal(&mut f);
+    assert_eq!(
+        decode_frame(&f),
+        Err(DecodeError::BadLength {
+            msg: MsgType::Arm,
+            got: 1,
+            expected: 0
+        })
+    );
+}
+
+#[test]
+fn invalid_enum_values_are_typed_errors() {
+    let mut f = encode(
+        1,
+        &Message::Setpoints(Setpoints {
+            seq: 1,
+            host_time_ns: 0,
+            units: Units::Counts,
+            axis_mask: 1,
+            values: [0.0; 8],
+        }),
+    );
+    f[HEADER_LEN + 12] = 7; // units
+    reseal(&mut f);
+    assert_eq!(
+        decode_frame(&f),
+        Err(DecodeError::InvalidEnum {
+            field: "units",
+            value: 7
+        })
+    );
+    let mut f = encode(
+        1,
+        &Message::GetParam(ParamRef {
+            axis: 0,
+            id: ParamId::Kp,
+        }),
+    );
+    f[HEADER_LEN] = 8; // axis out of range
+    reseal(&mut f);
+    assert_eq!(
+        decode_frame(&f),
+        Err(DecodeError::OutOfRange { field: "axis" })
+    );
+}
+
+#[test]
+fn two_frames_back_to_back_decode_in_order() {
+    let mut s = encode(1, &Message::Arm);
+    s.extend(encode(
+        2,
+        &Message::Heartbeat(Heartbeat { host_time_ns: 42 }),
+    ));
+    let (a, n) = decode_frame(&s).expect("first");
+    let (b, m) = decode_frame(&s[n..]).expect("second");
+    assert_eq!((a.seq, a.message), (1, Message::Arm));
+    assert_eq!(
+        (b.seq, b.message),
+        (2, Message::Heartbeat(Heartbeat { host_time_ns: 42 }))
+    );
+    assert_eq!(n + m, s.len());
+}
+
+#[test]
+fn status_fits_and_default_is_safe() {
+    assert!(MsgType::Status.payload_len() <= MAX_PAYLOAD);
+    let s = Status::default();
+    assert_eq!(s.state, State::Disabled);
+    assert!(!s.outputs_enabled);
+    assert_eq!(s.pwm, [0; 8]);
+}
