@@ -79,7 +79,8 @@ impl Controller {
 #[pymethods]
 impl Controller {
     /// Connects to `address` ("host:port"), performs the version handshake and
-    /// authenticates with the pre-shared `key` (bytes or str). `role` is "commander"
+    /// authenticates with the pre-shared `key` (raw bytes, or a str of hex digits as in
+    /// the daemon's key file). `role` is "commander"
     /// (asks for the single command lease) or "observer".
     #[new]
     #[pyo3(signature = (address, key, role = "commander", status_rate_hz = 250, timeout = 2.0))]
@@ -92,7 +93,13 @@ impl Controller {
         timeout: f64,
     ) -> PyResult<Self> {
         let key: Vec<u8> = if let Ok(s) = key.extract::<String>() {
-            s.into_bytes()
+            let mut buf = [0u8; 64];
+            let n = protocol::auth::parse_hex_key(&s, &mut buf).ok_or_else(|| {
+                InvalidInputError::new_err(
+                    "key: a str key must be hex digits (an even number, at most 128)",
+                )
+            })?;
+            buf[..n].to_vec()
         } else {
             key.extract::<Vec<u8>>()
                 .map_err(|_| InvalidInputError::new_err("key must be bytes or str"))?

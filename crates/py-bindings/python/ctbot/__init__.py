@@ -10,9 +10,23 @@ is a :class:`CtbotError`; bad shapes, dtypes and non-finite inputs raise
 array([-0.0557,  0.    ,  0.3024])
 """
 
-from ._ctbot import CtbotError, IkResult, InvalidInputError, Log, LogChannel, LogError, Model, ModelError, read_log
+from ._ctbot import (
+    Controller,
+    CtbotError,
+    IkResult,
+    InvalidInputError,
+    LinkError,
+    Log,
+    LogChannel,
+    LogError,
+    Model,
+    ModelError,
+    read_log,
+)
 
 __all__ = [
+    "Controller",
+    "LinkError",
     "CtbotError",
     "IkResult",
     "InvalidInputError",
