@@ -38,6 +38,8 @@ EXPECTED_COUNTS = {
     "/loop/timing": 10,
     "/scene": 1,
     "/log": 2,
+    "/teleop/cycle": 10,
+    "/session/info": 1,
 }
 
 EXPECTED_SCHEMAS = {

@@ -10,8 +10,8 @@ use std::path::PathBuf;
 use teleop_host::input::{InputEvent, InputReading, KeyAction};
 use teleop_host::recording::{
     CollisionDistances, Color, CubePrimitive, CylinderPrimitive, DistancePair, Fault, FoxPose,
-    LogLevel, LoopTiming, Recorder, RecorderOptions, SceneEntity, SceneUpdate, Stream, Time,
-    TriangleListPrimitive, Vector3,
+    LogLevel, LoopTiming, Recorder, RecorderOptions, SceneEntity, SceneUpdate, SessionInfo, Stream,
+    TeleopCycle, Time, TriangleListPrimitive, Vector3,
 };
 
 /// Number of loop iterations recorded (10 ms apart).
@@ -94,6 +94,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         },
     )?;
     rec.record_log(t0, LogLevel::Info, "ctbot", "sample recording")?;
+    rec.record_session(
+        t0,
+        &SessionInfo {
+            timestamp: Time::from_ns(t0),
+            mode: "sim".into(),
+            start_q: [0.0; 7],
+            rate_hz: 400.0,
+            margin_m: 0.002,
+            base_pose: FoxPose::from_pose(&Pose::identity()),
+        },
+    )?;
     for ev in [
         InputEvent::KeyDown(KeyAction::Deadman),
         InputEvent::Motion {
@@ -125,6 +136,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let counts = [k as i64; 7];
         rec.record_motor_counts(t, Stream::Commanded, &counts)?;
         rec.record_motor_counts(t, Stream::Measured, &counts)?;
+        rec.record_cycle(
+            t,
+            &TeleopCycle {
+                timestamp: Time::from_ns(t),
+                cycle: k,
+                twist: [0.002, 0.0, 0.0, 0.0, 0.0, 0.0],
+                gamma: 0.5,
+                insert_steps: 1,
+                enabled: true,
+                status: "FOLLOWING".into(),
+                scale: 1.0,
+            },
+        )?;
         rec.record_loop_timing(
             t,
             &LoopTiming {

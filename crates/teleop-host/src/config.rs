@@ -84,6 +84,10 @@ pub struct Config {
     /// The robot model (DH rows, joint limits, mixing matrix, drives); default: the paper's.
     #[serde(default)]
     pub robot: ModelParams,
+    /// The collision scene: bore, table, patient, robot geometry and base pose
+    /// (`collision::scene::SceneConfig`; see docs/COLLISION.md).
+    #[serde(default)]
+    pub scene: collision::scene::SceneConfig,
 }
 
 /// Motion limits.
@@ -775,6 +779,11 @@ pub fn default_toml() -> String {
         robot: &'a ModelParams,
     }
     let robot = toml::to_string(&RobotOnly { robot: &d.robot }).unwrap_or_default();
+    #[derive(Serialize)]
+    struct SceneOnly<'a> {
+        scene: &'a collision::scene::SceneConfig,
+    }
+    let scene = toml::to_string(&SceneOnly { scene: &d.scene }).unwrap_or_default();
     format!(
         r#"# ctbot host configuration (TOML). Every section and key is optional; the values
 # below are the defaults. Unknown keys are errors. Any key can be overridden on the
@@ -869,10 +878,14 @@ compression = "zstd"
 # The robot model: modified-DH rows (Craig), joint kinds and limits (m, rad), the fixed
 # tool row, the actuator-to-joint mixing matrix q = M m (rows = joints, lower-triangular)
 # and the drives. Default: the paper's Tables I and II. Arrays replace the default whole.
-{robot}"#,
+{robot}
+# The collision scene (bore, table, patient, robot geometry and base pose in the bore
+# frame); see docs/COLLISION.md for every key.
+{scene}"#,
         socket = DEFAULT_SOCKET,
         keymap = keymap,
         robot = robot,
+        scene = scene,
     )
 }
 

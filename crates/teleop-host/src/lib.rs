@@ -12,7 +12,12 @@
 //! The 400 Hz teleoperation loop, the board link, the simulation and the modes are built
 //! on these modules (see `docs/TELEOP.md`).
 
+pub mod app;
 pub mod config;
+pub mod demo;
+pub mod gate;
 pub mod input;
+pub mod link;
 pub mod recording;
+pub mod session;
 pub mod teleop;

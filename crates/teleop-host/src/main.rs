@@ -30,6 +30,18 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// The main job: a scripted, simulated biopsy approach on the MIRD phantom (plan a
+    /// needle path to the right upper lobe between two ribs, align, insert to depth,
+    /// retract) through the real board daemon with its mock FPGA; prints the result and
+    /// where the MCAP recording is.
+    Demo {
+        /// Directory for the recording (default: recording.directory of the config).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Do not print the live status line.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Print the documented default configuration, or check a configuration (--check).
     Config {
         /// Validate the configuration given with --config (and --set) instead of printing.
@@ -66,6 +78,7 @@ enum RecordDevice {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Demo { out, quiet } => demo(&cli_config(&cli.config, &cli.set)?, out, quiet),
         Command::Config { check } => {
             if check {
                 load_config(cli.config.as_deref(), &cli.set)?;
@@ -206,5 +219,104 @@ fn record_input(
     rec.finish(now())?;
     drop(keyboard);
     eprintln!("recorded {count} events to {}", out.display());
+    Ok(())
+}
+
+fn cli_config(path: &Option<PathBuf>, set: &[String]) -> Result<Config> {
+    load_config(path.as_deref(), set).map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+fn ctrl_c() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())
+        .context("SIGINT handler")?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())
+        .context("SIGTERM handler")?;
+    Ok(stop)
+}
+
+fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
+    use teleop_host::app;
+    let dir = out.unwrap_or_else(|| cfg.recording.directory.clone());
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = app::recording_path(&dir, "demo");
+    eprintln!(
+        "ctbot demo: building the MIRD phantom scene and planning a right-upper-lobe biopsy ..."
+    );
+    let o = app::run_demo(cfg, Some(path), !quiet, ctrl_c()?)?;
+    let p = &o.plan;
+    let mm = |v: f64| v * 1e3;
+    println!("plan");
+    println!(
+        "  target            ({:.1}, {:.1}, {:.1}) mm (right upper lobe, MIRD frame)",
+        mm(p.target.x),
+        mm(p.target.y),
+        mm(p.target.z)
+    );
+    println!(
+        "  skin entry        ({:.1}, {:.1}, {:.1}) mm, between ribs 8 and 9",
+        mm(p.entry.x),
+        mm(p.entry.y),
+        mm(p.entry.z)
+    );
+    println!(
+        "  needle tilt       {:.1} deg from the anterior-posterior axis",
+        p.tilt.to_degrees()
+    );
+    println!(
+        "  depth             {:.1} mm through {}",
+        mm(p.depth),
+        p.crossed.join(", ")
+    );
+    println!(
+        "  bone clearance    {:.1} mm (path to ribs, spine, heart, scapulae)",
+        mm(p.bone_clearance)
+    );
+    println!("result");
+    match o.pilot.tip_error {
+        Some(e) => println!(
+            "  final tip error   {:.3} mm (measured encoders -> FK vs target)",
+            mm(e)
+        ),
+        None => println!("  final tip error   not reached"),
+    }
+    if let Some(e) = o.pilot.commanded_error {
+        println!("  commanded error   {:.4} mm", mm(e));
+    }
+    if let Some(d) = o.pilot.depth {
+        println!("  depth reached     {:.1} mm below the skin", mm(d));
+    }
+    let (c, pair) = &o.session.min_clearance;
+    println!("  path clearance    {:.1} mm (closest: {pair})", mm(*c));
+    println!(
+        "  time              {:.1} s session ({} cycles at 400 Hz, {} late), {:.1} s setup",
+        o.session.duration, o.session.cycles, o.session.overruns, o.setup_s
+    );
+    println!(
+        "  loop compute      mean {:.0} us, max {:.0} us; link latency p50 {:.2} ms, p99 {:.2} ms",
+        o.session.mean_compute_us,
+        o.session.max_compute_us,
+        o.session.latency_p50() * 1e3,
+        o.session.latency_p99() * 1e3
+    );
+    println!(
+        "  board             {:?}, fault {:?}; faults seen: {}",
+        o.session.board_state.unwrap_or(protocol::State::Disabled),
+        o.session.board_fault.unwrap_or(protocol::FaultCode::None),
+        if o.session.faults.is_empty() {
+            "none".to_string()
+        } else {
+            o.session.faults.join("; ")
+        }
+    );
+    for (ph, t) in &o.pilot.phases {
+        println!("  phase {:12} at {t:6.2} s", format!("{ph:?}"));
+    }
+    if let Some(r) = &o.session.recording {
+        println!("recording           {}", r.display());
+    }
+    if o.pilot.tip_error.is_none() {
+        bail!("the demo did not reach the target");
+    }
     Ok(())
 }

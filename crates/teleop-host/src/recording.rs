@@ -113,6 +113,10 @@ pub mod topic {
     pub const SCENE: &str = "/scene";
     /// Log lines.
     pub const LOG: &str = "/log";
+    /// The teleoperation loop's per-cycle input and outcome (what `replay` feeds back).
+    pub const TELEOP_CYCLE: &str = "/teleop/cycle";
+    /// Session metadata: mode, start configuration, scene.
+    pub const SESSION: &str = "/session/info";
 }
 
 /// The channels every session recording has, in registration order.
@@ -191,6 +195,16 @@ pub const CHANNELS: &[ChannelSpec] = &[
         topic: topic::LOG,
         schema_name: "foxglove.Log",
         description: "operator messages and host log lines",
+    },
+    ChannelSpec {
+        topic: topic::TELEOP_CYCLE,
+        schema_name: "ctbot.TeleopCycle",
+        description: "per loop cycle: the guarded input (twist, gamma, insertion steps, enabled) and the motion status",
+    },
+    ChannelSpec {
+        topic: topic::SESSION,
+        schema_name: "ctbot.SessionInfo",
+        description: "session metadata: mode, start configuration, loop rate",
     },
 ];
 
@@ -541,6 +555,44 @@ pub struct Fault {
     pub latched: bool,
 }
 
+/// `ctbot.TeleopCycle`: the loop's guarded input and outcome of one cycle.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TeleopCycle {
+    /// Time.
+    pub timestamp: Time,
+    /// Cycle index since the session start.
+    pub cycle: u64,
+    /// `[vx vy vz wx wy wz]` (m/s, rad/s) before gamma.
+    pub twist: [f64; 6],
+    /// Gamma.
+    pub gamma: f64,
+    /// Net insertion steps (+ insert, - retract).
+    pub insert_steps: i32,
+    /// Whether motion was enabled (armed, deadman held, no inhibit).
+    pub enabled: bool,
+    /// Motion status label (e.g. `FOLLOWING`).
+    pub status: String,
+    /// Speed scale applied (0..1).
+    pub scale: f64,
+}
+
+/// `ctbot.SessionInfo`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SessionInfo {
+    /// Time.
+    pub timestamp: Time,
+    /// `sim`, `robot`, `mirror` or `replay`.
+    pub mode: String,
+    /// Commanded configuration at the start of teleoperation.
+    pub start_q: [f64; 7],
+    /// Loop rate (Hz).
+    pub rate_hz: f64,
+    /// Collision margin (m).
+    pub margin_m: f64,
+    /// Robot base pose in the scene (bore/patient) frame.
+    pub base_pose: FoxPose,
+}
+
 /// `ctbot.LoopTiming`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LoopTiming {
@@ -697,6 +749,21 @@ pub fn schema_json(name: &str) -> Option<Value> {
             json!({"timestamp": s_time(), "iteration": {"type": "integer", "minimum": 0},
                 "period_us": {"type": "number"}, "compute_us": {"type": "number"},
                 "overruns": {"type": "integer", "minimum": 0}}),
+        ),
+        "ctbot.TeleopCycle" => s_object(
+            "ctbot.TeleopCycle",
+            "Input and outcome of one teleoperation cycle",
+            json!({"timestamp": s_time(), "cycle": {"type": "integer", "minimum": 0},
+                "twist": number_array(), "gamma": {"type": "number"},
+                "insert_steps": {"type": "integer"}, "enabled": {"type": "boolean"},
+                "status": {"type": "string"}, "scale": {"type": "number"}}),
+        ),
+        "ctbot.SessionInfo" => s_object(
+            "ctbot.SessionInfo",
+            "Session metadata",
+            json!({"timestamp": s_time(), "mode": {"type": "string"}, "start_q": number_array(),
+                "rate_hz": {"type": "number"}, "margin_m": {"type": "number"},
+                "base_pose": {"type": "object"}}),
         ),
         _ => return None,
     })
@@ -1032,7 +1099,17 @@ impl Recorder {
         self.write(topic::SCENE, log_time_ns, s)
     }
 
-    /// Records a log line.
+    /// Records one loop cycle on `/teleop/cycle`.
+    pub fn record_cycle(&mut self, log_time_ns: u64, c: &TeleopCycle) -> Result<(), RecordError> {
+        self.write(topic::TELEOP_CYCLE, log_time_ns, c)
+    }
+
+    /// Records the session metadata on `/session/info`.
+    pub fn record_session(&mut self, log_time_ns: u64, s: &SessionInfo) -> Result<(), RecordError> {
+        self.write(topic::SESSION, log_time_ns, s)
+    }
+
+    /// Records a log line on `/log`.
     pub fn record_log(
         &mut self,
         log_time_ns: u64,
