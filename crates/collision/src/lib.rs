@@ -13,6 +13,7 @@
 //!
 //! Units: metres and radians. Frame: the phantom frame (see [`scene`]).
 
+pub mod cli;
 pub mod math;
 pub mod mesh;
 pub mod phantom;

@@ -22,7 +22,9 @@
 //! them).
 
 use crate::math::{Pose, Vector3};
+use kinematics::urdf::{UrdfGeometry, UrdfShape};
 use kinematics::{ModelParams, RobotModel};
+use nalgebra::{Rotation3, Translation3};
 use serde::{Deserialize, Serialize};
 
 /// The moving parts of the robot.
@@ -368,5 +370,143 @@ impl RobotShape {
     /// The local capsule of a part and its fk frame index.
     pub fn local(&self, part: PartId) -> (usize, Capsule) {
         self.local[part.index()]
+    }
+}
+
+/// The collision geometry as URDF shapes (each capsule as a cylinder plus a sphere at
+/// each end, in the frame of the URDF link it rides on), for
+/// [`kinematics::urdf::write_urdf`]. URDF link `i` is kinematics frame `i` (`base_link`
+/// = the DH base, `needle_tip` = frame 8), so a part fixed to `fk_all` index `f` goes
+/// on link `f + 1`.
+pub fn urdf_geometry(g: &RobotGeometry) -> Result<Vec<UrdfGeometry>, GeometryError> {
+    Ok(RobotShape::new(g)?.urdf_geometry())
+}
+
+/// The whole robot as URDF text: the kinematic chain of `g.model` with joint limits and,
+/// when `with_collision`, the capsules of [`urdf_geometry`] (what `ctbot urdf` prints).
+pub fn robot_urdf(
+    g: &RobotGeometry,
+    name: &str,
+    with_collision: bool,
+) -> Result<String, GeometryError> {
+    let shape = RobotShape::new(g)?;
+    let geometry = if with_collision {
+        shape.urdf_geometry()
+    } else {
+        Vec::new()
+    };
+    let mut s = String::new();
+    // Writing into a String cannot fail.
+    let _ = kinematics::urdf::write_urdf(&shape.model, name, &geometry, &mut s);
+    Ok(s)
+}
+
+fn capsule_urdf(link: usize, c: &Capsule) -> Vec<UrdfGeometry> {
+    let at = |p: Vector3| Pose::from_parts(Translation3::from(p), Rotation3::identity());
+    let sphere = |p: Vector3| UrdfGeometry {
+        link,
+        origin: at(p),
+        shape: UrdfShape::Sphere { radius: c.radius },
+    };
+    let axis = c.b - c.a;
+    let len = axis.norm();
+    if len <= 1e-12 {
+        return vec![sphere(c.a)];
+    }
+    let rot = Rotation3::rotation_between(&Vector3::z(), &axis)
+        .unwrap_or_else(|| Rotation3::from_axis_angle(&Vector3::x_axis(), core::f64::consts::PI));
+    vec![
+        UrdfGeometry {
+            link,
+            origin: Pose::from_parts(Translation3::from((c.a + c.b) * 0.5), rot),
+            shape: UrdfShape::Cylinder {
+                radius: c.radius,
+                length: len,
+            },
+        },
+        sphere(c.a),
+        sphere(c.b),
+    ]
+}
+
+impl RobotShape {
+    /// The capsules as URDF shapes in their links' frames (see [`urdf_geometry`]), in
+    /// part order: a cylinder (axis `a -> b` along the shape's z) and spheres at `a`
+    /// and `b` per part (one sphere for a zero-length capsule).
+    pub fn urdf_geometry(&self) -> Vec<UrdfGeometry> {
+        self.local
+            .iter()
+            .flat_map(|(f, c)| capsule_urdf(f + 1, c))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod urdf_tests {
+    use super::*;
+    use kinematics::JointVector;
+
+    /// URDF shapes placed by FK of their link coincide with the placed capsules.
+    #[test]
+    fn urdf_shapes_placed_by_fk_coincide_with_the_capsules() {
+        let g = RobotGeometry::default();
+        let shape = RobotShape::new(&g).expect("geometry");
+        let shapes = urdf_geometry(&g).expect("urdf geometry");
+        assert_eq!(shapes.len(), 3 * N_PARTS);
+        for q in [
+            [0.0; 7],
+            [0.05, -0.1, 0.7, 0.4, -0.6, 1.1, 0.03],
+            [-0.12, 0.13, -2.0, -0.8, 0.8, -0.3, 0.01],
+        ] {
+            let q = JointVector::from_column_slice(&q);
+            let frames = kinematics::fk_all(&shape.model, &q);
+            let link_pose = |l: usize| {
+                if l == 0 {
+                    Pose::identity()
+                } else {
+                    frames[l - 1]
+                }
+            };
+            let (caps, _) = shape.place(&Pose::identity(), &q);
+            for (k, part) in PartId::ALL.iter().enumerate() {
+                let cap = caps[part.index()];
+                let (cyl, sa, sb) = (&shapes[3 * k], &shapes[3 * k + 1], &shapes[3 * k + 2]);
+                let UrdfShape::Cylinder { radius, length } = cyl.shape else {
+                    panic!("{part:?}: first shape is not a cylinder");
+                };
+                assert_eq!(radius, cap.radius);
+                let p = link_pose(cyl.link) * cyl.origin;
+                let a = p * nalgebra::Point3::new(0.0, 0.0, -0.5 * length);
+                let b = p * nalgebra::Point3::new(0.0, 0.0, 0.5 * length);
+                assert!((a.coords - cap.a).norm() < 1e-12, "{part:?}");
+                assert!((b.coords - cap.b).norm() < 1e-12, "{part:?}");
+                for (s, end) in [(sa, cap.a), (sb, cap.b)] {
+                    assert_eq!(s.shape, UrdfShape::Sphere { radius: cap.radius });
+                    assert_eq!(s.link, cyl.link);
+                    let c = (link_pose(s.link) * s.origin).translation.vector;
+                    assert!((c - end).norm() < 1e-12, "{part:?}");
+                }
+            }
+        }
+        // The frames the module table documents: carriage on link2, tube on link3,
+        // links 4/5 on link4/link5, bracket/driver/endoscope on link6, needle on the tip.
+        let links: Vec<usize> = shapes.iter().step_by(3).map(|s| s.link).collect();
+        assert_eq!(links, [2, 3, 3, 4, 5, 6, 6, 6, 8]);
+    }
+
+    #[test]
+    fn robot_urdf_has_the_chain_and_the_collision_shapes() {
+        let g = RobotGeometry::default();
+        let text = robot_urdf(&g, "ctbot", true).expect("urdf");
+        assert_eq!(text.matches("<collision>").count(), 3 * N_PARTS);
+        assert_eq!(text.matches("<cylinder ").count(), N_PARTS);
+        assert_eq!(text.matches("<joint ").count(), 8);
+        let bare = robot_urdf(&g, "ctbot", false).expect("urdf");
+        assert!(!bare.contains("<collision>") && bare.contains("<robot name=\"ctbot\">"));
+        let bad = RobotGeometry {
+            tube_radius: -1.0,
+            ..RobotGeometry::default()
+        };
+        assert!(robot_urdf(&bad, "ctbot", true).is_err());
     }
 }

@@ -234,8 +234,10 @@ struct VertexGrid {
 impl VertexGrid {
     fn new(v: &[Vector3], cell: f64) -> Self {
         let (lo, hi) = crate::math::bbox_of(v.iter());
-        let lo = lo - Vector3::repeat(cell);
-        let n = ((hi - lo) / cell).map(|x| x.ceil() as usize + 2);
+        // Two cells of border below and above the vertices: every point within one cell of
+        // a vertex then has a full 3x3x3 neighbourhood inside the grid.
+        let lo = lo - Vector3::repeat(2.0 * cell);
+        let n = ((hi - lo) / cell).map(|x| x.ceil() as usize + 3);
         let n = [n.x, n.y, n.z];
         let key = |p: &Vector3| {
             let g = (p - lo) / cell;

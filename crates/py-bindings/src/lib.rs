@@ -41,6 +41,8 @@ create_exception!(
 
 mod controller;
 mod log;
+mod scene;
+mod workspace;
 
 fn invalid(msg: impl Into<String>) -> PyErr {
     InvalidInputError::new_err(msg.into())
@@ -96,6 +98,58 @@ fn read_vec(obj: &Bound<'_, PyAny>, name: &str, n: usize) -> PyResult<[f64; 7]> 
         return Err(invalid(format!("{name}[{i}] is not finite ({})", out[i])));
     }
     Ok(out)
+}
+
+fn not_array(obj: &Bound<'_, PyAny>, name: &str, what: &str) -> PyErr {
+    match obj.cast::<numpy::PyUntypedArray>() {
+        Ok(a) => invalid(format!(
+            "{name} must be a {what} float64 array, got dtype {} with shape {:?}",
+            a.dtype(),
+            a.shape()
+        )),
+        Err(_) => invalid(format!("{name} must be a {what} float64 numpy array")),
+    }
+}
+
+/// Reads a (N, cols) float64 array of finite values into a row-major vector.
+fn read_rows(obj: &Bound<'_, PyAny>, name: &str, cols: usize) -> PyResult<(usize, Vec<f64>)> {
+    let what = format!("(N, {cols})");
+    let arr = obj
+        .cast::<PyArray2<f64>>()
+        .map_err(|_| not_array(obj, name, &what))?;
+    let ro = arr.readonly();
+    let view = ro.as_array();
+    if view.ncols() != cols {
+        return Err(invalid(format!(
+            "{name} must have shape (N, {cols}), got {:?}",
+            view.shape()
+        )));
+    }
+    let v: Vec<f64> = view.iter().copied().collect();
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(invalid(format!(
+            "{name}[{}, {}] is not finite",
+            i / cols,
+            i % cols
+        )));
+    }
+    Ok((view.nrows(), v))
+}
+
+/// Reads a 1-D float64 array (or a sequence of numbers) of finite values.
+fn read_f64s(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
+    let v: Vec<f64> = if let Ok(arr) = obj.cast::<PyArray1<f64>>() {
+        arr.readonly().as_array().iter().copied().collect()
+    } else if obj.cast::<numpy::PyUntypedArray>().is_ok() {
+        return Err(not_array(obj, name, "1-D"));
+    } else {
+        obj.extract()
+            .map_err(|_| invalid(format!("{name} must be a 1-D float64 array")))?
+    };
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(invalid(format!("{name}[{i}] is not finite")));
+    }
+    Ok(v)
 }
 
 fn joint_vector(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<JointVector> {
@@ -660,17 +714,38 @@ impl Model {
         ik_result(py, ik::solve(&self.inner, &seed, &t, &o))
     }
 
-    /// The robot as URDF text (kinematic chain with limits).
-    #[pyo3(signature = (name = "ctbot"))]
-    fn urdf(&self, name: &str) -> PyResult<String> {
-        let mut s = String::new();
-        kinematics::urdf::write_urdf(&self.inner, name, &[], &mut s)
-            .map_err(|e| CtbotError::new_err(e.to_string()))?;
-        Ok(s)
+    /// The robot as URDF text: the kinematic chain with joint, effort and velocity
+    /// limits (links base_link, link1..link7, needle_tip) and, when `collision`, the
+    /// collision crate's capsules of the default geometry for this model (a cylinder
+    /// and two end spheres per part, in the frame of the link the part rides on).
+    #[pyo3(signature = (name = "ctbot", collision = true))]
+    fn urdf(&self, name: &str, collision: bool) -> PyResult<String> {
+        let g = collision::RobotGeometry {
+            model: *self.inner.params(),
+            ..Default::default()
+        };
+        collision::robot::robot_urdf(&g, name, collision)
+            .map_err(|e| ModelError::new_err(e.to_string()))
+    }
+
+    /// Loads the robot model from the host's TOML configuration (its `[robot]` section;
+    /// the other sections are validated too, as `ctbot` does). Raises ModelError naming
+    /// the bad key.
+    #[staticmethod]
+    fn from_toml(path: std::path::PathBuf) -> PyResult<Self> {
+        let cfg = teleop_host::config::load_config(Some(&path), &[])
+            .map_err(|e| ModelError::new_err(e.to_string()))?;
+        let inner =
+            RobotModel::new(cfg.robot).map_err(|e| ModelError::new_err(format!("robot: {e}")))?;
+        Ok(Self { inner })
     }
 
     fn __repr__(&self) -> String {
-        "Model(paper)".into()
+        if *self.inner.params() == kinematics::ModelParams::PAPER {
+            "Model(paper)".into()
+        } else {
+            "Model(custom)".into()
+        }
     }
 }
 
@@ -688,5 +763,9 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(log::read_log, m)?)?;
     m.add_class::<controller::Controller>()?;
     m.add("LinkError", m.py().get_type::<controller::LinkError>())?;
+    m.add_class::<scene::Scene>()?;
+    m.add("CollisionError", m.py().get_type::<scene::CollisionError>())?;
+    m.add_class::<workspace::WorkspaceResult>()?;
+    m.add_function(wrap_pyfunction!(workspace::workspace, m)?)?;
     Ok(())
 }

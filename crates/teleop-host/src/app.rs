@@ -35,6 +35,9 @@ pub enum AppError {
     /// Recording or reading a recording failed.
     #[error(transparent)]
     Record(#[from] RecordError),
+    /// The link key is missing or malformed.
+    #[error("{0}")]
+    Key(String),
     /// A replay input is inconsistent.
     #[error("replay: {0}")]
     Replay(String),
@@ -282,4 +285,38 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
         max_difference: max_diff,
         q: out,
     })
+}
+
+/// The pre-shared key of the link: `link.key` (hex) or the hex file `link.key_file`.
+pub fn link_key(cfg: &Config) -> Result<Vec<u8>, AppError> {
+    let text = if !cfg.link.key.is_empty() {
+        cfg.link.key.clone()
+    } else if !cfg.link.key_file.is_empty() {
+        std::fs::read_to_string(&cfg.link.key_file)
+            .map_err(|e| AppError::Key(format!("link.key_file {}: {e}", cfg.link.key_file)))?
+    } else {
+        return Err(AppError::Key(
+            "set link.key or link.key_file (hex) to talk to a board".into(),
+        ));
+    };
+    let mut buf = [0u8; 64];
+    let n = protocol::auth::parse_hex_key(&text, &mut buf).ok_or_else(|| {
+        AppError::Key("link key: expected an even number of hex digits (at most 128)".into())
+    })?;
+    if n < 16 {
+        return Err(AppError::Key(format!(
+            "link key: {n} bytes is too short (at least 16)"
+        )));
+    }
+    Ok(buf[..n].to_vec())
+}
+
+/// The robot of a configuration as URDF: the kinematic chain with its limits and the
+/// collision geometry of the scene's robot parts.
+pub fn urdf(cfg: &Config) -> Result<String, AppError> {
+    model(cfg)?;
+    let mut g = cfg.scene.robot.clone();
+    g.model = cfg.robot;
+    collision::robot::robot_urdf(&g, "ctbot", true)
+        .map_err(|e| AppError::Scene(SceneError::from(e)))
 }

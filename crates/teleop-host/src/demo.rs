@@ -373,7 +373,7 @@ impl Driver for Pilot {
                 } else {
                     0.3
                 };
-                if self.cycle % 8 == 0 {
+                if self.cycle.is_multiple_of(8) {
                     if view.gamma < self.gamma_target - 0.05 {
                         events.push(InputEvent::ButtonPress(1));
                         self.pending.push(InputEvent::ButtonRelease(1));
@@ -397,7 +397,7 @@ impl Driver for Pilot {
             Phase::Insert => {
                 if view.q_cmd[6] >= self.plan.q7_target - 5e-5 {
                     self.enter(Phase::Dwell, t);
-                } else if self.cycle % 4 == 0 {
+                } else if self.cycle.is_multiple_of(4) {
                     key(events, KeyAction::Insert);
                 }
             }
@@ -418,13 +418,13 @@ impl Driver for Pilot {
                     events.push(InputEvent::KeyUp(KeyAction::Deadman));
                     self.deadman = false;
                     self.enter(Phase::Done, t);
-                } else if self.cycle % 4 == 0 {
+                } else if self.cycle.is_multiple_of(4) {
                     key(events, KeyAction::Retract);
                 }
             }
             Phase::Done => {}
         }
-        if matches!(self.phase, Phase::Align) && axes == [0.0; 6] && self.cycle % 2 == 0 {
+        if matches!(self.phase, Phase::Align) && axes == [0.0; 6] && self.cycle.is_multiple_of(2) {
             events.push(InputEvent::Motion {
                 axes,
                 period_ms: Some(3),

@@ -42,6 +42,51 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Teleoperate: the real board (robot), the real board mirrored by the simulation
+    /// (mirror), or the board daemon with its mock FPGA (sim).
+    Teleop {
+        /// Where the board is.
+        #[arg(long, value_enum, default_value_t = ModeArg::Sim)]
+        mode: ModeArg,
+        /// Input: spacenav, hid, keyboard or script:FILE.
+        #[arg(long, default_value = "keyboard")]
+        input: String,
+        /// Also read command keys from the terminal with spacenav or hid input.
+        #[arg(long)]
+        keys: bool,
+        /// Board address host:port (robot and mirror; default link.address:link.port).
+        #[arg(long)]
+        address: Option<String>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Recording directory (default recording.directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Do not record.
+        #[arg(long)]
+        no_record: bool,
+    },
+    /// Replay a session recording through the teleoperation loop and check that it
+    /// reproduces the recorded commanded joints.
+    Replay {
+        /// The session's MCAP file.
+        file: PathBuf,
+    },
+    /// The collision-free workspace analysis (the paper's experiment 1); the flags are
+    /// those of ctbot-workspace (see `ctbot workspace --help`).
+    #[command(disable_help_flag = true)]
+    Workspace {
+        /// Flags passed to the analysis.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// Write the robot as URDF (kinematic chain, joint limits, collision geometry).
+    Urdf {
+        /// Output file ("-" or omitted: standard output).
+        #[arg(long, short = 'o')]
+        out: Option<PathBuf>,
+    },
     /// Print the documented default configuration, or check a configuration (--check).
     Config {
         /// Validate the configuration given with --config (and --set) instead of printing.
@@ -66,6 +111,16 @@ enum Command {
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum ModeArg {
+    /// The board daemon with its mock FPGA plant, in this process.
+    Sim,
+    /// A real board.
+    Robot,
+    /// A real board, with the simulation following the measurement.
+    Mirror,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum RecordDevice {
     /// spacenavd socket.
     Spacenav,
@@ -79,6 +134,59 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Demo { out, quiet } => demo(&cli_config(&cli.config, &cli.set)?, out, quiet),
+        Command::Teleop {
+            mode,
+            input,
+            keys,
+            address,
+            duration,
+            out,
+            no_record,
+        } => teleop(
+            &cli_config(&cli.config, &cli.set)?,
+            mode,
+            &input,
+            keys,
+            address,
+            duration,
+            if no_record { None } else { Some(out) },
+        ),
+        Command::Replay { file } => {
+            let cfg = cli_config(&cli.config, &cli.set)?;
+            let r = teleop_host::app::replay(&cfg, &file)?;
+            println!("replayed {} cycles of {}", r.cycles, file.display());
+            println!(
+                "largest difference to the recorded commanded joints: {:.3e}",
+                r.max_difference
+            );
+            if r.max_difference > 1e-9 {
+                bail!(
+                    "the replay does not reproduce the recording (difference {:.3e})",
+                    r.max_difference
+                );
+            }
+            println!("the replay reproduces the recorded commanded joints");
+            Ok(())
+        }
+        Command::Workspace { args } => {
+            use clap::Parser as _;
+            let a = collision::cli::Args::try_parse_from(
+                std::iter::once("ctbot workspace".to_string()).chain(args),
+            )?;
+            collision::cli::run(&a)
+        }
+        Command::Urdf { out } => {
+            let cfg = cli_config(&cli.config, &cli.set)?;
+            let text = teleop_host::app::urdf(&cfg)?;
+            match out {
+                Some(p) if p.as_os_str() != "-" => {
+                    std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+                    eprintln!("wrote {}", p.display());
+                }
+                _ => print!("{text}"),
+            }
+            Ok(())
+        }
         Command::Config { check } => {
             if check {
                 load_config(cli.config.as_deref(), &cli.set)?;
@@ -317,6 +425,114 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
     }
     if o.pilot.tip_error.is_none() {
         bail!("the demo did not reach the target");
+    }
+    Ok(())
+}
+
+fn teleop(
+    cfg: &Config,
+    mode: ModeArg,
+    input: &str,
+    keys: bool,
+    address: Option<String>,
+    duration: Option<f64>,
+    out: Option<Option<PathBuf>>,
+) -> Result<()> {
+    use teleop_host::app;
+    use teleop_host::input::InputGuard;
+    use teleop_host::input::script::{ScriptPlayer, load_script};
+    use teleop_host::session::{Mode, MultiDriver};
+    if let Some(d) = duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        bail!("--duration must be a positive number of seconds, got {d}");
+    }
+    let model = app::model(cfg)?;
+    let mut sources: Vec<Box<dyn InputSource>> = Vec::new();
+    let mut end = None;
+    match input {
+        "spacenav" => sources.extend(open_device(cfg, RecordDevice::Spacenav)?),
+        "hid" => sources.extend(open_device(cfg, RecordDevice::Hid)?),
+        "keyboard" => {}
+        s if s.starts_with("script:") => {
+            let path = PathBuf::from(&s["script:".len()..]);
+            let script = load_script(&path)?;
+            end = script.end;
+            sources.push(Box::new(ScriptPlayer::new(script)));
+        }
+        other => bail!("--input must be spacenav, hid, keyboard or script:FILE, got '{other}'"),
+    }
+    if input == "keyboard" || keys {
+        sources.push(Box::new(KeyboardSource::open(
+            cfg.key_map()?,
+            cfg.devices.keyboard.hold_s,
+        )?));
+    }
+    eprintln!("ctbot teleop: building the collision scene ...");
+    let scene = app::build_scene(cfg)?;
+    let (mode, board, addr, key) = match mode {
+        ModeArg::Sim => {
+            let key = app::random_key();
+            let b = app::start_sim_board(&key)?;
+            let a = b.local_addr().to_string();
+            (Mode::Sim, Some(b), a, key)
+        }
+        m => {
+            let key = app::link_key(cfg)?;
+            let a = address.unwrap_or_else(|| format!("{}:{}", cfg.link.address, cfg.link.port));
+            (
+                if m == ModeArg::Robot {
+                    Mode::Robot
+                } else {
+                    Mode::Mirror
+                },
+                None,
+                a,
+                key,
+            )
+        }
+    };
+    let record = match out {
+        None => None,
+        Some(dir) => {
+            let dir = dir.unwrap_or_else(|| cfg.recording.directory.clone());
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            Some(app::recording_path(&dir, "session"))
+        }
+    };
+    let link = app::link_options(cfg, addr, key);
+    let opts = app::session_options(
+        cfg,
+        model,
+        scene,
+        link,
+        mode,
+        record,
+        false,
+        duration.unwrap_or(f64::INFINITY),
+        true,
+        ctrl_c()?,
+    );
+    let mut driver = MultiDriver::new(sources, end);
+    let mut guard = InputGuard::new(cfg.guard_config());
+    eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
+    let r = teleop_host::session::run(opts, &mut driver, &mut guard)?;
+    drop(board);
+    println!(
+        "session {:.1} s, {} cycles ({} late), min clearance {:.1} mm ({}), link latency p50 {:.2} ms p99 {:.2} ms",
+        r.duration,
+        r.cycles,
+        r.overruns,
+        r.min_clearance.0 * 1e3,
+        r.min_clearance.1,
+        r.latency_p50() * 1e3,
+        r.latency_p99() * 1e3
+    );
+    for f in &r.faults {
+        println!("fault: {f}");
+    }
+    if let Some(p) = &r.recording {
+        println!("recording {}", p.display());
     }
     Ok(())
 }

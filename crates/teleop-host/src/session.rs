@@ -86,32 +86,46 @@ pub trait Driver {
     }
 }
 
-/// A device or script as a [`Driver`].
-pub struct SourceDriver {
-    source: Box<dyn InputSource>,
+/// Several sources (a device and the keyboard, or a script) as one [`Driver`]: their
+/// events are merged; the reading is the first source's.
+pub struct MultiDriver {
+    sources: Vec<Box<dyn InputSource>>,
     end: Option<f64>,
 }
 
-impl SourceDriver {
-    /// Wraps `source`; with `end`, the session stops at that time.
-    pub fn new(source: Box<dyn InputSource>, end: Option<f64>) -> Self {
-        Self { source, end }
+impl MultiDriver {
+    /// Merges `sources`; with `end`, the session stops at that time.
+    pub fn new(sources: Vec<Box<dyn InputSource>>, end: Option<f64>) -> Self {
+        Self { sources, end }
     }
 }
 
-impl Driver for SourceDriver {
+impl Driver for MultiDriver {
     fn poll(
         &mut self,
         view: &View,
         events: &mut Vec<InputEvent>,
     ) -> Result<InputReading, crate::input::InputError> {
-        self.source.poll(view.t, events)
+        let mut first = None;
+        for s in &mut self.sources {
+            let r = s.poll(view.t, events)?;
+            first.get_or_insert(r);
+        }
+        Ok(first.unwrap_or(InputReading {
+            connected: true,
+            t: view.t,
+            ..InputReading::default()
+        }))
     }
     fn finished(&self, view: &View) -> bool {
         self.end.is_some_and(|e| view.t >= e)
     }
     fn name(&self) -> String {
-        self.source.name().to_string()
+        self.sources
+            .iter()
+            .map(|s| s.name().to_string())
+            .collect::<Vec<_>>()
+            .join(" + ")
     }
 }
 
@@ -353,7 +367,7 @@ pub fn run(
                     c.copy_from_slice(&s.position[..7]);
                     r.record_joints(ns(t), Stream::Measured, &qm)?;
                     r.record_motor_counts(ns(t), Stream::Measured, &c)?;
-                    if statuses_seen % 10 == 0 {
+                    if statuses_seen.is_multiple_of(10) {
                         r.record_board_status(ns(t), &board_status_json(&s))?;
                     }
                 }
@@ -528,7 +542,7 @@ pub fn run(
                 r.record_motor_counts(tn, Stream::Commanded, &c)?;
             }
             r.record_tip_pose(tn, &fk_tip(&model, &cyc.q))?;
-            if k % 4 == 0 {
+            if k.is_multiple_of(4) {
                 r.record_collision(
                     tn,
                     &CollisionDistances {

@@ -511,9 +511,9 @@ mod tests {
             model: m,
         };
         let axis = tip0.rotation.matrix().column(2).into_owned();
-        for k in 0..200 {
+        for k in 0..200u32 {
             let mut inp = input([0.01, -0.01, 0.005, 0.2, 0.1, -0.1], 1.0);
-            inp.insert_steps = if k % 2 == 0 { 1 } else { 0 };
+            inp.insert_steps = if k.is_multiple_of(2) { 1 } else { 0 };
             let o = t.cycle(&inp, &mut gate);
             assert_eq!(o.status, MotionStatus::InsertionLocked);
             let tip = fk_tip(&m, &o.q);

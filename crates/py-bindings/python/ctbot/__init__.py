@@ -8,9 +8,15 @@ is a :class:`CtbotError`; bad shapes, dtypes and non-finite inputs raise
 >>> model = ctbot.Model()
 >>> model.fk(np.zeros(7))[:3, 3]          # needle tip at q = 0
 array([-0.0557,  0.    ,  0.3024])
+>>> scene = ctbot.Scene()                   # bore, table and the MIRD phantom
+>>> scene.check(np.zeros(7)) is None        # q = 0 is collision-free
+True
+
+See docs/PYTHON.md for the collision scene, the workspace analysis and the URDF export.
 """
 
 from ._ctbot import (
+    CollisionError,
     Controller,
     CtbotError,
     IkResult,
@@ -21,10 +27,14 @@ from ._ctbot import (
     LogError,
     Model,
     ModelError,
+    Scene,
+    WorkspaceResult,
     read_log,
+    workspace,
 )
 
 __all__ = [
+    "CollisionError",
     "Controller",
     "LinkError",
     "CtbotError",
@@ -35,5 +45,8 @@ __all__ = [
     "LogError",
     "Model",
     "ModelError",
+    "Scene",
+    "WorkspaceResult",
     "read_log",
+    "workspace",
 ]
