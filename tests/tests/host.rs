@@ -1,0 +1,160 @@
+//! System tests of the teleoperation host: the real board daemon with its mock FPGA on
+//! loopback, the real collision scene of the MIRD phantom, the real loop.
+
+use collision::scene::Scene;
+use kinematics::{JointVector, RobotModel, Vector3, fk_tip};
+use proptest::prelude::*;
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, OnceLock};
+use teleop_host::app;
+use teleop_host::config::Config;
+use teleop_host::demo::{PlanOptions, RUL_TARGET, plan_biopsy};
+use teleop_host::gate::SceneGate;
+use teleop_host::teleop::{CycleInput, Gate, MotionStatus, Teleop, TeleopParams};
+
+fn scene() -> Arc<Scene> {
+    static S: OnceLock<Arc<Scene>> = OnceLock::new();
+    S.get_or_init(|| app::build_scene(&Config::default()).expect("scene"))
+        .clone()
+}
+
+/// The scripted biopsy through the real daemon reaches the target within 0.5 mm
+/// (measured encoders), never comes closer than the margin, ends disarmed without a
+/// fault, and its recording replays to the same commanded joints.
+#[test]
+fn scripted_biopsy_reaches_the_target_and_replays() {
+    let dir = std::env::temp_dir().join(format!("ctbot-host-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("demo.mcap");
+    let cfg = Config::default();
+    let o = app::run_demo(
+        &cfg,
+        Some(path.clone()),
+        false,
+        Arc::new(AtomicBool::new(false)),
+    )
+    .expect("demo");
+    let err = o
+        .pilot
+        .tip_error
+        .expect("the operator reached the dwell phase");
+    assert!(err < 0.5e-3, "tip error {err} m");
+    let depth = o.pilot.depth.expect("needle in the patient");
+    assert!(
+        (depth - o.plan.depth).abs() < 1e-3,
+        "depth {depth} vs planned {}",
+        o.plan.depth
+    );
+    assert!(
+        o.session.min_clearance.0 >= 0.002 - 1e-9,
+        "clearance {:?}",
+        o.session.min_clearance
+    );
+    assert_eq!(o.session.board_state, Some(protocol::State::Disabled));
+    assert_eq!(o.session.board_fault, Some(protocol::FaultCode::None));
+    assert!(o.session.faults.is_empty(), "{:?}", o.session.faults);
+    assert!(!o.session.latencies.is_empty());
+    let r = app::replay(&cfg, &path).expect("replay");
+    assert!(r.cycles > 1000);
+    assert!(
+        r.max_difference < 1e-9,
+        "replay differs by {}",
+        r.max_difference
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn start_near_bore() -> JointVector {
+    JointVector::from_column_slice(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, .. ProptestConfig::default() })]
+    /// Random input streams (full-scale pushes in random directions, held for random
+    /// times) never make the loop command a configuration the scene refuses.
+    #[test]
+    fn random_input_never_commands_a_collision(
+        pushes in proptest::collection::vec((proptest::array::uniform6(-1.0f64..1.0), 20usize..400, -1i32..=1), 4..10)
+    ) {
+        let model = RobotModel::paper();
+        let mut gate = SceneGate::new(scene(), 0.002);
+        let params = TeleopParams { max_speed: 0.05, max_angular_speed: 0.5, ..TeleopParams::default() };
+        let mut t = Teleop::new(model, params, start_near_bore());
+        prop_assert!(!gate.clearance(t.q()).collides);
+        for (dir, cycles, ins) in pushes {
+            let twist = [dir[0] * 0.05, dir[1] * 0.05, dir[2] * 0.05, dir[3] * 0.5, dir[4] * 0.5, dir[5] * 0.5];
+            for _ in 0..cycles {
+                let out = t.cycle(&CycleInput { twist, gamma: 1.0, insert_steps: ins * 5, enabled: true }, &mut gate);
+                prop_assert!(model.within_limits(&out.q));
+                prop_assert!(gate.scene().check(&out.q, 0.002).is_ok(), "commanded a colliding configuration: {:?}", out);
+            }
+        }
+    }
+}
+
+/// With the needle in the lung, sideways and rotational input moves the tip only along
+/// the needle axis, and insertion moves it along the axis.
+#[test]
+fn insertion_lock_holds_in_the_patient() {
+    let model = RobotModel::paper();
+    let sc = scene();
+    let plan = plan_biopsy(
+        &sc,
+        &model,
+        &Vector3::from(RUL_TARGET),
+        &PlanOptions::default(),
+    )
+    .expect("plan");
+    let mut q = plan.q_pre;
+    q[6] = plan.q7_target - 0.02; // 2 cm short of the target: inside the lung
+    let mut gate = SceneGate::new(sc.clone(), 0.002);
+    let c = gate.clearance(&q);
+    assert!(
+        c.needle_depth.is_some_and(|d| d > 0.03),
+        "needle inside: {c:?}"
+    );
+    assert!(!c.collides);
+    let mut t = Teleop::new(model, TeleopParams::default(), q);
+    let tip0 = fk_tip(&model, &q);
+    let axis = tip0.rotation.matrix().column(2).into_owned();
+    let mut inserts = 0;
+    for k in 0..600u32 {
+        let ins = if k % 4 == 0 && inserts < 150 {
+            inserts += 1;
+            1
+        } else {
+            0
+        };
+        let twist = [0.01 * (k as f64 * 0.1).sin(), -0.01, 0.008, 0.2, -0.2, 0.1];
+        let out = t.cycle(
+            &CycleInput {
+                twist,
+                gamma: 1.0,
+                insert_steps: ins,
+                enabled: true,
+            },
+            &mut gate,
+        );
+        // The lock is geometric; near the ribs the collision scaling may also slow it.
+        assert!(
+            matches!(
+                out.status,
+                MotionStatus::InsertionLocked
+                    | MotionStatus::DecelerateForCollision
+                    | MotionStatus::HaltForCollision
+            ),
+            "cycle {k}: {:?}",
+            out.status
+        );
+        let tip = fk_tip(&model, &out.q);
+        let d = tip.translation.vector - tip0.translation.vector;
+        let lateral = (d - axis * d.dot(&axis)).norm();
+        assert!(lateral < 5e-6, "sideways {lateral} m at cycle {k}");
+        assert!(tip.rotation.matrix().column(2).into_owned().angle(&axis) < 1e-5);
+        assert!(gate.scene().check(&out.q, 0.002).is_ok());
+    }
+    // 150 steps of 0.1 mm were asked for; near the ribs (3-4 mm from the needle path) the
+    // collision scaling slows the insertion, so less than 15 mm is done in 600 cycles.
+    assert!(t.q()[6] > q[6] + 0.005, "inserted {} m", t.q()[6] - q[6]);
+    assert!(t.q()[6] <= q[6] + 0.015 + 1e-12);
+}
