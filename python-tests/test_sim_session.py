@@ -1,0 +1,87 @@
+"""A session recorded by the host's sim mode (the real daemon with its mock FPGA) read
+back with the Python `mcap` package and with ctbot.read_log."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+import ctbot
+
+REPO = Path(__file__).resolve().parent.parent
+
+SCRIPT = """# ctbot input script v1
+0.0   key arm
+0.6   key deadman
+0.6   motion 0 0 0 0 0 0
+0.8   motion 0 0.5 0 0 0 0
+1.8   motion 0 0.51 0 0 0 0
+2.6   motion 0 0 0 0 0 0
+2.8   keyup deadman
+3.2   end
+"""
+
+
+def ctbot_binary() -> Path:
+    exe = REPO / "target" / "debug" / "ctbot"
+    if not exe.exists():
+        subprocess.run(["cargo", "build", "-q", "-p", "teleop-host", "--bin", "ctbot"], cwd=REPO, check=True)
+    return exe
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    script = d / "input.txt"
+    script.write_text(SCRIPT)
+    out = d / "rec"
+    res = subprocess.run(
+        [str(ctbot_binary()), "teleop", "--mode", "sim", "--input", f"script:{script}", "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    files = sorted(out.glob("*.mcap"))
+    assert len(files) == 1, res.stdout
+    return files[0]
+
+
+def test_python_mcap_reads_the_sim_session(session):
+    with open(session, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        assert topics["/tf"] == "foxglove.FrameTransform"
+        assert topics["/robot/tip_pose"] == "foxglove.PoseInFrame"
+        counts = summary.statistics.channel_message_counts
+        by_topic = {c.topic: counts.get(c.id, 0) for c in summary.channels.values()}
+        # 400 Hz for about 3 s.
+        assert by_topic["/joints/commanded"] > 1000
+        assert by_topic["/joints/measured"] > 300
+        assert by_topic["/session/info"] == 1
+        for schema, channel, message in reader.iter_messages(topics=["/session/info"]):
+            info = json.loads(message.data)
+            assert info["mode"] == "sim"
+            assert len(info["start_q"]) == 7
+
+
+def test_read_log_sees_the_motion(session):
+    log = ctbot.read_log(session)
+    cmd = log["/joints/commanded"].field("q")
+    meas = log["/joints/measured"].field("q")
+    assert cmd.shape[1] == 7 and meas.shape[1] == 7
+    tip = log["/robot/tip_pose"]
+    y = tip.field("pose.position.y")
+    # 0.5 of full scale on y for about 1.8 s at gamma 0.5 and 10 mm/s full scale, minus the
+    # deadzone: a few millimetres along the base y axis.
+    moved = y.max() - y[0]
+    assert 0.002 < moved < 0.01, moved
+    cycles = log["/teleop/cycle"]
+    assert "FOLLOWING" in {m["status"] for m in cycles.messages}
+    # The board followed: the last measured configuration is near the last command.
+    np.testing.assert_allclose(meas[-1], cmd[-1], atol=2e-4)
