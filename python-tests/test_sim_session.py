@@ -64,10 +64,24 @@ def test_python_mcap_reads_the_sim_session(session):
         assert by_topic["/joints/commanded"] > 1000
         assert by_topic["/joints/measured"] > 300
         assert by_topic["/session/info"] == 1
+        assert by_topic["/scene"] >= 2  # static geometry once, then the robot at 20 Hz
         for schema, channel, message in reader.iter_messages(topics=["/session/info"]):
             info = json.loads(message.data)
             assert info["mode"] == "sim"
             assert len(info["start_q"]) == 7
+
+
+def test_scene_geometry_for_foxglove(session):
+    log = ctbot.read_log(session)
+    first = log["/scene"].messages[0]
+    ids = {e["id"] for e in first["entities"]}
+    assert ids == {"bore", "table", "patient"}
+    patient = next(e for e in first["entities"] if e["id"] == "patient")
+    assert len(patient["triangles"]) >= 7  # skin, lungs, ribs, spine, heart, scapulae
+    robot = log["/scene"].messages[1]["entities"][0]
+    assert robot["id"] == "robot" and len(robot["cylinders"]) == 9
+    frames = {(m["parent_frame_id"], m["child_frame_id"]) for m in log["/tf"].messages[:200]}
+    assert ("bore", "base") in frames and ("base", "needle_tip") in frames
 
 
 def test_read_log_sees_the_motion(session):

@@ -19,5 +19,6 @@ pub mod gate;
 pub mod input;
 pub mod link;
 pub mod recording;
+pub mod scene_view;
 pub mod session;
 pub mod teleop;

@@ -517,6 +517,25 @@ pub fn run(
                 )?;
                 session_recorded = true;
             }
+            if k == 0 {
+                r.record_scene(
+                    tn,
+                    &crate::scene_view::static_scene(opts.gate.scene(), Time::from_ns(tn)),
+                )?;
+            }
+            if k.is_multiple_of(40) {
+                r.write(
+                    crate::recording::topic::TF,
+                    tn,
+                    &crate::scene_view::base_transform(opts.gate.scene(), Time::from_ns(tn)),
+                )?;
+            }
+            if k.is_multiple_of(20) {
+                r.record_scene(
+                    tn,
+                    &crate::scene_view::robot_scene(opts.gate.scene(), &cyc.q, Time::from_ns(tn)),
+                )?;
+            }
             r.record_input(tn, &reading)?;
             for ev in &events {
                 r.record_input_event(tn, ev)?;
