@@ -3,31 +3,17 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use kinematics::ik::{self, IkOptions, SolveOptions, Target, TaskFrame};
+use kinematics::rng::SplitMix64;
 use kinematics::{
     JacobianPoint, JointVector, Pose, RobotModel, Vector3, fk_all, fk_frame6, fk_tip, jacobian,
     mixing,
 };
 use std::hint::black_box;
 
-struct Lcg(u64);
-impl Lcg {
-    fn unit(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn config(&mut self, m: &RobotModel) -> JointVector {
-        let (lo, hi) = (m.lower_limits(), m.upper_limits());
-        JointVector::from_fn(|i, _| lo[i] + self.unit() * (hi[i] - lo[i]))
-    }
-}
-
 fn benches(c: &mut Criterion) {
     let m = RobotModel::paper();
-    let mut rng = Lcg(1);
-    let qs: Vec<JointVector> = (0..1024).map(|_| rng.config(&m)).collect();
+    let mut rng = SplitMix64::new(1);
+    let qs: Vec<JointVector> = (0..1024).map(|_| m.random_config(&mut rng)).collect();
     let mut k = 0usize;
     let mut next = move || {
         k = (k + 1) & 1023;
@@ -77,8 +63,8 @@ fn benches(c: &mut Criterion) {
     // Full solve of the needle task and the full pose from an independent random seed.
     let problems: Vec<(JointVector, Target, Target)> = (0..1024)
         .map(|_| {
-            let answer = rng.config(&m);
-            let seed = rng.config(&m);
+            let answer = m.random_config(&mut rng);
+            let seed = m.random_config(&mut rng);
             let tip = fk_tip(&m, &answer);
             let needle = Target::Needle {
                 tip: tip.translation.vector,

@@ -7,23 +7,9 @@
 //! ```
 
 use kinematics::ik::{self, IkError, SolveOptions, Target, TaskFrame};
-use kinematics::{JointVector, RobotModel, fk_tip};
+use kinematics::rng::SplitMix64;
+use kinematics::{RobotModel, fk_tip};
 use std::time::Instant;
-
-struct Lcg(u64);
-impl Lcg {
-    fn unit(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn config(&mut self, m: &RobotModel) -> JointVector {
-        let (lo, hi) = (m.lower_limits(), m.upper_limits());
-        JointVector::from_fn(|i, _| lo[i] + self.unit() * (hi[i] - lo[i]))
-    }
-}
 
 fn main() {
     let n: usize = std::env::args()
@@ -33,13 +19,13 @@ fn main() {
     let m = RobotModel::paper();
     let opts = SolveOptions::default();
     for task in ["needle", "pose"] {
-        let mut rng = Lcg(7);
+        let mut rng = SplitMix64::new(7);
         let (mut ok, mut iters, mut restarts) = (0usize, 0u64, 0u64);
         let (mut not_conv, mut limit, mut singular) = (0, 0, 0);
         let t0 = Instant::now();
         for _ in 0..n {
-            let answer = rng.config(&m);
-            let seed = rng.config(&m);
+            let answer = m.random_config(&mut rng);
+            let seed = m.random_config(&mut rng);
             let tip = fk_tip(&m, &answer);
             let t = if task == "needle" {
                 Target::Needle {

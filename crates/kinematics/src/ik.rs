@@ -580,8 +580,6 @@ pub fn solve(
     }
     let goal = validate(target)?;
     let mut rng = SplitMix64::new(opts.seed);
-    let lower = model.lower_limits();
-    let upper = model.upper_limits();
     let mut total = 0u32;
     let mut best_q = model.clamp(seed);
     let mut best_cost = Real::INFINITY;
@@ -590,12 +588,12 @@ pub fn solve(
         let mut q = if attempt == 0 {
             model.clamp(seed)
         } else {
+            let r = model.random_config(&mut rng);
             JointVector::from_fn(|i, _| {
-                let u = rng.next_f64();
                 if opts.ik.locked & (1 << i) != 0 {
                     best_q[i]
                 } else {
-                    lower[i] + u * (upper[i] - lower[i])
+                    r[i]
                 }
             })
         };

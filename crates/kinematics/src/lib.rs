@@ -24,7 +24,7 @@ pub mod jacobian;
 pub mod math;
 pub mod mixing;
 pub mod model;
-mod rng;
+pub mod rng;
 pub mod urdf;
 
 pub use fk::{fk_all, fk_frame6, fk_tip};

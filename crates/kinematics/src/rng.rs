@@ -1,14 +1,17 @@
-//! A small deterministic generator (SplitMix64) for IK random restarts: no_std, no
-//! allocation, reproducible from a seed.
+//! A small deterministic generator (SplitMix64) for IK random restarts, tests and
+//! benchmarks: no_std, no allocation, reproducible from a seed.
 
-pub(crate) struct SplitMix64(u64);
+/// SplitMix64: a 64-bit generator, reproducible from its seed.
+pub struct SplitMix64(u64);
 
 impl SplitMix64 {
-    pub(crate) fn new(seed: u64) -> Self {
+    /// A generator starting from `seed`.
+    pub fn new(seed: u64) -> Self {
         Self(seed)
     }
 
-    pub(crate) fn next_u64(&mut self) -> u64 {
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -17,7 +20,15 @@ impl SplitMix64 {
     }
 
     /// Uniform in [0, 1).
-    pub(crate) fn next_f64(&mut self) -> f64 {
+    pub fn next_f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+}
+
+impl crate::model::RobotModel {
+    /// A configuration drawn uniformly within the joint limits.
+    pub fn random_config(&self, rng: &mut SplitMix64) -> crate::JointVector {
+        let (lo, hi) = (self.lower_limits(), self.upper_limits());
+        crate::JointVector::from_fn(|i, _| lo[i] + rng.next_f64() * (hi[i] - lo[i]))
     }
 }

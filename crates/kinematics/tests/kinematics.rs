@@ -12,22 +12,6 @@ mod common {
         proptest::collection::vec(0.0f64..=1.0, 7)
             .prop_map(move |u| JointVector::from_fn(|i, _| lo[i] + u[i] * (hi[i] - lo[i])))
     }
-
-    /// A small deterministic generator for loops that are not proptest cases.
-    pub struct Lcg(pub u64);
-    impl Lcg {
-        pub fn unit(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (self.0 >> 11) as f64 / (1u64 << 53) as f64
-        }
-        pub fn config(&mut self, m: &RobotModel) -> JointVector {
-            let (lo, hi) = (m.lower_limits(), m.upper_limits());
-            JointVector::from_fn(|i, _| lo[i] + self.unit() * (hi[i] - lo[i]))
-        }
-    }
 }
 
 mod fk {
@@ -249,8 +233,8 @@ mod mixing {
 }
 
 mod ik {
-    use super::common::Lcg;
     use kinematics::ik::{self, IkError, IkOptions, SolveOptions, Target, TaskFrame};
+    use kinematics::rng::SplitMix64;
     use kinematics::{JointVector, Pose, RobotModel, Vector3, fk_frame6, fk_tip};
 
     const TOL_P: f64 = 1e-6;
@@ -294,11 +278,11 @@ mod ik {
         let m = RobotModel::paper();
         let opts = SolveOptions::default();
         let n = 10_000;
-        let mut rng = Lcg(42);
+        let mut rng = SplitMix64::new(42);
         let (mut ok_needle, mut ok_pose) = (0, 0);
         for _ in 0..n {
-            let answer = rng.config(&m);
-            let seed = rng.config(&m);
+            let answer = m.random_config(&mut rng);
+            let seed = m.random_config(&mut rng);
             let t = needle_target(&m, &answer);
             if let Ok(s) = ik::solve(&m, &seed, &t, &opts) {
                 assert!(

@@ -343,6 +343,20 @@ struct Model {
     inner: RobotModel,
 }
 
+impl Model {
+    /// Reads a 7-vector argument, applies a linear map of the model, returns an array.
+    fn map7<'py>(
+        &self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+        name: &str,
+        f: fn(&RobotModel, &JointVector) -> JointVector,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let v = joint_vector(v, name)?;
+        Ok(vec_array(py, f(&self.inner, &v).as_slice()))
+    }
+}
+
 fn solve_options(
     tol_position: f64,
     tol_orientation: f64,
@@ -556,11 +570,7 @@ impl Model {
         py: Python<'py>,
         m: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let m = joint_vector(m, "m")?;
-        Ok(vec_array(
-            py,
-            mixing::joints_from_actuators(&self.inner, &m).as_slice(),
-        ))
+        self.map7(py, m, "m", mixing::joints_from_actuators)
     }
 
     /// Actuator angles or rates (7,) from joint positions or velocities: m = M^-1 q.
@@ -569,11 +579,7 @@ impl Model {
         py: Python<'py>,
         q: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let q = joint_vector(q, "q")?;
-        Ok(vec_array(
-            py,
-            mixing::actuators_from_joints(&self.inner, &q).as_slice(),
-        ))
+        self.map7(py, q, "q", mixing::actuators_from_joints)
     }
 
     /// Actuator torques (7,) from joint efforts: tau_m = M^T tau_q.
@@ -582,11 +588,12 @@ impl Model {
         py: Python<'py>,
         tau_q: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let t = joint_vector(tau_q, "tau_q")?;
-        Ok(vec_array(
+        self.map7(
             py,
-            mixing::actuator_efforts_from_joint_efforts(&self.inner, &t).as_slice(),
-        ))
+            tau_q,
+            "tau_q",
+            mixing::actuator_efforts_from_joint_efforts,
+        )
     }
 
     /// Joint efforts (7,) from actuator torques: tau_q = M^-T tau_m.
@@ -595,11 +602,12 @@ impl Model {
         py: Python<'py>,
         tau_m: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let t = joint_vector(tau_m, "tau_m")?;
-        Ok(vec_array(
+        self.map7(
             py,
-            mixing::joint_efforts_from_actuator_efforts(&self.inner, &t).as_slice(),
-        ))
+            tau_m,
+            "tau_m",
+            mixing::joint_efforts_from_actuator_efforts,
+        )
     }
 
     /// Motor encoder counts (7,) int64 that realise joint positions q.
