@@ -158,3 +158,162 @@ fn insertion_lock_holds_in_the_patient() {
     assert!(t.q()[6] > q[6] + 0.005, "inserted {} m", t.q()[6] - q[6]);
     assert!(t.q()[6] <= q[6] + 0.015 + 1e-12);
 }
+
+/// A TCP forwarder between the host and the board that the test can cut, to drop the
+/// link without either end closing it cleanly.
+struct Proxy {
+    addr: String,
+    cut: Arc<AtomicBool>,
+    down_until: Arc<std::sync::Mutex<Option<std::time::Instant>>>,
+}
+
+impl Proxy {
+    fn start(target: String) -> Proxy {
+        use std::io::{Read, Write};
+        use std::net::{TcpListener, TcpStream};
+        let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let addr = listener.local_addr().expect("addr").to_string();
+        let cut = Arc::new(AtomicBool::new(false));
+        let c = cut.clone();
+        let down_until = Arc::new(std::sync::Mutex::new(None::<std::time::Instant>));
+        let down = down_until.clone();
+        std::thread::spawn(move || {
+            for conn in listener.incoming() {
+                let Ok(host) = conn else { continue };
+                // While the cable is "pulled", connections are dropped at once.
+                if down
+                    .lock()
+                    .expect("lock")
+                    .is_some_and(|u| std::time::Instant::now() < u)
+                {
+                    drop(host);
+                    continue;
+                }
+                let Ok(board) = TcpStream::connect(&target) else {
+                    continue;
+                };
+                c.store(false, std::sync::atomic::Ordering::SeqCst);
+                for (mut from, mut to) in [
+                    (
+                        host.try_clone().expect("clone"),
+                        board.try_clone().expect("clone"),
+                    ),
+                    (board, host),
+                ] {
+                    let c = c.clone();
+                    std::thread::spawn(move || {
+                        let _ = from.set_read_timeout(Some(std::time::Duration::from_millis(20)));
+                        let mut buf = [0u8; 4096];
+                        while !c.load(std::sync::atomic::Ordering::SeqCst) {
+                            match from.read(&mut buf) {
+                                Ok(0) => break,
+                                Ok(n) => {
+                                    if to.write_all(&buf[..n]).is_err() {
+                                        break;
+                                    }
+                                }
+                                Err(e)
+                                    if matches!(
+                                        e.kind(),
+                                        std::io::ErrorKind::WouldBlock
+                                            | std::io::ErrorKind::TimedOut
+                                    ) => {}
+                                Err(_) => break,
+                            }
+                        }
+                        let _ = from.shutdown(std::net::Shutdown::Both);
+                        let _ = to.shutdown(std::net::Shutdown::Both);
+                    });
+                }
+            }
+        });
+        Proxy {
+            addr,
+            cut,
+            down_until,
+        }
+    }
+
+    /// Cuts the connection and refuses new ones for `down`.
+    fn cut(&self, down: std::time::Duration) {
+        *self.down_until.lock().expect("lock") = Some(std::time::Instant::now() + down);
+        self.cut.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+/// The link drops while the robot moves: the board latches a communication fault with
+/// the drives off and PWM zero, positions are kept, and the host's link reports the loss
+/// and reconnects with backoff.
+#[test]
+fn link_drop_stops_the_robot_and_the_host_reconnects() {
+    use std::time::{Duration, Instant};
+    use teleop_host::link::{Link, LinkCommand, LinkEvent};
+    let key = app::random_key();
+    let board = app::start_sim_board(&key).expect("board");
+    let proxy = Proxy::start(board.local_addr().to_string());
+    let mut opts = app::link_options(&Config::default(), proxy.addr.clone(), key);
+    opts.reconnect_initial = Duration::from_millis(50);
+    let link = Link::start(opts);
+    let wait_for = |pred: &dyn Fn(&LinkEvent) -> bool, secs: f64| -> bool {
+        let until = Instant::now() + Duration::from_secs_f64(secs);
+        while Instant::now() < until {
+            if link.poll().events.iter().any(pred) {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        false
+    };
+    assert!(
+        wait_for(&|e| matches!(e, LinkEvent::Connected(_)), 10.0),
+        "connected"
+    );
+    link.send(LinkCommand::Arm);
+    assert!(
+        wait_for(&|e| matches!(e, LinkEvent::Done(LinkCommand::Arm)), 10.0),
+        "armed"
+    );
+    // Move axis 0 for half a second.
+    for k in 0..200i64 {
+        let mut counts = [0i64; 8];
+        counts[0] = k * 40;
+        link.send(LinkCommand::Setpoints {
+            seq: k as u64 + 1,
+            counts,
+        });
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let before = board.status().status;
+    assert_eq!(before.state, protocol::State::Active);
+    assert!(before.position[0] > 1000, "moved: {:?}", before.position);
+    proxy.cut(Duration::from_millis(1500));
+    let t_cut = Instant::now();
+    let fault = loop {
+        let s = board.status().status;
+        if s.state == protocol::State::Fault {
+            break s;
+        }
+        assert!(
+            t_cut.elapsed() < Duration::from_secs(5),
+            "no fault after the link drop: {s:?}"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    assert_eq!(fault.fault, protocol::FaultCode::CommTimeout);
+    assert!(!fault.outputs_enabled);
+    assert_eq!(fault.pwm, [0; 8]);
+    assert!(
+        fault.position[0] > 1000,
+        "position kept: {:?}",
+        fault.position
+    );
+    assert!(
+        wait_for(&|e| matches!(e, LinkEvent::Disconnected(_)), 5.0),
+        "the host saw the loss"
+    );
+    assert!(
+        wait_for(&|e| matches!(e, LinkEvent::Connected(_)), 10.0),
+        "the host reconnected"
+    );
+    link.shutdown();
+}
