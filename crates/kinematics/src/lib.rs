@@ -8,7 +8,7 @@
 //!   trains). [`model::ModelParams::PAPER`] is the paper's robot; a model can be built at
 //!   run time from any validated [`model::ModelParams`].
 //! - [`fk`]: forward kinematics (all eight frames in one pass, or the tip only).
-//! - [`jacobian`]: the analytic geometric Jacobian (6 x 7, base frame).
+//! - [`mod@jacobian`]: the analytic geometric Jacobian (6 x 7, base frame).
 //! - [`mixing`]: actuator <-> joint mapping (`q = M m`) for positions, velocities and
 //!   efforts, and encoder counts <-> actuator angle <-> joint units.
 //! - [`ik`]: damped-least-squares inverse kinematics (pose and needle tasks), a single
