@@ -388,6 +388,17 @@ mod tests {
         model: RobotModel,
     }
 
+    impl Wall {
+        /// A wall and a skin too far away to matter.
+        fn far(model: RobotModel) -> Self {
+            Wall {
+                wall_x: 10.0,
+                skin_z: 10.0,
+                model,
+            }
+        }
+    }
+
     impl Gate for Wall {
         fn clearance(&mut self, q: &JointVector) -> Clearance {
             let frames = fk_all(&self.model, q);
@@ -425,11 +436,7 @@ mod tests {
     fn follows_the_papers_law_and_the_speed_limit() {
         let (m, q) = start();
         let mut t = Teleop::new(m, TeleopParams::default(), q);
-        let mut gate = Wall {
-            wall_x: 10.0,
-            skin_z: 10.0,
-            model: m,
-        };
+        let mut gate = Wall::far(m);
         let p0 = fk_frame6(&m, &q).translation.vector;
         // 0.008 m/s at gamma 0.5 for one second: 4 mm along y.
         for _ in 0..400 {
@@ -452,11 +459,7 @@ mod tests {
     fn disabled_input_holds_and_reseeds_the_target() {
         let (m, q) = start();
         let mut t = Teleop::new(m, TeleopParams::default(), q);
-        let mut gate = Wall {
-            wall_x: 10.0,
-            skin_z: 10.0,
-            model: m,
-        };
+        let mut gate = Wall::far(m);
         let o = t.cycle(
             &CycleInput {
                 enabled: false,
