@@ -317,3 +317,59 @@ fn link_drop_stops_the_robot_and_the_host_reconnects() {
     );
     link.shutdown();
 }
+
+/// Mirror mode against a board (here the simulated one): the loop commands the board from
+/// a scripted input, the measured joints follow, and the divergence between the
+/// commanded and the measured tip stays small and is reported.
+#[test]
+fn mirror_mode_tracks_the_board() {
+    use teleop_host::input::InputGuard;
+    use teleop_host::input::guard::DeadmanSource;
+    use teleop_host::input::script::{ScriptPlayer, parse_script};
+    use teleop_host::session::{self, Mode, MultiDriver};
+    let cfg = Config::default();
+    let key = app::random_key();
+    let board = app::start_sim_board(&key).expect("board");
+    let link = app::link_options(&cfg, board.local_addr().to_string(), key);
+    let opts = app::session_options(
+        &cfg,
+        RobotModel::paper(),
+        scene(),
+        link,
+        Mode::Mirror,
+        None,
+        true,
+        3.0,
+        false,
+        Arc::new(AtomicBool::new(false)),
+    );
+    let script = parse_script(
+        "0.3 motion 0 0.6 0 0 0 0\n1.8 motion 0 0.61 0 0 0 0\n2.2 motion 0 0 0 0 0 0\n",
+    )
+    .expect("script");
+    let mut driver = MultiDriver::new(vec![Box::new(ScriptPlayer::new(script))], Some(3.0));
+    let mut g = cfg.guard_config();
+    g.deadman = DeadmanSource::None;
+    let mut guard = InputGuard::new(g);
+    let r = session::run(opts, &mut driver, &mut guard).expect("session");
+    assert!(r.faults.is_empty(), "{:?}", r.faults);
+    let qm = r.q_meas.expect("measured");
+    let model = RobotModel::paper();
+    let moved = (fk_tip(&model, &r.q_cmd).translation.vector
+        - fk_tip(&model, &JointVector::zeros()).translation.vector)
+        .norm();
+    assert!(moved > 0.002, "the command moved the tip by {moved} m");
+    let end = (fk_tip(&model, &r.q_cmd).translation.vector
+        - fk_tip(&model, &qm).translation.vector)
+        .norm();
+    assert!(
+        end < 2e-4,
+        "measured tip {end} m from the command at the end"
+    );
+    assert!(
+        r.max_divergence > 0.0 && r.max_divergence < 0.002,
+        "divergence {}",
+        r.max_divergence
+    );
+    assert_eq!(r.board_state, Some(protocol::State::Disabled));
+}
