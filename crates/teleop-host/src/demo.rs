@@ -439,7 +439,7 @@ impl Driver for Pilot {
     }
 
     fn finished(&self, view: &View) -> bool {
-        self.phase == Phase::Done && t_after(view.t, self.phase_t, 0.3)
+        self.phase == Phase::Done && view.t - self.phase_t >= 0.3
     }
 
     fn name(&self) -> String {
@@ -449,8 +449,4 @@ impl Driver for Pilot {
     fn joint_goal(&mut self, _view: &View) -> Option<JointVector> {
         (self.phase == Phase::Preposition).then_some(self.q_start)
     }
-}
-
-fn t_after(t: Real, since: Real, dt: Real) -> bool {
-    t - since >= dt
 }

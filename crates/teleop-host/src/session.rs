@@ -15,7 +15,7 @@ use crate::recording::{
     RecorderOptions, SessionInfo, Stream, TeleopCycle, Time,
 };
 use crate::teleop::{CycleInput, Gate, MotionStatus, Teleop, TeleopParams};
-use kinematics::{JointVector, Pose, RobotModel, fk_tip, mixing};
+use kinematics::{JointVector, RobotModel, fk_tip, mixing};
 use protocol::{FaultCode, State, Status};
 use std::io::Write;
 use std::path::PathBuf;
@@ -682,9 +682,4 @@ pub fn board_status_json(s: &Status) -> serde_json::Value {
         "current": s.current,
         "timing": format!("{:?}", s.timing),
     })
-}
-
-/// The scene frame pose of the commanded tip (for reports).
-pub fn tip_in_scene(gate: &SceneGate, model: &RobotModel, q: &JointVector) -> Pose {
-    gate.scene().base_pose() * fk_tip(model, q)
 }

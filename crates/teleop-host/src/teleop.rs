@@ -301,7 +301,7 @@ impl Teleop {
             Pose::from_parts((base.translation.vector + dp).into(), dr * base.rotation)
         };
         let base = self.target;
-        let Some((q_full, _)) = self.step_to(&candidate_target(1.0, &base), q7) else {
+        let Some((q_full, limit_full)) = self.step_to(&candidate_target(1.0, &base), q7) else {
             return hold(self, MotionStatus::HaltForSingularity, here, cond_here);
         };
         // Singularity scaling (always allow moving away).
@@ -336,10 +336,7 @@ impl Teleop {
             }
         }
         let (q_new, at_limit, clearance) = if scale >= 1.0 {
-            let (qn, lim) = self
-                .step_to(&candidate_target(1.0, &base), q7)
-                .unwrap_or((self.q, 0));
-            (qn, lim, full)
+            (q_full, limit_full, full)
         } else if scale > 0.0 {
             let q7s = self.q[6] + (q7 - self.q[6]) * scale;
             match self.step_to(&candidate_target(scale, &base), q7s) {

@@ -23,18 +23,12 @@ impl MappedRegisters {
             .write(true)
             .custom_flags(libc::O_SYNC)
             .open("/dev/mem")
-            .map_err(|source| FpgaError::Map {
-                what: what(),
-                source,
-            })?;
+            .map_err(map_err(&what))?;
         let map = MmapOptions::new()
             .offset(LW_BRIDGE_BASE)
             .len(LW_BRIDGE_SPAN)
             .map_raw(&f)
-            .map_err(|source| FpgaError::Map {
-                what: what(),
-                source,
-            })?;
+            .map_err(map_err(&what))?;
         Ok(MappedRegisters { map })
     }
 
@@ -47,31 +41,15 @@ impl MappedRegisters {
             .create(true)
             .truncate(false)
             .open(path)
-            .map_err(|source| FpgaError::Map {
-                what: what(),
-                source,
-            })?;
-        let len = f
-            .metadata()
-            .map_err(|source| FpgaError::Map {
-                what: what(),
-                source,
-            })?
-            .len();
+            .map_err(map_err(&what))?;
+        let len = f.metadata().map_err(map_err(&what))?.len();
         if len < LW_BRIDGE_SPAN as u64 {
-            f.set_len(LW_BRIDGE_SPAN as u64)
-                .map_err(|source| FpgaError::Map {
-                    what: what(),
-                    source,
-                })?;
+            f.set_len(LW_BRIDGE_SPAN as u64).map_err(map_err(&what))?;
         }
         let map = MmapOptions::new()
             .len(LW_BRIDGE_SPAN)
             .map_raw(&f)
-            .map_err(|source| FpgaError::Map {
-                what: what(),
-                source,
-            })?;
+            .map_err(map_err(&what))?;
         Ok(MappedRegisters { map })
     }
 
@@ -101,6 +79,14 @@ impl RegisterIo for MappedRegisters {
             // SAFETY: as in read32.
             unsafe { p.write_volatile(value.to_le()) };
         }
+    }
+}
+
+/// The error of a failed open/map step, naming what was being mapped.
+fn map_err(what: &dyn Fn() -> String) -> impl Fn(std::io::Error) -> FpgaError + '_ {
+    move |source| FpgaError::Map {
+        what: what(),
+        source,
     }
 }
 
