@@ -1,0 +1,7 @@
+"""`python -m ctbot.sweep`: see ctbot.sweep.cli."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

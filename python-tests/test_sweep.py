@@ -1,0 +1,317 @@
+"""ctbot.sweep: design spaces from TOML, local and Ray executors, resumable Parquet results."""
+
+import copy
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ctbot
+from ctbot import sweep
+from ctbot.sweep.evaluate import TIMING
+from ctbot.sweep.spec import SpecError
+
+pa = pytest.importorskip("pyarrow")
+ray = pytest.importorskip("ray")
+
+# A closed 30 x 20 x 30 cm box, a user body mesh.
+BOX_OBJ = (
+    "v -0.15 -0.1 0.45\nv 0.15 -0.1 0.45\nv 0.15 0.1 0.45\nv -0.15 0.1 0.45\n"
+    "v -0.15 -0.1 0.75\nv 0.15 -0.1 0.75\nv 0.15 0.1 0.75\nv -0.15 0.1 0.75\n"
+    "f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\n"
+    "f 2 3 7\nf 2 7 6\nf 3 4 8\nf 3 8 7\nf 4 1 5\nf 4 5 8\n"
+)
+
+COARSE = {
+    "patient": {"kind": "mird", "organ_resolution": 0.006, "skin_resolution": 0.02},
+    "sdf": {"step": 0.01},
+}
+
+
+def spec_doc(**parameters) -> dict:
+    return {
+        "sweep": {"best": 3, "best_outputs": 1},
+        "scene": copy.deepcopy(COARSE),
+        "workspace": {"n": 3000, "bin_radius": 0.01, "block": 512},
+        "parameters": parameters,
+    }
+
+
+def write_spec(dir: Path, doc: dict, name: str = "spec.toml") -> Path:
+    from ctbot.sweep import _toml
+
+    path = dir / name
+    path.write_text(_toml.dumps(doc))
+    return path
+
+
+def comparable(table) -> list[dict]:
+    """The rows without the machine-dependent columns."""
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in table.to_pylist()]
+
+
+@pytest.fixture(scope="module")
+def body(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("bodies")
+    (d / "box.obj").write_text(BOX_OBJ)
+    return d
+
+
+@pytest.fixture(scope="module")
+def mixed_spec(body) -> sweep.Spec:
+    """Two base heights x two bodies (the phantom and a user mesh) x two margins."""
+    doc = spec_doc(**{
+        "base.position[1]": {"min": -0.22, "max": -0.18, "steps": 2},
+        "patient": {"values": ["mird", "box.obj"]},
+        "workspace.margin": {"values": [0.0, 0.01]},
+    })
+    return sweep.load_spec(write_spec(body, doc, "mixed.toml"))
+
+
+@pytest.fixture(scope="module")
+def local_run(mixed_spec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    summary = sweep.run(mixed_spec, out, workers=2, progress=False)
+    return summary, sweep.load_results(out), out
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A real Ray instance on this machine with two CPUs, for the module."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    yield
+    ray.shutdown()
+
+
+def test_grid_design_order_and_types(mixed_spec):
+    pts = mixed_spec.design()
+    assert len(pts) == 8
+    assert [p.index for p in pts] == list(range(8))
+    assert len({p.point_id for p in pts}) == 8
+    # The last parameter varies fastest.
+    assert [p.values["workspace.margin"] for p in pts[:2]] == [0.0, 0.01]
+    assert [p.values["patient"] for p in pts[:4]] == ["mird", "mird", "box.obj", "box.obj"]
+    assert {p.values["base.position[1]"] for p in pts} == {-0.22, -0.18}
+    p = pts[3]
+    assert p.scene["base"]["position"][1] == -0.22
+    assert p.scene["patient"]["kind"] == "mesh"
+    assert p.scene["patient"]["path"].startswith("@mesh:")
+    assert p.workspace == {"n": 3000, "bin_radius": 0.01, "block": 512, "margin": 0.01}
+    # The phantom keeps the base scene's resolution.
+    assert pts[0].scene["patient"] == COARSE["patient"]
+
+
+def test_random_design_is_seeded_and_in_range(tmp_path):
+    doc = spec_doc(**{
+        "robot.tube_length": {"min": 0.5, "max": 0.7},
+        "workspace.n": {"min": 1000, "max": 2000},
+        "table.enabled": {"values": [True, False]},
+    })
+    doc["sweep"].update(mode="random", points=12, seed=5)
+    a = sweep.parse_spec(doc).design()
+    assert [p.values for p in a] == [p.values for p in sweep.parse_spec(doc).design()]
+    doc["sweep"]["seed"] = 6
+    assert [p.values for p in a] != [p.values for p in sweep.parse_spec(doc).design()]
+    assert len(a) == 12
+    for p in a:
+        assert 0.5 <= p.values["robot.tube_length"] <= 0.7
+        assert p.scene["robot"]["tube_length"] == p.values["robot.tube_length"]
+        assert isinstance(p.workspace["n"], int) and 1000 <= p.workspace["n"] <= 2000
+        assert p.scene["table"]["enabled"] is p.values["table.enabled"]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"parameters": {"robot.tube_lenght": {"values": [0.5]}}}, "unknown parameter `robot.tube_lenght`"),
+        ({"parameters": {"gantry.radius": {"values": [0.5]}}}, "unknown parameter `gantry.radius`"),
+        ({"parameters": {"workspace.threads": {"values": [1]}}}, "unknown parameter `workspace.threads`"),
+        ({"parameters": {"bore.radius": {"min": 0.4, "max": 0.3, "steps": 3}}}, "min (0.4) must be below max (0.3)"),
+        ({"parameters": {"bore.radius": {"min": 0.3, "max": 0.4}}}, "parameters.bore.radius.steps is required"),
+        ({"parameters": {"bore.radius": {"min": 0.3, "max": 0.4, "steps": 1}}}, "steps must be an integer >= 2"),
+        ({"parameters": {"bore.radius": {"values": []}}}, "values must be a non-empty list"),
+        ({"parameters": {"bore.radius": {"values": ["wide"]}}}, "expected float, got 'wide'"),
+        ({"parameters": {"bore.radius": {"min": 0.3, "max": float("inf"), "steps": 2}}}, "is not a finite number"),
+        ({"parameters": {"table.enabled": {"min": 0, "max": 1, "steps": 2}}}, "a bool setting takes values"),
+        ({"parameters": {"base.position": {"values": [0.1]}}}, "is a list; name one of its elements"),
+        ({"parameters": {"base.position[3]": {"values": [0.1]}}}, "unknown parameter `base.position[3]`"),
+        ({"parameters": {"patient.path": {"values": ["a.stl"]}}}, "sweep the body with `patient`"),
+        ({"parameters": {"patient": {"values": ["missing.stl"]}}}, "missing.stl"),
+        ({"parameters": {"patient": {"values": ["body.txt"]}}}, "expected 'mird', 'none' or a .stl/.ply/.obj"),
+        ({"parameters": {"bore.radius": {"values": [0.3], "step": 2}}}, "unknown key in parameters.bore.radius `step`"),
+        ({"sweep": {"mode": "random"}, "parameters": {"bore.radius": {"min": 0.3, "max": 0.4}}}, "sweep.points is required"),
+        ({"sweep": {"mode": "random", "points": 3}, "parameters": {"bore.radius": {"min": 0.3, "max": 0.4, "steps": 2}}}, "steps applies to mode = 'grid'"),
+        ({"sweep": {"mode": "spiral"}}, "sweep.mode must be 'grid' or 'random'"),
+        ({"sweep": {"rank_by": "happiness"}}, "unknown metric 'happiness'"),
+        ({"sweep": {"threads": 0}}, "sweep.threads must be an integer >= 1"),
+        ({"workspace": {"samples": 10}}, "unknown key in [workspace] `samples`"),
+        ({"scene": {"gantry": {}}}, "unknown key in [scene] `gantry`"),
+        ({"scene": {"bore": {"radius": "wide"}}}, "[scene]"),
+        ({"sweeps": {}}, "unknown top-level table `sweeps`"),
+    ],
+)
+def test_bad_specs_are_refused_with_the_key(change, message):
+    doc = spec_doc(**{"bore.radius": {"values": [0.33]}})
+    for k, v in change.items():
+        doc[k] = v if k in ("parameters", "scene") else {**doc.get(k, {}), **v}
+    with pytest.raises(SpecError) as e:
+        sweep.parse_spec(doc)
+    assert message in str(e.value)
+
+
+def test_a_parameter_that_does_not_apply_to_a_body_is_refused(body):
+    doc = spec_doc(**{"patient": {"values": ["mird", "box.obj"]}, "patient.organ_resolution": {"values": [0.006]}})
+    with pytest.raises(SpecError, match="`patient.organ_resolution` does not apply for patient kind 'mesh'"):
+        sweep.parse_spec(doc, body / "spec.toml")
+
+
+def test_spec_file_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sweep\nmode = 1\n")
+    with pytest.raises(SpecError, match="bad.toml"):
+        sweep.load_spec(bad)
+    with pytest.raises(SpecError, match="cannot read"):
+        sweep.load_spec(tmp_path / "absent.toml")
+
+
+def test_local_run_records_every_point(local_run, mixed_spec):
+    summary, table, _ = local_run
+    assert (summary.points, summary.skipped, summary.ran, summary.failed) == (8, 0, 8, 0)
+    assert table.num_rows == 8
+    rows = table.to_pylist()
+    assert [r["index"] for r in rows] == list(range(8))
+    assert [r["point_id"] for r in rows] == [p.point_id for p in mixed_spec.design()]
+    for r in rows:
+        assert r["status"] == "ok" and r["error"] is None
+        assert r["samples"] == 3000
+        assert 0.0 <= r["colliding_share"] <= 1.0
+        assert 0.0 <= r["over_lungs_reachable_share"] <= 1.0
+        assert r["reachable_share"] == pytest.approx(r["vertices_reachable"] / r["vertices"])
+    phantom = [r for r in rows if r["patient"] == "mird"]
+    assert any(r["vertices_reachable"] > 0 for r in phantom)
+    # A larger margin never frees a configuration.
+    for a, b in zip(rows[::2], rows[1::2]):
+        assert b["colliding_share"] >= a["colliding_share"]
+
+
+def test_a_point_matches_a_direct_workspace_run(local_run, mixed_spec):
+    """A row is the workspace analysis of the scene its point describes (here with two
+    threads instead of the worker's one: the same numbers)."""
+    from ctbot.sweep.evaluate import metrics
+    from ctbot.sweep.spec import build_scene
+
+    _, table, _ = local_run
+    point = mixed_spec.design()[0]
+    scene = build_scene(point.scene)
+    np.testing.assert_allclose(scene.base_pose[:3, 3], [0.0, -0.22, 0.75])
+    direct = ctbot.workspace(scene, threads=2, **point.workspace)
+    row = table.to_pylist()[0]
+    assert {k: row[k] for k in sweep.METRICS} == metrics(direct.summary)
+
+
+def test_ray_gives_the_same_results(ray_cluster, local_run, mixed_spec, tmp_path):
+    _, local_table, _ = local_run
+    summary = sweep.run(mixed_spec, tmp_path, ray="local", progress=False)
+    assert summary.mode == "ray" and summary.ran == 8 and summary.failed == 0
+    remote = sweep.load_results(tmp_path)
+    assert comparable(remote) == comparable(local_table)
+    # The points ran in Ray's worker processes, not here.
+    assert all(not r["worker"].endswith(f":{__import__('os').getpid()}") for r in remote.to_pylist())
+
+
+def test_rerun_skips_recorded_points(mixed_spec, tmp_path, local_run):
+    first = sweep.run(mixed_spec, tmp_path, workers=2, limit=3, progress=False)
+    assert (first.ran, first.skipped) == (3, 0)
+    before = sweep.load_results(tmp_path).to_pylist()
+    assert len(before) == 3
+    calls = []
+    second = sweep.run(mixed_spec, tmp_path, workers=2, progress=lambda d, t: calls.append((d, t)))
+    assert (second.points, second.skipped, second.ran) == (8, 3, 5)
+    assert calls[-1] == (5, 5)
+    after = sweep.load_results(tmp_path).to_pylist()
+    assert len(after) == 8
+    # The recorded rows were kept as they were (same worker and timing: not rerun).
+    by_id = {r["point_id"]: r for r in after}
+    for r in before:
+        assert by_id[r["point_id"]] == r
+    assert comparable(sweep.load_results(tmp_path)) == comparable(local_run[1])
+    third = sweep.run(mixed_spec, tmp_path, workers=2, progress=False)
+    assert (third.skipped, third.ran) == (8, 0)
+
+
+def test_unfinished_part_files_are_ignored(mixed_spec, tmp_path):
+    sweep.run(mixed_spec, tmp_path, workers=1, limit=1, progress=False)
+    results = tmp_path / "results"
+    # What a crash in the middle of a flush leaves: a hidden temporary file.
+    (results / ".part-99999999999999999999-1.parquet.tmp").write_bytes(b"PAR1 half written")
+    assert sweep.load_results(tmp_path).num_rows == 1
+    s = sweep.run(mixed_spec, tmp_path, workers=2, limit=1, progress=False)
+    assert (s.skipped, s.ran) == (1, 1)
+    assert sweep.load_results(tmp_path).num_rows == 2
+
+
+def test_a_failing_point_is_recorded_and_the_sweep_goes_on(body, tmp_path):
+    (body / "open.obj").write_text("v 0 0 0\nv 0.3 0 0\nv 0 0.3 0\nf 1 2 3\n")
+    doc = spec_doc(**{
+        "patient": {"values": ["mird", "open.obj"]},
+        "workspace.bin_radius": {"values": [0.01, -1.0]},
+    })
+    spec = sweep.load_spec(write_spec(body, doc, "failing.toml"))
+    s = sweep.run(spec, tmp_path, workers=2, progress=False)
+    assert (s.ran, s.failed) == (4, 3)
+    rows = sweep.load_results(tmp_path).to_pylist()
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) == 1 and ok[0]["patient"] == "mird" and ok[0]["workspace.bin_radius"] == 0.01
+    assert ok[0]["samples"] == 3000
+    bad = {(r["patient"], r["workspace.bin_radius"]): r for r in rows if r["status"] == "error"}
+    assert bad[("mird", -1.0)]["error"].startswith("InvalidInputError: bin_radius must be positive")
+    assert bad[("open.obj", 0.01)]["error"].startswith("CollisionError:")
+    assert bad[("open.obj", 0.01)]["samples"] is None
+    # A rerun skips the failures too; retry_failed runs them again.
+    assert sweep.run(spec, tmp_path, workers=2, progress=False).ran == 0
+    again = sweep.run(spec, tmp_path, workers=2, retry_failed=True, progress=False)
+    assert (again.skipped, again.ran, again.failed) == (1, 3, 3)
+    assert sweep.load_results(tmp_path).num_rows == 4
+
+
+def test_report_plots_and_best_points(local_run, mixed_spec):
+    _, table, out = local_run
+    files = sweep.report(mixed_spec, out)
+    names = {f.name for f in files}
+    for key in ("base.position_1", "patient", "workspace.margin"):
+        assert f"coverage_{key}.png" in names
+    for f in files:
+        if f.suffix == ".png":
+            assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    lines = (out / "best.csv").read_text().splitlines()
+    assert lines[0].startswith("rank,point_id,base.position[1],patient,workspace.margin,over_lungs_reachable_share")
+    shares = [float(line.split(",")[5]) for line in lines[1:]]
+    assert len(shares) == 3 and shares == sorted(shares, reverse=True)
+    assert shares[0] == max(r["over_lungs_reachable_share"] for r in table.to_pylist())
+    # The best point's full workspace outputs, computed again here: the same numbers.
+    import json
+
+    best_id = lines[1].split(",")[1]
+    row = next(r for r in table.to_pylist() if r["point_id"] == best_id)
+    summary = json.loads((out / "best" / "1" / "summary.json").read_text())
+    for k in ("colliding", "vertices_reachable", "over_lungs_reachable_share"):
+        assert summary[k] == row.get(k, summary[k])
+    assert summary["vertices_reachable"] == row["vertices_reachable"]
+    assert (out / "best" / "1" / "heatmap_front.png").exists()
+    assert ctbot.Scene.from_toml(out / "best" / "1" / "scene.toml").base_pose[1, 3] == row["base.position[1]"]
+
+
+def test_cli_dry_run_and_errors(body, tmp_path):
+    spec = write_spec(body, spec_doc(**{"bore.radius": {"min": 0.32, "max": 0.36, "steps": 3}}), "cli.toml")
+    run = lambda *a: subprocess.run([sys.executable, "-m", "ctbot.sweep", *a], capture_output=True, text=True)
+    r = run(str(spec), "--dry-run")
+    assert r.returncode == 0, r.stderr
+    assert "bore.radius=0.34" in r.stdout and r.stdout.strip().endswith("3 design points")
+    bad = write_spec(tmp_path, spec_doc(**{"bore.raduis": {"values": [0.3]}}), "bad.toml")
+    r = run(str(bad))
+    assert r.returncode == 2
+    assert "error:" in r.stderr and "unknown parameter `bore.raduis`" in r.stderr
+    r = run(str(spec), "--workers", "0")
+    assert r.returncode == 2 and "--workers must be at least 1" in r.stderr
