@@ -167,6 +167,39 @@ def test_a_parameter_that_does_not_apply_to_a_body_is_refused(body):
         sweep.parse_spec(doc, body / "spec.toml")
 
 
+def test_base_scene_from_a_file_with_a_mesh_body(tmp_path):
+    """`[scene] config` is relative to the spec, its mesh path to the scene file; inline
+    sections override the file."""
+    (tmp_path / "scenes").mkdir()
+    (tmp_path / "scenes" / "box.obj").write_text(BOX_OBJ)
+    (tmp_path / "scenes" / "lab.toml").write_text(
+        "[bore]\nradius = 0.35\n[patient]\nkind = \"mesh\"\npath = \"box.obj\"\n"
+        "[patient.options]\nscale = 1.1\n[table]\nenabled = false\n"
+    )
+    doc = spec_doc(**{"patient.options.scale": {"values": [0.9, 1.0]}})
+    doc["scene"] = {"config": "scenes/lab.toml", "table": {"enabled": True}}
+    spec = sweep.parse_spec(doc, tmp_path / "spec.toml")
+    assert spec.base_scene["bore"]["radius"] == 0.35
+    assert spec.base_scene["table"]["enabled"] is True
+    assert spec.base_scene["patient"]["options"]["scale"] == 1.1
+    assert spec.base_scene["patient"]["path"].startswith("@mesh:")
+    assert list(spec.meshes.values()) == [BOX_OBJ.encode()]
+    pts = spec.design()
+    assert [p.scene["patient"]["options"]["scale"] for p in pts] == [0.9, 1.0]
+    assert pts[0].scene["patient"]["options"]["units"] == "auto"
+    from ctbot.sweep.evaluate import evaluate
+
+    row = evaluate(spec.payload(), pts[1])
+    assert row["status"] == "ok", row["error"]
+    assert row["vertices"] > 0
+
+
+def test_the_documented_example_spec_is_valid():
+    spec = sweep.load_spec(Path(__file__).parents[1] / "docs" / "sweeps" / "placement.toml")
+    assert len(spec.design()) == 45
+    assert spec.workspace["n"] == 200_000
+
+
 def test_spec_file_errors_name_the_file(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[sweep\nmode = 1\n")

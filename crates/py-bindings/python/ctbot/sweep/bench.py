@@ -8,6 +8,7 @@ gave identical metrics.
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -80,7 +81,7 @@ def bench(workers: Optional[int] = None, points: int = 8, n: int = 20_000, noop:
     head = (
         f"ctbot-sweep bench: {len(design)} points x {n} samples (coarse phantom), "
         f"{platform.processor() or platform.machine()}, {default_workers()} usable cores, "
-        f"Python {platform.python_version()}\n"
+        f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.1f} at the end\n"
         f"{'executor':<8} {'cores':>5} {'wall s':>8} {'points/s/core':>12} {'efficiency':>10} "
         f"{'overhead s/pt':>12}"
     )
