@@ -309,6 +309,28 @@ def test_a_failing_point_is_recorded_and_the_sweep_goes_on(body, tmp_path):
     assert sweep.load_results(tmp_path).num_rows == 4
 
 
+def die_on_index_1(payload, point):
+    """A task whose worker process dies on design point 1 (as on a crash in native code)."""
+    import os
+
+    from ctbot.sweep.evaluate import evaluate
+
+    if point.index == 1:
+        os._exit(3)
+    return evaluate(payload, point)
+
+
+def test_a_dying_worker_fails_only_its_point(mixed_spec):
+    from ctbot.sweep.executors import run_local
+
+    points = mixed_spec.design()[:4]
+    rows = {r["index"]: r for r in run_local(mixed_spec.payload(), points, 2, task=die_on_index_1)}
+    assert sorted(rows) == [0, 1, 2, 3]
+    assert rows[1]["status"] == "error"
+    assert rows[1]["error"].startswith("RuntimeError: the worker process died running this point")
+    assert all(rows[i]["status"] == "ok" for i in (0, 2, 3))
+
+
 def test_report_plots_and_best_points(local_run, mixed_spec):
     _, table, out = local_run
     files = sweep.report(mixed_spec, out)

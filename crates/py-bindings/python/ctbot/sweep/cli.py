@@ -61,7 +61,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             print(bench(workers=a.workers, points=a.points, n=a.n, noop=a.noop, ray=a.ray))
             return 0
         return _sweep(_run_parser().parse_args(args))
-    except (CtbotError, RuntimeError, ValueError) as e:
+    except (CtbotError, RuntimeError, ValueError, OSError) as e:
         print(f"ctbot-sweep: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -10,7 +10,8 @@ from __future__ import annotations
 import multiprocessing
 import os
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from typing import Any, Iterator, Optional, Sequence
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 from .evaluate import error_row, evaluate, init_worker, worker_env
 from .spec import Point
@@ -25,29 +26,57 @@ def default_workers(threads: int = 1) -> int:
     return max(1, cores // max(1, threads))
 
 
-def run_local(payload: dict, points: Sequence[Point], workers: int) -> Iterator[dict[str, Any]]:
-    """Runs the points in `workers` fresh ("spawn") processes, at most two points
-    queued per worker so an interrupted run leaves little started-but-unsaved work."""
-    # spawn, not fork: the parent may already hold a running thread pool.
-    ctx = multiprocessing.get_context("spawn")
+def run_local(
+    payload: dict, points: Sequence[Point], workers: int, task: Callable[[dict, Point], dict] = evaluate
+) -> Iterator[dict[str, Any]]:
+    """Runs `task(payload, point)` for the points in `workers` fresh ("spawn")
+    processes, at most two points queued per worker so an interrupted run leaves little
+    started-but-unsaved work. When a worker process dies, the pool is replaced and the
+    points that were running are run again one at a time: the one that kills its worker
+    alone is recorded as failed, the others complete."""
     threads = int(payload.get("threads", 1))
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(threads,))
     todo = list(reversed(points))
+    suspects: list[Point] = []
     running: dict[Future, Point] = {}
+    pool = _pool(workers, threads)
     try:
-        while todo or running:
+        while todo or running or suspects:
+            if suspects:
+                p = suspects.pop()
+                try:
+                    yield pool.submit(task, payload, p).result()
+                except BrokenProcessPool as e:
+                    yield error_row(p, RuntimeError(f"the worker process died running this point ({e})"))
+                    pool.shutdown(wait=True)
+                    pool = _pool(workers, threads)
+                except Exception as e:  # e.g. the row could not be sent back
+                    yield error_row(p, e)
+                continue
             while todo and len(running) < 2 * workers:
                 p = todo.pop()
-                running[pool.submit(evaluate, payload, p)] = p
+                running[pool.submit(task, payload, p)] = p
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in done:
                 p = running.pop(f)
                 try:
                     yield f.result()
-                except Exception as e:  # the worker died (BrokenProcessPool) or failed to unpickle
+                except BrokenProcessPool:
+                    suspects.append(p)
+                except Exception as e:
                     yield error_row(p, e)
+            if suspects:  # the pool is broken: everything still queued failed with it
+                suspects += running.values()
+                running.clear()
+                pool.shutdown(wait=True, cancel_futures=True)
+                pool = _pool(workers, threads)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _pool(workers: int, threads: int) -> ProcessPoolExecutor:
+    # spawn, not fork: the parent may already hold a running thread pool.
+    ctx = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(threads,))
 
 
 def ray_session(address: Optional[str], **init: Any) -> bool:
