@@ -62,11 +62,13 @@ def body(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def mixed_spec(body) -> sweep.Spec:
     """Two base heights x two bodies (the phantom and a user mesh) x two margins."""
-    doc = spec_doc(**{
-        "base.position[1]": {"min": -0.22, "max": -0.18, "steps": 2},
-        "patient": {"values": ["mird", "box.obj"]},
-        "workspace.margin": {"values": [0.0, 0.01]},
-    })
+    doc = spec_doc(
+        **{
+            "base.position[1]": {"min": -0.22, "max": -0.18, "steps": 2},
+            "patient": {"values": ["mird", "box.obj"]},
+            "workspace.margin": {"values": [0.0, 0.01]},
+        }
+    )
     return sweep.load_spec(write_spec(body, doc, "mixed.toml"))
 
 
@@ -80,7 +82,9 @@ def local_run(mixed_spec, tmp_path_factory):
 @pytest.fixture(scope="module")
 def ray_cluster():
     """A real Ray instance on this machine with two CPUs, for the module."""
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    ray.init(
+        num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20
+    )
     yield
     ray.shutdown()
 
@@ -104,11 +108,13 @@ def test_grid_design_order_and_types(mixed_spec):
 
 
 def test_random_design_is_seeded_and_in_range(tmp_path):
-    doc = spec_doc(**{
-        "robot.tube_length": {"min": 0.5, "max": 0.7},
-        "workspace.n": {"min": 1000, "max": 2000},
-        "table.enabled": {"values": [True, False]},
-    })
+    doc = spec_doc(
+        **{
+            "robot.tube_length": {"min": 0.5, "max": 0.7},
+            "workspace.n": {"min": 1000, "max": 2000},
+            "table.enabled": {"values": [True, False]},
+        }
+    )
     doc["sweep"].update(mode="random", points=12, seed=5)
     a = sweep.parse_spec(doc).design()
     assert [p.values for p in a] == [p.values for p in sweep.parse_spec(doc).design()]
@@ -125,24 +131,66 @@ def test_random_design_is_seeded_and_in_range(tmp_path):
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        ({"parameters": {"robot.tube_lenght": {"values": [0.5]}}}, "unknown parameter `robot.tube_lenght`"),
+        (
+            {"parameters": {"robot.tube_lenght": {"values": [0.5]}}},
+            "unknown parameter `robot.tube_lenght`",
+        ),
         ({"parameters": {"gantry.radius": {"values": [0.5]}}}, "unknown parameter `gantry.radius`"),
-        ({"parameters": {"workspace.threads": {"values": [1]}}}, "unknown parameter `workspace.threads`"),
-        ({"parameters": {"bore.radius": {"min": 0.4, "max": 0.3, "steps": 3}}}, "min (0.4) must be below max (0.3)"),
-        ({"parameters": {"bore.radius": {"min": 0.3, "max": 0.4}}}, "parameters.bore.radius.steps is required"),
-        ({"parameters": {"bore.radius": {"min": 0.3, "max": 0.4, "steps": 1}}}, "steps must be an integer >= 2"),
+        (
+            {"parameters": {"workspace.threads": {"values": [1]}}},
+            "unknown parameter `workspace.threads`",
+        ),
+        (
+            {"parameters": {"bore.radius": {"min": 0.4, "max": 0.3, "steps": 3}}},
+            "min (0.4) must be below max (0.3)",
+        ),
+        (
+            {"parameters": {"bore.radius": {"min": 0.3, "max": 0.4}}},
+            "parameters.bore.radius.steps is required",
+        ),
+        (
+            {"parameters": {"bore.radius": {"min": 0.3, "max": 0.4, "steps": 1}}},
+            "steps must be an integer >= 2",
+        ),
         ({"parameters": {"bore.radius": {"values": []}}}, "values must be a non-empty list"),
         ({"parameters": {"bore.radius": {"values": ["wide"]}}}, "expected float, got 'wide'"),
-        ({"parameters": {"bore.radius": {"min": 0.3, "max": float("inf"), "steps": 2}}}, "is not a finite number"),
-        ({"parameters": {"table.enabled": {"min": 0, "max": 1, "steps": 2}}}, "a bool setting takes values"),
-        ({"parameters": {"base.position": {"values": [0.1]}}}, "is a list; name one of its elements"),
-        ({"parameters": {"base.position[3]": {"values": [0.1]}}}, "unknown parameter `base.position[3]`"),
+        (
+            {"parameters": {"bore.radius": {"min": 0.3, "max": float("inf"), "steps": 2}}},
+            "is not a finite number",
+        ),
+        (
+            {"parameters": {"table.enabled": {"min": 0, "max": 1, "steps": 2}}},
+            "a bool setting takes values",
+        ),
+        (
+            {"parameters": {"base.position": {"values": [0.1]}}},
+            "is a list; name one of its elements",
+        ),
+        (
+            {"parameters": {"base.position[3]": {"values": [0.1]}}},
+            "unknown parameter `base.position[3]`",
+        ),
         ({"parameters": {"patient.path": {"values": ["a.stl"]}}}, "sweep the body with `patient`"),
         ({"parameters": {"patient": {"values": ["missing.stl"]}}}, "missing.stl"),
-        ({"parameters": {"patient": {"values": ["body.txt"]}}}, "expected 'mird', 'none' or a .stl/.ply/.obj"),
-        ({"parameters": {"bore.radius": {"values": [0.3], "step": 2}}}, "unknown key in parameters.bore.radius `step`"),
-        ({"sweep": {"mode": "random"}, "parameters": {"bore.radius": {"min": 0.3, "max": 0.4}}}, "sweep.points is required"),
-        ({"sweep": {"mode": "random", "points": 3}, "parameters": {"bore.radius": {"min": 0.3, "max": 0.4, "steps": 2}}}, "steps applies to mode = 'grid'"),
+        (
+            {"parameters": {"patient": {"values": ["body.txt"]}}},
+            "expected 'mird', 'none' or a .stl/.ply/.obj",
+        ),
+        (
+            {"parameters": {"bore.radius": {"values": [0.3], "step": 2}}},
+            "unknown key in parameters.bore.radius `step`",
+        ),
+        (
+            {"sweep": {"mode": "random"}, "parameters": {"bore.radius": {"min": 0.3, "max": 0.4}}},
+            "sweep.points is required",
+        ),
+        (
+            {
+                "sweep": {"mode": "random", "points": 3},
+                "parameters": {"bore.radius": {"min": 0.3, "max": 0.4, "steps": 2}},
+            },
+            "steps applies to mode = 'grid'",
+        ),
         ({"sweep": {"mode": "spiral"}}, "sweep.mode must be 'grid' or 'random'"),
         ({"sweep": {"rank_by": "happiness"}}, "unknown metric 'happiness'"),
         ({"sweep": {"threads": 0}}, "sweep.threads must be an integer >= 1"),
@@ -162,8 +210,15 @@ def test_bad_specs_are_refused_with_the_key(change, message):
 
 
 def test_a_parameter_that_does_not_apply_to_a_body_is_refused(body):
-    doc = spec_doc(**{"patient": {"values": ["mird", "box.obj"]}, "patient.organ_resolution": {"values": [0.006]}})
-    with pytest.raises(SpecError, match="`patient.organ_resolution` does not apply for patient kind 'mesh'"):
+    doc = spec_doc(
+        **{
+            "patient": {"values": ["mird", "box.obj"]},
+            "patient.organ_resolution": {"values": [0.006]},
+        }
+    )
+    with pytest.raises(
+        SpecError, match="`patient.organ_resolution` does not apply for patient kind 'mesh'"
+    ):
         sweep.parse_spec(doc, body / "spec.toml")
 
 
@@ -173,7 +228,7 @@ def test_base_scene_from_a_file_with_a_mesh_body(tmp_path):
     (tmp_path / "scenes").mkdir()
     (tmp_path / "scenes" / "box.obj").write_text(BOX_OBJ)
     (tmp_path / "scenes" / "lab.toml").write_text(
-        "[bore]\nradius = 0.35\n[patient]\nkind = \"mesh\"\npath = \"box.obj\"\n"
+        '[bore]\nradius = 0.35\n[patient]\nkind = "mesh"\npath = "box.obj"\n'
         "[patient.options]\nscale = 1.1\n[table]\nenabled = false\n"
     )
     doc = spec_doc(**{"patient.options.scale": {"values": [0.9, 1.0]}})
@@ -251,7 +306,9 @@ def test_ray_gives_the_same_results(ray_cluster, local_run, mixed_spec, tmp_path
     remote = sweep.load_results(tmp_path)
     assert comparable(remote) == comparable(local_table)
     # The points ran in Ray's worker processes, not here.
-    assert all(not r["worker"].endswith(f":{__import__('os').getpid()}") for r in remote.to_pylist())
+    assert all(
+        not r["worker"].endswith(f":{__import__('os').getpid()}") for r in remote.to_pylist()
+    )
 
 
 def test_rerun_skips_recorded_points(mixed_spec, tmp_path, local_run):
@@ -287,10 +344,12 @@ def test_unfinished_part_files_are_ignored(mixed_spec, tmp_path):
 
 def test_a_failing_point_is_recorded_and_the_sweep_goes_on(body, tmp_path):
     (body / "open.obj").write_text("v 0 0 0\nv 0.3 0 0\nv 0 0.3 0\nf 1 2 3\n")
-    doc = spec_doc(**{
-        "patient": {"values": ["mird", "open.obj"]},
-        "workspace.bin_radius": {"values": [0.01, -1.0]},
-    })
+    doc = spec_doc(
+        **{
+            "patient": {"values": ["mird", "open.obj"]},
+            "workspace.bin_radius": {"values": [0.01, -1.0]},
+        }
+    )
     spec = sweep.load_spec(write_spec(body, doc, "failing.toml"))
     s = sweep.run(spec, tmp_path, workers=2, progress=False)
     assert (s.ran, s.failed) == (4, 3)
@@ -341,7 +400,9 @@ def test_report_plots_and_best_points(local_run, mixed_spec):
         if f.suffix == ".png":
             assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     lines = (out / "best.csv").read_text().splitlines()
-    assert lines[0].startswith("rank,point_id,base.position[1],patient,workspace.margin,over_lungs_reachable_share")
+    assert lines[0].startswith(
+        "rank,point_id,base.position[1],patient,workspace.margin,over_lungs_reachable_share"
+    )
     shares = [float(line.split(",")[5]) for line in lines[1:]]
     assert len(shares) == 3 and shares == sorted(shares, reverse=True)
     assert shares[0] == max(r["over_lungs_reachable_share"] for r in table.to_pylist())
@@ -355,12 +416,22 @@ def test_report_plots_and_best_points(local_run, mixed_spec):
         assert summary[k] == row.get(k, summary[k])
     assert summary["vertices_reachable"] == row["vertices_reachable"]
     assert (out / "best" / "1" / "heatmap_front.png").exists()
-    assert ctbot.Scene.from_toml(out / "best" / "1" / "scene.toml").base_pose[1, 3] == row["base.position[1]"]
+    assert (
+        ctbot.Scene.from_toml(out / "best" / "1" / "scene.toml").base_pose[1, 3]
+        == row["base.position[1]"]
+    )
 
 
 def test_cli_dry_run_and_errors(body, tmp_path):
-    spec = write_spec(body, spec_doc(**{"bore.radius": {"min": 0.32, "max": 0.36, "steps": 3}}), "cli.toml")
-    run = lambda *a: subprocess.run([sys.executable, "-m", "ctbot.sweep", *a], capture_output=True, text=True)
+    spec = write_spec(
+        body, spec_doc(**{"bore.radius": {"min": 0.32, "max": 0.36, "steps": 3}}), "cli.toml"
+    )
+
+    def run(*a):
+        return subprocess.run(
+            [sys.executable, "-m", "ctbot.sweep", *a], capture_output=True, text=True
+        )
+
     r = run(str(spec), "--dry-run")
     assert r.returncode == 0, r.stderr
     assert "bore.radius=0.34" in r.stdout and r.stdout.strip().endswith("3 design points")

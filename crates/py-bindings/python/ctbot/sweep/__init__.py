@@ -45,7 +45,9 @@ def load_results(out: Union[str, os.PathLike]):
     return ResultStore(out).read()
 
 
-def report(spec: Spec, out: Union[str, os.PathLike], best_outputs: Optional[bool] = True) -> list[Path]:
+def report(
+    spec: Spec, out: Union[str, os.PathLike], best_outputs: Optional[bool] = True
+) -> list[Path]:
     """Writes the plots (coverage_<parameter>.png, best.png), best.csv and, unless
     `best_outputs` is False, the workspace outputs of the `spec.best_outputs` best points
     (best/<rank>/) into `out`; returns the paths written."""

@@ -26,14 +26,22 @@ def _noop(x: int) -> int:
 def bench_spec(points: int, n: int) -> dict:
     """The benchmark design: `points` base heights over a coarse phantom, `n` samples."""
     return {
-        "scene": {"patient": {"kind": "mird", "organ_resolution": 0.006, "skin_resolution": 0.02},
-                  "sdf": {"step": 0.01}},
+        "scene": {
+            "patient": {"kind": "mird", "organ_resolution": 0.006, "skin_resolution": 0.02},
+            "sdf": {"step": 0.01},
+        },
         "workspace": {"n": n, "bin_radius": 0.01},
         "parameters": {"base.position[1]": {"min": -0.24, "max": -0.16, "steps": points}},
     }
 
 
-def bench(workers: Optional[int] = None, points: int = 8, n: int = 20_000, noop: int = 200, ray: str = "local") -> str:
+def bench(
+    workers: Optional[int] = None,
+    points: int = 8,
+    n: int = 20_000,
+    noop: int = 200,
+    ray: str = "local",
+) -> str:
     """Runs the benchmark and returns its report (a text table)."""
     import ray as ray_mod
 
@@ -44,7 +52,9 @@ def bench(workers: Optional[int] = None, points: int = 8, n: int = 20_000, noop:
     results: dict[str, dict[str, dict[str, Any]]] = {}
     lines = []
 
-    def record(name: str, cores: int, wall: float, rows: list[dict[str, Any]], extra: str = "") -> None:
+    def record(
+        name: str, cores: int, wall: float, rows: list[dict[str, Any]], extra: str = ""
+    ) -> None:
         results[name] = {r["point_id"]: r for r in rows}
         busy = sum(r["task_seconds"] for r in rows)
         lines.append(
@@ -68,7 +78,9 @@ def bench(workers: Optional[int] = None, points: int = 8, n: int = 20_000, noop:
         cores = int(ray_mod.cluster_resources().get("CPU", workers))
         t = time.perf_counter()
         remote = list(run_ray(payload, design, spec.threads))
-        record("ray", cores, time.perf_counter() - t, remote, f"ray.init {connect:.1f} s not included")
+        record(
+            "ray", cores, time.perf_counter() - t, remote, f"ray.init {connect:.1f} s not included"
+        )
         ray_noop = _ray_noop(cores, noop)
     finally:
         if owned:
@@ -76,7 +88,8 @@ def bench(workers: Optional[int] = None, points: int = 8, n: int = 20_000, noop:
 
     same = all(
         all(results[m][pid][k] == serial_row[k] for k in METRICS)
-        for m in ("local", "ray") for pid, serial_row in results["serial"].items()
+        for m in ("local", "ray")
+        for pid, serial_row in results["serial"].items()
     )
     head = (
         f"ctbot-sweep bench: {len(design)} points x {n} samples (coarse phantom), "

@@ -24,15 +24,29 @@ def _run_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("spec", type=Path, help="the sweep spec (TOML)")
-    p.add_argument("--out", type=Path, help="output directory (default: SPEC without .toml + '-sweep')")
+    p.add_argument(
+        "--out", type=Path, help="output directory (default: SPEC without .toml + '-sweep')"
+    )
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--ray", metavar="ADDRESS", help="run as Ray tasks: 'local', 'auto' or a cluster address (default: $RAY_ADDRESS)")
-    where.add_argument("--local", action="store_true", help="local worker processes even when RAY_ADDRESS is set")
-    p.add_argument("--workers", type=int, help="local worker processes (default: cores / sweep.threads)")
-    p.add_argument("--retry-failed", action="store_true", help="rerun the points recorded as failed")
+    where.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run as Ray tasks: 'local', 'auto' or a cluster address (default: $RAY_ADDRESS)",
+    )
+    where.add_argument(
+        "--local", action="store_true", help="local worker processes even when RAY_ADDRESS is set"
+    )
+    p.add_argument(
+        "--workers", type=int, help="local worker processes (default: cores / sweep.threads)"
+    )
+    p.add_argument(
+        "--retry-failed", action="store_true", help="rerun the points recorded as failed"
+    )
     p.add_argument("--limit", type=int, help="run at most this many new points")
     p.add_argument("--dry-run", action="store_true", help="list the design points and exit")
-    p.add_argument("--no-report", action="store_true", help="skip the plots and the best points' outputs")
+    p.add_argument(
+        "--no-report", action="store_true", help="skip the plots and the best points' outputs"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -40,13 +54,22 @@ def _run_parser() -> argparse.ArgumentParser:
 def _bench_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ctbot-sweep bench",
-        description="Throughput per core and overhead per task of the local and the Ray executor, side by side.",
+        description="Throughput per core and overhead per task of the local and the Ray "
+        "executor, side by side.",
     )
-    p.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores)")
+    p.add_argument(
+        "--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores)"
+    )
     p.add_argument("--points", type=int, default=8, help="design points per executor (default 8)")
-    p.add_argument("--n", type=int, default=20_000, help="workspace samples per point (default 20000)")
-    p.add_argument("--noop", type=int, default=200, help="empty tasks for the overhead (default 200)")
-    p.add_argument("--ray", metavar="ADDRESS", default="local", help="Ray cluster (default: start one here)")
+    p.add_argument(
+        "--n", type=int, default=20_000, help="workspace samples per point (default 20000)"
+    )
+    p.add_argument(
+        "--noop", type=int, default=200, help="empty tasks for the overhead (default 200)"
+    )
+    p.add_argument(
+        "--ray", metavar="ADDRESS", default="local", help="Ray cluster (default: start one here)"
+    )
     return p
 
 
@@ -65,7 +88,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"ctbot-sweep: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("ctbot-sweep: interrupted; the finished points are saved, rerun to resume", file=sys.stderr)
+        print(
+            "ctbot-sweep: interrupted; the finished points are saved, rerun to resume",
+            file=sys.stderr,
+        )
         return 130
 
 
@@ -84,10 +110,19 @@ def _sweep(a: argparse.Namespace) -> int:
         return 0
     out = a.out or a.spec.with_name(a.spec.stem + "-sweep")
     address = None if a.local else ray_address(a.ray)
-    s = run(spec, out, ray=address, workers=a.workers, retry_failed=a.retry_failed, limit=a.limit,
-            progress=not a.quiet)
-    print(f"{s.points} points: {s.skipped} already recorded, {s.ran} run ({s.mode}), "
-          f"{s.failed} failed, {s.seconds:.1f} s -> {out / 'results'}")
+    s = run(
+        spec,
+        out,
+        ray=address,
+        workers=a.workers,
+        retry_failed=a.retry_failed,
+        limit=a.limit,
+        progress=not a.quiet,
+    )
+    print(
+        f"{s.points} points: {s.skipped} already recorded, {s.ran} run ({s.mode}), "
+        f"{s.failed} failed, {s.seconds:.1f} s -> {out / 'results'}"
+    )
     if not a.no_report:
         files = report(spec, out)
         print(f"report: {len(files)} files in {out}")

@@ -34,7 +34,12 @@ def evaluate(payload: dict, point: Point) -> dict[str, Any]:
     Never raises for a failing point: the error is in the row."""
     threads = int(payload.get("threads", 1))
     start = time.perf_counter()
-    row: dict[str, Any] = {"point_id": point.point_id, "index": point.index, "status": "ok", "error": None}
+    row: dict[str, Any] = {
+        "point_id": point.point_id,
+        "index": point.index,
+        "status": "ok",
+        "error": None,
+    }
     row.update(dict.fromkeys(METRICS))
     row["scene_seconds"] = row["workspace_seconds"] = None
     try:
@@ -82,7 +87,12 @@ def describe(e: BaseException) -> str:
 
 def error_row(point: Point, e: BaseException) -> dict[str, Any]:
     """The row of a point whose worker failed outside `evaluate` (e.g. it died)."""
-    row: dict[str, Any] = {"point_id": point.point_id, "index": point.index, "status": "error", "error": describe(e)}
+    row: dict[str, Any] = {
+        "point_id": point.point_id,
+        "index": point.index,
+        "status": "error",
+        "error": describe(e),
+    }
     row.update(dict.fromkeys(METRICS))
     row.update(dict.fromkeys(TIMING))
     return row
@@ -96,7 +106,7 @@ def _scene(doc: dict, meshes: dict[str, bytes]) -> Scene:
     ref = doc.get("patient", {}).get("path")
     local = {}
     if isinstance(ref, str) and ref.startswith(MESH_PREFIX):
-        digest, _, suffix = ref[len(MESH_PREFIX):].partition(".")
+        digest, _, suffix = ref[len(MESH_PREFIX) :].partition(".")
         local[digest] = str(mesh_file(digest, "." + suffix, meshes))
     scene = build_scene(doc, local)
     _SCENES[key] = scene

@@ -27,7 +27,10 @@ def default_workers(threads: int = 1) -> int:
 
 
 def run_local(
-    payload: dict, points: Sequence[Point], workers: int, task: Callable[[dict, Point], dict] = evaluate
+    payload: dict,
+    points: Sequence[Point],
+    workers: int,
+    task: Callable[[dict, Point], dict] = evaluate,
 ) -> Iterator[dict[str, Any]]:
     """Runs `task(payload, point)` for the points in `workers` fresh ("spawn")
     processes, at most two points queued per worker so an interrupted run leaves little
@@ -46,7 +49,9 @@ def run_local(
                 try:
                     yield pool.submit(task, payload, p).result()
                 except BrokenProcessPool as e:
-                    yield error_row(p, RuntimeError(f"the worker process died running this point ({e})"))
+                    yield error_row(
+                        p, RuntimeError(f"the worker process died running this point ({e})")
+                    )
                     pool.shutdown(wait=True)
                     pool = _pool(workers, threads)
                 except Exception as e:  # e.g. the row could not be sent back
@@ -76,7 +81,9 @@ def run_local(
 def _pool(workers: int, threads: int) -> ProcessPoolExecutor:
     # spawn, not fork: the parent may already hold a running thread pool.
     ctx = multiprocessing.get_context("spawn")
-    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(threads,))
+    return ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(threads,)
+    )
 
 
 def ray_session(address: Optional[str], **init: Any) -> bool:
@@ -97,7 +104,9 @@ def ray_session(address: Optional[str], **init: Any) -> bool:
     return True
 
 
-def run_ray(payload: dict, points: Sequence[Point], threads: int, address: Optional[str] = None) -> Iterator[dict[str, Any]]:
+def run_ray(
+    payload: dict, points: Sequence[Point], threads: int, address: Optional[str] = None
+) -> Iterator[dict[str, Any]]:
     """Runs each point as a Ray task (`num_cpus = threads`) on the connected cluster
     (connecting first, see `ray_session`). The payload (body meshes, settings) goes
     into the object store once with `ray.put`; the tasks read it from there."""

@@ -90,7 +90,11 @@ def _best_png(rows: list[dict], spec: Spec, path: Path) -> Path:
 
 def _best_csv(rows: list[dict], spec: Spec, path: Path) -> Path:
     cols = ["rank", "point_id", *(p.key for p in spec.parameters), spec.rank_by]
-    cols += [c for c in ("over_lungs_mean_directions", "reachable_share", "colliding_share") if c not in cols]
+    cols += [
+        c
+        for c in ("over_lungs_mean_directions", "reachable_share", "colliding_share")
+        if c not in cols
+    ]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
@@ -113,13 +117,15 @@ def write_best_outputs(spec: Spec, rows: list[dict], out: Path) -> list[Path]:
         scene_doc = point.scene
         ref = scene_doc.get("patient", {}).get("path")
         if isinstance(ref, str) and ref.startswith(MESH_PREFIX):
-            digest, _, suffix = ref[len(MESH_PREFIX):].partition(".")
+            digest, _, suffix = ref[len(MESH_PREFIX) :].partition(".")
             body = d / f"body.{suffix}"
             body.write_bytes(mesh_file(digest, "." + suffix, spec.meshes).read_bytes())
-            scene_doc = {**scene_doc, "patient": {**scene_doc["patient"], "path": str(body.resolve())}}
+            scene_doc = {
+                **scene_doc,
+                "patient": {**scene_doc["patient"], "path": str(body.resolve())},
+            }
         (d / "scene.toml").write_text(_toml.dumps(scene_doc))
         ws = workspace(build_scene(scene_doc), **point.workspace)
         ws.write_outputs(d)
         dirs.append(d)
     return dirs
-

@@ -51,8 +51,9 @@ def run(
 
     `ray`: a Ray address ("local", "auto", "ray://head:10001"; `ray_address()` reads
     $RAY_ADDRESS) runs the points as Ray tasks, None runs them in `workers` local
-    processes (default: the cores over `spec.threads`). `retry_failed` reruns recorded failures; `limit` stops
-    after that many new points. `progress`: a bar on stderr, False, or `f(done, total)`.
+    processes (default: the cores over `spec.threads`). `retry_failed` reruns recorded
+    failures; `limit` stops after that many new points. `progress`: a bar on stderr,
+    False, or `f(done, total)`.
     Results are flushed every `flush_rows` rows or `flush_seconds` s.
     """
     out = Path(out)
@@ -89,7 +90,9 @@ def run(
             rows.close()
         store.compact()
     skipped = sum(p.point_id in done for p in design)
-    return RunSummary(len(design), skipped, len(todo), failed, time.perf_counter() - start, mode, out)
+    return RunSummary(
+        len(design), skipped, len(todo), failed, time.perf_counter() - start, mode, out
+    )
 
 
 def _bar(progress: Progress, total: int) -> Callable[..., None]:
@@ -97,10 +100,12 @@ def _bar(progress: Progress, total: int) -> Callable[..., None]:
     a line on stderr; a callable gets `(done, total)`."""
     count = [0]
     if callable(progress):
+
         def call(n: int, failed: int, close: bool = False) -> None:
             count[0] += n
             if n:
                 progress(count[0], total)
+
         return call
     if not progress:
         return lambda n, failed, close=False: None
@@ -117,6 +122,7 @@ def _bar(progress: Progress, total: int) -> Callable[..., None]:
                 t.set_postfix(failed=failed, refresh=False)
             if close:
                 t.close()
+
         return step
 
     def line(n: int, failed: int, close: bool = False) -> None:
@@ -125,6 +131,7 @@ def _bar(progress: Progress, total: int) -> Callable[..., None]:
         if close:
             sys.stderr.write("\n")
         sys.stderr.flush()
+
     return line
 
 

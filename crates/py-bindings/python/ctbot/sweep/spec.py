@@ -244,7 +244,9 @@ def parse_spec(doc: dict, path: Optional[Path] = None) -> Spec:
     seed = _int(sweep, "seed", 0, 0, fail, "sweep")
     rank_by = sweep.get("rank_by", "over_lungs_reachable_share")
     if rank_by not in METRICS:
-        raise fail(f"sweep.rank_by: unknown metric {rank_by!r} (expected one of {', '.join(METRICS)})")
+        raise fail(
+            f"sweep.rank_by: unknown metric {rank_by!r} (expected one of {', '.join(METRICS)})"
+        )
     best = _int(sweep, "best", 5, 1, fail, "sweep")
     best_outputs = _int(sweep, "best_outputs", 1, 0, fail, "sweep")
     threads = _int(sweep, "threads", 1, 1, fail, "sweep")
@@ -256,8 +258,21 @@ def parse_spec(doc: dict, path: Optional[Path] = None) -> Spec:
     meshes: dict[str, bytes] = {}
     schemas = _patient_schemas()
     base = _base_scene(_table(doc, "scene", fail), path, meshes, schemas, fail)
-    spec = Spec(path, mode, points, seed, rank_by, best, best_outputs, threads,
-                base, workspace, [], meshes, schemas)
+    spec = Spec(
+        path,
+        mode,
+        points,
+        seed,
+        rank_by,
+        best,
+        best_outputs,
+        threads,
+        base,
+        workspace,
+        [],
+        meshes,
+        schemas,
+    )
     for key, decl in _table(doc, "parameters", fail).items():
         spec.parameters.append(_parameter(key, decl, spec, fail))
     if mode == "random" and not spec.parameters:
@@ -270,18 +285,25 @@ def _parameter(key: str, decl: Any, spec: Spec, fail) -> Parameter:
     """Parses one `[parameters]` entry: its path, its type (from the resolved scene
     configuration) and its levels or range."""
     if not isinstance(decl, dict):
-        raise fail(f"parameters.{key} must be a table: {{ values = [...] }} or {{ min = .., max = .., steps = .. }}")
+        raise fail(
+            f"parameters.{key} must be a table: {{ values = [...] }} "
+            "or {{ min = .., max = .., steps = .. }}"
+        )
     _known(decl, ("values", "min", "max", "steps"), f"key in parameters.{key}", fail)
     path = _parse_path(key, fail)
     if path == ("patient",):
         kind: type = str
     elif path[0] == "workspace":
         if len(path) != 2 or path[1] not in WORKSPACE_KEYS:
-            raise fail(f"unknown parameter `{key}` (workspace settings: {', '.join('workspace.' + k for k in WORKSPACE_KEYS)})")
+            known = ", ".join("workspace." + k for k in WORKSPACE_KEYS)
+            raise fail(f"unknown parameter `{key}` (workspace settings: {known})")
         kind = WORKSPACE_KEYS[str(path[1])]
     elif path[0] in SCENE_SECTIONS:
         if path[:2] in (("patient", "kind"), ("patient", "path")):
-            raise fail(f"parameter `{key}`: sweep the body with `patient` (values 'mird', 'none' or mesh files)")
+            raise fail(
+                f"parameter `{key}`: sweep the body with `patient` "
+                "(values 'mird', 'none' or mesh files)"
+            )
         if path[0] == "patient":
             schemas = [s for s in spec.patient_schemas.values() if _lookup(s, path[1:]) is not None]
             leaf = _lookup(schemas[0], path[1:]) if schemas else None
@@ -290,10 +312,16 @@ def _parameter(key: str, decl: Any, spec: Spec, fail) -> Parameter:
         if leaf is None:
             raise fail(f"unknown parameter `{key}`: the scene configuration has no such key")
         if isinstance(leaf, (dict, list)):
-            raise fail(f"parameter `{key}` is a {'table' if isinstance(leaf, dict) else 'list'}; name one of its {'keys' if isinstance(leaf, dict) else 'elements, e.g. ' + key + '[0]'}")
+            if isinstance(leaf, dict):
+                raise fail(f"parameter `{key}` is a table; name one of its keys: {', '.join(leaf)}")
+            raise fail(f"parameter `{key}` is a list; name one of its elements, e.g. {key}[0]")
         kind = type(leaf)
     else:
-        raise fail(f"unknown parameter `{key}` (a key starts with one of {', '.join(SCENE_SECTIONS)}, workspace, or is `patient`)")
+        sections = ", ".join(SCENE_SECTIONS)
+        raise fail(
+            f"unknown parameter `{key}` (a key is `patient` or starts with one of {sections}, "
+            "workspace)"
+        )
     if "values" in decl:
         if len(decl) != 1:
             raise fail(f"parameters.{key}: give either values or min/max, not both")
@@ -319,7 +347,9 @@ def _parameter(key: str, decl: Any, spec: Spec, fail) -> Parameter:
     if spec.mode == "grid":
         steps = _int(decl, "steps", None, 2, fail, f"parameters.{key}")
     elif "steps" in decl:
-        raise fail(f"parameters.{key}.steps applies to mode = 'grid' (random draws from [min, max])")
+        raise fail(
+            f"parameters.{key}.steps applies to mode = 'grid' (random draws from [min, max])"
+        )
     return Parameter(key, path, kind, low=float(low), high=float(high), steps=steps)
 
 
@@ -328,7 +358,9 @@ def _parse_path(key: str, fail) -> tuple[Union[str, int], ...]:
     for seg in key.split("."):
         m = _SEGMENT.match(seg)
         if not m:
-            raise fail(f"parameter `{key}`: bad key syntax at `{seg}` (expected name, name[i], a.b[i].c)")
+            raise fail(
+                f"parameter `{key}`: bad key syntax at `{seg}` (expected name, name[i], a.b[i].c)"
+            )
         path.append(m.group(1))
         path.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
     return tuple(path)
@@ -498,7 +530,7 @@ def build_scene(doc: dict, meshes: Optional[dict[str, str]] = None) -> Scene:
     doc = copy.deepcopy(doc)
     ref = doc.get("patient", {}).get("path")
     if isinstance(ref, str) and ref.startswith(MESH_PREFIX):
-        digest = ref[len(MESH_PREFIX):].split(".")[0]
+        digest = ref[len(MESH_PREFIX) :].split(".")[0]
         if meshes is None or digest not in meshes:
             raise SpecError(f"the body mesh {ref} was not shared with this worker")
         doc["patient"]["path"] = meshes[digest]
@@ -521,6 +553,8 @@ def _patient_schemas() -> dict[str, dict]:
         box = Path(d) / "box.obj"
         box.write_text(_PROBE_BOX)
         mesh = {"kind": "mesh", "path": str(box)}
-        out["mesh"] = tomllib.loads(build_scene({**coarse, "patient": mesh}).config_toml())["patient"]
+        out["mesh"] = tomllib.loads(build_scene({**coarse, "patient": mesh}).config_toml())[
+            "patient"
+        ]
     out["mesh"]["path"] = ""
     return out

@@ -19,8 +19,16 @@ import pyarrow.parquet as pq
 from .spec import METRICS, Spec
 
 _INT_METRICS = {
-    "max_directions", "colliding_self", "colliding_bore", "colliding_table", "colliding_patient",
-    "free_near_skin", "samples", "vertices", "vertices_reachable", "vertices_over_lungs",
+    "max_directions",
+    "colliding_self",
+    "colliding_bore",
+    "colliding_table",
+    "colliding_patient",
+    "free_near_skin",
+    "samples",
+    "vertices",
+    "vertices_reachable",
+    "vertices_over_lungs",
     "vertices_over_lungs_reachable",
 }
 _ARROW = {bool: pa.bool_(), int: pa.int64(), float: pa.float64(), str: pa.string()}
@@ -37,7 +45,9 @@ def schema(spec: Spec) -> pa.Schema:
     ]
     fields += [pa.field(p.key, _ARROW[p.kind]) for p in spec.parameters]
     fields += [pa.field(m, pa.int64() if m in _INT_METRICS else pa.float64()) for m in METRICS]
-    fields += [pa.field(t, pa.float64()) for t in ("scene_seconds", "workspace_seconds", "task_seconds")]
+    fields += [
+        pa.field(t, pa.float64()) for t in ("scene_seconds", "workspace_seconds", "task_seconds")
+    ]
     fields += [pa.field("worker", pa.string())]
     return pa.schema(fields)
 
@@ -52,7 +62,9 @@ class ResultStore:
         """The written parts, oldest first."""
         if not self.dir.is_dir():
             return []
-        return sorted(p for p in self.dir.iterdir() if p.suffix == ".parquet" and not p.name.startswith("."))
+        return sorted(
+            p for p in self.dir.iterdir() if p.suffix == ".parquet" and not p.name.startswith(".")
+        )
 
     def read(self) -> Optional[pa.Table]:
         """Every point's latest row, in design order (None when nothing was written)."""
@@ -109,7 +121,9 @@ class Buffer:
     """Rows waiting to be written: flushed at `rows` rows, or on arrival when the last
     flush is `seconds` old (so slow points are written one by one as they finish)."""
 
-    def __init__(self, store: ResultStore, spec_schema: pa.Schema, rows: int = 16, seconds: float = 5.0):
+    def __init__(
+        self, store: ResultStore, spec_schema: pa.Schema, rows: int = 16, seconds: float = 5.0
+    ):
         self.store, self.schema = store, spec_schema
         self.limit, self.seconds = rows, seconds
         self.rows: list[dict[str, Any]] = []
