@@ -2,8 +2,9 @@
 
 Reports, per executor: wall time, design points per second per core, the share of the
 cores' time spent inside the points (efficiency), the overhead per point (core time
-beyond the point's own), and the overhead of an empty task; and whether the three
-gave identical metrics.
+beyond the point's own), the CPU time the points got over their wall time (below 100 %
+when other work shares the machine), and the overhead of an empty task; and whether the
+three gave identical metrics.
 """
 
 from __future__ import annotations
@@ -57,9 +58,11 @@ def bench(
     ) -> None:
         results[name] = {r["point_id"]: r for r in rows}
         busy = sum(r["task_seconds"] for r in rows)
+        cpu = sum(r["task_cpu_seconds"] for r in rows)
         lines.append(
-            f"{name:<8} {cores:>5} {wall:>8.2f} {len(rows) / (wall * cores):>12.3f} "
-            f"{busy / (wall * cores):>10.0%} {(wall * cores - busy) / len(rows):>12.3f}  {extra}"
+            f"{name:<8} {cores:>5} {wall:>8.2f} {len(rows) / (wall * cores):>13.3f} "
+            f"{busy / (wall * cores):>10.0%} {(wall * cores - busy) / len(rows):>13.3f} "
+            f"{cpu / busy:>8.0%}  {extra}"
         )
 
     t = time.perf_counter()
@@ -95,8 +98,8 @@ def bench(
         f"ctbot-sweep bench: {len(design)} points x {n} samples (coarse phantom), "
         f"{platform.processor() or platform.machine()}, {default_workers()} usable cores, "
         f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.1f} at the end\n"
-        f"{'executor':<8} {'cores':>5} {'wall s':>8} {'points/s/core':>12} {'efficiency':>10} "
-        f"{'overhead s/pt':>12}"
+        f"{'executor':<8} {'cores':>5} {'wall s':>8} {'points/s/core':>13} {'efficiency':>10} "
+        f"{'overhead s/pt':>13} {'cpu/wall':>8}"
     )
     tail = (
         f"empty task overhead (core ms per task, {noop} tasks): local {local_noop * 1e3:.2f}, "

@@ -13,7 +13,8 @@ from .. import CtbotError
 EPILOG = """\
 Ray: --ray local starts Ray on this machine; --ray auto (or $RAY_ADDRESS) joins a running
 cluster (ray start --head on one node, ray start --address HEAD:6379 on the others).
-A rerun with the same spec and --out skips the recorded points. See docs/SWEEPS.md."""
+A rerun with the same spec and --out skips the recorded points. See docs/SWEEPS.md.
+The benchmark of the executors: ctbot-sweep bench --help."""
 
 
 def _run_parser() -> argparse.ArgumentParser:

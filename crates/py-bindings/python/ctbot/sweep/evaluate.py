@@ -22,7 +22,7 @@ from .. import Scene, workspace
 from .spec import MESH_PREFIX, METRICS, Point, build_scene
 
 #: Columns that depend on the machine and the moment, not on the design point.
-TIMING = ("scene_seconds", "workspace_seconds", "task_seconds", "worker")
+TIMING = ("scene_seconds", "workspace_seconds", "task_seconds", "task_cpu_seconds", "worker")
 _SCENES: "OrderedDict[str, Scene]" = OrderedDict()
 _SCENE_CACHE = 2
 _MESH_DIR: dict[str, Path] = {}
@@ -33,7 +33,7 @@ def evaluate(payload: dict, point: Point) -> dict[str, Any]:
     (None or "Type: message"), the metrics of `spec.METRICS` and the timing columns.
     Never raises for a failing point: the error is in the row."""
     threads = int(payload.get("threads", 1))
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     row: dict[str, Any] = {
         "point_id": point.point_id,
         "index": point.index,
@@ -53,6 +53,7 @@ def evaluate(payload: dict, point: Point) -> dict[str, Any]:
         row["status"] = "error"
         row["error"] = describe(e)
     row["task_seconds"] = time.perf_counter() - start
+    row["task_cpu_seconds"] = time.process_time() - cpu
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row
 

@@ -16,6 +16,7 @@ from typing import Any, Iterable, Optional
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .evaluate import TIMING
 from .spec import METRICS, Spec
 
 _INT_METRICS = {
@@ -45,9 +46,7 @@ def schema(spec: Spec) -> pa.Schema:
     ]
     fields += [pa.field(p.key, _ARROW[p.kind]) for p in spec.parameters]
     fields += [pa.field(m, pa.int64() if m in _INT_METRICS else pa.float64()) for m in METRICS]
-    fields += [
-        pa.field(t, pa.float64()) for t in ("scene_seconds", "workspace_seconds", "task_seconds")
-    ]
+    fields += [pa.field(t, pa.float64()) for t in TIMING if t != "worker"]
     fields += [pa.field("worker", pa.string())]
     return pa.schema(fields)
 
