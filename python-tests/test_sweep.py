@@ -244,7 +244,7 @@ def test_base_scene_from_a_file_with_a_mesh_body(tmp_path):
     assert pts[0].scene["patient"]["options"]["units"] == "auto"
     from ctbot.sweep.evaluate import evaluate
 
-    row = evaluate(spec.payload(), pts[1])
+    row = evaluate(spec, pts[1])
     assert row["status"] == "ok", row["error"]
     assert row["vertices"] > 0
 
@@ -368,22 +368,22 @@ def test_a_failing_point_is_recorded_and_the_sweep_goes_on(body, tmp_path):
     assert sweep.load_results(tmp_path).num_rows == 4
 
 
-def die_on_index_1(payload, point):
+def die_on_index_1(index, values):
     """A task whose worker process dies on design point 1 (as on a crash in native code)."""
     import os
 
-    from ctbot.sweep.evaluate import evaluate
+    from ctbot.sweep.evaluate import local_task
 
-    if point.index == 1:
+    if index == 1:
         os._exit(3)
-    return evaluate(payload, point)
+    return local_task(index, values)
 
 
 def test_a_dying_worker_fails_only_its_point(mixed_spec):
     from ctbot.sweep.executors import run_local
 
     points = mixed_spec.design()[:4]
-    rows = {r["index"]: r for r in run_local(mixed_spec.payload(), points, 2, task=die_on_index_1)}
+    rows = {r["index"]: r for r in run_local(mixed_spec, points, 2, task=die_on_index_1)}
     assert sorted(rows) == [0, 1, 2, 3]
     assert rows[1]["status"] == "error"
     assert rows[1]["error"].startswith("RuntimeError: the worker process died running this point")

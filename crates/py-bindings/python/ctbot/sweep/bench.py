@@ -49,7 +49,6 @@ def bench(
     workers = workers or default_workers()
     spec = parse_spec(bench_spec(points, n))
     design = spec.design()
-    payload = spec.payload()
     results: dict[str, dict[str, dict[str, Any]]] = {}
     lines = []
 
@@ -66,11 +65,11 @@ def bench(
         )
 
     t = time.perf_counter()
-    serial = list(run_local(payload, design, 1))
+    serial = list(run_local(spec, design, 1))
     record("serial", 1, time.perf_counter() - t, serial, "one local process")
 
     t = time.perf_counter()
-    local = list(run_local(payload, design, workers))
+    local = list(run_local(spec, design, workers))
     record("local", workers, time.perf_counter() - t, local, "incl. starting the processes")
     local_noop = _pool_noop(workers, noop)
 
@@ -80,7 +79,7 @@ def bench(
     try:
         cores = int(ray_mod.cluster_resources().get("CPU", workers))
         t = time.perf_counter()
-        remote = list(run_ray(payload, design, spec.threads))
+        remote = list(run_ray(spec, design))
         record(
             "ray", cores, time.perf_counter() - t, remote, f"ray.init {connect:.1f} s not included"
         )

@@ -1,8 +1,10 @@
 """One design point, evaluated in a worker: its scene, its workspace analysis, its row.
 
 Runs the same in a local worker process, a Ray task or the calling process. A worker
-keeps the last scenes it built (points that differ only in workspace settings share
-one) and writes the shared body meshes to a private directory once.
+gets the spec once (a local process at its start, a Ray worker from the object store)
+and each task only its index and parameter values; it keeps the last scenes it built
+(points that differ only in workspace settings share one) and writes the spec's body
+meshes to a private directory once.
 """
 
 from __future__ import annotations
@@ -19,20 +21,21 @@ from pathlib import Path
 from typing import Any
 
 from .. import Scene, workspace
-from .spec import MESH_PREFIX, METRICS, Point, build_scene
+from .spec import MESH_PREFIX, METRICS, Point, Spec, Value, build_scene
 
 #: Columns that depend on the machine and the moment, not on the design point.
 TIMING = ("scene_seconds", "workspace_seconds", "task_seconds", "task_cpu_seconds", "worker")
 _SCENES: "OrderedDict[str, Scene]" = OrderedDict()
 _SCENE_CACHE = 2
 _MESH_DIR: dict[str, Path] = {}
+_SHARED: dict[str, Any] = {}
 
 
-def evaluate(payload: dict, point: Point) -> dict[str, Any]:
+def evaluate(spec: Spec, point: Point) -> dict[str, Any]:
     """The result row of one point: its id, index, status ("ok" or "error"), error
     (None or "Type: message"), the metrics of `spec.METRICS` and the timing columns.
     Never raises for a failing point: the error is in the row."""
-    threads = int(payload.get("threads", 1))
+    threads = spec.threads
     start, cpu = time.perf_counter(), time.process_time()
     row: dict[str, Any] = {
         "point_id": point.point_id,
@@ -43,7 +46,7 @@ def evaluate(payload: dict, point: Point) -> dict[str, Any]:
     row.update(dict.fromkeys(METRICS))
     row["scene_seconds"] = row["workspace_seconds"] = None
     try:
-        scene = _scene(point.scene, payload.get("meshes", {}))
+        scene = _scene(point.scene, spec.meshes)
         row["scene_seconds"] = time.perf_counter() - start
         t = time.perf_counter()
         ws = workspace(scene, threads=threads, **point.workspace)
@@ -64,9 +67,29 @@ def worker_env(threads: int) -> dict[str, str]:
     return {"RAYON_NUM_THREADS": str(threads)}
 
 
-def init_worker(threads: int) -> None:
-    """Initializer of a local worker process (see `worker_env`)."""
-    os.environ.update(worker_env(threads))
+def init_worker(spec: Spec) -> None:
+    """Initializer of a local worker process: keeps the spec for `local_task` (see
+    `worker_env`)."""
+    os.environ.update(worker_env(spec.threads))
+    _SHARED["spec"] = spec
+
+
+def local_task(index: int, values: dict[str, Value]) -> dict[str, Any]:
+    """A point in a local worker process (the spec came with `init_worker`)."""
+    spec = _SHARED["spec"]
+    return evaluate(spec, spec.point(index, values))
+
+
+def ray_task(shared: list, index: int, values: dict[str, Value]) -> dict[str, Any]:
+    """A point as a Ray task: `shared` holds the ObjectRef of the spec, read from the
+    object store once per worker process."""
+    ref = shared[0]
+    if _SHARED.get("ref") != ref.hex():
+        import ray
+
+        _SHARED["spec"], _SHARED["ref"] = ray.get(ref), ref.hex()
+    spec = _SHARED["spec"]
+    return evaluate(spec, spec.point(index, values))
 
 
 def metrics(summary: dict) -> dict[str, Any]:

@@ -13,8 +13,8 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Optional, Sequence
 
-from .evaluate import error_row, evaluate, init_worker, worker_env
-from .spec import Point
+from .evaluate import error_row, init_worker, local_task, ray_task, worker_env
+from .spec import Point, Spec
 
 
 def default_workers(threads: int = 1) -> int:
@@ -27,39 +27,39 @@ def default_workers(threads: int = 1) -> int:
 
 
 def run_local(
-    payload: dict,
+    spec: Spec,
     points: Sequence[Point],
     workers: int,
-    task: Callable[[dict, Point], dict] = evaluate,
+    task: Callable[[int, dict], dict] = local_task,
 ) -> Iterator[dict[str, Any]]:
-    """Runs `task(payload, point)` for the points in `workers` fresh ("spawn")
-    processes, at most two points queued per worker so an interrupted run leaves little
-    started-but-unsaved work. When a worker process dies, the pool is replaced and the
-    points that were running are run again one at a time: the one that kills its worker
-    alone is recorded as failed, the others complete."""
-    threads = int(payload.get("threads", 1))
+    """Runs the points in `workers` fresh ("spawn") processes, each given the spec once
+    at its start and then `task(index, values)` per point; at most two points are
+    queued per worker, so an interrupted run leaves little started-but-unsaved work.
+    When a worker process dies, the pool is replaced and the points that were running
+    are run again one at a time: the one that kills its worker alone is recorded as
+    failed, the others complete."""
     todo = list(reversed(points))
     suspects: list[Point] = []
     running: dict[Future, Point] = {}
-    pool = _pool(workers, threads)
+    pool = _pool(workers, spec)
     try:
         while todo or running or suspects:
             if suspects:
                 p = suspects.pop()
                 try:
-                    yield pool.submit(task, payload, p).result()
+                    yield pool.submit(task, p.index, p.values).result()
                 except BrokenProcessPool as e:
                     yield error_row(
                         p, RuntimeError(f"the worker process died running this point ({e})")
                     )
                     pool.shutdown(wait=True)
-                    pool = _pool(workers, threads)
+                    pool = _pool(workers, spec)
                 except Exception as e:  # e.g. the row could not be sent back
                     yield error_row(p, e)
                 continue
             while todo and len(running) < 2 * workers:
                 p = todo.pop()
-                running[pool.submit(task, payload, p)] = p
+                running[pool.submit(task, p.index, p.values)] = p
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in done:
                 p = running.pop(f)
@@ -73,16 +73,16 @@ def run_local(
                 suspects += running.values()
                 running.clear()
                 pool.shutdown(wait=True, cancel_futures=True)
-                pool = _pool(workers, threads)
+                pool = _pool(workers, spec)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _pool(workers: int, threads: int) -> ProcessPoolExecutor:
+def _pool(workers: int, spec: Spec) -> ProcessPoolExecutor:
     # spawn, not fork: the parent may already hold a running thread pool.
     ctx = multiprocessing.get_context("spawn")
     return ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(threads,)
+        max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(spec,)
     )
 
 
@@ -105,21 +105,24 @@ def ray_session(address: Optional[str], **init: Any) -> bool:
 
 
 def run_ray(
-    payload: dict, points: Sequence[Point], threads: int, address: Optional[str] = None
+    spec: Spec, points: Sequence[Point], address: Optional[str] = None
 ) -> Iterator[dict[str, Any]]:
-    """Runs each point as a Ray task (`num_cpus = threads`) on the connected cluster
-    (connecting first, see `ray_session`). The payload (body meshes, settings) goes
-    into the object store once with `ray.put`; the tasks read it from there."""
+    """Runs each point as a Ray task (`num_cpus = spec.threads`) on the connected
+    cluster (connecting first, see `ray_session`). The spec (base scene, parameters,
+    body meshes) goes into the object store once with `ray.put`; each task carries only
+    its index and values and its worker reads the spec from the store once."""
     import ray
 
     owned = ray_session(address)
-    task = ray.remote(evaluate).options(
-        num_cpus=threads, max_retries=1, runtime_env={"env_vars": worker_env(threads)}
+    task = ray.remote(ray_task).options(
+        num_cpus=spec.threads,
+        max_retries=1,
+        runtime_env={"env_vars": worker_env(spec.threads)},
     )
     pending: dict[Any, Point] = {}
     try:
-        shared = ray.put(payload)
-        pending = {task.remote(shared, p): p for p in points}
+        shared = [ray.put(spec)]  # in a list: the tasks get the reference, not a copy
+        pending = {task.remote(shared, p.index, p.values): p for p in points}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.5)
             for ref in done:

@@ -69,11 +69,10 @@ def run(
     start = time.perf_counter()
     failed = 0
     if todo:
-        payload = spec.payload()
         rows = (
-            run_ray(payload, todo, spec.threads, address)
+            run_ray(spec, todo, address)
             if address
-            else run_local(payload, todo, workers or min(default_workers(spec.threads), len(todo)))
+            else run_local(spec, todo, workers or min(default_workers(spec.threads), len(todo)))
         )
         values = {p.point_id: p.values for p in todo}
         buffer = Buffer(store, schema(spec), flush_rows, flush_seconds)

@@ -166,14 +166,16 @@ class Spec:
             combos = (tuple(p.draw(rng) for p in self.parameters) for _ in range(self.points))
         out: dict[str, Point] = {}
         for values in combos:
-            point = self._point(len(out), dict(zip((p.key for p in self.parameters), values)))
+            point = self.point(len(out), dict(zip((p.key for p in self.parameters), values)))
             out.setdefault(point.point_id, point)
         return list(out.values())
 
     def _fail(self, msg: str) -> SpecError:
         return SpecError(f"{self.path or 'spec'}: {msg}")
 
-    def _point(self, index: int, values: dict[str, Value]) -> Point:
+    def point(self, index: int, values: dict[str, Value]) -> Point:
+        """The design point with these parameter values (what a worker rebuilds from the
+        shared spec and a task's values)."""
         scene = copy.deepcopy(self.base_scene)
         workspace = dict(self.workspace)
         if "patient" in values:
@@ -203,10 +205,6 @@ class Spec:
         section = copy.deepcopy(self.patient_schemas["mesh"])
         section["path"] = _mesh_ref(Path(body), self.path, self.meshes, self._fail)
         return section
-
-    def payload(self) -> dict:
-        """What every worker needs besides its points (shared once per run)."""
-        return {"meshes": self.meshes, "threads": self.threads}
 
 
 def load_spec(path: Union[str, os.PathLike]) -> Spec:
