@@ -441,3 +441,20 @@ def test_cli_dry_run_and_errors(body, tmp_path):
     assert "error:" in r.stderr and "unknown parameter `bore.raduis`" in r.stderr
     r = run(str(spec), "--workers", "0")
     assert r.returncode == 2 and "--workers must be at least 1" in r.stderr
+
+
+def test_cli_runs_reports_and_resumes(body, tmp_path):
+    doc = spec_doc(**{"workspace.bin_radius": {"values": [0.01, -1.0]}})
+    doc["sweep"]["best_outputs"] = 0
+    spec = write_spec(body, doc, "cli-run.toml")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "ctbot.sweep", str(spec), "--out", str(out), "--workers", "1"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 1, r.stderr  # one point failed
+    assert "2 points: 0 already recorded, 2 run (local), 1 failed" in r.stdout
+    assert "sweep: 100%" in r.stderr  # the progress bar
+    assert (out / "coverage_workspace.bin_radius.png").exists()
+    assert (out / "best.csv").read_text().count("\n") == 2  # header + the successful point
+    r = subprocess.run(cmd + ["--quiet", "--no-report"], capture_output=True, text=True)
+    assert r.returncode == 0 and "2 already recorded, 0 run" in r.stdout
+    assert r.stderr == ""
