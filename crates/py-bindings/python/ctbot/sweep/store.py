@@ -13,8 +13,14 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
-import pyarrow as pa
-import pyarrow.parquet as pq
+try:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+except ImportError as e:  # the sweep's optional dependency
+    raise ImportError(
+        "ctbot.sweep writes its results with pyarrow: pip install pyarrow "
+        "(or install ctbot with its [sweep] extra)"
+    ) from e
 
 from .evaluate import TIMING
 from .spec import METRICS, Spec
