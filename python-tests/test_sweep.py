@@ -458,3 +458,34 @@ def test_cli_runs_reports_and_resumes(body, tmp_path):
     r = subprocess.run(cmd + ["--quiet", "--no-report"], capture_output=True, text=True)
     assert r.returncode == 0 and "2 already recorded, 0 run" in r.stdout
     assert r.stderr == ""
+
+
+CRASH_AFTER_FIRST_ROW = """
+import os, signal, sys
+from ctbot import sweep
+
+spec = sweep.load_spec(sys.argv[1])
+# The driver and its workers die at once (SIGKILL: no cleanup) after the first result.
+sweep.run(spec, sys.argv[2], workers=1, flush_rows=1,
+          progress=lambda done, total: os.killpg(0, signal.SIGKILL))
+"""
+
+
+def test_a_killed_run_keeps_its_results_and_resumes(body, tmp_path):
+    doc = spec_doc(**{"workspace.margin": {"values": [0.0, 0.005, 0.01, 0.02]}})
+    spec_file = write_spec(body, doc, "crash.toml")
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-c", CRASH_AFTER_FIRST_ROW, str(spec_file), str(out)],
+        start_new_session=True,
+        capture_output=True,
+    )
+    assert r.returncode == -9
+    before = sweep.load_results(out).to_pylist()
+    assert len(before) == 1 and before[0]["status"] == "ok"
+    s = sweep.run(sweep.load_spec(spec_file), out, workers=2, progress=False)
+    assert (s.points, s.skipped, s.ran, s.failed) == (4, 1, 3, 0)
+    after = sweep.load_results(out).to_pylist()
+    assert len(after) == 4
+    assert next(r for r in after if r["point_id"] == before[0]["point_id"]) == before[0]
+    assert [p.name for p in (out / "results").iterdir()] == [sweep.ResultStore(out).parts()[0].name]

@@ -27,6 +27,7 @@ __all__ = [
     "METRICS",
     "Parameter",
     "Point",
+    "ResultStore",
     "RunSummary",
     "Spec",
     "SpecError",
