@@ -396,6 +396,7 @@ def test_report_plots_and_best_points(local_run, mixed_spec):
     names = {f.name for f in files}
     for key in ("base.position_1", "patient", "workspace.margin"):
         assert f"coverage_{key}.png" in names
+    assert {"best.png", "placements.png", "best.csv"} <= names
     for f in files:
         if f.suffix == ".png":
             assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -20,8 +20,8 @@ def slug(key: str) -> str:
 
 
 def write_report(table: Any, spec: Spec, out: Path, best_rows: list[dict]) -> list[Path]:
-    """Writes coverage_<parameter>.png per parameter, best.png and best.csv into `out`
-    and returns their paths."""
+    """Writes coverage_<parameter>.png per parameter, best.png, placements.png and
+    best.csv into `out` and returns their paths."""
     from matplotlib.figure import Figure
 
     ok = [r for r in table.to_pylist() if r["status"] == "ok"]
@@ -37,12 +37,13 @@ def write_report(table: Any, spec: Spec, out: Path, best_rows: list[dict]) -> li
         fig.savefig(path, dpi=110)
         files.append(path)
     files.append(_best_png(best_rows, spec, out / "best.png"))
+    files.append(_placements_png(ok, spec, best_rows, out / "placements.png"))
     files.append(_best_csv(best_rows, spec, out / "best.csv"))
     return files
 
 
 def _coverage(ax: Any, p: Parameter, rows: list[dict], metric: str) -> None:
-    """Every point's metric against the parameter, with the best and the mean per level
+    """Every point's metric against the parameter, with the largest and the mean per level
     of a grid or value list."""
     xs = [r[p.key] for r in rows]
     ys = [r[metric] for r in rows]
@@ -58,7 +59,7 @@ def _coverage(ax: Any, p: Parameter, rows: list[dict], metric: str) -> None:
         for x, y in zip(xs, ys):
             groups.setdefault(x, []).append(y)
         lx = sorted(groups)
-        ax.plot(lx, [max(groups[x]) for x in lx], "-o", ms=3, label="best per level")
+        ax.plot(lx, [max(groups[x]) for x in lx], "-o", ms=3, label="max per level")
         ax.plot(lx, [sum(groups[x]) / len(groups[x]) for x in lx], "--", label="mean per level")
     ax.set_ylabel(metric)
     ax.grid(alpha=0.3)
@@ -84,6 +85,48 @@ def _best_png(rows: list[dict], spec: Spec, path: Path) -> Path:
     ax.invert_yaxis()
     ax.set_xlabel(spec.rank_by)
     ax.set_title(f"best {len(rows)} design points")
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def _placements_png(rows: list[dict], spec: Spec, best_rows: list[dict], path: Path) -> Path:
+    """Where each point puts the robot's base (the DH base origin), coloured by the rank
+    metric, the best ones numbered: looking along the bore (x, y) with the bore circle
+    and the table top, and from the side (z, y)."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle, Rectangle
+
+    by_id = {p.point_id: p for p in spec.design()}
+    pos = [by_id[r["point_id"]].scene["base"]["position"] for r in rows]
+    val = [r[spec.rank_by] for r in rows]
+    base = spec.base_scene
+    fig = Figure(figsize=(10, 4.8), layout="constrained")
+    front, side = fig.subplots(1, 2)
+    bore, table = base["bore"], base["table"]
+    cx, cy = bore["axis_xy"]
+    front.add_patch(Circle((cx, cy), bore["radius"], fill=False, color="0.4", label="bore"))
+    w = table["half_width"]
+    front.add_patch(
+        Rectangle((-w, table["y_top"]), 2 * w, table["y_bottom"] - table["y_top"], color="0.8")
+    )
+    for ax, (i, j), label in ((front, (0, 1), "x (m)"), (side, (2, 1), "z (m)")):
+        sc = ax.scatter([p[i] for p in pos], [p[j] for p in pos], c=val, cmap="viridis", s=24)
+        ranks: dict[tuple[float, float], list[str]] = {}
+        for rank, r in enumerate(best_rows, start=1):
+            p = by_id[r["point_id"]].scene["base"]["position"]
+            ranks.setdefault((p[i], p[j]), []).append(str(rank))
+        for xy, names in ranks.items():  # best points at one place share a label
+            ax.annotate(",".join(names), xy, textcoords="offset points", xytext=(4, 4))
+        ax.set_xlabel(label)
+        ax.set_ylabel("y (m, + posterior)")
+        ax.invert_yaxis()  # anterior (the patient's front, y < 0) up
+        ax.grid(alpha=0.3)
+    front.set_aspect("equal")
+    front.set_xlim(cx - 1.1 * bore["radius"], cx + 1.1 * bore["radius"])
+    front.set_ylim(cy + 1.1 * bore["radius"], cy - 1.1 * bore["radius"])
+    front.set_title("base positions, along the bore")
+    side.set_title("from the side")
+    fig.colorbar(sc, ax=side, label=spec.rank_by)
     fig.savefig(path, dpi=110)
     return path
 
