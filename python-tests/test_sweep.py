@@ -249,6 +249,18 @@ def test_base_scene_from_a_file_with_a_mesh_body(tmp_path):
     assert row["vertices"] > 0
 
 
+def test_workers_need_no_copy_of_the_mesh_files(tmp_path):
+    """The driver reads a body mesh once; the workers get its contents with the spec."""
+    (tmp_path / "box.obj").write_text(BOX_OBJ)
+    doc = spec_doc(**{"patient": {"values": ["box.obj"]}})
+    spec = sweep.parse_spec(doc, tmp_path / "spec.toml")
+    (tmp_path / "box.obj").unlink()
+    s = sweep.run(spec, tmp_path / "out", workers=1, progress=False)
+    assert (s.ran, s.failed) == (1, 0)
+    row = sweep.load_results(tmp_path / "out").to_pylist()[0]
+    assert row["status"] == "ok" and row["vertices"] > 0
+
+
 def test_the_documented_example_spec_is_valid():
     spec = sweep.load_spec(Path(__file__).parents[1] / "docs" / "sweeps" / "placement.toml")
     assert len(spec.design()) == 45

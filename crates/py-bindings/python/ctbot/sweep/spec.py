@@ -151,6 +151,8 @@ class Spec:
     meshes: dict[str, bytes] = field(repr=False)
     #: Every key of `[patient]` per body kind, with a value of its type.
     patient_schemas: dict[str, dict] = field(repr=False)
+    #: The mesh reference of each mesh body named by the `patient` parameter.
+    bodies: dict[str, str] = field(default_factory=dict, repr=False)
 
     def design(self) -> list[Point]:
         """Every design point, in design order (grid: the last parameter varies fastest;
@@ -203,7 +205,9 @@ class Spec:
         if body in ("mird", "none"):
             return {"kind": body}
         section = copy.deepcopy(self.patient_schemas["mesh"])
-        section["path"] = _mesh_ref(Path(body), self.path, self.meshes, self._fail)
+        if body not in self.bodies:  # read once, by the driver; workers find it here
+            self.bodies[body] = _mesh_ref(Path(body), self.path, self.meshes, self._fail)
+        section["path"] = self.bodies[body]
         return section
 
 
