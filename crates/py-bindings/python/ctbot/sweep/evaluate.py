@@ -12,11 +12,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import socket
 import tempfile
 import time
 import traceback
 from collections import OrderedDict
+from multiprocessing.util import Finalize
 from pathlib import Path
 from typing import Any
 
@@ -145,6 +147,9 @@ def mesh_file(digest: str, suffix: str, meshes: dict[str, bytes]) -> Path:
         raise KeyError(f"the body mesh {digest} was not shared with this worker")
     if "dir" not in _MESH_DIR:
         _MESH_DIR["dir"] = Path(tempfile.mkdtemp(prefix="ctbot-sweep-meshes-"))
+        # Removed when the process ends (a multiprocessing finalizer also runs in
+        # pool workers, which skip atexit).
+        Finalize(None, shutil.rmtree, args=(_MESH_DIR["dir"], True), exitpriority=0)
     path = _MESH_DIR["dir"] / f"{digest}{suffix}"
     if not path.exists():
         tmp = path.with_suffix(".tmp")
