@@ -502,3 +502,12 @@ def test_a_killed_run_keeps_its_results_and_resumes(body, tmp_path):
     assert len(after) == 4
     assert next(r for r in after if r["point_id"] == before[0]["point_id"]) == before[0]
     assert [p.name for p in (out / "results").iterdir()] == [sweep.ResultStore(out).parts()[0].name]
+
+
+def test_ray_address_comes_from_the_flag_then_the_environment(monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert sweep.ray_address() is None
+    assert sweep.ray_address("auto") == "auto"
+    monkeypatch.setenv("RAY_ADDRESS", "head:6379")
+    assert sweep.ray_address() == "head:6379"
+    assert sweep.ray_address("ray://other:10001") == "ray://other:10001"
