@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional, Union
+from typing import Union
 
 from .runner import RunSummary, best, ray_address, run
 from .spec import METRICS, Parameter, Point, Spec, SpecError, load_spec, parse_spec
@@ -46,10 +46,8 @@ def load_results(out: Union[str, os.PathLike]):
     return ResultStore(out).read()
 
 
-def report(
-    spec: Spec, out: Union[str, os.PathLike], best_outputs: Optional[bool] = True
-) -> list[Path]:
-    """Writes the plots (coverage_<parameter>.png, best.png), best.csv and, unless
+def report(spec: Spec, out: Union[str, os.PathLike], best_outputs: bool = True) -> list[Path]:
+    """Writes the plots (coverage_<parameter>.png, best.png, placements.png), best.csv and, unless
     `best_outputs` is False, the workspace outputs of the `spec.best_outputs` best points
     (best/<rank>/) into `out`; returns the paths written."""
     from .report import write_best_outputs, write_report

@@ -226,9 +226,10 @@ def _read_toml(path: Path, fail) -> dict:
         raise fail(str(e)) from None
 
 
-def parse_spec(doc: dict, path: Optional[Path] = None) -> Spec:
+def parse_spec(doc: dict, path: Union[str, os.PathLike, None] = None) -> Spec:
     """Validates a spec given as a dict (the parsed TOML); relative paths are relative to
-    `path`'s directory (or the working directory)."""
+    the directory of `path` (the spec file's name; default: the working directory)."""
+    path = Path(path) if path is not None else None
     where = str(path) if path else "spec"
 
     def fail(msg: str) -> SpecError:
