@@ -44,24 +44,25 @@ from . import _toml
 SCENE_SECTIONS = ("bore", "table", "patient", "robot", "base", "sdf")
 #: ctbot.workspace settings a spec may set (and sweep), with their types.
 WORKSPACE_KEYS: dict[str, type] = {"n": int, "margin": float, "bin_radius": float, "block": int}
-#: The metrics of one design point (columns of the results), from the workspace summary.
-METRICS = (
-    "over_lungs_reachable_share",
-    "over_lungs_mean_directions",
-    "max_directions",
-    "reachable_share",
-    "colliding_share",
-    "colliding_self",
-    "colliding_bore",
-    "colliding_table",
-    "colliding_patient",
-    "free_near_skin",
-    "samples",
-    "vertices",
-    "vertices_reachable",
-    "vertices_over_lungs",
-    "vertices_over_lungs_reachable",
-)
+#: The metrics of one design point (columns of the results, from the workspace summary)
+#: with their types.
+METRICS: dict[str, type] = {
+    "over_lungs_reachable_share": float,
+    "over_lungs_mean_directions": float,
+    "max_directions": int,
+    "reachable_share": float,
+    "colliding_share": float,
+    "colliding_self": int,
+    "colliding_bore": int,
+    "colliding_table": int,
+    "colliding_patient": int,
+    "free_near_skin": int,
+    "samples": int,
+    "vertices": int,
+    "vertices_reachable": int,
+    "vertices_over_lungs": int,
+    "vertices_over_lungs_reachable": int,
+}
 MESH_PREFIX = "@mesh:"
 _SWEEP_KEYS = ("mode", "points", "seed", "rank_by", "best", "best_outputs", "threads")
 _TOP_KEYS = ("sweep", "scene", "workspace", "parameters")

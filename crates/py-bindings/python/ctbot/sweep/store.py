@@ -25,19 +25,6 @@ except ImportError as e:  # the sweep's optional dependency
 from .evaluate import TIMING
 from .spec import METRICS, Spec
 
-_INT_METRICS = {
-    "max_directions",
-    "colliding_self",
-    "colliding_bore",
-    "colliding_table",
-    "colliding_patient",
-    "free_near_skin",
-    "samples",
-    "vertices",
-    "vertices_reachable",
-    "vertices_over_lungs",
-    "vertices_over_lungs_reachable",
-}
 _ARROW = {bool: pa.bool_(), int: pa.int64(), float: pa.float64(), str: pa.string()}
 
 
@@ -51,7 +38,7 @@ def schema(spec: Spec) -> pa.Schema:
         pa.field("error", pa.string()),
     ]
     fields += [pa.field(p.key, _ARROW[p.kind]) for p in spec.parameters]
-    fields += [pa.field(m, pa.int64() if m in _INT_METRICS else pa.float64()) for m in METRICS]
+    fields += [pa.field(m, _ARROW[kind]) for m, kind in METRICS.items()]
     fields += [pa.field(t, pa.float64()) for t in TIMING if t != "worker"]
     fields += [pa.field("worker", pa.string())]
     return pa.schema(fields)
