@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Optional, Sequence
@@ -114,6 +115,13 @@ def run_ray(
     import ray
 
     owned = ray_session(address)
+    largest = max((n["Resources"].get("CPU", 0) for n in ray.nodes() if n["Alive"]), default=0)
+    if largest < spec.threads:  # an autoscaling cluster may still add one
+        print(
+            f"ctbot-sweep: warning: sweep.threads = {spec.threads} but no Ray node has that "
+            f"many CPUs (largest: {largest:g}); the tasks wait until such a node joins",
+            file=sys.stderr,
+        )
     task = ray.remote(ray_task).options(
         num_cpus=spec.threads,
         max_retries=1,
