@@ -511,3 +511,23 @@ def test_ray_address_comes_from_the_flag_then_the_environment(monkeypatch):
     monkeypatch.setenv("RAY_ADDRESS", "head:6379")
     assert sweep.ray_address() == "head:6379"
     assert sweep.ray_address("ray://other:10001") == "ray://other:10001"
+
+
+def test_scene_toml_writer_round_trips():
+    import math
+    import tomllib
+
+    from ctbot.sweep import _toml
+
+    doc = {
+        "robot": {
+            "tube_length": 0.6,
+            "needle_gauge": 18,
+            "model": {"joints": [{"kind": "prismatic", "dh": {"a": 0.0, "d": -1e-06}}] * 2},
+            "mixing": [[1.0, 0.0], [-0.35, 1e16]],
+        },
+        "patient": {"kind": "mesh", "path": 'C:\\bodies\\"ct" é.stl', "options": {"scale": 1.5}},
+        "bore": {"enabled": False, "outer_radius": math.inf, "axis_xy": [0.0, -0.0]},
+        "a key": {"x.y": 1},
+    }
+    assert tomllib.loads(_toml.dumps(doc)) == doc
