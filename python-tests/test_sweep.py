@@ -7,14 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import ray
 
 import ctbot
 from ctbot import sweep
 from ctbot.sweep.evaluate import TIMING
 from ctbot.sweep.spec import SpecError
-
-pa = pytest.importorskip("pyarrow")
-ray = pytest.importorskip("ray")
 
 # A closed 30 x 20 x 30 cm box, a user body mesh.
 BOX_OBJ = (
