@@ -12,7 +12,8 @@ array([-0.0557,  0.    ,  0.3024])
 >>> scene.check(np.zeros(7)) is None        # q = 0 is collision-free
 True
 
-See docs/PYTHON.md for the collision scene, the workspace analysis and the URDF export.
+See docs/PYTHON.md for the collision scene, the workspace analysis and the URDF export,
+and docs/SWEEPS.md for design and placement sweeps (``ctbot.sweep``, local or on Ray).
 """
 
 from ._ctbot import (
