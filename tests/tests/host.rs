@@ -45,11 +45,8 @@ fn scripted_biopsy_reaches_the_target_and_replays() {
         "depth {depth} vs planned {}",
         o.plan.depth
     );
-    assert!(
-        o.session.min_clearance.0 >= 0.002 - 1e-9,
-        "clearance {:?}",
-        o.session.min_clearance
-    );
+    let (clearance, pair) = o.session.min_clearance.clone().expect("the loop commanded");
+    assert!(clearance >= 0.002 - 1e-9, "clearance {clearance} ({pair})");
     assert_eq!(o.session.board_state, Some(protocol::State::Disabled));
     assert_eq!(o.session.board_fault, Some(protocol::FaultCode::None));
     assert!(o.session.faults.is_empty(), "{:?}", o.session.faults);
@@ -350,8 +347,7 @@ fn mirror_mode_tracks_the_board() {
     let mut driver = MultiDriver::new(vec![Box::new(ScriptPlayer::new(script))], Some(3.0));
     let mut g = cfg.guard_config();
     g.deadman = DeadmanSource::None;
-    let mut guard = InputGuard::new(g);
-    let r = session::run(opts, &mut driver, &mut guard).expect("session");
+    let r = session::run(opts, &mut driver, InputGuard::new(g)).expect("session");
     assert!(r.faults.is_empty(), "{:?}", r.faults);
     let qm = r.q_meas.expect("measured");
     let model = RobotModel::paper();

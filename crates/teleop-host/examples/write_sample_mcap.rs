@@ -145,6 +145,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 gamma: 0.5,
                 insert_steps: 1,
                 enabled: true,
+                branch: "teleop".into(),
                 status: "FOLLOWING".into(),
                 scale: 1.0,
             },
@@ -157,6 +158,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 period_us: 2500.0,
                 compute_us: 40.0,
                 overruns: 0,
+                dropped_records: 0,
             },
         )?;
         if k % 2 == 0 {

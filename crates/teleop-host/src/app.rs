@@ -2,6 +2,7 @@
 //! start the simulated board, run a session, the demo and a replay.
 
 use crate::config::Config;
+use crate::cycle::Branch;
 use crate::demo::{BiopsyPlan, Pilot, PilotReport, PlanOptions, RUL_TARGET, plan_biopsy};
 use crate::gate::SceneGate;
 use crate::input::guard::{DeadmanSource, InputGuard};
@@ -194,8 +195,7 @@ pub fn run_demo(
         print_status,
         stop,
     );
-    let mut guard = InputGuard::new(gcfg);
-    let session = session::run(opts, &mut pilot, &mut guard)?;
+    let session = session::run(opts, &mut pilot, InputGuard::new(gcfg))?;
     drop(board);
     Ok(DemoOutcome {
         plan,
@@ -219,8 +219,8 @@ pub struct ReplayOutcome {
 /// Replays a recording: the recorded loop inputs (`/teleop/cycle`) drive the loop from
 /// the recorded start configuration (`/session/info`) on the configured scene, and the
 /// commanded joints are compared with the recorded ones (`/joints/commanded`).
-/// Joint-space pre-positioning cycles (status recorded while the commanded configuration
-/// moved without input) are taken from the recording as they were.
+/// Each cycle runs the branch it ran in the session (`branch`): the law for `teleop`;
+/// `follow` and `joint_move` cycles take the recorded command as they were.
 pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
     let data = read_recording(path)?;
     let info = data
@@ -259,15 +259,19 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
             insert_steps: c.insert_steps,
             enabled: c.enabled,
         };
-        let q = if c.enabled || c.insert_steps != 0 {
-            teleop.cycle(&input, &mut gate).q
-        } else {
-            // No operator input: the command moved only by a joint-space move (or not at
-            // all); follow the recording as the session did.
-            if let Some(r) = rec_q {
-                teleop.reseed(&r);
+        let branch = Branch::from_name(&c.branch).ok_or_else(|| {
+            AppError::Replay(format!("cycle {}: unknown branch {:?}", c.cycle, c.branch))
+        })?;
+        let q = match branch {
+            Branch::Teleop => teleop.cycle(&input, &mut gate).q,
+            // Not the law: the command followed the measurement or a joint-space move;
+            // take it from the recording as the session did.
+            Branch::Follow | Branch::JointMove => {
+                if let Some(r) = rec_q {
+                    teleop.reseed(&r);
+                }
+                *teleop.q()
             }
-            *teleop.q()
         };
         if let Some(r) = rec_q {
             max_diff = max_diff.max((r - q).amax());

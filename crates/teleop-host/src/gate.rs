@@ -1,6 +1,6 @@
 //! The collision scene as the teleoperation loop's [`Gate`].
 
-use crate::teleop::{Clearance, Gate};
+use crate::teleop::{Clearance, ContactPair, Gate};
 use collision::scene::Scene;
 use kinematics::JointVector;
 use std::sync::Arc;
@@ -38,6 +38,14 @@ impl SceneGate {
     pub fn margin(&self) -> f64 {
         self.margin
     }
+
+    /// `"part - other"` for a person (allocates: for presentation, not for the loop).
+    pub fn pair_name(&self, pair: Option<ContactPair>) -> String {
+        match pair {
+            Some(p) => format!("{} - {}", p.part.name(), self.scene.name_of(p.other)),
+            None => "none".into(),
+        }
+    }
 }
 
 impl Gate for SceneGate {
@@ -48,22 +56,24 @@ impl Gate for SceneGate {
         let needle = self.scene.needle_state(q);
         let (pair, distance) = match &hit {
             Err(c) => (
-                format!("{} - {}", c.part.name(), self.scene.name_of(c.other)),
+                ContactPair {
+                    part: c.part,
+                    other: c.other,
+                },
                 c.distance.min(d.nearest.distance),
             ),
             Ok(()) => (
-                format!(
-                    "{} - {}",
-                    d.nearest.part.name(),
-                    self.scene.name_of(d.nearest.other)
-                ),
+                ContactPair {
+                    part: d.nearest.part,
+                    other: d.nearest.other,
+                },
                 d.nearest.distance,
             ),
         };
         Clearance {
             distance,
             collides: hit.is_err(),
-            pair,
+            pair: Some(pair),
             needle_depth: needle.tip_inside_skin.then_some(needle.depth),
         }
     }

@@ -14,10 +14,12 @@
 
 pub mod app;
 pub mod config;
+pub mod cycle;
 pub mod demo;
 pub mod gate;
 pub mod input;
 pub mod link;
+pub mod logger;
 pub mod recording;
 pub mod scene_view;
 pub mod session;

@@ -10,6 +10,7 @@ use teleop_host::input::keyboard::KeyboardSource;
 use teleop_host::input::script::ScriptRecorder;
 use teleop_host::input::spacenav::SpacenavClient;
 use teleop_host::input::{InputEvent, InputSource, KeyAction};
+use teleop_host::logger::mm as fmt_mm;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -130,8 +131,46 @@ enum RecordDevice {
     Keyboard,
 }
 
+/// Where `ctbot workspace` starts in `argv`: the index of the first argument after the
+/// subcommand name, or `None` for every other subcommand. The workspace analysis has its
+/// own flags (its `--config` is a scene file), so its arguments never go through ctbot's
+/// global `--config`/`--set`.
+fn workspace_args(argv: &[std::ffi::OsString]) -> Option<usize> {
+    let mut i = 1;
+    while i < argv.len() {
+        let a = argv[i].to_string_lossy();
+        match a.as_ref() {
+            "--config" | "-c" | "--set" => i += 2,
+            s if s.starts_with('-') => i += 1,
+            "workspace" => return Some(i + 1),
+            _ => return None,
+        }
+    }
+    None
+}
+
+/// `ctbot workspace ARGS`: the collision crate's analysis CLI. `--help` and `--version`
+/// print and exit 0; a flag error prints the usage and exits 2 (clap's convention).
+fn workspace(argv: &[std::ffi::OsString], start: usize) -> Result<()> {
+    if start > 2 {
+        bail!(
+            "ctbot workspace takes its own flags (its --config is a scene file): put them after `workspace`"
+        );
+    }
+    let a = collision::cli::Args::try_parse_from(
+        std::iter::once(std::ffi::OsString::from("ctbot workspace"))
+            .chain(argv[start..].iter().cloned()),
+    )
+    .unwrap_or_else(|e| e.exit());
+    collision::cli::run(&a)
+}
+
 fn main() -> Result<()> {
-    let cli = Cli::parse();
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if let Some(start) = workspace_args(&argv) {
+        return workspace(&argv, start);
+    }
+    let cli = Cli::parse_from(&argv);
     match cli.command {
         Command::Demo { out, quiet } => demo(&cli_config(&cli.config, &cli.set)?, out, quiet),
         Command::Teleop {
@@ -168,12 +207,14 @@ fn main() -> Result<()> {
             println!("the replay reproduces the recorded commanded joints");
             Ok(())
         }
+        // Dispatched before the parse (see `workspace_args`); reached through `ctbot help`
+        // only.
         Command::Workspace { args } => {
-            use clap::Parser as _;
-            let a = collision::cli::Args::try_parse_from(
-                std::iter::once("ctbot workspace".to_string()).chain(args),
-            )?;
-            collision::cli::run(&a)
+            let argv: Vec<std::ffi::OsString> = std::iter::once("ctbot".into())
+                .chain(std::iter::once("workspace".into()))
+                .chain(args.into_iter().map(Into::into))
+                .collect();
+            workspace(&argv, 2)
         }
         Command::Urdf { out } => {
             let cfg = cli_config(&cli.config, &cli.set)?;
@@ -330,6 +371,14 @@ fn record_input(
     Ok(())
 }
 
+/// `p50 X ms, p99 Y ms`, or "none (no setpoint acknowledged)".
+fn latency_text(r: &teleop_host::session::SessionReport) -> String {
+    match (r.latency_p50(), r.latency_p99()) {
+        (Some(a), Some(b)) => format!("p50 {:.2} ms, p99 {:.2} ms", a * 1e3, b * 1e3),
+        _ => "none (no setpoint acknowledged)".into(),
+    }
+}
+
 fn cli_config(path: &Option<PathBuf>, set: &[String]) -> Result<Config> {
     load_config(path.as_deref(), set).map_err(|e| anyhow::anyhow!("{e}"))
 }
@@ -394,19 +443,26 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
     if let Some(d) = o.pilot.depth {
         println!("  depth reached     {:.1} mm below the skin", mm(d));
     }
-    let (c, pair) = &o.session.min_clearance;
-    println!("  path clearance    {:.1} mm (closest: {pair})", mm(*c));
+    match &o.session.min_clearance {
+        Some((c, pair)) => println!("  path clearance    {} mm (closest: {pair})", fmt_mm(*c)),
+        None => println!("  path clearance    none (the loop never commanded)"),
+    }
     println!(
         "  time              {:.1} s session ({} cycles at 400 Hz, {} late), {:.1} s setup",
         o.session.duration, o.session.cycles, o.session.overruns, o.setup_s
     );
     println!(
-        "  loop compute      mean {:.0} us, max {:.0} us; link latency p50 {:.2} ms, p99 {:.2} ms",
+        "  loop compute      mean {:.0} us, max {:.0} us; link latency {}",
         o.session.mean_compute_us,
         o.session.max_compute_us,
-        o.session.latency_p50() * 1e3,
-        o.session.latency_p99() * 1e3
+        latency_text(&o.session)
     );
+    if o.session.dropped_records > 0 {
+        println!(
+            "  recorder          {} loop records dropped (queue full)",
+            o.session.dropped_records
+        );
+    }
     println!(
         "  board             {:?}, fault {:?}; faults seen: {}",
         o.session.board_state.unwrap_or(protocol::State::Disabled),
@@ -514,20 +570,27 @@ fn teleop(
         ctrl_c()?,
     );
     let mut driver = MultiDriver::new(sources, end);
-    let mut guard = InputGuard::new(cfg.guard_config());
+    let guard = InputGuard::new(cfg.guard_config());
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
-    let r = teleop_host::session::run(opts, &mut driver, &mut guard)?;
+    let r = teleop_host::session::run(opts, &mut driver, guard)?;
     drop(board);
     println!(
-        "session {:.1} s, {} cycles ({} late), min clearance {:.1} mm ({}), link latency p50 {:.2} ms p99 {:.2} ms",
+        "session {:.1} s, {} cycles ({} late), min clearance {}, link latency {}",
         r.duration,
         r.cycles,
         r.overruns,
-        r.min_clearance.0 * 1e3,
-        r.min_clearance.1,
-        r.latency_p50() * 1e3,
-        r.latency_p99() * 1e3
+        match &r.min_clearance {
+            Some((c, pair)) => format!("{} mm ({pair})", fmt_mm(*c)),
+            None => "none (the loop never commanded)".into(),
+        },
+        latency_text(&r)
     );
+    if r.dropped_records > 0 {
+        println!(
+            "recorder: {} loop records dropped (queue full)",
+            r.dropped_records
+        );
+    }
     for f in &r.faults {
         println!("fault: {f}");
     }

@@ -570,6 +570,9 @@ pub struct TeleopCycle {
     pub insert_steps: i32,
     /// Whether motion was enabled (armed, deadman held, no inhibit).
     pub enabled: bool,
+    /// Which branch produced the command: `follow` (not armed), `teleop` (the law) or
+    /// `joint_move` (a joint-space move).
+    pub branch: String,
     /// Motion status label (e.g. `FOLLOWING`).
     pub status: String,
     /// Speed scale applied (0..1).
@@ -606,6 +609,9 @@ pub struct LoopTiming {
     pub compute_us: f64,
     /// Overruns so far.
     pub overruns: u64,
+    /// Loop records the recorder thread did not get so far (its queue was full).
+    #[serde(default)]
+    pub dropped_records: u64,
 }
 
 /// Which joint/motor stream.
@@ -748,7 +754,8 @@ pub fn schema_json(name: &str) -> Option<Value> {
             "Timing of the teleoperation loop",
             json!({"timestamp": s_time(), "iteration": {"type": "integer", "minimum": 0},
                 "period_us": {"type": "number"}, "compute_us": {"type": "number"},
-                "overruns": {"type": "integer", "minimum": 0}}),
+                "overruns": {"type": "integer", "minimum": 0},
+                "dropped_records": {"type": "integer", "minimum": 0}}),
         ),
         "ctbot.TeleopCycle" => s_object(
             "ctbot.TeleopCycle",
@@ -756,6 +763,7 @@ pub fn schema_json(name: &str) -> Option<Value> {
             json!({"timestamp": s_time(), "cycle": {"type": "integer", "minimum": 0},
                 "twist": number_array(), "gamma": {"type": "number"},
                 "insert_steps": {"type": "integer"}, "enabled": {"type": "boolean"},
+                "branch": {"type": "string", "enum": ["follow", "teleop", "joint_move"]},
                 "status": {"type": "string"}, "scale": {"type": "number"}}),
         ),
         "ctbot.SessionInfo" => s_object(

@@ -22,22 +22,34 @@
 //! The target is re-seeded from the commanded configuration whenever motion is held, so
 //! the arm never jumps to catch up with a target that moved while it could not follow.
 
+use collision::{Other, PartId};
 use kinematics::ik::{self, IkOptions, Target, TaskFrame};
 use kinematics::{
     JacobianPoint, JointVector, Pose, Real, RobotModel, Rotation3, Vector3, fk_frame6, fk_tip,
     jacobian,
 };
 
+/// The robot part and what it is closest to (or collides with): two small ids, named
+/// only when shown (`Scene::name_of`), so the loop never formats or allocates for it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ContactPair {
+    /// The robot part.
+    pub part: PartId,
+    /// The obstacle or the other robot part.
+    pub other: Other,
+}
+
 /// What the collision scene says about one configuration.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Clearance {
     /// Smallest distance (m) between a robot part and anything it must not touch (the
     /// needle inside the patient's skin does not count); negative when penetrating.
     pub distance: Real,
     /// Whether the configuration violates the margin (collision).
     pub collides: bool,
-    /// Names of the closest (or colliding) pair, for the operator.
-    pub pair: String,
+    /// The closest (or colliding) pair; `None` when the gate knows no pair (nothing in
+    /// range).
+    pub pair: Option<ContactPair>,
     /// Depth of the needle tip below the skin (m), when it is inside the patient.
     pub needle_depth: Option<Real>,
 }
@@ -138,7 +150,7 @@ pub struct CycleInput {
 }
 
 /// What one cycle produced.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CycleOutput {
     /// The configuration to command (equal to the previous one when held).
     pub q: JointVector,
@@ -241,6 +253,38 @@ impl Teleop {
         ik::step(&self.model, &q, &t, &self.ik, 2)
             .ok()
             .map(|s| (s.q, s.at_limit))
+    }
+
+    /// One cycle of a joint-space move toward `goal` (pre-positioning, like dVRK's
+    /// `move_jp`): every joint steps toward its goal by at most `speed[i] dt` (m/s or
+    /// rad/s), within the joint limits; a step the [`Gate`] refuses is not taken (the
+    /// command holds, `HaltForCollision`). The target is re-seeded from the command.
+    pub fn joint_move(
+        &mut self,
+        goal: &JointVector,
+        speed: &JointVector,
+        gate: &mut dyn Gate,
+    ) -> CycleOutput {
+        let dt = self.params.dt;
+        let here = self.q;
+        let step =
+            JointVector::from_fn(|i, _| (goal[i] - here[i]).clamp(-speed[i] * dt, speed[i] * dt));
+        let next = self.model.clamp(&(here + step));
+        let clearance = gate.clearance(&next);
+        let q = if clearance.collides { here } else { next };
+        self.reseed(&q);
+        CycleOutput {
+            q,
+            status: if clearance.collides {
+                MotionStatus::HaltForCollision
+            } else {
+                MotionStatus::Following
+            },
+            scale: 1.0,
+            clearance,
+            condition: condition_number(&self.model, &q),
+            target: self.target,
+        }
     }
 
     /// One cycle of the loop. See the module documentation for the law.
@@ -407,7 +451,7 @@ mod tests {
             Clearance {
                 distance: d,
                 collides: d < 0.001,
-                pair: "robot-wall".into(),
+                pair: None,
                 needle_depth: (tip_z > self.skin_z).then_some(tip_z - self.skin_z),
             }
         }
@@ -498,6 +542,39 @@ mod tests {
         let o = t.cycle(&input([-0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 1.0), &mut gate);
         assert_eq!(o.status, MotionStatus::Following);
         assert!(gate.clearance(&o.q).distance > d);
+    }
+
+    #[test]
+    fn joint_move_steps_at_the_joint_speed_and_holds_before_a_collision() {
+        let (m, q) = start();
+        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let mut gate = Wall::far(m);
+        let speed = JointVector::from_element(0.1);
+        let mut goal = q;
+        goal[3] += 0.0001;
+        goal[4] -= 0.5;
+        let o = t.joint_move(&goal, &speed, &mut gate);
+        assert_eq!(o.status, MotionStatus::Following);
+        // Joint 4 reaches its goal in one step, joint 5 moves by speed * dt.
+        assert!((o.q[3] - goal[3]).abs() < 1e-12);
+        assert!((o.q[4] - (q[4] - 0.1 / 400.0)).abs() < 1e-12);
+        assert_eq!(o.target, fk_frame6(&m, &o.q));
+        // A gate that refuses every configuration: the move holds.
+        struct Refuse;
+        impl Gate for Refuse {
+            fn clearance(&mut self, _q: &JointVector) -> Clearance {
+                Clearance {
+                    distance: -0.001,
+                    collides: true,
+                    pair: None,
+                    needle_depth: None,
+                }
+            }
+        }
+        let before = *t.q();
+        let o = t.joint_move(&goal, &speed, &mut Refuse);
+        assert_eq!(o.status, MotionStatus::HaltForCollision);
+        assert_eq!(o.q, before);
     }
 
     #[test]

@@ -39,6 +39,7 @@ fn write_session(rec: &mut Recorder, steps: u64) {
                 period_us: 2500.0,
                 compute_us: 30.0,
                 overruns: 0,
+                dropped_records: 0,
             },
         )
         .expect("timing");
