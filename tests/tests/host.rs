@@ -248,7 +248,9 @@ fn link_drop_stops_the_robot_and_the_host_reconnects() {
     let key = app::random_key();
     let board = app::start_sim_board(&key).expect("board");
     let proxy = Proxy::start(board.local_addr().to_string());
-    let mut opts = app::link_options(&Config::default(), proxy.addr.clone(), key);
+    let mut opts = app::settings(&Config::default())
+        .expect("settings")
+        .link_options(proxy.addr.clone(), key);
     opts.reconnect_initial = Duration::from_millis(50);
     let link = Link::start(opts);
     let wait_for = |pred: &dyn Fn(&LinkEvent) -> bool, secs: f64| -> bool {
@@ -327,25 +329,27 @@ fn mirror_mode_tracks_the_board() {
     let cfg = Config::default();
     let key = app::random_key();
     let board = app::start_sim_board(&key).expect("board");
-    let link = app::link_options(&cfg, board.local_addr().to_string(), key);
+    let settings = app::settings(&cfg).expect("settings");
+    let link = settings.link_options(board.local_addr().to_string(), key);
     let opts = app::session_options(
-        &cfg,
-        RobotModel::paper(),
+        &settings,
         scene(),
         link,
-        Mode::Mirror,
-        None,
-        true,
-        3.0,
-        false,
-        Arc::new(AtomicBool::new(false)),
+        app::SessionRun {
+            mode: Mode::Mirror,
+            record: None,
+            auto_arm: true,
+            max_duration: 3.0,
+            print_status: false,
+            stop: Arc::new(AtomicBool::new(false)),
+        },
     );
     let script = parse_script(
         "0.3 motion 0 0.6 0 0 0 0\n1.8 motion 0 0.61 0 0 0 0\n2.2 motion 0 0 0 0 0 0\n",
     )
     .expect("script");
     let mut driver = MultiDriver::new(vec![Box::new(ScriptPlayer::new(script))], Some(3.0));
-    let mut g = cfg.guard_config();
+    let mut g = settings.guard.clone();
     g.deadman = DeadmanSource::None;
     let r = session::run(opts, &mut driver, InputGuard::new(g)).expect("session");
     assert!(r.faults.is_empty(), "{:?}", r.faults);

@@ -26,7 +26,7 @@ fn bench(c: &mut Criterion) {
     )
     .expect("plan");
     let mut gate = SceneGate::new(scene, 0.002);
-    let mut gc = cfg.guard_config();
+    let mut gc = app::settings(&cfg).expect("settings").guard;
     gc.deadman = DeadmanSource::None;
     let mut guard = InputGuard::new(gc);
     let q0: JointVector = plan.q_pre;

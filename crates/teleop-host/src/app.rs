@@ -7,16 +7,16 @@ use crate::demo::{BiopsyPlan, Pilot, PilotReport, PlanOptions, RUL_TARGET, plan_
 use crate::gate::SceneGate;
 use crate::input::guard::{DeadmanSource, InputGuard};
 use crate::link::LinkOptions;
-use crate::recording::{RecordError, RecorderOptions, read_recording};
+use crate::recording::{JointState, RecordError, SessionInfo, TeleopCycle, read_recording, topic};
 use crate::session::{self, Mode, SessionOptions, SessionReport};
-use crate::teleop::{CycleInput, Teleop, TeleopParams};
+use crate::settings::Settings;
+use crate::teleop::{CycleInput, Teleop};
 use collision::scene::{Scene, SceneError};
 use hps_controller::daemon::{DaemonHandle, SimBoard, start_sim};
 use kinematics::{JointVector, RobotModel, Vector3};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::Duration;
 
 /// Why a job failed.
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +39,9 @@ pub enum AppError {
     /// The link key is missing or malformed.
     #[error("{0}")]
     Key(String),
+    /// The configuration does not resolve.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
     /// A replay input is inconsistent.
     #[error("replay: {0}")]
     Replay(String),
@@ -56,16 +59,9 @@ pub fn build_scene(cfg: &Config) -> Result<Arc<Scene>, AppError> {
     Ok(Arc::new(Scene::new(&sc)?))
 }
 
-/// The loop tuning of a configuration.
-pub fn teleop_params(cfg: &Config) -> TeleopParams {
-    TeleopParams {
-        max_speed: cfg.limits.cartesian_speed_max_m_s,
-        max_angular_speed: cfg.limits.angular_speed_max_rad_s,
-        insertion_step: cfg.limits.insertion_step_m,
-        decelerate_condition: cfg.limits.singularity.decelerate_condition,
-        halt_condition: cfg.limits.singularity.halt_condition,
-        ..TeleopParams::default()
-    }
+/// The resolved settings of a configuration.
+pub fn settings(cfg: &Config) -> Result<Settings, AppError> {
+    Ok(Settings::resolve(cfg)?)
 }
 
 /// A random pre-shared key for a simulated board.
@@ -88,50 +84,43 @@ pub fn start_sim_board(key: &[u8]) -> Result<DaemonHandle<SimBoard>, AppError> {
     .map_err(|e| AppError::Board(e.to_string()))
 }
 
-/// Link options of a configuration for `address`.
-pub fn link_options(cfg: &Config, address: String, key: Vec<u8>) -> LinkOptions {
-    LinkOptions {
-        address,
-        key,
-        heartbeat: Duration::from_millis(cfg.link.heartbeat_ms.max(1)),
-        timeout: Duration::from_millis(cfg.link.timeout_ms.max(100).max(1000)),
-        reconnect_initial: Duration::from_millis(cfg.link.reconnect_initial_ms.max(1)),
-        reconnect_max: Duration::from_millis(cfg.link.reconnect_max_ms.max(1)),
-        status_rate_hz: 250,
-    }
+/// What one session asks for besides the configuration.
+pub struct SessionRun {
+    /// Where the board is.
+    pub mode: Mode,
+    /// Recording file (None: no recording).
+    pub record: Option<PathBuf>,
+    /// Arm the board as soon as the link is up (scripted sessions).
+    pub auto_arm: bool,
+    /// Stop after this long (s).
+    pub max_duration: f64,
+    /// Print the status line to stderr.
+    pub print_status: bool,
+    /// Set to stop the session from another thread (Ctrl-C).
+    pub stop: Arc<AtomicBool>,
 }
 
-/// Session options of a configuration.
-#[allow(clippy::too_many_arguments)]
+/// Session options from the resolved settings, the scene, the link and the run.
 pub fn session_options(
-    cfg: &Config,
-    model: RobotModel,
+    settings: &Settings,
     scene: Arc<Scene>,
     link: LinkOptions,
-    mode: Mode,
-    record: Option<PathBuf>,
-    auto_arm: bool,
-    max_duration: f64,
-    print_status: bool,
-    stop: Arc<AtomicBool>,
+    run: SessionRun,
 ) -> SessionOptions {
     SessionOptions {
-        model,
-        teleop: teleop_params(cfg),
-        gate: SceneGate::new(scene, 0.002),
+        model: settings.model,
+        teleop: settings.teleop,
+        gate: SceneGate::new(scene, settings.margin),
         link,
-        mode,
-        record,
-        recorder: RecorderOptions {
-            flush_period_s: cfg.recording.flush_period_s,
-            compression: cfg.recording.compression,
-        },
-        auto_arm,
-        max_duration,
-        print_status,
-        divergence_threshold: 0.002,
-        stop,
-        joint_speed: JointVector::from_column_slice(&[0.01, 0.01, 0.1, 0.1, 0.1, 0.1, 0.01]),
+        mode: run.mode,
+        record: run.record,
+        recorder: settings.recorder.clone(),
+        auto_arm: run.auto_arm,
+        max_duration: run.max_duration,
+        print_status: run.print_status,
+        divergence_threshold: settings.divergence_threshold,
+        stop: run.stop,
+        joint_speed: settings.joint_speed,
     }
 }
 
@@ -166,7 +155,8 @@ pub fn run_demo(
     stop: Arc<AtomicBool>,
 ) -> Result<DemoOutcome, AppError> {
     let t0 = std::time::Instant::now();
-    let model = model(cfg)?;
+    let settings = settings(cfg)?;
+    let model = settings.model;
     let scene = build_scene(cfg)?;
     let plan = plan_biopsy(
         &scene,
@@ -175,25 +165,26 @@ pub fn run_demo(
         &PlanOptions::default(),
     )
     .map_err(AppError::Plan)?;
-    let mut gcfg = cfg.guard_config();
+    let mut gcfg = settings.guard.clone();
     gcfg.deadman = DeadmanSource::Key;
     let mut pilot = Pilot::new(model, &scene, plan.clone(), gcfg.scale, gcfg.deadzone)
         .map_err(AppError::Plan)?;
     let setup_s = t0.elapsed().as_secs_f64();
     let key = random_key();
     let board = start_sim_board(&key)?;
-    let link = link_options(cfg, board.local_addr().to_string(), key);
+    let link = settings.link_options(board.local_addr().to_string(), key);
     let opts = session_options(
-        cfg,
-        model,
+        &settings,
         scene,
         link,
-        Mode::Sim,
-        record,
-        true,
-        120.0,
-        print_status,
-        stop,
+        SessionRun {
+            mode: Mode::Sim,
+            record,
+            auto_arm: true,
+            max_duration: 120.0,
+            print_status,
+            stop,
+        },
     );
     let session = session::run(opts, &mut pilot, InputGuard::new(gcfg))?;
     drop(board);
@@ -224,35 +215,32 @@ pub struct ReplayOutcome {
 pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
     let data = read_recording(path)?;
     let info = data
-        .messages(crate::recording::topic::SESSION)
-        .first()
+        .decode::<SessionInfo>(topic::SESSION)?
+        .into_iter()
+        .next()
+        .map(|(_, m)| m)
         .ok_or_else(|| {
             AppError::Replay(format!(
                 "{}: no /session/info message (not a ctbot session recording)",
                 path.display()
             ))
         })?;
-    let model = model(cfg)?;
+    let settings = settings(cfg)?;
+    let model = settings.model;
     let scene = build_scene(cfg)?;
-    let mut gate = SceneGate::new(scene, info.1["margin_m"].as_f64().unwrap_or(0.002));
-    let start: Vec<f64> = serde_json::from_value(info.1["start_q"].clone())
-        .map_err(|e| AppError::Replay(format!("start_q: {e}")))?;
-    let start = JointVector::from_column_slice(&start);
+    let mut gate = SceneGate::new(scene, info.margin_m);
+    let start = JointVector::from_column_slice(&info.start_q);
     let recorded: std::collections::BTreeMap<u64, JointVector> = data
-        .messages(crate::recording::topic::JOINTS_COMMANDED)
-        .iter()
-        .filter_map(|(t, v)| {
-            let q: Vec<f64> = serde_json::from_value(v["q"].clone()).ok()?;
-            (q.len() == 7).then(|| (*t, JointVector::from_column_slice(&q)))
-        })
+        .decode::<JointState>(topic::JOINTS_COMMANDED)?
+        .into_iter()
+        .filter(|(_, m)| m.q.len() == 7)
+        .map(|(t, m)| (t, JointVector::from_column_slice(&m.q)))
         .collect();
-    let mut teleop = Teleop::new(model, teleop_params(cfg), start);
+    let mut teleop = Teleop::new(model, settings.teleop, start);
     let mut out = Vec::new();
     let mut max_diff: f64 = 0.0;
-    for (t, v) in data.messages(crate::recording::topic::TELEOP_CYCLE) {
-        let c: crate::recording::TeleopCycle = serde_json::from_value(v.clone())
-            .map_err(|e| AppError::Replay(format!("cycle: {e}")))?;
-        let rec_q = recorded.get(t).copied();
+    for (t, c) in data.decode::<TeleopCycle>(topic::TELEOP_CYCLE)? {
+        let rec_q = recorded.get(&t).copied();
         let input = CycleInput {
             twist: c.twist,
             gamma: c.gamma,

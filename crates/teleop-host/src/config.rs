@@ -12,14 +12,12 @@
 //! typed [`Config`] -> [`Config::validate`]. Validation errors name the key path, e.g.
 //! `devices.spacenav.deadzone: must be in [0, 1), got 1.5`.
 
-use crate::input::guard::{DeadmanSource, GuardConfig};
 use crate::input::keyboard::{KeyMap, default_bindings};
-use crate::input::spacenav::{DEFAULT_SOCKET, SpacenavOptions};
+use crate::input::spacenav::DEFAULT_SOCKET;
 use kinematics::{ModelParams, RobotModel};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 /// Why a configuration was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -106,8 +104,16 @@ pub struct Limits {
     pub gamma_min: f64,
     /// Needle insertion/retraction per key press (m); the paper uses 0.1 mm.
     pub insertion_step_m: f64,
+    /// Per-joint speed of joint-space moves (pre-positioning): m/s for the prismatic
+    /// joints, rad/s for the revolute ones.
+    pub joint_move_speed: [f64; 7],
+    /// Mirror mode: a tip divergence (m) between command and measurement above this is
+    /// reported.
+    pub mirror_divergence_m: f64,
     /// Singularity handling by the Jacobian condition number.
     pub singularity: Singularity,
+    /// The collision gate and the collision scaling of the loop.
+    pub collision: CollisionLimits,
 }
 
 impl Default for Limits {
@@ -119,7 +125,36 @@ impl Default for Limits {
             gamma_step: 0.1,
             gamma_min: 0.1,
             insertion_step_m: 1e-4,
+            joint_move_speed: [0.01, 0.01, 0.1, 0.1, 0.1, 0.1, 0.01],
+            mirror_divergence_m: 0.002,
             singularity: Singularity::default(),
+            collision: CollisionLimits::default(),
+        }
+    }
+}
+
+/// The collision gate's margin and the loop's collision scaling.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CollisionLimits {
+    /// A configuration closer than this (m) to the bore, table, patient or itself is
+    /// never commanded.
+    pub margin_m: f64,
+    /// Clearance (m) below which motion toward an obstacle slows.
+    pub slow_distance_m: f64,
+    /// Clearance (m) at which motion toward an obstacle stops.
+    pub stop_distance_m: f64,
+    /// Rate (1/m) of the scaling `1 - exp(-rate (d - stop_distance))`.
+    pub rate_per_m: f64,
+}
+
+impl Default for CollisionLimits {
+    fn default() -> Self {
+        Self {
+            margin_m: 0.002,
+            slow_distance_m: 0.02,
+            stop_distance_m: 0.002,
+            rate_per_m: 300.0,
         }
     }
 }
@@ -317,7 +352,7 @@ impl Default for Link {
             key_file: String::new(),
             key: String::new(),
             heartbeat_ms: 50,
-            timeout_ms: 250,
+            timeout_ms: 1000,
             reconnect_initial_ms: 100,
             reconnect_max_ms: 5000,
         }
@@ -442,6 +477,34 @@ impl Config {
                 ),
             ));
         }
+
+        for (i, v) in l.joint_move_speed.iter().enumerate() {
+            positive(&format!("limits.joint_move_speed[{i}]"), *v)?;
+        }
+        positive("limits.mirror_divergence_m", l.mirror_divergence_m)?;
+        let c = &l.collision;
+        if finite("limits.collision.margin_m", c.margin_m)? < 0.0 {
+            return Err(invalid(
+                "limits.collision.margin_m",
+                format!("must be >= 0, got {}", c.margin_m),
+            ));
+        }
+        if finite("limits.collision.stop_distance_m", c.stop_distance_m)? < 0.0 {
+            return Err(invalid(
+                "limits.collision.stop_distance_m",
+                format!("must be >= 0, got {}", c.stop_distance_m),
+            ));
+        }
+        if finite("limits.collision.slow_distance_m", c.slow_distance_m)? <= c.stop_distance_m {
+            return Err(invalid(
+                "limits.collision.slow_distance_m",
+                format!(
+                    "must be > limits.collision.stop_distance_m ({}), got {}",
+                    c.stop_distance_m, c.slow_distance_m
+                ),
+            ));
+        }
+        positive("limits.collision.rate_per_m", c.rate_per_m)?;
 
         let d = &self.devices;
         let sn = &d.spacenav;
@@ -570,45 +633,6 @@ impl Config {
         }
         in_unit_interval("recording.flush_period_s", r.flush_period_s)?;
         Ok(())
-    }
-
-    /// The input guard's parameters.
-    pub fn guard_config(&self) -> GuardConfig {
-        let sn = &self.devices.spacenav;
-        GuardConfig {
-            deadzone: sn.deadzone,
-            scale: sn.scale,
-            sign: sn.sign,
-            deadman: match self.devices.deadman.source {
-                DeadmanKind::Key => DeadmanSource::Key,
-                DeadmanKind::Button => DeadmanSource::Button(self.devices.deadman.button),
-                DeadmanKind::None => DeadmanSource::None,
-            },
-            stuck_timeout_s: sn.stuck_timeout_s,
-            gamma_default: self.limits.gamma_default,
-            gamma_step: self.limits.gamma_step,
-            gamma_min: self.limits.gamma_min,
-            gamma_down_button: Some(sn.gamma_down_button),
-            gamma_up_button: Some(sn.gamma_up_button),
-        }
-    }
-
-    /// Options of the spacenavd client.
-    pub fn spacenav_options(&self) -> SpacenavOptions {
-        let sn = &self.devices.spacenav;
-        SpacenavOptions {
-            path: sn.socket.clone(),
-            full_scale: sn.full_scale,
-            timeout: Duration::from_millis(sn.timeout_ms),
-            negotiate: sn.negotiate,
-            client_name: "ctbot".into(),
-        }
-    }
-
-    /// The keyboard map (validated by [`Config::validate`]).
-    pub fn key_map(&self) -> Result<KeyMap, ConfigError> {
-        KeyMap::from_bindings(&self.devices.keyboard.map)
-            .map_err(|e| invalid("devices.keyboard.map", e.to_string()))
     }
 
     /// Serialises the configuration to TOML (without comments).
@@ -765,128 +789,255 @@ pub fn load_config(path: Option<&Path>, overrides: &[String]) -> Result<Config, 
     }
 }
 
-/// The documented default configuration (what `ctbot config` prints). Parsing it gives
+/// The comments of the printed default configuration, by key path (a section's comment
+/// goes above its header). The values come from [`Config::default`] alone.
+const COMMENTS: &[(&str, &str)] = &[
+    (
+        "",
+        "ctbot host configuration (TOML). Every section and key is optional; the values\n\
+         below are the defaults. Unknown keys are errors. Any key can be overridden on the\n\
+         command line with --set key.path=value (e.g. --set devices.spacenav.deadzone=0.1).",
+    ),
+    ("limits", "Motion limits of the 400 Hz loop."),
+    (
+        "limits.cartesian_speed_max_m_s",
+        "Cartesian speed limit of frame 6 (m/s).",
+    ),
+    (
+        "limits.angular_speed_max_rad_s",
+        "Angular speed limit of frame 6 (rad/s).",
+    ),
+    (
+        "limits.gamma_default",
+        "gamma scales the input as in the paper: p += gamma * v, R = euler2mat(gamma * r) * R.\n\
+         It starts at gamma_default and steps by gamma_step within [gamma_min, 1] with the two\n\
+         side buttons of the SpaceMouse (or the gamma keys).",
+    ),
+    ("limits.gamma_step", "Gamma change per button or key press."),
+    ("limits.gamma_min", "Smallest gamma, > 0."),
+    (
+        "limits.insertion_step_m",
+        "Needle insertion / retraction per key press (m): 0.1 mm as in the paper.",
+    ),
+    (
+        "limits.joint_move_speed",
+        "Per-joint speed of joint-space moves (pre-positioning) [q1..q7]: m/s for the\n\
+         prismatic joints, rad/s for the revolute ones.",
+    ),
+    (
+        "limits.mirror_divergence_m",
+        "Mirror mode: a tip divergence between command and measurement above this (m) is\n\
+         reported.",
+    ),
+    (
+        "limits.singularity",
+        "Jacobian condition number: slow down above decelerate_condition, stop motion towards\n\
+         the singularity at halt_condition (moving away is always allowed). MoveIt Servo: 17/30.",
+    ),
+    ("limits.singularity.decelerate_condition", ""),
+    ("limits.singularity.halt_condition", ""),
+    (
+        "limits.collision",
+        "The collision gate never commands a configuration closer than margin_m (m) to the\n\
+         bore, table, patient or the robot itself. Below slow_distance_m of clearance, motion\n\
+         toward the obstacle is scaled by 1 - exp(-rate_per_m (d - stop_distance_m)): zero at\n\
+         stop_distance_m (moving away is always allowed).",
+    ),
+    ("limits.collision.margin_m", ""),
+    ("limits.collision.slow_distance_m", ""),
+    ("limits.collision.stop_distance_m", ""),
+    ("limits.collision.rate_per_m", ""),
+    ("devices", "Input devices and input safety."),
+    (
+        "devices.input",
+        "Default input: \"spacenav\" (spacenavd socket), \"hid\" (direct USB HID) or \"keyboard\".",
+    ),
+    (
+        "devices.spacenav",
+        "The 6-DoF device through spacenavd (the shaping also applies to direct HID).",
+    ),
+    ("devices.spacenav.socket", "spacenavd's UNIX socket."),
+    (
+        "devices.spacenav.negotiate",
+        "Negotiate protocol 1 (device name, axes, buttons).",
+    ),
+    (
+        "devices.spacenav.timeout_ms",
+        "Timeout of the negotiation and of each request (ms).",
+    ),
+    (
+        "devices.spacenav.full_scale",
+        "Raw value of a full deflection; readings are raw / full_scale (about [-1, 1]).",
+    ),
+    (
+        "devices.spacenav.deadzone",
+        "Deadzone in normalised units, [0, 1).",
+    ),
+    (
+        "devices.spacenav.scale",
+        "Full-deflection rate per axis [x, y, z, rx, ry, rz] in m/s and rad/s.",
+    ),
+    ("devices.spacenav.sign", "Sign per axis (1 or -1)."),
+    (
+        "devices.spacenav.stuck_timeout_s",
+        "spacenavd sends events only when the reading changes: no event means \"unchanged\". An\n\
+         axis outside the deadzone that keeps exactly one value longer than this (s) is treated\n\
+         as stuck and stops motion until the device is centred and re-armed.",
+    ),
+    (
+        "devices.spacenav.gamma_down_button",
+        "The side button that steps gamma down.",
+    ),
+    (
+        "devices.spacenav.gamma_up_button",
+        "The side button that steps gamma up.",
+    ),
+    (
+        "devices.hid",
+        "USB ids of the device to open directly; 0/0 = the first known 3Dconnexion device.",
+    ),
+    ("devices.hid.vendor_id", ""),
+    ("devices.hid.product_id", ""),
+    ("devices.keyboard", "The terminal keyboard."),
+    (
+        "devices.keyboard.hold_s",
+        "A held key counts as released after hold_s without a key repeat (terminals do not\n\
+         report releases); keep it above the terminal's repeat delay.",
+    ),
+    (
+        "devices.keyboard.map",
+        "Action = [key names]. Names: a character, or esc enter tab backspace space up down left\n\
+         right pageup pagedown home end f1..f12, optionally \"ctrl+\". Esc, Space and Ctrl-C\n\
+         always mean stop and cannot be bound to anything else.",
+    ),
+    (
+        "devices.deadman",
+        "Motion passes only while the deadman is held: \"key\" (the deadman key), \"button\" (a\n\
+         device button, `button`), or \"none\" (scripted input and simulation only).",
+    ),
+    ("devices.deadman.source", ""),
+    ("devices.deadman.button", ""),
+    ("link", "The board daemon."),
+    ("link.address", "Host name or IP address of the board."),
+    ("link.port", "TCP port."),
+    (
+        "link.key_file",
+        "Shared authentication key: a file holding hex, or the hex itself (not both).",
+    ),
+    ("link.key", ""),
+    ("link.heartbeat_ms", "Heartbeat period (ms)."),
+    (
+        "link.timeout_ms",
+        "The link counts as lost after this long without traffic (ms); > heartbeat_ms.",
+    ),
+    (
+        "link.reconnect_initial_ms",
+        "Reconnect backoff (ms): starts here and doubles up to reconnect_max_ms.",
+    ),
+    ("link.reconnect_max_ms", ""),
+    (
+        "recording",
+        "Every session is recorded to an MCAP file in `directory`. Chunks are flushed at least\n\
+         every flush_period_s seconds (in (0, 1]) so that a crash loses at most that much.",
+    ),
+    ("recording.enabled", ""),
+    ("recording.directory", ""),
+    ("recording.flush_period_s", ""),
+    ("recording.compression", "\"zstd\", \"lz4\" or \"none\"."),
+    (
+        "robot",
+        "The robot model: modified-DH rows (Craig), joint kinds and limits (m, rad), the fixed\n\
+         tool row, the actuator-to-joint mixing matrix q = M m (rows = joints, lower-triangular)\n\
+         and the drives. Default: the paper's Tables I and II. Arrays replace the default whole.",
+    ),
+    (
+        "scene",
+        "The collision scene (bore, table, patient, robot geometry and base pose in the bore\n\
+         frame); see docs/COLLISION.md for every key.",
+    ),
+];
+
+fn comment(out: &mut String, path: &str) {
+    if let Some((_, c)) = COMMENTS.iter().find(|(p, _)| *p == path) {
+        for line in c.lines().filter(|l| !l.is_empty()) {
+            out.push_str("# ");
+            out.push_str(line.trim_start());
+            out.push('\n');
+        }
+    }
+}
+
+fn is_table_array(v: &toml::Value) -> bool {
+    matches!(v, toml::Value::Array(a) if !a.is_empty() && a.iter().all(toml::Value::is_table))
+}
+
+/// A value as TOML; an array of arrays (a matrix) is written a row per line.
+fn value_text(v: &toml::Value) -> String {
+    match v {
+        toml::Value::Array(rows) if !rows.is_empty() && rows.iter().all(toml::Value::is_array) => {
+            let mut s = String::from("[\n");
+            for r in rows {
+                s.push_str("    ");
+                s.push_str(&r.to_string());
+                s.push_str(",\n");
+            }
+            s.push(']');
+            s
+        }
+        other => other.to_string(),
+    }
+}
+
+/// Writes the keys of `t` (at `path`), then its sub-tables and arrays of tables.
+fn emit_table(out: &mut String, path: &str, t: &toml::Table) {
+    let key = |k: &str| {
+        if path.is_empty() {
+            k.to_string()
+        } else {
+            format!("{path}.{k}")
+        }
+    };
+    for (k, v) in t {
+        if v.is_table() || is_table_array(v) {
+            continue;
+        }
+        comment(out, &key(k));
+        out.push_str(&format!("{k} = {}\n", value_text(v)));
+    }
+    for (k, v) in t {
+        let p = key(k);
+        match v {
+            toml::Value::Table(sub) => {
+                out.push('\n');
+                comment(out, &p);
+                out.push_str(&format!("[{p}]\n"));
+                emit_table(out, &p, sub);
+            }
+            toml::Value::Array(items) if is_table_array(v) => {
+                if !path.is_empty() {
+                    comment(out, &p);
+                }
+                for item in items {
+                    if let toml::Value::Table(sub) = item {
+                        out.push_str(&format!("\n[[{p}]]\n"));
+                        emit_table(out, &p, sub);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The documented default configuration (what `ctbot config` prints): every value from
+/// [`Config::default`], commented from one table of key paths. Parsing it gives
 /// [`Config::default`].
 pub fn default_toml() -> String {
-    let d = Config::default();
-    let mut keymap = String::new();
-    for (action, keys) in &d.devices.keyboard.map {
-        let list: Vec<String> = keys.iter().map(|k| format!("{k:?}")).collect();
-        keymap.push_str(&format!("{action} = [{}]\n", list.join(", ")));
-    }
-    #[derive(Serialize)]
-    struct RobotOnly<'a> {
-        robot: &'a ModelParams,
-    }
-    let robot = toml::to_string(&RobotOnly { robot: &d.robot }).unwrap_or_default();
-    #[derive(Serialize)]
-    struct SceneOnly<'a> {
-        scene: &'a collision::scene::SceneConfig,
-    }
-    let scene = toml::to_string(&SceneOnly { scene: &d.scene }).unwrap_or_default();
-    format!(
-        r#"# ctbot host configuration (TOML). Every section and key is optional; the values
-# below are the defaults. Unknown keys are errors. Any key can be overridden on the
-# command line with --set key.path=value (e.g. --set devices.spacenav.deadzone=0.1).
-
-[limits]
-# Cartesian speed limit of frame 6 (m/s) and angular speed limit (rad/s).
-cartesian_speed_max_m_s = 0.01
-angular_speed_max_rad_s = 0.2
-# gamma scales the input as in the paper: p += gamma * v, R = euler2mat(gamma * r) * R.
-# It starts at gamma_default and steps by gamma_step within [gamma_min, 1] with the two
-# side buttons of the SpaceMouse (or the gamma keys).
-gamma_default = 0.5
-gamma_step = 0.1
-gamma_min = 0.1
-# Needle insertion / retraction per key press (m): 0.1 mm as in the paper.
-insertion_step_m = 0.0001
-
-[limits.singularity]
-# Jacobian condition number: slow down above decelerate_condition, stop motion towards
-# the singularity at halt_condition (moving away is always allowed). MoveIt Servo: 17/30.
-decelerate_condition = 17.0
-halt_condition = 30.0
-
-[devices]
-# Default input: "spacenav" (spacenavd socket), "hid" (direct USB HID) or "keyboard".
-input = "spacenav"
-
-[devices.spacenav]
-# spacenavd's UNIX socket; protocol 1 is negotiated when negotiate = true.
-socket = "{socket}"
-negotiate = true
-timeout_ms = 300
-# Raw value of a full deflection; readings are raw / full_scale (about [-1, 1]).
-full_scale = 350.0
-# Shaping (also used for direct HID): deadzone in normalised units [0, 1), full-deflection
-# rate per axis [x, y, z, rx, ry, rz] in m/s and rad/s, and sign per axis (1 or -1).
-deadzone = 0.05
-scale = [0.01, 0.01, 0.01, 0.2, 0.2, 0.2]
-sign = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-# spacenavd sends events only when the reading changes: no event means "unchanged". An
-# axis outside the deadzone that keeps exactly one value longer than this (s) is treated
-# as stuck and stops motion until the device is centred and re-armed.
-stuck_timeout_s = 5.0
-# The two side buttons step gamma down / up.
-gamma_down_button = 0
-gamma_up_button = 1
-
-[devices.hid]
-# USB ids of the device to open directly; 0/0 = the first known 3Dconnexion device.
-vendor_id = 0
-product_id = 0
-
-[devices.keyboard]
-# A held key counts as released after hold_s without a key repeat (terminals do not
-# report releases); keep it above the terminal's repeat delay.
-hold_s = 0.6
-
-[devices.keyboard.map]
-# Action = [key names]. Names: a character, or esc enter tab backspace space up down left
-# right pageup pagedown home end f1..f12, optionally "ctrl+". Esc, Space and Ctrl-C
-# always mean stop and cannot be bound to anything else.
-{keymap}
-[devices.deadman]
-# Motion passes only while the deadman is held: "key" (the deadman key), "button" (a
-# device button, `button`), or "none" (scripted input and simulation only).
-source = "key"
-button = 2
-
-[link]
-# The board daemon.
-address = "127.0.0.1"
-port = 7878
-# Shared authentication key: a file holding hex, or the hex itself (not both).
-key_file = ""
-key = ""
-# Heartbeat period and link timeout (ms), reconnect backoff (ms, doubling up to max).
-heartbeat_ms = 50
-timeout_ms = 250
-reconnect_initial_ms = 100
-reconnect_max_ms = 5000
-
-[recording]
-# Every session is recorded to an MCAP file in `directory`. Chunks are flushed at least
-# every flush_period_s seconds (in (0, 1]) so that a crash loses at most that much.
-enabled = true
-directory = "recordings"
-flush_period_s = 0.5
-# "zstd", "lz4" or "none".
-compression = "zstd"
-
-# The robot model: modified-DH rows (Craig), joint kinds and limits (m, rad), the fixed
-# tool row, the actuator-to-joint mixing matrix q = M m (rows = joints, lower-triangular)
-# and the drives. Default: the paper's Tables I and II. Arrays replace the default whole.
-{robot}
-# The collision scene (bore, table, patient, robot geometry and base pose in the bore
-# frame); see docs/COLLISION.md for every key.
-{scene}"#,
-        socket = DEFAULT_SOCKET,
-        keymap = keymap,
-        robot = robot,
-        scene = scene,
-    )
+    let table = toml::Table::try_from(Config::default()).unwrap_or_default();
+    let mut out = String::new();
+    comment(&mut out, "");
+    emit_table(&mut out, "", &table);
+    out
 }
 
 #[cfg(test)]
@@ -899,6 +1050,57 @@ mod tests {
         let cfg = parse_config(&text, &[], "default: ").expect("default TOML parses");
         assert_eq!(cfg, Config::default());
         assert!(text.contains("# ctbot host configuration"));
+    }
+
+    fn key_paths(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
+        for (k, v) in t {
+            let p = format!("{prefix}{k}");
+            if let toml::Value::Table(sub) = v {
+                key_paths(&format!("{p}."), sub, out);
+            }
+            out.push(p);
+        }
+    }
+
+    #[test]
+    fn every_host_key_is_documented_and_every_comment_has_its_key() {
+        let table = toml::Table::try_from(Config::default()).expect("table");
+        let mut paths = Vec::new();
+        key_paths("", &table, &mut paths);
+        for p in &paths {
+            let host = ["limits", "devices", "link", "recording"]
+                .iter()
+                .any(|s| p == s || p.starts_with(&format!("{s}.")));
+            if host && !p.starts_with("devices.keyboard.map.") {
+                assert!(
+                    COMMENTS.iter().any(|(c, _)| c == p),
+                    "{p} has no comment in COMMENTS"
+                );
+            }
+        }
+        for (c, _) in COMMENTS {
+            assert!(
+                c.is_empty() || paths.contains(&c.to_string()),
+                "stale comment {c}"
+            );
+        }
+    }
+
+    #[test]
+    fn printed_matrices_have_a_row_per_line() {
+        let text = default_toml();
+        let start = text.find("mixing = [\n").expect("mixing is multi-line");
+        let rows: Vec<&str> = text[start..].lines().skip(1).take(7).collect();
+        for (i, r) in rows.iter().enumerate() {
+            let r = r.trim().trim_end_matches(',');
+            let v: Vec<f64> = r
+                .trim_matches(|c| c == '[' || c == ']')
+                .split(',')
+                .map(|x| x.trim().parse().expect("number"))
+                .collect();
+            assert_eq!(v.len(), 7, "row {i}: {r}");
+            assert_eq!(v[i], Config::default().robot.mixing[i][i]);
+        }
     }
 
     #[test]
@@ -934,7 +1136,7 @@ mod tests {
         assert_eq!(cfg.devices.spacenav.socket, PathBuf::from("/tmp/x.sock"));
         assert_eq!(cfg.devices.spacenav.sign[1], -1.0);
         assert!(!cfg.recording.enabled);
-        assert_eq!(cfg.guard_config().deadman, DeadmanSource::None);
+        assert_eq!(cfg.devices.deadman.source, DeadmanKind::None);
         let e = parse_config("", &["nokey".into()], "").expect_err("malformed");
         assert!(matches!(e, ConfigError::Override { .. }));
         let e = parse_config("", &["limits.gamma_min.x=1".into()], "").expect_err("not a table");
@@ -1209,23 +1411,6 @@ mod tests {
         let mut cfg = Config::default();
         cfg.robot.mixing[0][3] = 1.0;
         assert!(parse_config(&cfg.to_toml(), &[], "").is_err());
-    }
-
-    #[test]
-    fn conversions() {
-        let cfg = Config::default();
-        let g = cfg.guard_config();
-        assert_eq!(
-            g,
-            GuardConfig::default(),
-            "the guard's defaults are the file's defaults"
-        );
-        assert_eq!(g.deadman, DeadmanSource::Key);
-        assert_eq!(g.gamma_up_button, Some(1));
-        let o = cfg.spacenav_options();
-        assert_eq!(o.path, PathBuf::from(DEFAULT_SOCKET));
-        assert_eq!(o.timeout, Duration::from_millis(300));
-        assert!(cfg.key_map().is_ok());
     }
 
     #[test]

@@ -12,6 +12,8 @@
 //! The 400 Hz teleoperation loop, the board link, the simulation and the modes are built
 //! on these modules (see `docs/TELEOP.md`).
 
+#[macro_use]
+pub mod schema;
 pub mod app;
 pub mod config;
 pub mod cycle;
@@ -23,4 +25,5 @@ pub mod logger;
 pub mod recording;
 pub mod scene_view;
 pub mod session;
+pub mod settings;
 pub mod teleop;

@@ -258,7 +258,7 @@ fn main() -> Result<()> {
 fn open_device(cfg: &Config, input: RecordDevice) -> Result<Option<Box<dyn InputSource>>> {
     Ok(match input {
         RecordDevice::Spacenav => {
-            let c = SpacenavClient::connect(&cfg.spacenav_options())
+            let c = SpacenavClient::connect(&teleop_host::app::settings(cfg)?.spacenav)
                 .context("connecting to spacenavd (is it running? see devices.spacenav.socket)")?;
             let info = c.info();
             eprintln!(
@@ -315,10 +315,8 @@ fn record_input(
     };
     let mut device = open_device(cfg, input)?;
     let mut keyboard = if keys || input == RecordDevice::Keyboard {
-        Some(KeyboardSource::open(
-            cfg.key_map()?,
-            cfg.devices.keyboard.hold_s,
-        )?)
+        let s = teleop_host::app::settings(cfg)?;
+        Some(KeyboardSource::open(s.key_map, s.keyboard_hold_s)?)
     } else {
         None
     };
@@ -503,7 +501,7 @@ fn teleop(
     {
         bail!("--duration must be a positive number of seconds, got {d}");
     }
-    let model = app::model(cfg)?;
+    let settings = app::settings(cfg)?;
     let mut sources: Vec<Box<dyn InputSource>> = Vec::new();
     let mut end = None;
     match input {
@@ -520,8 +518,8 @@ fn teleop(
     }
     if input == "keyboard" || keys {
         sources.push(Box::new(KeyboardSource::open(
-            cfg.key_map()?,
-            cfg.devices.keyboard.hold_s,
+            settings.key_map.clone(),
+            settings.keyboard_hold_s,
         )?));
     }
     eprintln!("ctbot teleop: building the collision scene ...");
@@ -556,21 +554,22 @@ fn teleop(
             Some(app::recording_path(&dir, "session"))
         }
     };
-    let link = app::link_options(cfg, addr, key);
+    let link = settings.link_options(addr, key);
     let opts = app::session_options(
-        cfg,
-        model,
+        &settings,
         scene,
         link,
-        mode,
-        record,
-        false,
-        duration.unwrap_or(f64::INFINITY),
-        true,
-        ctrl_c()?,
+        app::SessionRun {
+            mode,
+            record,
+            auto_arm: false,
+            max_duration: duration.unwrap_or(f64::INFINITY),
+            print_status: true,
+            stop: ctrl_c()?,
+        },
     );
     let mut driver = MultiDriver::new(sources, end);
-    let guard = InputGuard::new(cfg.guard_config());
+    let guard = InputGuard::new(settings.guard.clone());
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
     let r = teleop_host::session::run(opts, &mut driver, guard)?;
     drop(board);

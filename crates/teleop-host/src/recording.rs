@@ -20,8 +20,10 @@
 
 use crate::config::Compression;
 use crate::input::{InputEvent, InputReading};
+pub use crate::schema::{JsonSchema, Message};
 use kinematics::{CountVector, JointVector, Pose};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -60,6 +62,16 @@ pub enum RecordError {
         /// serde_json error.
         message: String,
     },
+    /// A message that does not decode as its channel's type.
+    #[error("{topic}: message {index}: {message}")]
+    Decode {
+        /// Topic.
+        topic: String,
+        /// Index of the message in the channel.
+        index: usize,
+        /// What is wrong.
+        message: String,
+    },
     /// A file that is not MCAP at all.
     #[error("{path}: not a readable MCAP file: {message}")]
     NotMcap {
@@ -70,8 +82,8 @@ pub enum RecordError {
     },
 }
 
-/// One channel of a session recording.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// One channel of a session recording: its topic and its message type's schema.
+#[derive(Clone, Copy, Debug)]
 pub struct ChannelSpec {
     /// Topic name.
     pub topic: &'static str,
@@ -79,6 +91,20 @@ pub struct ChannelSpec {
     pub schema_name: &'static str,
     /// What it carries.
     pub description: &'static str,
+    /// The JSON Schema of the message type, derived from its fields.
+    pub schema: fn() -> Value,
+}
+
+impl ChannelSpec {
+    /// The channel of `topic` carrying messages of type `T`.
+    pub const fn of<T: Message>(topic: &'static str, description: &'static str) -> Self {
+        Self {
+            topic,
+            schema_name: T::SCHEMA_NAME,
+            description,
+            schema: T::schema,
+        }
+    }
 }
 
 /// Topic names.
@@ -119,102 +145,119 @@ pub mod topic {
     pub const SESSION: &str = "/session/info";
 }
 
-/// The channels every session recording has, in registration order.
+/// `ctbot.InputEvent`: the flat JSON form of an [`InputEvent`] ([`input_event_json`]).
+#[derive(Clone, Copy, Debug)]
+pub struct InputEventMessage;
+
+impl JsonSchema for InputEventMessage {
+    fn schema() -> Value {
+        crate::schema::object_schema(
+            Some((
+                "ctbot.InputEvent",
+                "Input event; kind is motion, button_press, button_release, key_down, key_up or disconnected",
+            )),
+            &[
+                ("kind", "", String::schema()),
+                ("axes", "", <[f64; 6]>::schema()),
+                ("period_ms", "", json!({"type": ["integer", "null"]})),
+                ("button", "", u8::schema()),
+                ("action", "", String::schema()),
+                ("reason", "", String::schema()),
+            ],
+        )
+    }
+}
+
+impl Message for InputEventMessage {
+    const SCHEMA_NAME: &'static str = "ctbot.InputEvent";
+}
+
+/// `ctbot.BoardStatus`: the board's status as a JSON object
+/// ([`crate::logger::board_status_json`]).
+#[derive(Clone, Copy, Debug)]
+pub struct BoardStatusMessage;
+
+impl JsonSchema for BoardStatusMessage {
+    fn schema() -> Value {
+        json!({"title": "ctbot.BoardStatus",
+            "description": "Status message of the board daemon", "type": "object"})
+    }
+}
+
+impl Message for BoardStatusMessage {
+    const SCHEMA_NAME: &'static str = "ctbot.BoardStatus";
+}
+
+/// The channels every session recording has, in registration order: each with the type
+/// of its messages, which gives the schema.
 pub const CHANNELS: &[ChannelSpec] = &[
-    ChannelSpec {
-        topic: topic::INPUT_READING,
-        schema_name: "ctbot.InputReading",
-        description: "device state: axes [x y z rx ry rz] normalised, buttons bitmask, t, connected",
-    },
-    ChannelSpec {
-        topic: topic::INPUT_EVENT,
-        schema_name: "ctbot.InputEvent",
-        description: "device and key events (motion, press, release, key_down, key_up, disconnected)",
-    },
-    ChannelSpec {
-        topic: topic::TARGET_POSE,
-        schema_name: "foxglove.PoseInFrame",
-        description: "target pose of frame 6 in the robot base frame",
-    },
-    ChannelSpec {
-        topic: topic::TIP_POSE,
-        schema_name: "foxglove.PoseInFrame",
-        description: "needle tip pose (frame 8) in the robot base frame",
-    },
-    ChannelSpec {
-        topic: topic::TF,
-        schema_name: "foxglove.FrameTransform",
-        description: "transforms base -> frame6_target, base -> needle_tip, ...",
-    },
-    ChannelSpec {
-        topic: topic::JOINTS_COMMANDED,
-        schema_name: "ctbot.JointState",
-        description: "commanded joint positions q1..q7 (m, rad)",
-    },
-    ChannelSpec {
-        topic: topic::JOINTS_MEASURED,
-        schema_name: "ctbot.JointState",
-        description: "measured joint positions q1..q7 (m, rad)",
-    },
-    ChannelSpec {
-        topic: topic::MOTORS_COMMANDED,
-        schema_name: "ctbot.MotorCounts",
-        description: "commanded encoder counts m1..m7",
-    },
-    ChannelSpec {
-        topic: topic::MOTORS_MEASURED,
-        schema_name: "ctbot.MotorCounts",
-        description: "measured encoder counts m1..m7",
-    },
-    ChannelSpec {
-        topic: topic::COLLISION,
-        schema_name: "ctbot.CollisionDistances",
-        description: "closest distances per pair, the minimum and the speed scale applied",
-    },
-    ChannelSpec {
-        topic: topic::FAULTS,
-        schema_name: "ctbot.Fault",
-        description: "faults with their source, code and reason",
-    },
-    ChannelSpec {
-        topic: topic::BOARD_STATUS,
-        schema_name: "ctbot.BoardStatus",
-        description: "the board's status messages as JSON objects",
-    },
-    ChannelSpec {
-        topic: topic::LOOP_TIMING,
-        schema_name: "ctbot.LoopTiming",
-        description: "loop period, compute time, overruns",
-    },
-    ChannelSpec {
-        topic: topic::SCENE,
-        schema_name: "foxglove.SceneUpdate",
-        description: "bore, table, patient and robot geometry (cubes, cylinders, triangle lists)",
-    },
-    ChannelSpec {
-        topic: topic::LOG,
-        schema_name: "foxglove.Log",
-        description: "operator messages and host log lines",
-    },
-    ChannelSpec {
-        topic: topic::TELEOP_CYCLE,
-        schema_name: "ctbot.TeleopCycle",
-        description: "per loop cycle: the guarded input (twist, gamma, insertion steps, enabled) and the motion status",
-    },
-    ChannelSpec {
-        topic: topic::SESSION,
-        schema_name: "ctbot.SessionInfo",
-        description: "session metadata: mode, start configuration, loop rate",
-    },
+    ChannelSpec::of::<InputReading>(
+        topic::INPUT_READING,
+        "device state: axes [x y z rx ry rz] normalised, buttons bitmask, t, connected",
+    ),
+    ChannelSpec::of::<InputEventMessage>(
+        topic::INPUT_EVENT,
+        "device and key events (motion, press, release, key_down, key_up, disconnected)",
+    ),
+    ChannelSpec::of::<PoseInFrame>(
+        topic::TARGET_POSE,
+        "target pose of frame 6 in the robot base frame",
+    ),
+    ChannelSpec::of::<PoseInFrame>(
+        topic::TIP_POSE,
+        "needle tip pose (frame 8) in the robot base frame",
+    ),
+    ChannelSpec::of::<FrameTransform>(
+        topic::TF,
+        "transforms base -> frame6_target, base -> needle_tip, ...",
+    ),
+    ChannelSpec::of::<JointState>(
+        topic::JOINTS_COMMANDED,
+        "commanded joint positions q1..q7 (m, rad)",
+    ),
+    ChannelSpec::of::<JointState>(
+        topic::JOINTS_MEASURED,
+        "measured joint positions q1..q7 (m, rad)",
+    ),
+    ChannelSpec::of::<MotorCounts>(topic::MOTORS_COMMANDED, "commanded encoder counts m1..m7"),
+    ChannelSpec::of::<MotorCounts>(topic::MOTORS_MEASURED, "measured encoder counts m1..m7"),
+    ChannelSpec::of::<CollisionDistances>(
+        topic::COLLISION,
+        "closest distances per pair, the minimum and the speed scale applied",
+    ),
+    ChannelSpec::of::<Fault>(topic::FAULTS, "faults with their source, code and reason"),
+    ChannelSpec::of::<BoardStatusMessage>(
+        topic::BOARD_STATUS,
+        "the board's status messages as JSON objects",
+    ),
+    ChannelSpec::of::<LoopTiming>(
+        topic::LOOP_TIMING,
+        "loop period, compute time, overruns, records the recorder dropped",
+    ),
+    ChannelSpec::of::<SceneUpdate>(
+        topic::SCENE,
+        "bore, table, patient and robot geometry (cubes, cylinders, triangle lists)",
+    ),
+    ChannelSpec::of::<Log>(topic::LOG, "operator messages and host log lines"),
+    ChannelSpec::of::<TeleopCycle>(
+        topic::TELEOP_CYCLE,
+        "per loop cycle: the guarded input (twist, gamma, insertion steps, enabled), the branch that ran and the motion status",
+    ),
+    ChannelSpec::of::<SessionInfo>(
+        topic::SESSION,
+        "session metadata: mode, start configuration, loop rate",
+    ),
 ];
 
-/// Foxglove `time`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-pub struct Time {
-    /// Seconds.
-    pub sec: u32,
-    /// Nanoseconds, < 1e9.
-    pub nsec: u32,
+schema_struct! {
+    /// Foxglove `time`.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+    pub struct Time {
+        /// Seconds.
+        pub sec: u32,
+        /// Nanoseconds, < 1e9.
+        pub nsec: u32,
+    }
 }
 
 impl Time {
@@ -227,37 +270,43 @@ impl Time {
     }
 }
 
-/// Foxglove `duration`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-pub struct FoxDuration {
-    /// Seconds.
-    pub sec: i32,
-    /// Nanoseconds.
-    pub nsec: u32,
+schema_struct! {
+    /// Foxglove `duration`.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+    pub struct FoxDuration {
+        /// Seconds.
+        pub sec: i32,
+        /// Nanoseconds.
+        pub nsec: u32,
+    }
 }
 
-/// Foxglove `Vector3`.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
-pub struct Vector3 {
-    /// x.
-    pub x: f64,
-    /// y.
-    pub y: f64,
-    /// z.
-    pub z: f64,
+schema_struct! {
+    /// Foxglove `Vector3`.
+    #[derive(Clone, Copy, Debug, PartialEq, Default)]
+    pub struct Vector3 {
+        /// x.
+        pub x: f64,
+        /// y.
+        pub y: f64,
+        /// z.
+        pub z: f64,
+    }
 }
 
-/// Foxglove `Quaternion`.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Quaternion {
-    /// x.
-    pub x: f64,
-    /// y.
-    pub y: f64,
-    /// z.
-    pub z: f64,
-    /// w.
-    pub w: f64,
+schema_struct! {
+    /// Foxglove `Quaternion`.
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    pub struct Quaternion {
+        /// x.
+        pub x: f64,
+        /// y.
+        pub y: f64,
+        /// z.
+        pub z: f64,
+        /// w.
+        pub w: f64,
+    }
 }
 
 impl Default for Quaternion {
@@ -271,13 +320,15 @@ impl Default for Quaternion {
     }
 }
 
-/// Foxglove `Pose`.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
-pub struct FoxPose {
-    /// Position (m).
-    pub position: Vector3,
-    /// Orientation.
-    pub orientation: Quaternion,
+schema_struct! {
+    /// Foxglove `Pose`.
+    #[derive(Clone, Copy, Debug, PartialEq, Default)]
+    pub struct FoxPose {
+        /// Position (m).
+        pub position: Vector3,
+        /// Orientation.
+        pub orientation: Quaternion,
+    }
 }
 
 impl FoxPose {
@@ -301,126 +352,144 @@ impl FoxPose {
     }
 }
 
-/// `foxglove.FrameTransform`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct FrameTransform {
-    /// Time.
-    pub timestamp: Time,
-    /// Parent frame.
-    pub parent_frame_id: String,
-    /// Child frame.
-    pub child_frame_id: String,
-    /// Translation of the child in the parent (m).
-    pub translation: Vector3,
-    /// Rotation of the child in the parent.
-    pub rotation: Quaternion,
+schema_struct! {
+    /// `foxglove.FrameTransform`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "foxglove.FrameTransform", "A transform between two reference frames in 3D space";
+    pub struct FrameTransform {
+        /// Time.
+        pub timestamp: Time,
+        /// Parent frame.
+        pub parent_frame_id: String,
+        /// Child frame.
+        pub child_frame_id: String,
+        /// Translation of the child in the parent (m).
+        pub translation: Vector3,
+        /// Rotation of the child in the parent.
+        pub rotation: Quaternion,
+    }
 }
 
-/// `foxglove.PoseInFrame`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PoseInFrame {
-    /// Time.
-    pub timestamp: Time,
-    /// Frame of the pose.
-    pub frame_id: String,
-    /// The pose.
-    pub pose: FoxPose,
+schema_struct! {
+    /// `foxglove.PoseInFrame`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "foxglove.PoseInFrame", "A timestamped pose for an object or reference frame in 3D space";
+    pub struct PoseInFrame {
+        /// Time.
+        pub timestamp: Time,
+        /// Frame of the pose.
+        pub frame_id: String,
+        /// The pose.
+        pub pose: FoxPose,
+    }
 }
 
-/// Foxglove `Color` (0..1).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Color {
-    /// Red.
-    pub r: f64,
-    /// Green.
-    pub g: f64,
-    /// Blue.
-    pub b: f64,
-    /// Alpha.
-    pub a: f64,
+schema_struct! {
+    /// Foxglove `Color` (0..1).
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    pub struct Color {
+        /// Red.
+        pub r: f64,
+        /// Green.
+        pub g: f64,
+        /// Blue.
+        pub b: f64,
+        /// Alpha.
+        pub a: f64,
+    }
 }
 
-/// Foxglove `CubePrimitive`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CubePrimitive {
-    /// Centre and orientation.
-    pub pose: FoxPose,
-    /// Size along each axis (m).
-    pub size: Vector3,
-    /// Colour.
-    pub color: Color,
+schema_struct! {
+    /// Foxglove `CubePrimitive`.
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct CubePrimitive {
+        /// Centre and orientation.
+        pub pose: FoxPose,
+        /// Size along each axis (m).
+        pub size: Vector3,
+        /// Colour.
+        pub color: Color,
+    }
 }
 
-/// Foxglove `CylinderPrimitive` (axis along z).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CylinderPrimitive {
-    /// Centre and orientation.
-    pub pose: FoxPose,
-    /// Bounding box size (m).
-    pub size: Vector3,
-    /// Bottom face diameter ratio (0..1).
-    pub bottom_scale: f64,
-    /// Top face diameter ratio (0..1).
-    pub top_scale: f64,
-    /// Colour.
-    pub color: Color,
+schema_struct! {
+    /// Foxglove `CylinderPrimitive` (axis along z).
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct CylinderPrimitive {
+        /// Centre and orientation.
+        pub pose: FoxPose,
+        /// Bounding box size (m).
+        pub size: Vector3,
+        /// Bottom face diameter ratio (0..1).
+        pub bottom_scale: f64,
+        /// Top face diameter ratio (0..1).
+        pub top_scale: f64,
+        /// Colour.
+        pub color: Color,
+    }
 }
 
-/// Foxglove `TriangleListPrimitive`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TriangleListPrimitive {
-    /// Origin of the points.
-    pub pose: FoxPose,
-    /// Vertices; every three form a triangle (or see `indices`).
-    pub points: Vec<Vector3>,
-    /// Colour of all triangles.
-    pub color: Color,
-    /// Per-vertex colours (empty = use `color`).
-    pub colors: Vec<Color>,
-    /// Indices into `points` (empty = consecutive).
-    pub indices: Vec<u32>,
+schema_struct! {
+    /// Foxglove `TriangleListPrimitive`.
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct TriangleListPrimitive {
+        /// Origin of the points.
+        pub pose: FoxPose,
+        /// Vertices; every three form a triangle (or see `indices`).
+        pub points: Vec<Vector3>,
+        /// Colour of all triangles.
+        pub color: Color,
+        /// Per-vertex colours (empty = use `color`).
+        pub colors: Vec<Color>,
+        /// Indices into `points` (empty = consecutive).
+        pub indices: Vec<u32>,
+    }
 }
 
-/// Foxglove `KeyValuePair`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct KeyValuePair {
-    /// Key.
-    pub key: String,
-    /// Value.
-    pub value: String,
+schema_struct! {
+    /// Foxglove `KeyValuePair`.
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct KeyValuePair {
+        /// Key.
+        pub key: String,
+        /// Value.
+        pub value: String,
+    }
 }
 
-/// Foxglove `SceneEntity` (the primitive kinds this host uses; the others are empty).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct SceneEntity {
-    /// Time.
-    pub timestamp: Time,
-    /// Frame of reference.
-    pub frame_id: String,
-    /// Entity id (replaces earlier entities with the same id).
-    pub id: String,
-    /// Lifetime (zero = until replaced).
-    pub lifetime: FoxDuration,
-    /// Follow `frame_id` as it moves.
-    pub frame_locked: bool,
-    /// Metadata.
-    pub metadata: Vec<KeyValuePair>,
-    /// Arrows (unused, empty).
-    pub arrows: Vec<Value>,
-    /// Cubes.
-    pub cubes: Vec<CubePrimitive>,
-    /// Spheres (unused, empty).
-    pub spheres: Vec<Value>,
-    /// Cylinders.
-    pub cylinders: Vec<CylinderPrimitive>,
-    /// Lines (unused, empty).
-    pub lines: Vec<Value>,
-    /// Triangle lists.
-    pub triangles: Vec<TriangleListPrimitive>,
-    /// Texts (unused, empty).
-    pub texts: Vec<Value>,
-    /// Models (unused, empty).
-    pub models: Vec<Value>,
+schema_struct! {
+    /// Foxglove `SceneEntity` (the primitive kinds this host uses; the others are empty).
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct SceneEntity {
+        /// Time.
+        pub timestamp: Time,
+        /// Frame of reference.
+        pub frame_id: String,
+        /// Entity id (replaces earlier entities with the same id).
+        pub id: String,
+        /// Lifetime (zero = until replaced).
+        pub lifetime: FoxDuration,
+        /// Follow `frame_id` as it moves.
+        pub frame_locked: bool,
+        /// Metadata.
+        pub metadata: Vec<KeyValuePair>,
+        /// Arrows (unused, empty).
+        pub arrows: Vec<Value>,
+        /// Cubes.
+        pub cubes: Vec<CubePrimitive>,
+        /// Spheres (unused, empty).
+        pub spheres: Vec<Value>,
+        /// Cylinders.
+        pub cylinders: Vec<CylinderPrimitive>,
+        /// Lines (unused, empty).
+        pub lines: Vec<Value>,
+        /// Triangle lists.
+        pub triangles: Vec<TriangleListPrimitive>,
+        /// Texts (unused, empty).
+        pub texts: Vec<Value>,
+        /// Models (unused, empty).
+        pub models: Vec<Value>,
+    }
 }
 
 impl SceneEntity {
@@ -445,25 +514,30 @@ impl SceneEntity {
     }
 }
 
-/// Foxglove `SceneEntityDeletion`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct SceneEntityDeletion {
-    /// Time.
-    pub timestamp: Time,
-    /// 0 = matching id, 1 = all.
-    #[serde(rename = "type")]
-    pub kind: u8,
-    /// Id (for kind 0).
-    pub id: String,
+schema_struct! {
+    /// Foxglove `SceneEntityDeletion`.
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct SceneEntityDeletion {
+        /// Time.
+        pub timestamp: Time,
+        /// 0 = matching id, 1 = all.
+        #[serde(rename = "type")]
+        pub kind: u8,
+        /// Id (for kind 0).
+        pub id: String,
+    }
 }
 
-/// `foxglove.SceneUpdate`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
-pub struct SceneUpdate {
-    /// Deletions.
-    pub deletions: Vec<SceneEntityDeletion>,
-    /// Entities to add or replace.
-    pub entities: Vec<SceneEntity>,
+schema_struct! {
+    /// `foxglove.SceneUpdate`.
+    #[derive(Clone, Debug, PartialEq, Default)]
+    message = "foxglove.SceneUpdate", "An update to the entities displayed in a 3D scene";
+    pub struct SceneUpdate {
+        /// Deletions.
+        pub deletions: Vec<SceneEntityDeletion>,
+        /// Entities to add or replace.
+        pub entities: Vec<SceneEntity>,
+    }
 }
 
 /// Foxglove log levels.
@@ -481,137 +555,162 @@ pub enum LogLevel {
     Fatal = 5,
 }
 
-/// `foxglove.Log`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Log {
-    /// Time.
-    pub timestamp: Time,
-    /// 1 debug, 2 info, 3 warning, 4 error, 5 fatal.
-    pub level: u8,
-    /// The message.
-    pub message: String,
-    /// Source name.
-    pub name: String,
-    /// Source file.
-    pub file: String,
-    /// Source line.
-    pub line: u32,
+schema_struct! {
+    /// `foxglove.Log`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "foxglove.Log", "A log message";
+    pub struct Log {
+        /// Time.
+        pub timestamp: Time,
+        /// 1 debug, 2 info, 3 warning, 4 error, 5 fatal.
+        pub level: u8,
+        /// The message.
+        pub message: String,
+        /// Source name.
+        pub name: String,
+        /// Source file.
+        pub file: String,
+        /// Source line.
+        pub line: u32,
+    }
 }
 
-/// `ctbot.JointState`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct JointState {
-    /// Time.
-    pub timestamp: Time,
-    /// q1..q7 (m for prismatic, rad for revolute).
-    pub q: Vec<f64>,
+schema_struct! {
+    /// `ctbot.JointState`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.JointState", "Joint positions q1..q7 (m for prismatic, rad for revolute joints)";
+    pub struct JointState {
+        /// Time.
+        pub timestamp: Time,
+        /// q1..q7 (m for prismatic, rad for revolute).
+        pub q: Vec<f64>,
+    }
 }
 
-/// `ctbot.MotorCounts`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct MotorCounts {
-    /// Time.
-    pub timestamp: Time,
-    /// Encoder counts m1..m7.
-    pub counts: Vec<i64>,
+schema_struct! {
+    /// `ctbot.MotorCounts`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.MotorCounts", "Encoder counts of actuators m1..m7";
+    pub struct MotorCounts {
+        /// Time.
+        pub timestamp: Time,
+        /// Encoder counts m1..m7.
+        pub counts: Vec<i64>,
+    }
 }
 
-/// One closest-distance pair.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct DistancePair {
-    /// First body (e.g. "arm_tube").
-    pub a: String,
-    /// Second body (e.g. "bore").
-    pub b: String,
-    /// Distance (m), negative = penetration.
-    pub distance_m: f64,
+schema_struct! {
+    /// One closest-distance pair.
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct DistancePair {
+        /// First body (e.g. "arm_tube").
+        pub a: String,
+        /// Second body (e.g. "bore").
+        pub b: String,
+        /// Distance (m), negative = penetration.
+        pub distance_m: f64,
+    }
 }
 
-/// `ctbot.CollisionDistances`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CollisionDistances {
-    /// Time.
-    pub timestamp: Time,
-    /// Per pair.
-    pub pairs: Vec<DistancePair>,
-    /// Smallest distance (m).
-    pub min_distance_m: f64,
-    /// Speed scale applied by the collision gate (0..1).
-    pub scale: f64,
+schema_struct! {
+    /// `ctbot.CollisionDistances`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.CollisionDistances", "Closest distances between robot bodies and the scene";
+    pub struct CollisionDistances {
+        /// Time.
+        pub timestamp: Time,
+        /// Per pair.
+        pub pairs: Vec<DistancePair>,
+        /// Smallest distance (m).
+        pub min_distance_m: f64,
+        /// Speed scale applied by the collision gate (0..1).
+        pub scale: f64,
+    }
 }
 
-/// `ctbot.Fault`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Fault {
-    /// Time.
-    pub timestamp: Time,
-    /// Who raised it: "board", "link", "input", "teleop", "collision".
-    pub source: String,
-    /// Machine-readable code.
-    pub code: String,
-    /// Why, for a person.
-    pub reason: String,
-    /// Whether it is latched.
-    pub latched: bool,
+schema_struct! {
+    /// `ctbot.Fault`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.Fault", "A fault with its source and reason";
+    pub struct Fault {
+        /// Time.
+        pub timestamp: Time,
+        /// Who raised it: "board", "link", "input", "teleop", "collision".
+        pub source: String,
+        /// Machine-readable code.
+        pub code: String,
+        /// Why, for a person.
+        pub reason: String,
+        /// Whether it is latched.
+        pub latched: bool,
+    }
 }
 
-/// `ctbot.TeleopCycle`: the loop's guarded input and outcome of one cycle.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TeleopCycle {
-    /// Time.
-    pub timestamp: Time,
-    /// Cycle index since the session start.
-    pub cycle: u64,
-    /// `[vx vy vz wx wy wz]` (m/s, rad/s) before gamma.
-    pub twist: [f64; 6],
-    /// Gamma.
-    pub gamma: f64,
-    /// Net insertion steps (+ insert, - retract).
-    pub insert_steps: i32,
-    /// Whether motion was enabled (armed, deadman held, no inhibit).
-    pub enabled: bool,
-    /// Which branch produced the command: `follow` (not armed), `teleop` (the law) or
-    /// `joint_move` (a joint-space move).
-    pub branch: String,
-    /// Motion status label (e.g. `FOLLOWING`).
-    pub status: String,
-    /// Speed scale applied (0..1).
-    pub scale: f64,
+schema_struct! {
+    /// `ctbot.TeleopCycle`: the loop's guarded input and outcome of one cycle.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.TeleopCycle", "Input and outcome of one teleoperation cycle";
+    pub struct TeleopCycle {
+        /// Time.
+        pub timestamp: Time,
+        /// Cycle index since the session start.
+        pub cycle: u64,
+        /// `[vx vy vz wx wy wz]` (m/s, rad/s) before gamma.
+        pub twist: [f64; 6],
+        /// Gamma.
+        pub gamma: f64,
+        /// Net insertion steps (+ insert, - retract).
+        pub insert_steps: i32,
+        /// Whether motion was enabled (armed, deadman held, no inhibit).
+        pub enabled: bool,
+        /// Which branch produced the command: `follow` (not armed), `teleop` (the law) or
+        /// `joint_move` (a joint-space move).
+        pub branch: String,
+        /// Motion status label (e.g. `FOLLOWING`).
+        pub status: String,
+        /// Speed scale applied (0..1).
+        pub scale: f64,
+    }
 }
 
-/// `ctbot.SessionInfo`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct SessionInfo {
-    /// Time.
-    pub timestamp: Time,
-    /// `sim`, `robot`, `mirror` or `replay`.
-    pub mode: String,
-    /// Commanded configuration at the start of teleoperation.
-    pub start_q: [f64; 7],
-    /// Loop rate (Hz).
-    pub rate_hz: f64,
-    /// Collision margin (m).
-    pub margin_m: f64,
-    /// Robot base pose in the scene (bore/patient) frame.
-    pub base_pose: FoxPose,
+schema_struct! {
+    /// `ctbot.SessionInfo`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.SessionInfo", "Session metadata";
+    pub struct SessionInfo {
+        /// Time.
+        pub timestamp: Time,
+        /// `sim`, `robot`, `mirror` or `replay`.
+        pub mode: String,
+        /// Commanded configuration at the start of teleoperation.
+        pub start_q: [f64; 7],
+        /// Loop rate (Hz).
+        pub rate_hz: f64,
+        /// Collision margin (m).
+        pub margin_m: f64,
+        /// Robot base pose in the scene (bore/patient) frame.
+        pub base_pose: FoxPose,
+    }
 }
 
-/// `ctbot.LoopTiming`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LoopTiming {
-    /// Time.
-    pub timestamp: Time,
-    /// Iteration index.
-    pub iteration: u64,
-    /// Measured period since the previous iteration (us).
-    pub period_us: f64,
-    /// Compute time of this iteration (us).
-    pub compute_us: f64,
-    /// Overruns so far.
-    pub overruns: u64,
-    /// Loop records the recorder thread did not get so far (its queue was full).
-    #[serde(default)]
-    pub dropped_records: u64,
+schema_struct! {
+    /// `ctbot.LoopTiming`.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.LoopTiming", "Timing of the teleoperation loop";
+    pub struct LoopTiming {
+        /// Time.
+        pub timestamp: Time,
+        /// Iteration index.
+        pub iteration: u64,
+        /// Measured period since the previous iteration (us).
+        pub period_us: f64,
+        /// Compute time of this iteration (us).
+        pub compute_us: f64,
+        /// Overruns so far.
+        pub overruns: u64,
+        /// Loop records the recorder thread did not get so far (its queue was full).
+        pub dropped_records: u64,
+    }
 }
 
 /// Which joint/motor stream.
@@ -621,160 +720,6 @@ pub enum Stream {
     Commanded,
     /// What the board measures.
     Measured,
-}
-
-fn s_time() -> Value {
-    json!({"type": "object", "title": "time", "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}})
-}
-
-fn s_vec3() -> Value {
-    json!({"type": "object", "properties": {
-        "x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}})
-}
-
-fn s_quat() -> Value {
-    json!({"type": "object", "properties": {
-        "x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}}})
-}
-
-fn s_pose() -> Value {
-    json!({"type": "object", "properties": {"position": s_vec3(), "orientation": s_quat()}})
-}
-
-fn s_color() -> Value {
-    json!({"type": "object", "properties": {
-        "r": {"type": "number"}, "g": {"type": "number"}, "b": {"type": "number"}, "a": {"type": "number"}}})
-}
-
-fn s_object(title: &str, description: &str, props: Value) -> Value {
-    json!({"title": title, "description": description, "$comment": "Generated by ctbot",
-        "type": "object", "properties": props})
-}
-
-fn number_array() -> Value {
-    json!({"type": "array", "items": {"type": "number"}})
-}
-
-/// The JSON Schema text of a schema name in [`CHANNELS`].
-pub fn schema_json(name: &str) -> Option<Value> {
-    let any_array = json!({"type": "array", "items": {"type": "object"}});
-    Some(match name {
-        "foxglove.FrameTransform" => s_object(
-            "foxglove.FrameTransform",
-            "A transform between two reference frames in 3D space",
-            json!({"timestamp": s_time(), "parent_frame_id": {"type": "string"},
-                "child_frame_id": {"type": "string"}, "translation": s_vec3(), "rotation": s_quat()}),
-        ),
-        "foxglove.PoseInFrame" => s_object(
-            "foxglove.PoseInFrame",
-            "A timestamped pose for an object or reference frame in 3D space",
-            json!({"timestamp": s_time(), "frame_id": {"type": "string"}, "pose": s_pose()}),
-        ),
-        "foxglove.Log" => s_object(
-            "foxglove.Log",
-            "A log message",
-            json!({"timestamp": s_time(),
-                "level": {"type": "integer", "oneOf": [
-                    {"title": "UNKNOWN", "const": 0}, {"title": "DEBUG", "const": 1},
-                    {"title": "INFO", "const": 2}, {"title": "WARNING", "const": 3},
-                    {"title": "ERROR", "const": 4}, {"title": "FATAL", "const": 5}]},
-                "message": {"type": "string"}, "name": {"type": "string"},
-                "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0}}),
-        ),
-        "foxglove.SceneUpdate" => {
-            let cube = json!({"type": "object", "properties": {"pose": s_pose(), "size": s_vec3(), "color": s_color()}});
-            let cylinder = json!({"type": "object", "properties": {"pose": s_pose(), "size": s_vec3(),
-                "bottom_scale": {"type": "number"}, "top_scale": {"type": "number"}, "color": s_color()}});
-            let triangles = json!({"type": "object", "properties": {"pose": s_pose(),
-                "points": {"type": "array", "items": s_vec3()}, "color": s_color(),
-                "colors": {"type": "array", "items": s_color()},
-                "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}}}});
-            let entity = json!({"type": "object", "properties": {
-                "timestamp": s_time(), "frame_id": {"type": "string"}, "id": {"type": "string"},
-                "lifetime": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0}}},
-                "frame_locked": {"type": "boolean"},
-                "metadata": {"type": "array", "items": {"type": "object", "properties": {
-                    "key": {"type": "string"}, "value": {"type": "string"}}}},
-                "arrows": any_array, "cubes": {"type": "array", "items": cube},
-                "spheres": any_array, "cylinders": {"type": "array", "items": cylinder},
-                "lines": any_array, "triangles": {"type": "array", "items": triangles},
-                "texts": any_array, "models": any_array}});
-            let deletion = json!({"type": "object", "properties": {"timestamp": s_time(),
-                "type": {"type": "integer", "oneOf": [{"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}]},
-                "id": {"type": "string"}}});
-            s_object(
-                "foxglove.SceneUpdate",
-                "An update to the entities displayed in a 3D scene",
-                json!({"deletions": {"type": "array", "items": deletion},
-                    "entities": {"type": "array", "items": entity}}),
-            )
-        }
-        "ctbot.InputReading" => s_object(
-            "ctbot.InputReading",
-            "Input device state: axes [x, y, z, rx, ry, rz] normalised to about [-1, 1]",
-            json!({"axes": number_array(), "buttons": {"type": "integer", "minimum": 0},
-                "t": {"type": "number"}, "connected": {"type": "boolean"}}),
-        ),
-        "ctbot.InputEvent" => s_object(
-            "ctbot.InputEvent",
-            "Input event; kind is motion, button_press, button_release, key_down, key_up or disconnected",
-            json!({"kind": {"type": "string"}, "axes": number_array(),
-                "period_ms": {"type": ["integer", "null"]}, "button": {"type": "integer"},
-                "action": {"type": "string"}, "reason": {"type": "string"}}),
-        ),
-        "ctbot.JointState" => s_object(
-            "ctbot.JointState",
-            "Joint positions q1..q7 (m for prismatic, rad for revolute joints)",
-            json!({"timestamp": s_time(), "q": number_array()}),
-        ),
-        "ctbot.MotorCounts" => s_object(
-            "ctbot.MotorCounts",
-            "Encoder counts of actuators m1..m7",
-            json!({"timestamp": s_time(), "counts": {"type": "array", "items": {"type": "integer"}}}),
-        ),
-        "ctbot.CollisionDistances" => s_object(
-            "ctbot.CollisionDistances",
-            "Closest distances between robot bodies and the scene",
-            json!({"timestamp": s_time(), "pairs": {"type": "array", "items": {"type": "object", "properties": {
-                    "a": {"type": "string"}, "b": {"type": "string"}, "distance_m": {"type": "number"}}}},
-                "min_distance_m": {"type": "number"}, "scale": {"type": "number"}}),
-        ),
-        "ctbot.Fault" => s_object(
-            "ctbot.Fault",
-            "A fault with its source and reason",
-            json!({"timestamp": s_time(), "source": {"type": "string"}, "code": {"type": "string"},
-                "reason": {"type": "string"}, "latched": {"type": "boolean"}}),
-        ),
-        "ctbot.BoardStatus" => json!({"title": "ctbot.BoardStatus",
-            "description": "Status message of the board daemon", "type": "object"}),
-        "ctbot.LoopTiming" => s_object(
-            "ctbot.LoopTiming",
-            "Timing of the teleoperation loop",
-            json!({"timestamp": s_time(), "iteration": {"type": "integer", "minimum": 0},
-                "period_us": {"type": "number"}, "compute_us": {"type": "number"},
-                "overruns": {"type": "integer", "minimum": 0},
-                "dropped_records": {"type": "integer", "minimum": 0}}),
-        ),
-        "ctbot.TeleopCycle" => s_object(
-            "ctbot.TeleopCycle",
-            "Input and outcome of one teleoperation cycle",
-            json!({"timestamp": s_time(), "cycle": {"type": "integer", "minimum": 0},
-                "twist": number_array(), "gamma": {"type": "number"},
-                "insert_steps": {"type": "integer"}, "enabled": {"type": "boolean"},
-                "branch": {"type": "string", "enum": ["follow", "teleop", "joint_move"]},
-                "status": {"type": "string"}, "scale": {"type": "number"}}),
-        ),
-        "ctbot.SessionInfo" => s_object(
-            "ctbot.SessionInfo",
-            "Session metadata",
-            json!({"timestamp": s_time(), "mode": {"type": "string"}, "start_q": number_array(),
-                "rate_hz": {"type": "number"}, "margin_m": {"type": "number"},
-                "base_pose": {"type": "object"}}),
-        ),
-        _ => return None,
-    })
 }
 
 /// The JSON form of an input event on `/input/event` (flat, with a `kind` tag).
@@ -860,7 +805,7 @@ impl Recorder {
             .map_err(mcap_err)?;
         let mut channels = BTreeMap::new();
         for spec in CHANNELS {
-            let schema = schema_json(spec.schema_name).unwrap_or_else(|| json!({"type": "object"}));
+            let schema = (spec.schema)();
             let schema_id = writer
                 .add_schema(
                     spec.schema_name,
@@ -1180,6 +1125,42 @@ pub struct RecordingData {
 }
 
 impl RecordingData {
+    /// The messages of `topic` decoded as `T` (e.g. `decode::<SessionInfo>(topic::SESSION)`);
+    /// a channel whose schema is not `T`'s is refused. An absent topic gives no messages.
+    pub fn decode<T: Message + DeserializeOwned>(
+        &self,
+        topic: &str,
+    ) -> Result<Vec<(u64, T)>, RecordError> {
+        let Some(series) = self.channels.get(topic) else {
+            return Ok(Vec::new());
+        };
+        if series.schema_name != T::SCHEMA_NAME {
+            return Err(RecordError::Decode {
+                topic: topic.into(),
+                index: 0,
+                message: format!(
+                    "the channel's schema is {}, not {}",
+                    series.schema_name,
+                    T::SCHEMA_NAME
+                ),
+            });
+        }
+        series
+            .messages
+            .iter()
+            .enumerate()
+            .map(|(index, (t, v))| {
+                T::deserialize(v)
+                    .map(|m| (*t, m))
+                    .map_err(|e| RecordError::Decode {
+                        topic: topic.into(),
+                        index,
+                        message: e.to_string(),
+                    })
+            })
+            .collect()
+    }
+
     /// Messages of a topic (empty if absent).
     pub fn messages(&self, topic: &str) -> &[(u64, Value)] {
         self.channels
@@ -1260,12 +1241,62 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_channel_has_a_schema() {
+    fn every_channel_schema_is_derived_from_its_type() {
         for c in CHANNELS {
-            let s = schema_json(c.schema_name).expect(c.schema_name);
+            let s = (c.schema)();
             assert_eq!(s["title"], c.schema_name);
+            assert_eq!(s["type"], "object");
         }
-        assert!(schema_json("nope").is_none());
+        // Fields, their types and their doc comments come from the struct.
+        let s = LoopTiming::schema();
+        assert_eq!(s["properties"]["compute_us"]["type"], "number");
+        assert_eq!(s["properties"]["overruns"]["minimum"], 0);
+        assert_eq!(
+            s["properties"]["compute_us"]["description"],
+            "Compute time of this iteration (us)."
+        );
+        assert_eq!(
+            JointState::schema()["properties"]["timestamp"]["properties"]["nsec"]["type"],
+            "integer"
+        );
+        // A renamed field is named as in the JSON.
+        let d = SceneEntityDeletion::schema();
+        assert!(d["properties"].get("type").is_some() && d["properties"].get("kind").is_none());
+        assert_eq!(
+            SessionInfo::schema()["properties"]["start_q"]["maxItems"],
+            7
+        );
+    }
+
+    #[test]
+    fn typed_decode_checks_the_schema() {
+        let mut data = RecordingData::default();
+        let msg = JointState {
+            timestamp: Time::from_ns(5),
+            q: vec![0.1; 7],
+        };
+        data.channels.insert(
+            topic::JOINTS_COMMANDED.into(),
+            Series {
+                schema_name: "ctbot.JointState".into(),
+                schema_encoding: "jsonschema".into(),
+                message_encoding: "json".into(),
+                messages: vec![(5, serde_json::to_value(&msg).expect("json"))],
+            },
+        );
+        let got = data
+            .decode::<JointState>(topic::JOINTS_COMMANDED)
+            .expect("decodes");
+        assert_eq!(got, vec![(5, msg)]);
+        let e = data
+            .decode::<SessionInfo>(topic::JOINTS_COMMANDED)
+            .expect_err("wrong type");
+        assert!(e.to_string().contains("not ctbot.SessionInfo"), "{e}");
+        assert!(
+            data.decode::<Fault>(topic::FAULTS)
+                .expect("absent")
+                .is_empty()
+        );
     }
 
     #[test]

@@ -31,17 +31,20 @@ pub const N_AXES: usize = 6;
 /// Names of the axes, in reading order.
 pub const AXIS_NAMES: [&str; N_AXES] = ["x", "y", "z", "rx", "ry", "rz"];
 
-/// The latest state of an input device.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct InputReading {
-    /// `[x, y, z, rx, ry, rz]`, normalised to about [-1, 1] (full-scale deflection = 1).
-    pub axes: [f64; N_AXES],
-    /// Buttons held, bit `n` = button `n` (device numbering, 0-based).
-    pub buttons: u32,
-    /// Time of the last change of this state (seconds, the caller's clock).
-    pub t: f64,
-    /// False once the device is gone (unplugged, daemon closed the socket).
-    pub connected: bool,
+crate::schema_struct! {
+    /// The latest state of an input device.
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    message = "ctbot.InputReading", "Input device state: axes [x, y, z, rx, ry, rz] normalised to about [-1, 1]";
+    pub struct InputReading {
+        /// `[x, y, z, rx, ry, rz]`, normalised to about [-1, 1] (full-scale deflection = 1).
+        pub axes: [f64; N_AXES],
+        /// Buttons held, bit `n` = button `n` (device numbering, 0-based).
+        pub buttons: u32,
+        /// Time of the last change of this state (seconds, the caller's clock).
+        pub t: f64,
+        /// False once the device is gone (unplugged, daemon closed the socket).
+        pub connected: bool,
+    }
 }
 
 impl Default for InputReading {

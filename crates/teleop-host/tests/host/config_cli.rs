@@ -124,3 +124,65 @@ fn record_input_from_a_spacenavd_session() {
             .any(|e| matches!(e.event, InputEvent::KeyDown(KeyAction::Stop)))
     );
 }
+
+#[test]
+fn workspace_help_and_version_exit_zero() {
+    for flag in ["--help", "--version"] {
+        let out = ctbot().args(["workspace", flag]).output().expect("run");
+        assert!(
+            out.status.success(),
+            "{flag}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains("ctbot"), "{flag}: {text}");
+        assert!(!String::from_utf8_lossy(&out.stderr).contains("Error"));
+    }
+    let out = ctbot().args(["workspace", "--help"]).output().expect("run");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("--config"));
+    // A bad flag is still an error.
+    let out = ctbot()
+        .args(["workspace", "--bogus"])
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+}
+
+#[test]
+fn workspace_honours_its_own_config_file() {
+    let dir = temp_dir("ws");
+    let scene = dir.join("scene.toml");
+    let mesh = dir.join("no-such-body.stl");
+    std::fs::write(
+        &scene,
+        format!(
+            "[scene.patient]\nkind = \"mesh\"\npath = \"{}\"\n",
+            mesh.display()
+        ),
+    )
+    .expect("write");
+    let out = ctbot()
+        .args(["workspace", "-n", "10", "--config"])
+        .arg(&scene)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .output()
+        .expect("run");
+    // The analysis read the scene file: it asks for the patient mesh of that file.
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no-such-body.stl"), "{err}");
+    // ctbot's own flags before the subcommand are refused, not silently applied.
+    let out = ctbot()
+        .arg("--config")
+        .arg(&scene)
+        .args(["workspace", "-n", "10"])
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("after `workspace`"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
