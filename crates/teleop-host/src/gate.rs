@@ -15,6 +15,10 @@ use std::sync::Arc;
 pub struct SceneGate {
     scene: Arc<Scene>,
     margin: f64,
+    /// The last configurations checked and their clearances: the loop asks for the
+    /// clearance of the configuration it commanded in the previous cycle again, and a
+    /// query is deterministic in `q`, so it is answered from here.
+    last: [Option<(JointVector, Clearance)>; 2],
     /// Checks done (for the benchmark and the status line).
     pub checks: u64,
 }
@@ -25,6 +29,7 @@ impl SceneGate {
         Self {
             scene,
             margin,
+            last: [None, None],
             checks: 0,
         }
     }
@@ -50,6 +55,17 @@ impl SceneGate {
 
 impl Gate for SceneGate {
     fn clearance(&mut self, q: &JointVector) -> Clearance {
+        if let Some((_, c)) = self.last.iter().flatten().find(|(lq, _)| lq == q) {
+            return *c;
+        }
+        let c = self.query(q);
+        self.last = [Some((*q, c)), self.last[0]];
+        c
+    }
+}
+
+impl SceneGate {
+    fn query(&mut self, q: &JointVector) -> Clearance {
         self.checks += 1;
         let d = self.scene.min_distance(q);
         let hit = self.scene.check(q, self.margin);
@@ -76,5 +92,33 @@ impl Gate for SceneGate {
             pair: Some(pair),
             needle_depth: needle.tip_inside_skin.then_some(needle.depth),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use collision::PatientConfig;
+    use collision::scene::SceneConfig;
+
+    #[test]
+    fn a_repeated_configuration_is_answered_without_a_new_query() {
+        let cfg = SceneConfig {
+            patient: PatientConfig::None,
+            ..SceneConfig::default()
+        };
+        let mut gate = SceneGate::new(Arc::new(Scene::new(&cfg).expect("scene")), 0.002);
+        let a = JointVector::zeros();
+        let mut b = a;
+        b[0] = 0.01;
+        let ca = gate.clearance(&a);
+        let cb = gate.clearance(&b);
+        assert_eq!(gate.checks, 2);
+        assert_eq!(gate.clearance(&a), ca);
+        assert_eq!(gate.clearance(&b), cb);
+        assert_eq!(gate.checks, 2);
+        // The answers are the queries' answers.
+        let mut fresh = SceneGate::new(gate.scene.clone(), 0.002);
+        assert_eq!(fresh.clearance(&b), cb);
     }
 }

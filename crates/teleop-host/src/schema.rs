@@ -1,11 +1,11 @@
 //! JSON Schemas derived from the Rust types of the recorded messages: one definition per
-//! message gives its fields, its serde form and its schema ([`schema_struct!`]); the
+//! message gives its fields, its serde form and its schema ([`crate::schema_struct!`]); the
 //! channel list of a recording ([`crate::recording::CHANNELS`]) takes the schemas from
 //! the types.
 
 use serde_json::{Value, json};
 
-/// A JSON Schema derived from a Rust type (see [`schema_struct!`]).
+/// A JSON Schema derived from a Rust type (see [`crate::schema_struct!`]).
 pub trait JsonSchema {
     /// The schema of the type's JSON form.
     fn schema() -> Value;
