@@ -413,6 +413,14 @@ fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
     }
 }
 
+fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if finite(key, v)? >= 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("must be >= 0, got {v}")))
+    }
+}
+
 fn in_unit_interval(key: &str, v: f64) -> Result<(), ConfigError> {
     let v = finite(key, v)?;
     if v > 0.0 && v <= 1.0 {
@@ -483,18 +491,8 @@ impl Config {
         }
         positive("limits.mirror_divergence_m", l.mirror_divergence_m)?;
         let c = &l.collision;
-        if finite("limits.collision.margin_m", c.margin_m)? < 0.0 {
-            return Err(invalid(
-                "limits.collision.margin_m",
-                format!("must be >= 0, got {}", c.margin_m),
-            ));
-        }
-        if finite("limits.collision.stop_distance_m", c.stop_distance_m)? < 0.0 {
-            return Err(invalid(
-                "limits.collision.stop_distance_m",
-                format!("must be >= 0, got {}", c.stop_distance_m),
-            ));
-        }
+        non_negative("limits.collision.margin_m", c.margin_m)?;
+        non_negative("limits.collision.stop_distance_m", c.stop_distance_m)?;
         if finite("limits.collision.slow_distance_m", c.slow_distance_m)? <= c.stop_distance_m {
             return Err(invalid(
                 "limits.collision.slow_distance_m",
@@ -1198,6 +1196,26 @@ mod tests {
                 &["limits.angular_speed_max_rad_s=-1"],
                 "limits.angular_speed_max_rad_s",
                 "must be > 0",
+            ),
+            (
+                &["limits.collision.margin_m=-0.001"],
+                "limits.collision.margin_m",
+                "must be >= 0, got -0.001",
+            ),
+            (
+                &["limits.collision.slow_distance_m=0.001"],
+                "limits.collision.slow_distance_m",
+                "must be > limits.collision.stop_distance_m (0.002), got 0.001",
+            ),
+            (
+                &["limits.joint_move_speed=[0.01, 0.01, 0.1, 0, 0.1, 0.1, 0.01]"],
+                "limits.joint_move_speed[3]",
+                "must be > 0, got 0",
+            ),
+            (
+                &["limits.mirror_divergence_m=0"],
+                "limits.mirror_divergence_m",
+                "must be > 0, got 0",
             ),
             (
                 &["limits.gamma_min=0"],
