@@ -10,7 +10,6 @@ use teleop_host::input::keyboard::KeyboardSource;
 use teleop_host::input::script::ScriptRecorder;
 use teleop_host::input::spacenav::SpacenavClient;
 use teleop_host::input::{InputEvent, InputSource, KeyAction};
-use teleop_host::logger::mm as fmt_mm;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -369,14 +368,6 @@ fn record_input(
     Ok(())
 }
 
-/// `p50 X ms, p99 Y ms`, or "none (no setpoint acknowledged)".
-fn latency_text(r: &teleop_host::session::SessionReport) -> String {
-    match (r.latency_p50(), r.latency_p99()) {
-        (Some(a), Some(b)) => format!("p50 {:.2} ms, p99 {:.2} ms", a * 1e3, b * 1e3),
-        _ => "none (no setpoint acknowledged)".into(),
-    }
-}
-
 fn cli_config(path: &Option<PathBuf>, set: &[String]) -> Result<Config> {
     load_config(path.as_deref(), set).map_err(|e| anyhow::anyhow!("{e}"))
 }
@@ -441,10 +432,7 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
     if let Some(d) = o.pilot.depth {
         println!("  depth reached     {:.1} mm below the skin", mm(d));
     }
-    match &o.session.min_clearance {
-        Some((c, pair)) => println!("  path clearance    {} mm (closest: {pair})", fmt_mm(*c)),
-        None => println!("  path clearance    none (the loop never commanded)"),
-    }
+    println!("  path clearance    {}", o.session.clearance_text());
     println!(
         "  time              {:.1} s session ({} cycles at 400 Hz, {} late), {:.1} s setup",
         o.session.duration, o.session.cycles, o.session.overruns, o.setup_s
@@ -453,7 +441,7 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
         "  loop compute      mean {:.0} us, max {:.0} us; link latency {}",
         o.session.mean_compute_us,
         o.session.max_compute_us,
-        latency_text(&o.session)
+        o.session.latency_text()
     );
     if o.session.dropped_records > 0 {
         println!(
@@ -578,11 +566,8 @@ fn teleop(
         r.duration,
         r.cycles,
         r.overruns,
-        match &r.min_clearance {
-            Some((c, pair)) => format!("{} mm ({pair})", fmt_mm(*c)),
-            None => "none (the loop never commanded)".into(),
-        },
-        latency_text(&r)
+        r.clearance_text(),
+        r.latency_text()
     );
     if r.dropped_records > 0 {
         println!(

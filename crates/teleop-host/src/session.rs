@@ -106,6 +106,22 @@ impl SessionReport {
     pub fn latency_p99(&self) -> Option<f64> {
         percentile(&self.latencies, 0.99)
     }
+
+    /// `p50 X ms, p99 Y ms` for a person, or "none (no setpoint acknowledged)".
+    pub fn latency_text(&self) -> String {
+        match (self.latency_p50(), self.latency_p99()) {
+            (Some(a), Some(b)) => format!("p50 {:.2} ms, p99 {:.2} ms", a * 1e3, b * 1e3),
+            _ => "none (no setpoint acknowledged)".into(),
+        }
+    }
+
+    /// `X mm (pair)` for a person, or "none (the loop never commanded)".
+    pub fn clearance_text(&self) -> String {
+        match &self.min_clearance {
+            Some((d, pair)) => format!("{} mm ({pair})", crate::logger::mm(*d)),
+            None => "none (the loop never commanded)".into(),
+        }
+    }
 }
 
 /// Runs a session until the driver finishes, `max_duration` passes or `stop` is set (or
@@ -213,4 +229,23 @@ pub fn run(
     report.board_state = host.last_status().map(|s| s.state);
     report.board_fault = host.last_status().map(|s| s.fault);
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_session_without_samples_reads_none_not_inf_or_nan() {
+        let r = SessionReport::default();
+        assert_eq!(r.latency_text(), "none (no setpoint acknowledged)");
+        assert_eq!(r.clearance_text(), "none (the loop never commanded)");
+        let r = SessionReport {
+            latencies: vec![0.004, 0.002, 0.003],
+            min_clearance: Some((-0.0, "needle - ribs".into())),
+            ..SessionReport::default()
+        };
+        assert_eq!(r.latency_text(), "p50 3.00 ms, p99 4.00 ms");
+        assert_eq!(r.clearance_text(), "0.0 mm (needle - ribs)");
+    }
 }
