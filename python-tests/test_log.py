@@ -17,6 +17,7 @@ def sample(tmp_path_factory):
 def test_channels_and_counts(sample):
     log = ctbot.read_log(sample)
     assert log.truncated is None
+    assert log.session["mode"] == "sim" and log.session["start_q"] == [0.0] * 7
     assert set(log.topics) == set(EXPECTED_COUNTS)
     for topic, n in EXPECTED_COUNTS.items():
         assert len(log[topic]) == n, topic

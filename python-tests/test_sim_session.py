@@ -84,6 +84,15 @@ def test_scene_geometry_for_foxglove(session):
     assert ("bore", "base") in frames and ("base", "needle_tip") in frames
 
 
+def test_read_log_decodes_the_session_info(session):
+    log = ctbot.read_log(session)
+    info = log.session
+    assert info["mode"] == "sim"
+    assert len(info["start_q"]) == 7
+    assert info["rate_hz"] == 400.0
+    assert info["margin_m"] == 0.002
+
+
 def test_read_log_sees_the_motion(session):
     log = ctbot.read_log(session)
     cmd = log["/joints/commanded"].field("q")

@@ -151,6 +151,7 @@ impl LogChannel {
 pub struct Log {
     channels: BTreeMap<String, Py<LogChannel>>,
     truncated: Option<String>,
+    session: Option<Value>,
 }
 
 #[pymethods]
@@ -159,6 +160,13 @@ impl Log {
     #[getter]
     fn topics(&self) -> Vec<String> {
         self.channels.keys().cloned().collect()
+    }
+
+    /// The session's metadata (`/session/info`, decoded as the host's `SessionInfo`:
+    /// mode, start_q, rate_hz, margin_m, base_pose), or None when the file has none.
+    #[getter]
+    fn session<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
+        self.session.as_ref().map(|v| to_py(py, v)).transpose()
     }
 
     /// Why the file ended early (a killed writer), or None for a complete file.
@@ -201,6 +209,16 @@ pub fn read_log(py: Python<'_>, path: PathBuf) -> PyResult<Log> {
     let data = py
         .detach(|| teleop_host::recording::read_recording(&path))
         .map_err(|e| LogError::new_err(e.to_string()))?;
+    use teleop_host::recording::{SessionInfo, topic};
+    // The typed reader checks the channel's schema and every field.
+    let session = data
+        .decode::<SessionInfo>(topic::SESSION)
+        .map_err(|e| LogError::new_err(e.to_string()))?
+        .into_iter()
+        .next()
+        .map(|(_, s)| serde_json::to_value(s))
+        .transpose()
+        .map_err(|e| LogError::new_err(e.to_string()))?;
     let mut channels = BTreeMap::new();
     for (topic, series) in data.channels {
         let ch = LogChannel {
@@ -213,5 +231,6 @@ pub fn read_log(py: Python<'_>, path: PathBuf) -> PyResult<Log> {
     Ok(Log {
         channels,
         truncated: data.truncated,
+        session,
     })
 }
