@@ -5,12 +5,15 @@
 //! - [`input`]: device-independent readings and events, the spacenavd socket client, HID
 //!   report parsing for SpaceMouse devices, the terminal keyboard, scripted input and its
 //!   recorder, and the [`input::InputGuard`] that turns raw input into gated motion.
-//! - [`config`]: the one TOML file of the host, validated with messages naming the key.
+//! - [`config`]: the one TOML file of the host, validated with messages naming the key;
+//!   [`settings`]: the runtime settings resolved from it, in one place.
 //! - [`recording`]: the MCAP session recorder (Foxglove well-known schemas, JSON
-//!   encoding) and a reader for replay and tests.
+//!   encoding; one type per message, its schema derived by [`schema`]) and a typed reader.
+//! - [`teleop`]: the loop law; [`gate`]: the collision scene as its gate; [`cycle`]: one
+//!   host cycle as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
+//!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay).
 //!
-//! The 400 Hz teleoperation loop, the board link, the simulation and the modes are built
-//! on these modules (see `docs/TELEOP.md`).
+//! See `docs/TELEOP.md`.
 
 #[macro_use]
 pub mod schema;

@@ -2,7 +2,9 @@
 //! board, recorded to MCAP.
 //!
 //! The loop runs on the calling thread with absolute deadlines (`t_k = t_0 + k dt`); the
-//! network lives on the link thread ([`crate::link`]). Until the board reports that it is
+//! network lives on the link thread ([`crate::link`]), the recording and the status line
+//! on the recorder thread ([`crate::logger`]), and the host state in
+//! [`crate::cycle::HostCycle`], whose step this runner calls. Until the board reports that it is
 //! armed, the loop follows the measured configuration, and on every (re-)arm it re-seeds
 //! from the measured configuration, so the robot never jumps. A board fault disarms the
 //! loop and is shown with its reason; arming again (the `arm` key) resets the fault first.
