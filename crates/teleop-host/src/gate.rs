@@ -1,6 +1,6 @@
 //! The collision scene as the teleoperation loop's [`Gate`].
 
-use crate::teleop::{Clearance, Gate};
+use crate::teleop::{Clearance, ContactPair, Gate};
 use collision::scene::Scene;
 use kinematics::JointVector;
 use std::sync::Arc;
@@ -15,6 +15,10 @@ use std::sync::Arc;
 pub struct SceneGate {
     scene: Arc<Scene>,
     margin: f64,
+    /// The last configurations checked and their clearances: the loop asks for the
+    /// clearance of the configuration it commanded in the previous cycle again, and a
+    /// query is deterministic in `q`, so it is answered from here.
+    last: [Option<(JointVector, Clearance)>; 2],
     /// Checks done (for the benchmark and the status line).
     pub checks: u64,
 }
@@ -25,6 +29,7 @@ impl SceneGate {
         Self {
             scene,
             margin,
+            last: [None, None],
             checks: 0,
         }
     }
@@ -38,33 +43,82 @@ impl SceneGate {
     pub fn margin(&self) -> f64 {
         self.margin
     }
+
+    /// `"part - other"` for a person (allocates: for presentation, not for the loop).
+    pub fn pair_name(&self, pair: Option<ContactPair>) -> String {
+        match pair {
+            Some(p) => format!("{} - {}", p.part.name(), self.scene.name_of(p.other)),
+            None => "none".into(),
+        }
+    }
 }
 
 impl Gate for SceneGate {
     fn clearance(&mut self, q: &JointVector) -> Clearance {
+        if let Some((_, c)) = self.last.iter().flatten().find(|(lq, _)| lq == q) {
+            return *c;
+        }
+        let c = self.query(q);
+        self.last = [Some((*q, c)), self.last[0]];
+        c
+    }
+}
+
+impl SceneGate {
+    fn query(&mut self, q: &JointVector) -> Clearance {
         self.checks += 1;
         let d = self.scene.min_distance(q);
         let hit = self.scene.check(q, self.margin);
         let needle = self.scene.needle_state(q);
         let (pair, distance) = match &hit {
             Err(c) => (
-                format!("{} - {}", c.part.name(), self.scene.name_of(c.other)),
+                ContactPair {
+                    part: c.part,
+                    other: c.other,
+                },
                 c.distance.min(d.nearest.distance),
             ),
             Ok(()) => (
-                format!(
-                    "{} - {}",
-                    d.nearest.part.name(),
-                    self.scene.name_of(d.nearest.other)
-                ),
+                ContactPair {
+                    part: d.nearest.part,
+                    other: d.nearest.other,
+                },
                 d.nearest.distance,
             ),
         };
         Clearance {
             distance,
             collides: hit.is_err(),
-            pair,
+            pair: Some(pair),
             needle_depth: needle.tip_inside_skin.then_some(needle.depth),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use collision::PatientConfig;
+    use collision::scene::SceneConfig;
+
+    #[test]
+    fn a_repeated_configuration_is_answered_without_a_new_query() {
+        let cfg = SceneConfig {
+            patient: PatientConfig::None,
+            ..SceneConfig::default()
+        };
+        let mut gate = SceneGate::new(Arc::new(Scene::new(&cfg).expect("scene")), 0.002);
+        let a = JointVector::zeros();
+        let mut b = a;
+        b[0] = 0.01;
+        let ca = gate.clearance(&a);
+        let cb = gate.clearance(&b);
+        assert_eq!(gate.checks, 2);
+        assert_eq!(gate.clearance(&a), ca);
+        assert_eq!(gate.clearance(&b), cb);
+        assert_eq!(gate.checks, 2);
+        // The answers are the queries' answers.
+        let mut fresh = SceneGate::new(gate.scene.clone(), 0.002);
+        assert_eq!(fresh.clearance(&b), cb);
     }
 }

@@ -130,8 +130,46 @@ enum RecordDevice {
     Keyboard,
 }
 
+/// Where `ctbot workspace` starts in `argv`: the index of the first argument after the
+/// subcommand name, or `None` for every other subcommand. The workspace analysis has its
+/// own flags (its `--config` is a scene file), so its arguments never go through ctbot's
+/// global `--config`/`--set`.
+fn workspace_args(argv: &[std::ffi::OsString]) -> Option<usize> {
+    let mut i = 1;
+    while i < argv.len() {
+        let a = argv[i].to_string_lossy();
+        match a.as_ref() {
+            "--config" | "-c" | "--set" => i += 2,
+            s if s.starts_with('-') => i += 1,
+            "workspace" => return Some(i + 1),
+            _ => return None,
+        }
+    }
+    None
+}
+
+/// `ctbot workspace ARGS`: the collision crate's analysis CLI. `--help` and `--version`
+/// print and exit 0; a flag error prints the usage and exits 2 (clap's convention).
+fn workspace(argv: &[std::ffi::OsString], start: usize) -> Result<()> {
+    if start > 2 {
+        bail!(
+            "ctbot workspace takes its own flags (its --config is a scene file): put them after `workspace`"
+        );
+    }
+    let a = collision::cli::Args::try_parse_from(
+        std::iter::once(std::ffi::OsString::from("ctbot workspace"))
+            .chain(argv[start..].iter().cloned()),
+    )
+    .unwrap_or_else(|e| e.exit());
+    collision::cli::run(&a)
+}
+
 fn main() -> Result<()> {
-    let cli = Cli::parse();
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if let Some(start) = workspace_args(&argv) {
+        return workspace(&argv, start);
+    }
+    let cli = Cli::parse_from(&argv);
     match cli.command {
         Command::Demo { out, quiet } => demo(&cli_config(&cli.config, &cli.set)?, out, quiet),
         Command::Teleop {
@@ -168,12 +206,14 @@ fn main() -> Result<()> {
             println!("the replay reproduces the recorded commanded joints");
             Ok(())
         }
+        // Dispatched before the parse (see `workspace_args`); reached through `ctbot help`
+        // only.
         Command::Workspace { args } => {
-            use clap::Parser as _;
-            let a = collision::cli::Args::try_parse_from(
-                std::iter::once("ctbot workspace".to_string()).chain(args),
-            )?;
-            collision::cli::run(&a)
+            let argv: Vec<std::ffi::OsString> = std::iter::once("ctbot".into())
+                .chain(std::iter::once("workspace".into()))
+                .chain(args.into_iter().map(Into::into))
+                .collect();
+            workspace(&argv, 2)
         }
         Command::Urdf { out } => {
             let cfg = cli_config(&cli.config, &cli.set)?;
@@ -217,7 +257,7 @@ fn main() -> Result<()> {
 fn open_device(cfg: &Config, input: RecordDevice) -> Result<Option<Box<dyn InputSource>>> {
     Ok(match input {
         RecordDevice::Spacenav => {
-            let c = SpacenavClient::connect(&cfg.spacenav_options())
+            let c = SpacenavClient::connect(&teleop_host::app::settings(cfg)?.spacenav)
                 .context("connecting to spacenavd (is it running? see devices.spacenav.socket)")?;
             let info = c.info();
             eprintln!(
@@ -274,10 +314,8 @@ fn record_input(
     };
     let mut device = open_device(cfg, input)?;
     let mut keyboard = if keys || input == RecordDevice::Keyboard {
-        Some(KeyboardSource::open(
-            cfg.key_map()?,
-            cfg.devices.keyboard.hold_s,
-        )?)
+        let s = teleop_host::app::settings(cfg)?;
+        Some(KeyboardSource::open(s.key_map, s.keyboard_hold_s)?)
     } else {
         None
     };
@@ -394,19 +432,23 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
     if let Some(d) = o.pilot.depth {
         println!("  depth reached     {:.1} mm below the skin", mm(d));
     }
-    let (c, pair) = &o.session.min_clearance;
-    println!("  path clearance    {:.1} mm (closest: {pair})", mm(*c));
+    println!("  path clearance    {}", o.session.clearance_text());
     println!(
         "  time              {:.1} s session ({} cycles at 400 Hz, {} late), {:.1} s setup",
         o.session.duration, o.session.cycles, o.session.overruns, o.setup_s
     );
     println!(
-        "  loop compute      mean {:.0} us, max {:.0} us; link latency p50 {:.2} ms, p99 {:.2} ms",
+        "  loop compute      mean {:.0} us, max {:.0} us; link latency {}",
         o.session.mean_compute_us,
         o.session.max_compute_us,
-        o.session.latency_p50() * 1e3,
-        o.session.latency_p99() * 1e3
+        o.session.latency_text()
     );
+    if o.session.dropped_records > 0 {
+        println!(
+            "  recorder          {} loop records dropped (queue full)",
+            o.session.dropped_records
+        );
+    }
     println!(
         "  board             {:?}, fault {:?}; faults seen: {}",
         o.session.board_state.unwrap_or(protocol::State::Disabled),
@@ -447,7 +489,7 @@ fn teleop(
     {
         bail!("--duration must be a positive number of seconds, got {d}");
     }
-    let model = app::model(cfg)?;
+    let settings = app::settings(cfg)?;
     let mut sources: Vec<Box<dyn InputSource>> = Vec::new();
     let mut end = None;
     match input {
@@ -464,8 +506,8 @@ fn teleop(
     }
     if input == "keyboard" || keys {
         sources.push(Box::new(KeyboardSource::open(
-            cfg.key_map()?,
-            cfg.devices.keyboard.hold_s,
+            settings.key_map.clone(),
+            settings.keyboard_hold_s,
         )?));
     }
     eprintln!("ctbot teleop: building the collision scene ...");
@@ -500,34 +542,39 @@ fn teleop(
             Some(app::recording_path(&dir, "session"))
         }
     };
-    let link = app::link_options(cfg, addr, key);
+    let link = settings.link_options(addr, key);
     let opts = app::session_options(
-        cfg,
-        model,
+        &settings,
         scene,
         link,
-        mode,
-        record,
-        false,
-        duration.unwrap_or(f64::INFINITY),
-        true,
-        ctrl_c()?,
+        app::SessionRun {
+            mode,
+            record,
+            auto_arm: false,
+            max_duration: duration.unwrap_or(f64::INFINITY),
+            print_status: true,
+            stop: ctrl_c()?,
+        },
     );
     let mut driver = MultiDriver::new(sources, end);
-    let mut guard = InputGuard::new(cfg.guard_config());
+    let guard = InputGuard::new(settings.guard.clone());
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
-    let r = teleop_host::session::run(opts, &mut driver, &mut guard)?;
+    let r = teleop_host::session::run(opts, &mut driver, guard)?;
     drop(board);
     println!(
-        "session {:.1} s, {} cycles ({} late), min clearance {:.1} mm ({}), link latency p50 {:.2} ms p99 {:.2} ms",
+        "session {:.1} s, {} cycles ({} late), min clearance {}, link latency {}",
         r.duration,
         r.cycles,
         r.overruns,
-        r.min_clearance.0 * 1e3,
-        r.min_clearance.1,
-        r.latency_p50() * 1e3,
-        r.latency_p99() * 1e3
+        r.clearance_text(),
+        r.latency_text()
     );
+    if r.dropped_records > 0 {
+        println!(
+            "recorder: {} loop records dropped (queue full)",
+            r.dropped_records
+        );
+    }
     for f in &r.faults {
         println!("fault: {f}");
     }
