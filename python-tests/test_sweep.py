@@ -1,6 +1,7 @@
 """ctbot.sweep: design spaces from TOML, local and Ray executors, resumable Parquet results."""
 
 import copy
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -451,6 +452,30 @@ def test_cli_dry_run_and_errors(body, tmp_path):
     assert r.returncode == 2
     assert "error:" in r.stderr and "unknown parameter `bore.raduis`" in r.stderr
     r = run(str(spec), "--workers", "0")
+    assert r.returncode == 2 and "--workers must be at least 1" in r.stderr
+
+
+def test_ctbot_sweep_forwards_to_the_module(body):
+    from test_sim_session import ctbot_binary
+
+    spec = write_spec(
+        body, spec_doc(**{"bore.radius": {"min": 0.32, "max": 0.36, "steps": 3}}), "fwd.toml"
+    )
+    env = dict(os.environ, CTBOT_PYTHON=sys.executable)
+    r = subprocess.run(
+        [str(ctbot_binary()), "sweep", str(spec), "--dry-run"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().endswith("3 design points")
+    r = subprocess.run(
+        [str(ctbot_binary()), "sweep", str(spec), "--workers", "0"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert r.returncode == 2 and "--workers must be at least 1" in r.stderr
 
 

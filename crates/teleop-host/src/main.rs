@@ -93,6 +93,14 @@ enum Command {
         #[arg(long)]
         check: bool,
     },
+    /// Design and placement sweeps: the Python module `ctbot.sweep` (docs/SWEEPS.md);
+    /// every argument is passed on (`ctbot sweep --help` shows its flags).
+    #[command(disable_help_flag = true)]
+    Sweep {
+        /// Arguments passed to `python3 -m ctbot.sweep`.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Record live input into a script file (the scripted-input format).
     RecordInput {
         /// Device to record.
@@ -242,6 +250,7 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
+        Command::Sweep { args } => sweep(&args),
         Command::RecordInput {
             input,
             keys,
@@ -252,6 +261,31 @@ fn main() -> Result<()> {
             record_input(&cfg, input, keys, &out, duration)
         }
     }
+}
+
+/// `ctbot sweep ARGS`: runs `python3 -m ctbot.sweep ARGS` (or `$CTBOT_PYTHON`), after
+/// checking that the interpreter can import the module, and exits with its status.
+fn sweep(args: &[String]) -> Result<()> {
+    use std::process::{Command as Proc, Stdio};
+    let py = std::env::var_os("CTBOT_PYTHON").unwrap_or_else(|| "python3".into());
+    let importable = Proc::new(&py)
+        .args(["-c", "import ctbot.sweep"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !importable {
+        bail!(
+            "`ctbot sweep` runs the Python module ctbot.sweep, which {} cannot import: install it with `pip install './crates/py-bindings[sweep]'` (or point CTBOT_PYTHON at the interpreter that has it)",
+            py.to_string_lossy()
+        );
+    }
+    let status = Proc::new(&py)
+        .args(["-m", "ctbot.sweep"])
+        .args(args)
+        .status()
+        .with_context(|| format!("running {} -m ctbot.sweep", py.to_string_lossy()))?;
+    std::process::exit(status.code().unwrap_or(1));
 }
 
 fn open_device(cfg: &Config, input: RecordDevice) -> Result<Option<Box<dyn InputSource>>> {

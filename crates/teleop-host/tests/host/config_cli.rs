@@ -186,3 +186,17 @@ fn workspace_honours_its_own_config_file() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn sweep_without_the_python_module_says_how_to_install_it() {
+    let out = ctbot()
+        .args(["sweep", "spec.toml", "--dry-run"])
+        .env("CTBOT_PYTHON", "/nonexistent/python3")
+        .output()
+        .expect("run ctbot");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("ctbot.sweep"), "{err}");
+    assert!(err.contains("pip install"), "{err}");
+    assert!(err.contains("/nonexistent/python3"), "{err}");
+}
