@@ -139,7 +139,7 @@ impl Scene {
     }
 
     fn other_name(&self, o: Other) -> String {
-        self.inner.name_of(o)
+        self.inner.name_of(o).to_owned()
     }
 
     fn part_distance<'py>(

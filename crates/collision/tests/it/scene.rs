@@ -212,6 +212,10 @@ fn needle_tip_in_the_lung_is_allowed_but_the_driver_at_that_depth_is_not() {
     let err = s.check_placed(&caps, 0.0).expect_err("driver in the body");
     assert_eq!(err.part, PartId::Driver);
     assert_eq!(err.other, Other::Obstacle(Obstacle::Structure(skin(s))));
+    // The pair is typed; its text names both sides.
+    let pair = err.pair();
+    assert_eq!(pair.other_name(s), "skin");
+    assert_eq!(pair.display(s).to_string(), "needle driver - skin");
 }
 
 #[test]
@@ -315,5 +319,40 @@ proptest! {
         if fast.is_err() {
             prop_assert!(s.check(&q, 0.01).is_err());
         }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+    /// The three queries of the one walk over the obstacles agree: the first hit is the
+    /// first of all hits, every hit lies below the margin and no nearer than its part's
+    /// nearest thing, and the exact minimum distance is below the margin exactly when
+    /// something is hit (outside the searches' tolerance around the margin).
+    #[test]
+    fn first_hit_all_hits_and_min_distance_agree(
+        u in proptest::collection::vec(0.0f64..1.0, 6),
+        margin in 0.0f64..0.02,
+    ) {
+        let s = scene();
+        let m = &s.robot().model;
+        let q = JointVector::from_fn(|i, _| if i < 6 { m.joint(i).lower + u[i] * (m.joint(i).upper - m.joint(i).lower) } else { 0.0 });
+        let first = s.check(&q, margin);
+        let all = s.collisions(&q, margin);
+        let md = s.min_distance_exact(&q);
+        prop_assert_eq!(first.is_err(), !all.is_empty());
+        prop_assert_eq!(first.err().map(|c| c.pair()), all.first().map(|c| c.pair()));
+        for c in &all {
+            prop_assert!(c.distance < margin, "{:?}", c);
+            let near = md.parts[c.part.index()].distance;
+            prop_assert!(near <= c.distance + 1e-3 + 0.02 * c.distance.abs(), "{:?} vs {}", c, near);
+        }
+        let band = 2e-3;
+        if md.nearest.distance < margin - band {
+            prop_assert!(first.is_err(), "{:?}", md.nearest);
+        }
+        if md.nearest.distance > margin + band {
+            prop_assert!(first.is_ok(), "{:?} {:?}", first, md.nearest);
+        }
+        prop_assert_eq!(md.nearest.pair().is_some(), md.nearest.distance.is_finite());
     }
 }

@@ -1,0 +1,563 @@
+//! The queries over the obstacles, dispatched once.
+//!
+//! [`Scene::walk`] visits every pair the rules of the scene call for, in one fixed order:
+//! the non-adjacent part pairs first (exact and cheap), then per part the gantry, the
+//! table and the part's patient group. A query is a [`Visitor`]: what it computes at each
+//! kind of pair and whether the walk goes on.
+//!
+//! - [`FirstHit`] ([`Scene::check`]) stops at the first pair below the margin;
+//! - [`AllHits`] ([`Scene::collisions`]) lists every pair below the margin with exact
+//!   queries;
+//! - [`Nearest`] ([`Scene::min_distance`]) keeps the nearest thing per part, every search
+//!   capped by the best distance found so far.
+
+use super::bound::{MIN_LEN, Seg, num_gradient, seg_check, seg_min};
+use super::{PatientGroup, Scene, arr};
+use crate::math::{Vector3, closest_segment_segment};
+use crate::robot::{Capsule, N_PARTS, PartId};
+use kinematics::JointVector;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::ops::ControlFlow;
+
+/// A static obstacle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Obstacle {
+    /// The CT gantry (bore wall and faces).
+    Bore,
+    /// The table.
+    Table,
+    /// A patient structure (index into [`Scene::structures`]).
+    Structure(usize),
+}
+
+/// What a part collides with or is nearest to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Other {
+    /// A static obstacle.
+    Obstacle(Obstacle),
+    /// Another robot part (self-collision).
+    Part(PartId),
+}
+
+/// A robot part and what it touches or is nearest to: `Copy`, no allocation, cheap to
+/// pass every cycle. Its text ("link 4 - skin") needs the scene for the structure names:
+/// [`ContactPair::display`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct ContactPair {
+    /// The robot part.
+    pub part: PartId,
+    /// What it touches or is nearest to.
+    pub other: Other,
+}
+
+impl ContactPair {
+    /// The part's name.
+    pub fn part_name(&self) -> &'static str {
+        self.part.name()
+    }
+
+    /// The other's name in `scene` ("bore", "table", a structure's or a part's name).
+    pub fn other_name<'s>(&self, scene: &'s Scene) -> &'s str {
+        scene.name_of(self.other)
+    }
+
+    /// The pair as text, `"part - other"` (e.g. `link 4 - skin`), without allocating.
+    pub fn display(self, scene: &Scene) -> PairDisplay<'_> {
+        PairDisplay { pair: self, scene }
+    }
+}
+
+/// [`ContactPair`] with the scene that names it; `Display` writes `"part - other"`.
+#[derive(Clone, Copy)]
+pub struct PairDisplay<'s> {
+    pair: ContactPair,
+    scene: &'s Scene,
+}
+
+impl fmt::Display for PairDisplay<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} - {}",
+            self.pair.part_name(),
+            self.pair.other_name(self.scene)
+        )
+    }
+}
+
+/// A collision (or a clearance below the margin).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Collision {
+    /// The robot part.
+    pub part: PartId,
+    /// What it hits.
+    pub other: Other,
+    /// The clearance (m) found: below the margin; 0 or negative when touching or inside
+    /// (negative values are a depth estimate).
+    pub distance: f64,
+}
+
+/// The nearest obstacle or part of one robot part.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PartDistance {
+    /// The robot part.
+    pub part: PartId,
+    /// The nearest thing.
+    pub other: Other,
+    /// Clearance (m), negative when penetrating.
+    pub distance: f64,
+    /// Witness point on the part's surface (m, scene frame).
+    pub on_part: [f64; 3],
+    /// Witness point on the other (m, scene frame).
+    pub on_other: [f64; 3],
+}
+
+impl Collision {
+    /// The colliding pair.
+    pub fn pair(&self) -> ContactPair {
+        ContactPair {
+            part: self.part,
+            other: self.other,
+        }
+    }
+}
+
+impl PartDistance {
+    /// The part and its nearest thing; `None` when nothing is in the scene for it
+    /// (infinite distance).
+    pub fn pair(&self) -> Option<ContactPair> {
+        self.distance.is_finite().then_some(ContactPair {
+            part: self.part,
+            other: self.other,
+        })
+    }
+}
+
+/// Result of [`Scene::min_distance`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MinDistances {
+    /// Per part (index = [`PartId::index`]).
+    pub parts: [PartDistance; N_PARTS],
+    /// The smallest of them.
+    pub nearest: PartDistance,
+}
+
+/// Two non-adjacent parts at their closest axis points.
+struct PartPair<'a> {
+    a: PartId,
+    b: PartId,
+    ca: &'a Capsule,
+    cb: &'a Capsule,
+    pa: Vector3,
+    pb: Vector3,
+    /// Clearance (m), negative when overlapping.
+    distance: f64,
+}
+
+/// What one query does at each kind of pair of [`Scene::walk`]; `Break` ends the walk.
+trait Visitor {
+    /// Two non-adjacent robot parts.
+    fn part_pair(&mut self, pair: &PartPair<'_>) -> ControlFlow<()>;
+    /// A part and an obstacle with an exact analytic signed distance `sdf`.
+    fn analytic(
+        &mut self,
+        part: PartId,
+        c: &Capsule,
+        obstacle: Obstacle,
+        sdf: &impl Fn(&Vector3) -> f64,
+    ) -> ControlFlow<()>;
+    /// A part and the patient structures it may not enter.
+    fn patient(&mut self, part: PartId, c: &Capsule, group: &PatientGroup) -> ControlFlow<()>;
+}
+
+fn structure(s: usize) -> Other {
+    Other::Obstacle(Obstacle::Structure(s))
+}
+
+/// The clearance (m) of a capsule below `margin` from an exact analytic obstacle, if any.
+/// Refined to [`MIN_LEN`]; an undecided interval counts as touching at the margin.
+fn analytic_contact(c: &Capsule, sdf: &impl Fn(&Vector3) -> f64, margin: f64) -> Option<f64> {
+    match seg_check(sdf, sdf, c, c.radius + margin, MIN_LEN) {
+        Seg::Clear => None,
+        Seg::Hit(v) => Some(v - c.radius),
+        Seg::Unsure => Some(margin),
+    }
+}
+
+/// [`Scene::check`]: the first pair below the margin.
+struct FirstHit<'s> {
+    scene: &'s Scene,
+    margin: f64,
+    /// Name the structure of a group whose bound proved the contact (exact queries).
+    identify: bool,
+    hit: Option<Collision>,
+}
+
+impl FirstHit<'_> {
+    fn stop(&mut self, part: PartId, other: Other, distance: f64) -> ControlFlow<()> {
+        self.hit = Some(Collision {
+            part,
+            other,
+            distance,
+        });
+        ControlFlow::Break(())
+    }
+}
+
+impl Visitor for FirstHit<'_> {
+    fn part_pair(&mut self, p: &PartPair<'_>) -> ControlFlow<()> {
+        if p.distance < self.margin {
+            return self.stop(p.a, Other::Part(p.b), p.distance);
+        }
+        ControlFlow::Continue(())
+    }
+
+    fn analytic(
+        &mut self,
+        part: PartId,
+        c: &Capsule,
+        obstacle: Obstacle,
+        sdf: &impl Fn(&Vector3) -> f64,
+    ) -> ControlFlow<()> {
+        match analytic_contact(c, sdf, self.margin) {
+            Some(d) => self.stop(part, Other::Obstacle(obstacle), d),
+            None => ControlFlow::Continue(()),
+        }
+    }
+
+    fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
+        let grid = &g.grid;
+        let res = seg_check(
+            &|p: &Vector3| grid.lower_bound(p),
+            &|p: &Vector3| grid.upper_bound(p),
+            c,
+            c.radius + self.margin,
+            0.5 * grid.delta(),
+        );
+        let bound_hit = match res {
+            Seg::Clear => return ControlFlow::Continue(()),
+            Seg::Hit(v) => Some(v - c.radius),
+            Seg::Unsure => None,
+        };
+        let first = g.ids[0];
+        if let Some(d) = bound_hit
+            && (!self.identify || g.ids.len() == 1)
+        {
+            return self.stop(part, structure(first), d);
+        }
+        for &s in &g.ids {
+            let (d, _, _) = self.scene.exact_capsule_structure(c, s, self.margin + 1e-6);
+            if d < self.margin {
+                return self.stop(part, structure(s), d);
+            }
+        }
+        match bound_hit {
+            // The bound proves contact; f32 rounding in the exact query missed it.
+            Some(d) => self.stop(part, structure(first), d),
+            None => ControlFlow::Continue(()),
+        }
+    }
+}
+
+/// [`Scene::collisions`]: every pair below the margin (exact for the patient).
+struct AllHits<'s> {
+    scene: &'s Scene,
+    margin: f64,
+    out: Vec<Collision>,
+}
+
+impl AllHits<'_> {
+    fn push(&mut self, part: PartId, other: Other, distance: f64) {
+        self.out.push(Collision {
+            part,
+            other,
+            distance,
+        });
+    }
+}
+
+impl Visitor for AllHits<'_> {
+    fn part_pair(&mut self, p: &PartPair<'_>) -> ControlFlow<()> {
+        if p.distance < self.margin {
+            self.push(p.a, Other::Part(p.b), p.distance);
+        }
+        ControlFlow::Continue(())
+    }
+
+    fn analytic(
+        &mut self,
+        part: PartId,
+        c: &Capsule,
+        obstacle: Obstacle,
+        sdf: &impl Fn(&Vector3) -> f64,
+    ) -> ControlFlow<()> {
+        if let Some(d) = analytic_contact(c, sdf, self.margin) {
+            self.push(part, Other::Obstacle(obstacle), d);
+        }
+        ControlFlow::Continue(())
+    }
+
+    fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
+        for &s in &g.ids {
+            let (d, _, _) = self.scene.exact_capsule_structure(c, s, self.margin + 1e-6);
+            if d < self.margin {
+                self.push(part, structure(s), d);
+            }
+        }
+        ControlFlow::Continue(())
+    }
+}
+
+/// [`Scene::min_distance`]: the nearest thing per part with witness points.
+struct Nearest<'s> {
+    scene: &'s Scene,
+    /// Exact parry queries against the patient instead of the field's estimate.
+    exact: bool,
+    parts: [PartDistance; N_PARTS],
+}
+
+impl Nearest<'_> {
+    fn best(&self, part: PartId) -> f64 {
+        self.parts[part.index()].distance
+    }
+
+    fn consider(&mut self, pd: PartDistance) {
+        let slot = &mut self.parts[pd.part.index()];
+        if pd.distance < slot.distance {
+            *slot = pd;
+        }
+    }
+
+    /// A field minimum `v` at axis parameter `t` with outward unit normal `n` there.
+    fn consider_field(
+        &mut self,
+        part: PartId,
+        c: &Capsule,
+        other: Other,
+        v: f64,
+        p: Vector3,
+        n: Vector3,
+    ) {
+        self.consider(PartDistance {
+            part,
+            other,
+            distance: v - c.radius,
+            on_part: arr(&(p - n * c.radius)),
+            on_other: arr(&(p - n * v)),
+        });
+    }
+}
+
+impl Visitor for Nearest<'_> {
+    fn part_pair(&mut self, p: &PartPair<'_>) -> ControlFlow<()> {
+        let dir = (p.pb - p.pa).try_normalize(1e-15).unwrap_or(Vector3::x());
+        let (wa, wb) = (
+            arr(&(p.pa + dir * p.ca.radius)),
+            arr(&(p.pb - dir * p.cb.radius)),
+        );
+        self.consider(PartDistance {
+            part: p.a,
+            other: Other::Part(p.b),
+            distance: p.distance,
+            on_part: wa,
+            on_other: wb,
+        });
+        self.consider(PartDistance {
+            part: p.b,
+            other: Other::Part(p.a),
+            distance: p.distance,
+            on_part: wb,
+            on_other: wa,
+        });
+        ControlFlow::Continue(())
+    }
+
+    fn analytic(
+        &mut self,
+        part: PartId,
+        c: &Capsule,
+        obstacle: Obstacle,
+        sdf: &impl Fn(&Vector3) -> f64,
+    ) -> ControlFlow<()> {
+        let (v, t) = seg_min(sdf, 1.0, c, 1e-4, self.best(part) + c.radius);
+        if v - c.radius < self.best(part) {
+            let p = c.at(t);
+            let n = num_gradient(sdf, &p, 1e-5);
+            self.consider_field(part, c, Other::Obstacle(obstacle), v, p, n);
+        }
+        ControlFlow::Continue(())
+    }
+
+    fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
+        if self.exact {
+            for &s in &g.ids {
+                let (d, p1, p2) = self.scene.exact_capsule_structure(c, s, 1.0);
+                self.consider(PartDistance {
+                    part,
+                    other: structure(s),
+                    distance: d,
+                    on_part: arr(&p1),
+                    on_other: arr(&p2),
+                });
+            }
+            return ControlFlow::Continue(());
+        }
+        let grid = &g.grid;
+        let f = |p: &Vector3| grid.estimate(p);
+        let (v, t) = seg_min(
+            &f,
+            3f64.sqrt(),
+            c,
+            0.25 * grid.step(),
+            self.best(part) + c.radius,
+        );
+        if v - c.radius < self.best(part) {
+            let p = c.at(t);
+            // Which structure of the group: the one whose bounding box is nearest.
+            let s = if g.ids.len() == 1 {
+                g.ids[0]
+            } else {
+                *g.ids
+                    .iter()
+                    .min_by(|&&a, &&b| {
+                        self.scene
+                            .box_dist(a, &p)
+                            .total_cmp(&self.scene.box_dist(b, &p))
+                    })
+                    .unwrap_or(&g.ids[0])
+            };
+            self.consider_field(part, c, structure(s), v, p, grid.gradient(&p));
+        }
+        ControlFlow::Continue(())
+    }
+}
+
+impl Scene {
+    /// Visits every pair of the rules in their fixed order (see the module).
+    fn walk(&self, caps: &[Capsule; N_PARTS], v: &mut impl Visitor) -> ControlFlow<()> {
+        for &(a, b) in &self.pairs {
+            let (ca, cb) = (&caps[a.index()], &caps[b.index()]);
+            let (s, t) = closest_segment_segment(&ca.a, &ca.b, &cb.a, &cb.b);
+            let (pa, pb) = (ca.at(s), cb.at(t));
+            let distance = (pa - pb).norm() - ca.radius - cb.radius;
+            v.part_pair(&PartPair {
+                a,
+                b,
+                ca,
+                cb,
+                pa,
+                pb,
+                distance,
+            })?;
+        }
+        for part in PartId::ALL {
+            let c = &caps[part.index()];
+            if self.cfg.bore.enabled {
+                v.analytic(part, c, Obstacle::Bore, &|p: &Vector3| self.bore_sdf(p))?;
+            }
+            if self.cfg.table.enabled {
+                v.analytic(part, c, Obstacle::Table, &|p: &Vector3| self.table_sdf(p))?;
+            }
+            if let Some(g) = self.group(part) {
+                v.patient(part, c, g)?;
+            }
+        }
+        ControlFlow::Continue(())
+    }
+
+    /// Boolean check with a safety margin (m) of a whole configuration: every part
+    /// against the bore, the table, the patient (by the rules of the scene) and every
+    /// non-adjacent part. `Err` names the first pair found with a clearance below
+    /// `margin`. Joint limits are not checked here (see `RobotModel::within_limits`).
+    pub fn check(&self, q: &JointVector, margin: f64) -> Result<(), Collision> {
+        let (caps, _) = self.place(q);
+        self.check_placed(&caps, margin)
+    }
+
+    /// [`Scene::check`] for already placed capsules.
+    pub fn check_placed(&self, caps: &[Capsule; N_PARTS], margin: f64) -> Result<(), Collision> {
+        self.first_hit(caps, margin, true)
+    }
+
+    /// Like [`Scene::check_placed`], but a patient collision proven by the distance
+    /// field's upper bound is not attributed to a single structure of its group by an
+    /// exact query (`other` names the group's first structure). Same free/colliding
+    /// answer as [`Scene::check_placed`]; used by the workspace analysis.
+    pub fn check_placed_fast(
+        &self,
+        caps: &[Capsule; N_PARTS],
+        margin: f64,
+    ) -> Result<(), Collision> {
+        self.first_hit(caps, margin, false)
+    }
+
+    fn first_hit(
+        &self,
+        caps: &[Capsule; N_PARTS],
+        margin: f64,
+        identify: bool,
+    ) -> Result<(), Collision> {
+        let mut v = FirstHit {
+            scene: self,
+            margin: margin.max(0.0),
+            identify,
+            hit: None,
+        };
+        let _ = self.walk(caps, &mut v);
+        v.hit.map_or(Ok(()), Err)
+    }
+
+    /// Every colliding pair (clearance below `margin`), for reports; slower than
+    /// [`Scene::check`], which stops at the first.
+    pub fn collisions(&self, q: &JointVector, margin: f64) -> Vec<Collision> {
+        let (caps, _) = self.place(q);
+        self.collisions_placed(&caps, margin)
+    }
+
+    /// [`Scene::collisions`] for already placed capsules (exact queries for every pair).
+    pub fn collisions_placed(&self, caps: &[Capsule; N_PARTS], margin: f64) -> Vec<Collision> {
+        let mut v = AllHits {
+            scene: self,
+            margin,
+            out: Vec::new(),
+        };
+        let _ = self.walk(caps, &mut v);
+        v.out
+    }
+
+    /// Minimum distance per part with witness points (for velocity scaling), from the
+    /// distance fields (patient: within about the grid's trilinear error, see
+    /// [`crate::SdfGrid::estimate`]; bore, table and self: exact to 0.1 mm).
+    pub fn min_distance(&self, q: &JointVector) -> MinDistances {
+        self.nearest(q, false)
+    }
+
+    /// Like [`Scene::min_distance`] but with exact parry queries against the patient
+    /// meshes (slower: tens to hundreds of microseconds).
+    pub fn min_distance_exact(&self, q: &JointVector) -> MinDistances {
+        self.nearest(q, true)
+    }
+
+    fn nearest(&self, q: &JointVector, exact: bool) -> MinDistances {
+        let (caps, _) = self.place(q);
+        let mut v = Nearest {
+            scene: self,
+            exact,
+            parts: core::array::from_fn(|i| PartDistance {
+                part: PartId::ALL[i],
+                other: Other::Obstacle(Obstacle::Bore),
+                distance: f64::INFINITY,
+                on_part: [0.0; 3],
+                on_other: [0.0; 3],
+            }),
+        };
+        let _ = self.walk(&caps, &mut v);
+        let parts = v.parts;
+        let nearest = *parts
+            .iter()
+            .min_by(|a, b| a.distance.total_cmp(&b.distance))
+            .unwrap_or(&parts[0]);
+        MinDistances { parts, nearest }
+    }
+}
