@@ -138,7 +138,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     )?);
     let result = workspace::run(&scene, &fc.workspace, &|done, _| bar.set_position(done))?;
     bar.finish();
-    let files = workspace::write_outputs(&result, &fc.workspace, &args.out)?;
+    let files = crate::report::write_outputs(&result, &fc.workspace, &args.out)?;
     let s = &result.summary;
     println!("samples            {}", s.samples);
     println!(

@@ -8,8 +8,9 @@
 //! - [`phantom`]: the MIRD-5 adult phantom generated as closed meshes.
 //! - [`mesh`]: loading and validating PLY/STL/OBJ meshes with repair reports.
 //! - [`sdf`]: the conservative signed distance fields that make the checks fast.
-//! - [`workspace`]: the collision-free workspace analysis (experiment 1 of the paper)
-//!   and its outputs ([`render`] draws the PNG images).
+//! - [`workspace`]: the collision-free workspace analysis (experiment 1 of the paper);
+//!   [`report`] presents it (colours, cones, output files) with the images drawn by
+//!   [`render`].
 //!
 //! Units: metres and radians. Frame: the phantom frame (see [`scene`]).
 
@@ -18,6 +19,7 @@ pub mod math;
 pub mod mesh;
 pub mod phantom;
 pub mod render;
+pub mod report;
 pub mod robot;
 pub mod scene;
 pub mod sdf;
@@ -27,8 +29,9 @@ pub use mesh::{MeshError, MeshLoadOptions, MeshUnits, RepairReport, TriMesh, loa
 pub use phantom::{PhantomConfig, Structure, StructureKind};
 pub use robot::{Capsule, CapsuleSpec, N_PARTS, PartId, RobotGeometry};
 pub use scene::{
-    BasePose, BoreConfig, Collision, MinDistances, NeedleState, Obstacle, Other, PartDistance,
-    PathHit, PatientConfig, Scene, SceneConfig, SceneError, SdfConfig, TableConfig,
+    BasePose, BoreConfig, Collision, ContactPair, MinDistances, NeedleState, Obstacle, Other,
+    PairDisplay, PartDistance, PathHit, PatientConfig, PlacementIssue, Scene, SceneConfig,
+    SceneError, SdfConfig, TableConfig,
 };
 pub use sdf::SdfGrid;
 pub use workspace::{WorkspaceConfig, WorkspaceResult};

@@ -118,15 +118,25 @@ pub fn draw_text(img: &mut Image, x: i64, y: i64, text: &str, scale: i64, c: [u8
     }
 }
 
-/// Renders the mesh with per-vertex colours from `view`, with a colour bar labelled
-/// `0 .. max_value` directions (of `bins`). 800 px tall.
-pub fn render_heatmap(
-    mesh: &TriMesh,
-    colours: &[[u8; 3]],
-    view: View,
-    max_value: u32,
-    bins: usize,
-) -> Image {
+/// The colour bar beside a heat map.
+#[derive(Clone, Copy, Debug)]
+pub struct Legend {
+    /// The value at the top of the bar (the bottom is 1; 0 is the grey swatch).
+    pub max_value: u32,
+    /// The number of possible values, printed as `dirs/{bins}`.
+    pub bins: usize,
+    /// Colour of a share in [0, 1] of the bar; `None` is the swatch of 0.
+    pub palette: fn(Option<f64>) -> [u8; 3],
+}
+
+/// Renders the mesh with per-vertex colours from `view`, with the colour bar of
+/// `legend`. 800 px tall.
+pub fn render_heatmap(mesh: &TriMesh, colours: &[[u8; 3]], view: View, legend: &Legend) -> Image {
+    let Legend {
+        max_value,
+        bins,
+        palette,
+    } = *legend;
     let (lo, hi) = mesh.bbox();
     let proj = |p: &Vector3| -> (f64, f64, f64) {
         match view {
@@ -232,7 +242,7 @@ pub fn render_heatmap(
     let (by0, by1) = (margin as i64 + 30, height as i64 - margin as i64);
     for y in by0..=by1 {
         let s = (by1 - y) as f64 / (by1 - by0) as f64;
-        let c = crate::workspace::heat_colour(Some(s));
+        let c = palette(Some(s));
         for x in bx..bx + 30 {
             img.put(x, y, c);
         }
@@ -259,7 +269,7 @@ pub fn render_heatmap(
     // Grey swatch = unreachable.
     for y in by1 + 8..by1 + 20 {
         for x in bx..bx + 30 {
-            img.put(x, y, crate::workspace::heat_colour(None));
+            img.put(x, y, palette(None));
         }
     }
     draw_text(&mut img, bx + 36, by1 + 6, "0", 3, black);

@@ -142,7 +142,7 @@ impl WorkspaceResult {
     /// and vertices.csv into `dir` (created if missing); returns the paths (GIL
     /// released). Raises CollisionError when a file cannot be written.
     fn write_outputs(&self, py: Python<'_>, dir: PathBuf) -> PyResult<Vec<PathBuf>> {
-        py.detach(|| ws::write_outputs(&self.inner, &self.cfg, &dir))
+        py.detach(|| collision::report::write_outputs(&self.inner, &self.cfg, &dir))
             .map_err(collision_err)
     }
 

@@ -58,7 +58,7 @@ fn small_run_is_deterministic_agrees_with_brute_force_and_writes_outputs() {
     }
     // Outputs.
     let dir = temp_dir("ws");
-    let files = workspace::write_outputs(&a, &cfg, &dir).expect("outputs");
+    let files = collision::report::write_outputs(&a, &cfg, &dir).expect("outputs");
     assert_eq!(files.len(), 6);
     let ply = std::fs::read_to_string(dir.join("heatmap.ply")).expect("ply");
     assert!(
