@@ -62,25 +62,154 @@ pub struct Args {
     print_config: bool,
 }
 
-#[derive(serde::Serialize, serde::Deserialize, Default)]
-#[serde(default)]
-struct FileConfig {
-    scene: SceneConfig,
-    workspace: WorkspaceConfig,
+/// The TOML file of `--config`: a `[scene]` and a `[workspace]` table, both optional,
+/// every field defaulted. Unknown keys are refused.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FileConfig {
+    /// The scene.
+    pub scene: SceneConfig,
+    /// The analysis.
+    pub workspace: WorkspaceConfig,
 }
 
-/// Runs the analysis with already-parsed flags: builds the scene, shows a progress bar,
-/// writes the outputs and prints the summary.
+/// Why a `--config` file was refused: the key path where it went wrong and what.
+#[derive(Debug, PartialEq, thiserror::Error)]
+#[error("{path}: {message}{}", line.map(|l| format!(" (line {l})")).unwrap_or_default())]
+pub struct FileConfigError {
+    /// Dotted key path of what was refused (`scene.bore.radiu` for an unknown key).
+    pub path: String,
+    /// What is wrong (e.g. "unknown field `radiu`, expected one of ...").
+    pub message: String,
+    /// 1-based line in the file, when known.
+    pub line: Option<usize>,
+}
+
+impl FileConfig {
+    /// Parses the TOML text.
+    pub fn parse(text: &str) -> Result<Self, FileConfigError> {
+        let located = |e: toml::de::Error, path: String| FileConfigError {
+            path,
+            message: e.message().trim().to_string(),
+            line: e
+                .span()
+                .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1),
+        };
+        let de = toml::Deserializer::parse(text).map_err(|e| located(e, ".".into()))?;
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let mut path = e.path().to_string();
+            let e = e.into_inner();
+            // Inside a tagged table (`[scene.patient]`) the path stops at the table.
+            if let Some(key) = e
+                .message()
+                .strip_prefix("unknown field `")
+                .and_then(|m| m.split('`').next())
+                && path.rsplit('.').next() != Some(key)
+            {
+                path = if path == "." {
+                    key.to_string()
+                } else {
+                    format!("{path}.{key}")
+                };
+            }
+            located(e, path)
+        })
+    }
+
+    /// The TOML text, with every matrix written a row per line.
+    pub fn to_toml(&self) -> Result<String, toml::ser::Error> {
+        Ok(matrix_rows(&toml::to_string(self)?))
+    }
+}
+
+/// Rewrites every `key = [[..], [..]]` line (an array of arrays) as one row per line.
+fn matrix_rows(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for line in text.lines() {
+        let rows = line.split_once(" = [[").and_then(|(key, _)| {
+            let doc: toml::Table = toml::from_str(line).ok()?;
+            let rows = doc.get(key.trim())?.as_array()?;
+            rows.iter()
+                .all(toml::Value::is_array)
+                .then(|| (key, rows.clone()))
+        });
+        match rows {
+            Some((key, rows)) => {
+                out.push_str(key);
+                out.push_str(" = [\n");
+                for r in rows {
+                    out.push_str(&format!("    {r},\n"));
+                }
+                out.push_str("]\n");
+            }
+            None => {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+    }
+    out
+}
+
+/// What the command line asks for.
+#[derive(Debug)]
+pub enum Invocation {
+    /// Run the analysis with these flags.
+    Run(Box<Args>),
+    /// Print this text (`--help`, `--version`) to stdout and exit successfully.
+    Print(String),
+}
+
+/// Parses the command line (`argv[0]` first, e.g. `"ctbot workspace"`): the flags to
+/// run with, the help or version text to print (exit 0), or the usage error (exit 2;
+/// `clap::Error::exit` prints it as clap does).
+pub fn parse_args<I, T>(argv: I) -> Result<Invocation, clap::Error>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    use clap::error::ErrorKind;
+    match Args::try_parse_from(argv) {
+        Ok(a) => Ok(Invocation::Run(Box::new(a))),
+        Err(e) if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) => {
+            Ok(Invocation::Print(e.render().to_string()))
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// The whole command: parses `argv`, prints help or version (exit 0) or runs the
+/// analysis; a usage error exits 2, a failed run prints `error: ...` and exits 1.
+pub fn main_with(argv: impl IntoIterator<Item = std::ffi::OsString>) -> std::process::ExitCode {
+    match parse_args(argv) {
+        Ok(Invocation::Print(text)) => {
+            print!("{text}");
+            std::process::ExitCode::SUCCESS
+        }
+        Ok(Invocation::Run(args)) => match run(&args) {
+            Ok(()) => std::process::ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                std::process::ExitCode::FAILURE
+            }
+        },
+        Err(e) => e.exit(),
+    }
+}
+
+/// Runs the analysis with already-parsed flags: builds the scene, warns about an
+/// implausible patient placement, shows a progress bar, writes the outputs and prints
+/// the summary.
 pub fn run(args: &Args) -> anyhow::Result<()> {
     if args.print_config {
-        println!("{}", toml::to_string_pretty(&FileConfig::default())?);
+        print!("{}", FileConfig::default().to_toml()?);
         return Ok(());
     }
     let mut fc = match &args.config {
-        Some(p) => toml::from_str::<FileConfig>(
+        Some(p) => FileConfig::parse(
             &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
         )
-        .with_context(|| format!("parsing {}", p.display()))?,
+        .with_context(|| format!("config {}", p.display()))?,
         None => FileConfig::default(),
     };
     fc.workspace.samples = args.samples;
@@ -132,6 +261,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     if let Some(r) = scene.patient_repair_report() {
         eprintln!("mesh repairs: {r:?}");
     }
+    for issue in scene.placement_warnings() {
+        eprintln!("warning: {issue}");
+    }
     let bar = ProgressBar::new(fc.workspace.samples);
     bar.set_style(ProgressStyle::with_template(
         "{bar:40} {pos}/{len} configs  {per_sec}  eta {eta}",
@@ -139,32 +271,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let result = workspace::run(&scene, &fc.workspace, &|done, _| bar.set_position(done))?;
     bar.finish();
     let files = crate::report::write_outputs(&result, &fc.workspace, &args.out)?;
-    let s = &result.summary;
-    println!("samples            {}", s.samples);
-    println!(
-        "time               {:.2} s ({:.0} samples/s, {} threads)",
-        s.seconds, s.samples_per_second, s.threads
-    );
-    println!(
-        "colliding          {:.1} % (self {}, bore {}, table {}, patient {})",
-        100.0 * s.colliding_share,
-        s.colliding_self,
-        s.colliding_bore,
-        s.colliding_table,
-        s.colliding_patient
-    );
-    println!("free near skin     {}", s.free_near_skin);
-    println!(
-        "skin vertices      {} ({} reachable)",
-        s.vertices, s.vertices_reachable
-    );
-    println!(
-        "over the lungs     {} vertices, {:.1} % reachable, mean {:.1} of {} directions",
-        s.vertices_over_lungs,
-        100.0 * s.over_lungs_reachable_share,
-        s.over_lungs_mean_directions,
-        s.direction_bins
-    );
+    print!("{}", crate::report::summary_text(&result.summary));
     for f in files {
         println!("wrote              {}", f.display());
     }

@@ -149,7 +149,7 @@ impl RepairReport {
 
 /// Options for loading a user's mesh.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct MeshLoadOptions {
     /// Units of the numbers in the file. Default [`MeshUnits::Auto`].
     pub units: MeshUnits,

@@ -57,7 +57,7 @@ pub struct Structure {
 
 /// Resolution of the generated phantom.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct PhantomConfig {
     /// Grid step of the marching-tetrahedra organs (lungs, heart) and the edge length
     /// along ribs, spine and scapulae (m). Default 0.004 m (lung volume within 1% of

@@ -6,7 +6,8 @@
 use crate::mesh::TriMesh;
 use crate::render;
 use crate::workspace::{
-    N_DIR_BINS, WorkspaceConfig, WorkspaceError, WorkspaceResult, bin_directions, tangents,
+    N_DIR_BINS, WorkspaceConfig, WorkspaceError, WorkspaceResult, WorkspaceSummary, bin_directions,
+    tangents,
 };
 
 /// Heat-map colour of a share in [0, 1] (blue - cyan - green - yellow - red); grey for
@@ -172,4 +173,64 @@ pub fn write_outputs(
     std::fs::write(&p, csv).map_err(io(&p))?;
     out.push(p);
     Ok(out)
+}
+
+/// `x` with `decimals` decimals for people: "none" when not finite, never "-0.0".
+pub fn human_number(x: f64, decimals: usize) -> String {
+    if !x.is_finite() {
+        return "none".into();
+    }
+    let t = format!("{x:.decimals$}");
+    match t.strip_prefix('-') {
+        Some(abs) if abs.chars().all(|c| c == '0' || c == '.') => abs.to_string(),
+        _ => t,
+    }
+}
+
+/// The summary as the command prints it, a line per quantity. Says "none" or "no
+/// samples" where there is nothing to count (never `inf`, `NaN` or `-0.0`).
+pub fn summary_text(s: &WorkspaceSummary) -> String {
+    let n = human_number;
+    let mut t = String::new();
+    let mut line = |text: String| {
+        t.push_str(&text);
+        t.push('\n');
+    };
+    line(format!("samples            {}", s.samples));
+    line(format!(
+        "time               {} s ({} samples/s, {} threads)",
+        n(s.seconds, 2),
+        n(s.samples_per_second, 0),
+        s.threads
+    ));
+    line(if s.samples == 0 {
+        "colliding          none (no samples)".into()
+    } else {
+        format!(
+            "colliding          {} % (self {}, bore {}, table {}, patient {})",
+            n(100.0 * s.colliding_share, 1),
+            s.colliding_self,
+            s.colliding_bore,
+            s.colliding_table,
+            s.colliding_patient
+        )
+    });
+    line(format!("free near skin     {}", s.free_near_skin));
+    line(format!(
+        "skin vertices      {} ({} reachable)",
+        s.vertices, s.vertices_reachable
+    ));
+    line(
+        match (s.vertices_over_lungs, s.vertices_over_lungs_reachable) {
+            (0, _) => "over the lungs     no vertices".into(),
+            (v, 0) => format!("over the lungs     {v} vertices, none reached"),
+            (v, _) => format!(
+                "over the lungs     {v} vertices, {} % reachable, mean {} of {} directions",
+                n(100.0 * s.over_lungs_reachable_share, 1),
+                n(s.over_lungs_mean_directions, 1),
+                s.direction_bins
+            ),
+        },
+    );
+    t
 }

@@ -127,6 +127,7 @@ impl PartId {
 
 /// A capsule in a part's local frame: segment `a -> b` (m) and radius (m).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CapsuleSpec {
     /// First end of the axis (m, local frame).
     pub a: [f64; 3],
@@ -158,7 +159,7 @@ impl Capsule {
 /// Dimensions of the robot's collision geometry (defaults documented per field; see the
 /// module table for which are estimates).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RobotGeometry {
     /// The kinematic model (default: the paper's Table I and our joint limits).
     pub model: ModelParams,

@@ -27,7 +27,7 @@ const RING_START: [usize; 6] = [0, 1, 7, 17, 31, 49];
 
 /// Parameters of the analysis (TOML section `[workspace]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct WorkspaceConfig {
     /// Number of configurations (default 1.77e6, the paper's).
     pub samples: u64,
@@ -117,7 +117,8 @@ pub struct WorkspaceSummary {
     pub vertices_over_lungs_reachable: usize,
     /// Share of skin vertices over the lungs that are reachable.
     pub over_lungs_reachable_share: f64,
-    /// Mean number of approach directions over the reachable vertices over the lungs.
+    /// Mean number of approach directions over the reachable vertices over the lungs
+    /// (0 when none is reached).
     pub over_lungs_mean_directions: f64,
     /// Maximum number of approach directions of any vertex.
     pub max_directions: u32,
@@ -455,11 +456,15 @@ pub fn run(
         vertices_over_lungs: over_n,
         vertices_over_lungs_reachable: over_reach.len(),
         over_lungs_reachable_share: over_reach.len() as f64 / over_n.max(1) as f64,
-        over_lungs_mean_directions: over_reach
-            .iter()
-            .map(|&v| dirs[v].count_ones() as f64)
-            .sum::<f64>()
-            / over_reach.len().max(1) as f64,
+        over_lungs_mean_directions: if over_reach.is_empty() {
+            0.0
+        } else {
+            over_reach
+                .iter()
+                .map(|&v| dirs[v].count_ones() as f64)
+                .sum::<f64>()
+                / over_reach.len() as f64
+        },
         max_directions: dirs.iter().map(|d| d.count_ones()).max().unwrap_or(0),
         direction_bins: N_DIR_BINS,
         seconds,

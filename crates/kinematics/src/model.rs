@@ -25,7 +25,11 @@ pub enum JointKind {
 
 /// One modified-DH row. For a joint row, `theta` or `d` is the offset to which q adds.
 #[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
 pub struct DhRow {
     /// Link length along the previous x axis (m).
     pub a: Real,
@@ -39,7 +43,11 @@ pub struct DhRow {
 
 /// One joint: its type, its DH row and its position limits (m or rad).
 #[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
 pub struct Joint {
     /// Revolute or prismatic.
     pub kind: JointKind,
@@ -55,7 +63,11 @@ pub struct Joint {
 ///
 /// `actuator angle (rad) = counts * 2 pi / (counts_per_motor_rev * gear_ratio)`.
 #[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
 pub struct Drive {
     /// Encoder counts per motor revolution after x4 quadrature decoding (E4T: 500 lines
     /// -> 2000).
@@ -86,7 +98,11 @@ impl Drive {
 /// Everything that defines a robot model, as plain data (what the host loads from TOML).
 /// Validate it into a [`RobotModel`] with [`RobotModel::new`].
 #[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
 pub struct ModelParams {
     /// Joints 1..7, base to tip.
     pub joints: [Joint; N_JOINTS],

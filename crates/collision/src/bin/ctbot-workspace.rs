@@ -7,8 +7,6 @@
 //! ctbot-workspace --print-config > scene.toml  # then --config scene.toml
 //! ```
 
-use clap::Parser;
-
-fn main() -> anyhow::Result<()> {
-    collision::cli::run(&collision::cli::Args::parse())
+fn main() -> std::process::ExitCode {
+    collision::cli::main_with(std::env::args_os())
 }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 /// The CT gantry: a solid annulus `radius <= r <= outer_radius`, `|z - center_z| <=
 /// depth / 2` about the bore axis.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct BoreConfig {
     /// Whether the gantry is in the scene.
     pub enabled: bool,
@@ -43,7 +43,7 @@ impl Default for BoreConfig {
 
 /// The table top: a box `|x| <= half_width`, `y_top <= y <= y_bottom`, `z_min <= z <= z_max`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TableConfig {
     /// Whether the table is in the scene.
     pub enabled: bool,
@@ -82,7 +82,7 @@ impl Default for TableConfig {
 /// top of the trunk. q1 then moves the base along -x (lateral), q2 along -z (into the
 /// bore), q3 rolls about the bore axis direction.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct BasePose {
     /// Origin of the DH base frame (m, scene frame).
     pub position: [f64; 3],
@@ -128,7 +128,7 @@ impl BasePose {
 
 /// Where the patient comes from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "lowercase")]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum PatientConfig {
     /// The MIRD-5 phantom generated at the given resolution.
     Mird(PhantomConfig),
@@ -152,7 +152,7 @@ impl Default for PatientConfig {
 
 /// The signed distance fields of the patient.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SdfConfig {
     /// Grid step (m). Default 0.005; the fast bound is conservative by
     /// `step * sqrt(3) / 2` (4.3 mm), resolved exactly by parry when it matters.
@@ -179,7 +179,7 @@ impl Default for SdfConfig {
 /// Everything that defines a scene (TOML sections `[bore]`, `[table]`, `[patient]`,
 /// `[robot]`, `[base]`, `[sdf]`; every field has a default).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SceneConfig {
     /// The CT gantry.
     pub bore: BoreConfig,

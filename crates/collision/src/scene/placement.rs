@@ -201,10 +201,15 @@ pub(super) fn check<'a>(
     let t = &cfg.table;
     if t.enabled {
         let (top, bottom) = (t.y_top.min(t.y_bottom), t.y_top.max(t.y_bottom));
+        let overlaps =
+            lo.x <= t.half_width && hi.x >= -t.half_width && lo.z <= t.z_max && hi.z >= t.z_min;
+        // The back over the table: from the vertices above it, or (a coarse mesh with no
+        // vertex there) the whole body's.
         let over = points()
             .filter(|p| p.x.abs() <= t.half_width && (t.z_min..=t.z_max).contains(&p.z))
             .map(|p| p.y)
-            .max_by(f64::total_cmp);
+            .max_by(f64::total_cmp)
+            .or(overlaps.then_some(hi.y));
         match over {
             None => out.push(PlacementIssue::OffTable {
                 half_width: t.half_width,
