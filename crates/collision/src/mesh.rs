@@ -184,6 +184,39 @@ pub struct RawMesh {
     pub polygons: Vec<Vec<u64>>,
 }
 
+impl RawMesh {
+    /// The axis-aligned box `[lo, hi]`: 8 corners and 6 outward quads (a closed body
+    /// for tests and simple obstacles).
+    pub fn cuboid(lo: [f64; 3], hi: [f64; 3]) -> RawMesh {
+        const CORNERS: [[usize; 3]; 8] = [
+            [0, 0, 0],
+            [1, 0, 0],
+            [1, 1, 0],
+            [0, 1, 0],
+            [0, 0, 1],
+            [1, 0, 1],
+            [1, 1, 1],
+            [0, 1, 1],
+        ];
+        const QUADS: [[u64; 4]; 6] = [
+            [0, 3, 2, 1],
+            [4, 5, 6, 7],
+            [0, 1, 5, 4],
+            [1, 2, 6, 5],
+            [2, 3, 7, 6],
+            [3, 0, 4, 7],
+        ];
+        let ends = [lo, hi];
+        RawMesh {
+            vertices: CORNERS
+                .iter()
+                .map(|c| core::array::from_fn(|a| ends[c[a]][a]))
+                .collect(),
+            polygons: QUADS.iter().map(|q| q.to_vec()).collect(),
+        }
+    }
+}
+
 impl TriMesh {
     /// Number of triangles.
     pub fn len(&self) -> usize {

@@ -181,30 +181,17 @@ pub fn render_heatmap(mesh: &TriMesh, colours: &[[u8; 3]], view: View, legend: &
                 )
             })
             .collect();
-        let minx = pts
-            .iter()
-            .map(|p| p.0)
-            .fold(f64::INFINITY, f64::min)
-            .floor()
-            .max(0.0) as usize;
-        let maxx = pts
-            .iter()
-            .map(|p| p.0)
-            .fold(f64::NEG_INFINITY, f64::max)
-            .ceil()
-            .min(width as f64 - 1.0) as usize;
-        let miny = pts
-            .iter()
-            .map(|p| p.1)
-            .fold(f64::INFINITY, f64::min)
-            .floor()
-            .max(0.0) as usize;
-        let maxy = pts
-            .iter()
-            .map(|p| p.1)
-            .fold(f64::NEG_INFINITY, f64::max)
-            .ceil()
-            .min(height as f64 - 1.0) as usize;
+        // The pixel range of the triangle along one image axis, clipped to `0..size`.
+        let range = |coord: fn(&(f64, f64, f64)) -> f64, size: usize| {
+            let lo = pts.iter().map(coord).fold(f64::INFINITY, f64::min);
+            let hi = pts.iter().map(coord).fold(f64::NEG_INFINITY, f64::max);
+            (
+                lo.floor().max(0.0) as usize,
+                hi.ceil().min(size as f64 - 1.0) as usize,
+            )
+        };
+        let (minx, maxx) = range(|p| p.0, width);
+        let (miny, maxy) = range(|p| p.1, height);
         let area = (pts[1].0 - pts[0].0) * (pts[2].1 - pts[0].1)
             - (pts[2].0 - pts[0].0) * (pts[1].1 - pts[0].1);
         if area.abs() < 1e-12 {

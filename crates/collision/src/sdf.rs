@@ -437,27 +437,7 @@ mod tests {
 
     #[test]
     fn box_field_is_a_lower_bound_and_tight_near_the_surface() {
-        // Unit-ish cube 0.2 m from the phantom mesher's validator.
-        let raw = crate::mesh::RawMesh {
-            vertices: vec![
-                [0.0, 0.0, 0.0],
-                [0.2, 0.0, 0.0],
-                [0.2, 0.2, 0.0],
-                [0.0, 0.2, 0.0],
-                [0.0, 0.0, 0.2],
-                [0.2, 0.0, 0.2],
-                [0.2, 0.2, 0.2],
-                [0.0, 0.2, 0.2],
-            ],
-            polygons: vec![
-                vec![0, 3, 2, 1],
-                vec![4, 5, 6, 7],
-                vec![0, 1, 5, 4],
-                vec![1, 2, 6, 5],
-                vec![2, 3, 7, 6],
-                vec![3, 0, 4, 7],
-            ],
-        };
+        let raw = crate::mesh::RawMesh::cuboid([0.0; 3], [0.2; 3]);
         let (m, _) = TriMesh::from_raw(&raw, &Default::default()).expect("cube");
         let g = SdfGrid::build(&[&m], 0.01, 0.05, 0.03);
         let exact = |p: &Vector3| {

@@ -5,9 +5,10 @@
 //! table and the part's patient group. A query is a [`Visitor`]: what it computes at each
 //! kind of pair and whether the walk goes on.
 //!
-//! - [`FirstHit`] ([`Scene::check`]) stops at the first pair below the margin;
-//! - [`AllHits`] ([`Scene::collisions`]) lists every pair below the margin with exact
-//!   queries;
+//! - [`Hits`] into an `Option` ([`Scene::check`]) stops at the first pair below the
+//!   margin, testing the patient on the distance field's bounds first;
+//! - [`Hits`] into a `Vec` ([`Scene::collisions`]) lists every pair below the margin with
+//!   exact queries;
 //! - [`Nearest`] ([`Scene::min_distance`]) keeps the nearest thing per part, every search
 //!   capped by the best distance found so far.
 
@@ -185,30 +186,57 @@ fn analytic_contact(c: &Capsule, sdf: &impl Fn(&Vector3) -> f64, margin: f64) ->
     }
 }
 
-/// [`Scene::check`]: the first pair below the margin.
-struct FirstHit<'s> {
-    scene: &'s Scene,
-    margin: f64,
-    /// Name the structure of a group whose bound proved the contact (exact queries).
-    identify: bool,
-    hit: Option<Collision>,
+/// Where [`Hits`] puts the pairs below the margin, and whether the walk goes on.
+trait Sink {
+    /// Whether only the first pair is wanted ([`Scene::check`]): the patient is then
+    /// first tested on the distance field's bounds.
+    const FIRST: bool;
+    /// Takes one pair.
+    fn put(&mut self, c: Collision) -> ControlFlow<()>;
 }
 
-impl FirstHit<'_> {
-    fn stop(&mut self, part: PartId, other: Other, distance: f64) -> ControlFlow<()> {
-        self.hit = Some(Collision {
-            part,
-            other,
-            distance,
-        });
+/// [`Scene::check`]: the first pair, then stop.
+impl Sink for Option<Collision> {
+    const FIRST: bool = true;
+    fn put(&mut self, c: Collision) -> ControlFlow<()> {
+        *self = Some(c);
         ControlFlow::Break(())
     }
 }
 
-impl Visitor for FirstHit<'_> {
+/// [`Scene::collisions`]: every pair, exact for the patient.
+impl Sink for Vec<Collision> {
+    const FIRST: bool = false;
+    fn put(&mut self, c: Collision) -> ControlFlow<()> {
+        self.push(c);
+        ControlFlow::Continue(())
+    }
+}
+
+/// The pairs with a clearance below the margin ([`Scene::check`], [`Scene::collisions`]).
+struct Hits<'s, S> {
+    scene: &'s Scene,
+    margin: f64,
+    /// With [`Sink::FIRST`]: name the structure of a group whose bound proved the
+    /// contact by exact queries.
+    identify: bool,
+    sink: S,
+}
+
+impl<S: Sink> Hits<'_, S> {
+    fn put(&mut self, part: PartId, other: Other, distance: f64) -> ControlFlow<()> {
+        self.sink.put(Collision {
+            part,
+            other,
+            distance,
+        })
+    }
+}
+
+impl<S: Sink> Visitor for Hits<'_, S> {
     fn part_pair(&mut self, p: &PartPair<'_>) -> ControlFlow<()> {
         if p.distance < self.margin {
-            return self.stop(p.a, Other::Part(p.b), p.distance);
+            return self.put(p.a, Other::Part(p.b), p.distance);
         }
         ControlFlow::Continue(())
     }
@@ -221,91 +249,45 @@ impl Visitor for FirstHit<'_> {
         sdf: &impl Fn(&Vector3) -> f64,
     ) -> ControlFlow<()> {
         match analytic_contact(c, sdf, self.margin) {
-            Some(d) => self.stop(part, Other::Obstacle(obstacle), d),
+            Some(d) => self.put(part, Other::Obstacle(obstacle), d),
             None => ControlFlow::Continue(()),
         }
     }
 
     fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
-        let grid = &g.grid;
-        let res = seg_check(
-            &|p: &Vector3| grid.lower_bound(p),
-            &|p: &Vector3| grid.upper_bound(p),
-            c,
-            c.radius + self.margin,
-            0.5 * grid.delta(),
-        );
-        let bound_hit = match res {
-            Seg::Clear => return ControlFlow::Continue(()),
-            Seg::Hit(v) => Some(v - c.radius),
-            Seg::Unsure => None,
-        };
         let first = g.ids[0];
-        if let Some(d) = bound_hit
-            && (!self.identify || g.ids.len() == 1)
-        {
-            return self.stop(part, structure(first), d);
+        let mut bound_hit = None;
+        if S::FIRST {
+            let grid = &g.grid;
+            let res = seg_check(
+                &|p: &Vector3| grid.lower_bound(p),
+                &|p: &Vector3| grid.upper_bound(p),
+                c,
+                c.radius + self.margin,
+                0.5 * grid.delta(),
+            );
+            bound_hit = match res {
+                Seg::Clear => return ControlFlow::Continue(()),
+                Seg::Hit(v) => Some(v - c.radius),
+                Seg::Unsure => None,
+            };
+            if let Some(d) = bound_hit
+                && (!self.identify || g.ids.len() == 1)
+            {
+                return self.put(part, structure(first), d);
+            }
         }
         for &s in &g.ids {
             let (d, _, _) = self.scene.exact_capsule_structure(c, s, self.margin + 1e-6);
             if d < self.margin {
-                return self.stop(part, structure(s), d);
+                self.put(part, structure(s), d)?;
             }
         }
         match bound_hit {
             // The bound proves contact; f32 rounding in the exact query missed it.
-            Some(d) => self.stop(part, structure(first), d),
+            Some(d) => self.put(part, structure(first), d),
             None => ControlFlow::Continue(()),
         }
-    }
-}
-
-/// [`Scene::collisions`]: every pair below the margin (exact for the patient).
-struct AllHits<'s> {
-    scene: &'s Scene,
-    margin: f64,
-    out: Vec<Collision>,
-}
-
-impl AllHits<'_> {
-    fn push(&mut self, part: PartId, other: Other, distance: f64) {
-        self.out.push(Collision {
-            part,
-            other,
-            distance,
-        });
-    }
-}
-
-impl Visitor for AllHits<'_> {
-    fn part_pair(&mut self, p: &PartPair<'_>) -> ControlFlow<()> {
-        if p.distance < self.margin {
-            self.push(p.a, Other::Part(p.b), p.distance);
-        }
-        ControlFlow::Continue(())
-    }
-
-    fn analytic(
-        &mut self,
-        part: PartId,
-        c: &Capsule,
-        obstacle: Obstacle,
-        sdf: &impl Fn(&Vector3) -> f64,
-    ) -> ControlFlow<()> {
-        if let Some(d) = analytic_contact(c, sdf, self.margin) {
-            self.push(part, Other::Obstacle(obstacle), d);
-        }
-        ControlFlow::Continue(())
-    }
-
-    fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
-        for &s in &g.ids {
-            let (d, _, _) = self.scene.exact_capsule_structure(c, s, self.margin + 1e-6);
-            if d < self.margin {
-                self.push(part, structure(s), d);
-            }
-        }
-        ControlFlow::Continue(())
     }
 }
 
@@ -498,14 +480,14 @@ impl Scene {
         margin: f64,
         identify: bool,
     ) -> Result<(), Collision> {
-        let mut v = FirstHit {
+        let mut v = Hits {
             scene: self,
             margin: margin.max(0.0),
             identify,
-            hit: None,
+            sink: None,
         };
         let _ = self.walk(caps, &mut v);
-        v.hit.map_or(Ok(()), Err)
+        v.sink.map_or(Ok(()), Err)
     }
 
     /// Every colliding pair (clearance below `margin`), for reports; slower than
@@ -517,13 +499,14 @@ impl Scene {
 
     /// [`Scene::collisions`] for already placed capsules (exact queries for every pair).
     pub fn collisions_placed(&self, caps: &[Capsule; N_PARTS], margin: f64) -> Vec<Collision> {
-        let mut v = AllHits {
+        let mut v = Hits {
             scene: self,
             margin,
-            out: Vec::new(),
+            identify: true,
+            sink: Vec::new(),
         };
         let _ = self.walk(caps, &mut v);
-        v.out
+        v.sink
     }
 
     /// Minimum distance per part with witness points (for velocity scaling), from the

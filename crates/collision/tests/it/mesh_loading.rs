@@ -1,32 +1,20 @@
 //! Loading user meshes: good and bad files of each format.
 
 use crate::common::temp_dir;
-use collision::mesh::{MeshError, MeshLoadOptions, MeshUnits, load_mesh};
+use collision::mesh::{MeshError, MeshLoadOptions, MeshUnits, RawMesh, load_mesh};
 use collision::{Obstacle, Other, PartId, Scene, SceneConfig, Structure, StructureKind};
 use kinematics::{JointVector, Pose};
 
 /// Cube corners of side `s` at the origin corner, plus one unreferenced vertex.
 fn cube(s: f64) -> (Vec<[f64; 3]>, Vec<Vec<usize>>) {
-    let v = vec![
-        [0.0, 0.0, 0.0],
-        [s, 0.0, 0.0],
-        [s, s, 0.0],
-        [0.0, s, 0.0],
-        [0.0, 0.0, s],
-        [s, 0.0, s],
-        [s, s, s],
-        [0.0, s, s],
-        [9.0 * s, 9.0 * s, 9.0 * s],
-    ];
-    // Quads, outward (counter-clockwise seen from outside).
-    let f = vec![
-        vec![0, 3, 2, 1],
-        vec![4, 5, 6, 7],
-        vec![0, 1, 5, 4],
-        vec![1, 2, 6, 5],
-        vec![2, 3, 7, 6],
-        vec![3, 0, 4, 7],
-    ];
+    let raw = RawMesh::cuboid([0.0; 3], [s; 3]);
+    let mut v = raw.vertices;
+    v.push([9.0 * s, 9.0 * s, 9.0 * s]);
+    let f = raw
+        .polygons
+        .iter()
+        .map(|p| p.iter().map(|&i| i as usize).collect())
+        .collect();
     (v, f)
 }
 

@@ -6,37 +6,13 @@ use collision::{
     BoreConfig, PlacementIssue, Scene, SceneConfig, Structure, StructureKind, TableConfig,
 };
 
-/// The corners and outward quads of the box `[lo, hi]`.
-fn box_polygons(lo: [f64; 3], hi: [f64; 3]) -> (Vec<[f64; 3]>, Vec<Vec<u64>>) {
-    let v = (0..8)
-        .map(|k| {
-            let b = [
-                [0, 1, 1, 0, 0, 1, 1, 0],
-                [0, 0, 1, 1, 0, 0, 1, 1],
-                [0, 0, 0, 0, 1, 1, 1, 1],
-            ];
-            core::array::from_fn(|a| if b[a][k] == 0 { lo[a] } else { hi[a] })
-        })
-        .collect();
-    let f = [
-        [0, 3, 2, 1],
-        [4, 5, 6, 7],
-        [0, 1, 5, 4],
-        [1, 2, 6, 5],
-        [2, 3, 7, 6],
-        [3, 0, 4, 7],
-    ];
-    (v, f.iter().map(|q| q.to_vec()).collect())
-}
-
 /// The placement issues of a box-shaped body in the default scene (or `cfg`).
 fn issues_in(cfg: &SceneConfig, lo: [f64; 3], hi: [f64; 3]) -> Vec<PlacementIssue> {
-    let (vertices, polygons) = box_polygons(lo, hi);
     let opts = MeshLoadOptions {
         units: MeshUnits::Metres,
         ..Default::default()
     };
-    let (mesh, _) = TriMesh::from_raw(&RawMesh { vertices, polygons }, &opts).expect("box");
+    let (mesh, _) = TriMesh::from_raw(&RawMesh::cuboid(lo, hi), &opts).expect("box");
     let body = Structure {
         name: "skin".into(),
         kind: StructureKind::Skin,
@@ -158,12 +134,12 @@ fn without_gantry_and_table_only_the_orientation_is_checked() {
 #[test]
 fn the_workspace_command_warns_about_a_body_wider_than_the_bore() {
     let dir = temp_dir("wide-body");
-    let (v, f) = box_polygons([-0.5, -0.1, 0.0], [0.5, 0.1, 1.2]);
+    let body = RawMesh::cuboid([-0.5, -0.1, 0.0], [0.5, 0.1, 1.2]);
     let mut obj = String::new();
-    for p in &v {
+    for p in &body.vertices {
         obj.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
     }
-    for q in &f {
+    for q in &body.polygons {
         let idx: Vec<String> = q.iter().map(|i| (i + 1).to_string()).collect();
         obj.push_str(&format!("f {}\n", idx.join(" ")));
     }
