@@ -245,6 +245,28 @@ def test_a_body_mesh_file_becomes_the_skin(tmp_path):
     assert n.structures == [] and n.margin == 0.002 and "radius = 0.36" in n.config_toml()
 
 
+def test_an_implausible_body_mesh_is_warned_about_with_its_numbers(tmp_path):
+    wide = tmp_path / "wide.obj"
+    box_obj(wide, (-500, -100, 0), (500, 100, 1200))
+    s = ctbot.Scene(patient=wide, mesh_units="mm", sdf_step=0.01)
+    (warning,) = s.placement_warnings()
+    assert "1.000 m wide" in warning and "0.650 m bore" in warning, warning
+    standing = tmp_path / "standing.obj"
+    box_obj(standing, (-200, -1000, 200), (200, 700, 500))
+    text = " | ".join(ctbot.Scene(patient=standing, mesh_units="mm", sdf_step=0.01).placement_warnings())
+    assert "passes through the table" in text and "along the bore axis" in text, text
+    trunk = tmp_path / "trunk.obj"
+    box_obj(trunk, (-200, -100, 0), (200, 100, 700))
+    assert ctbot.Scene(patient=trunk, mesh_units="mm", sdf_step=0.01).placement_warnings() == []
+
+
+def test_unknown_scene_keys_are_refused(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[bore]\nradiu = 0.3\n")
+    with pytest.raises(ctbot.CollisionError, match="unknown field `radiu`"):
+        ctbot.Scene.from_toml(bad)
+
+
 def test_bad_mesh_files_raise_collision_error(tmp_path):
     assert issubclass(ctbot.CollisionError, ctbot.CtbotError)
     open_mesh = tmp_path / "open.obj"

@@ -454,6 +454,17 @@ impl Scene {
         }
     }
 
+    /// Why the body mesh cannot be where a patient lies (list of str, empty when
+    /// plausible): wider than the bore, poking out of it, through, into, above or off
+    /// the table, not along the bore axis, or clear of the gantry; each names the numbers.
+    fn placement_warnings(&self) -> Vec<String> {
+        self.inner
+            .placement_warnings()
+            .iter()
+            .map(ToString::to_string)
+            .collect()
+    }
+
     /// Checks configuration q (7,) with a safety margin (m; default: the scene's):
     /// None when free, else a dict {part, other, other_kind, distance} naming the first
     /// pair found closer than the margin (distance <= 0 when touching or inside).

@@ -1,15 +1,15 @@
 //! The queries over the obstacles, dispatched once.
 //!
-//! [`Scene::walk`] visits every pair the rules of the scene call for, in one fixed order:
+//! `Scene::walk` visits every pair the rules of the scene call for, in one fixed order:
 //! the non-adjacent part pairs first (exact and cheap), then per part the gantry, the
-//! table and the part's patient group. A query is a [`Visitor`]: what it computes at each
+//! table and the part's patient group. A query is a `Visitor`: what it computes at each
 //! kind of pair and whether the walk goes on.
 //!
-//! - [`Hits`] into an `Option` ([`Scene::check`]) stops at the first pair below the
+//! - `Hits` into an `Option` ([`Scene::check`]) stops at the first pair below the
 //!   margin, testing the patient on the distance field's bounds first;
-//! - [`Hits`] into a `Vec` ([`Scene::collisions`]) lists every pair below the margin with
+//! - `Hits` into a `Vec` ([`Scene::collisions`]) lists every pair below the margin with
 //!   exact queries;
-//! - [`Nearest`] ([`Scene::min_distance`]) keeps the nearest thing per part, every search
+//! - `Nearest` ([`Scene::min_distance`]) keeps the nearest thing per part, every search
 //!   capped by the best distance found so far.
 
 use super::bound::{MIN_LEN, Seg, num_gradient, seg_check, seg_min};
