@@ -139,7 +139,7 @@ impl Scene {
     }
 
     fn other_name(&self, o: Other) -> String {
-        self.inner.name_of(o)
+        self.inner.name_of(o).to_owned()
     }
 
     fn part_distance<'py>(
@@ -452,6 +452,17 @@ impl Scene {
                 Ok(Some(crate::log::to_py(py, &v)?))
             }
         }
+    }
+
+    /// Why the body mesh cannot be where a patient lies (list of str, empty when
+    /// plausible): wider than the bore, poking out of it, through, into, above or off
+    /// the table, not along the bore axis, or clear of the gantry; each names the numbers.
+    fn placement_warnings(&self) -> Vec<String> {
+        self.inner
+            .placement_warnings()
+            .iter()
+            .map(ToString::to_string)
+            .collect()
     }
 
     /// Checks configuration q (7,) with a safety margin (m; default: the scene's):
