@@ -47,7 +47,7 @@ impl SceneGate {
     /// `"part - other"` for a person (allocates: for presentation, not for the loop).
     pub fn pair_name(&self, pair: Option<ContactPair>) -> String {
         match pair {
-            Some(p) => format!("{} - {}", p.part.name(), self.scene.name_of(p.other)),
+            Some(p) => p.display(&self.scene).to_string(),
             None => "none".into(),
         }
     }
@@ -71,25 +71,13 @@ impl SceneGate {
         let hit = self.scene.check(q, self.margin);
         let needle = self.scene.needle_state(q);
         let (pair, distance) = match &hit {
-            Err(c) => (
-                ContactPair {
-                    part: c.part,
-                    other: c.other,
-                },
-                c.distance.min(d.nearest.distance),
-            ),
-            Ok(()) => (
-                ContactPair {
-                    part: d.nearest.part,
-                    other: d.nearest.other,
-                },
-                d.nearest.distance,
-            ),
+            Err(c) => (Some(c.pair()), c.distance.min(d.nearest.distance)),
+            Ok(()) => (d.nearest.pair(), d.nearest.distance),
         };
         Clearance {
             distance,
             collides: hit.is_err(),
-            pair: Some(pair),
+            pair,
             needle_depth: needle.tip_inside_skin.then_some(needle.depth),
         }
     }

@@ -339,8 +339,8 @@ impl Worker {
             let cl = c.out.clearance;
             let pairs = match cl.pair {
                 Some(p) => vec![DistancePair {
-                    a: p.part.name().into(),
-                    b: scene.name_of(p.other),
+                    a: p.part_name().into(),
+                    b: p.other_name(scene).into(),
                     distance_m: cl.distance,
                 }],
                 None => Vec::new(),

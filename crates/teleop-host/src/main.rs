@@ -164,12 +164,15 @@ fn workspace(argv: &[std::ffi::OsString], start: usize) -> Result<()> {
             "ctbot workspace takes its own flags (its --config is a scene file): put them after `workspace`"
         );
     }
-    let a = collision::cli::Args::try_parse_from(
-        std::iter::once(std::ffi::OsString::from("ctbot workspace"))
-            .chain(argv[start..].iter().cloned()),
-    )
-    .unwrap_or_else(|e| e.exit());
-    collision::cli::run(&a)
+    let argv = std::iter::once(std::ffi::OsString::from("ctbot workspace"))
+        .chain(argv[start..].iter().cloned());
+    match collision::cli::parse_args(argv).unwrap_or_else(|e| e.exit()) {
+        collision::cli::Invocation::Print(text) => {
+            print!("{text}");
+            Ok(())
+        }
+        collision::cli::Invocation::Run(a) => collision::cli::run(&a),
+    }
 }
 
 fn main() -> Result<()> {

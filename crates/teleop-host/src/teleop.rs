@@ -22,7 +22,6 @@
 //! The target is re-seeded from the commanded configuration whenever motion is held, so
 //! the arm never jumps to catch up with a target that moved while it could not follow.
 
-use collision::{Other, PartId};
 use kinematics::ik::{self, IkOptions, Target, TaskFrame};
 use kinematics::{
     JacobianPoint, JointVector, Pose, Real, RobotModel, Rotation3, Vector3, fk_frame6, fk_tip,
@@ -30,14 +29,8 @@ use kinematics::{
 };
 
 /// The robot part and what it is closest to (or collides with): two small ids, named
-/// only when shown (`Scene::name_of`), so the loop never formats or allocates for it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct ContactPair {
-    /// The robot part.
-    pub part: PartId,
-    /// The obstacle or the other robot part.
-    pub other: Other,
-}
+/// only when shown, so the loop never formats or allocates for it.
+pub use collision::ContactPair;
 
 /// What the collision scene says about one configuration.
 #[derive(Clone, Copy, Debug, PartialEq)]
