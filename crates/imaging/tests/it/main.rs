@@ -1,0 +1,4 @@
+//! Integration tests of the imaging crate on synthetic CTs of the MIRD phantom.
+
+mod common;
+mod import;
