@@ -3,8 +3,8 @@
 //! The phantom's analytic structures (`collision::phantom`, its frame is LPS in metres,
 //! here used in mm) get the CT numbers of `PATIENT.md`: air -1000, lung -850, soft
 //! tissue and heart +40, bone (ribs, spine, scapulae) +700, an optional nodule +30 and a
-//! couch (+100 HU carbon-fibre slab under the back, `|x| <= 230 mm`, `100 <= y <= 170
-//! mm`, like the scene's default table). Each voxel averages `supersample^3` point
+//! couch under the back like the scene's default table (`|x| <= 230 mm`, `100 <= y <=
+//! 170 mm`): two 3 mm carbon-fibre shells (+200 HU) around a foam core (-900 HU). Each voxel averages `supersample^3` point
 //! samples (partial volume), then Gaussian noise is added. Voxels outside the circular
 //! reconstruction field of view (diameter `fov_diameter_mm`, centred on the bore axis)
 //! hold the padding value -3024 HU, as scanners write them.
@@ -88,7 +88,12 @@ pub fn phantom_hu(p: &Vector3<f64>, o: &SynthCt) -> f32 {
             40.0
         }
     } else if o.couch && p.x.abs() <= 230.0 && (100.0..=170.0).contains(&p.y) {
-        100.0
+        // Carbon-fibre shells (3 mm) around a foam core.
+        if p.y <= 103.0 || p.y >= 167.0 {
+            200.0
+        } else {
+            -900.0
+        }
     } else {
         -1000.0
     }

@@ -65,7 +65,8 @@ fn dicom_series_round_trips_and_matches_the_phantom() {
         at([0.0, -150.0, 400.0]) < -900.0,
         "air in front of the chest"
     );
-    assert!(at([0.0, 130.0, 400.0]) > 0.0, "couch");
+    assert!(at([0.0, 101.25, 400.0]) > 100.0, "couch top shell");
+    assert!(at([0.0, 135.0, 400.0]) < -700.0, "couch foam");
     assert_eq!(at([240.0, 240.0, 400.0]), PADDING_HU, "outside the FOV");
     // The unnamed series is the one with the most slices.
     let s2 = read_series(&dir, None, &hidden()).expect("read");
