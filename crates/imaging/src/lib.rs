@@ -32,3 +32,5 @@ pub use plan::{Plan, PlanError, PlanOptions, PlanResult, plan};
 pub use register::{Registration, RegistrationError, register_points};
 pub use segment::{SegmentOptions, Segmentation, segment};
 pub use volume::{Grid, Mask, Volume};
+pub mod cli;
+pub mod report;

@@ -81,6 +81,14 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// Plan needle paths to a target in a CT scan (DICOM folder, NRRD or NIfTI); the
+    /// flags are those of the imaging crate's plan command (see `ctbot plan --help`).
+    #[command(disable_help_flag = true)]
+    Plan {
+        /// Flags passed to the planner.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Write the robot as URDF (kinematic chain, joint limits, collision geometry).
     Urdf {
         /// Output file ("-" or omitted: standard output).
@@ -175,6 +183,9 @@ fn main() -> Result<()> {
             )?;
             collision::cli::run(&a)
         }
+        Command::Plan { args } => imaging::cli::run(&imaging::cli::Args::try_parse_from(
+            std::iter::once("ctbot plan".to_string()).chain(args),
+        )?),
         Command::Urdf { out } => {
             let cfg = cli_config(&cli.config, &cli.set)?;
             let text = teleop_host::app::urdf(&cfg)?;

@@ -1,5 +1,7 @@
 //! Integration tests of the imaging crate on synthetic CTs of the MIRD phantom.
 
+mod cli;
 mod common;
 mod import;
 mod pipeline;
+mod registration;

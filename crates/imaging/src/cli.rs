@@ -1,0 +1,229 @@
+//! `ctbot plan`: a needle plan from a CT (the binary edge: errors are anyhow here).
+//!
+//! ```text
+//! ctbot plan --ct scan/ --target -85,-30,570 --json plans.json --report out/
+//! ctbot plan --ct ct.nrrd --target-label nodule.nii.gz --registration fiducials.json
+//! ```
+//!
+//! The registration file is JSON: `{"robot_m": [[x, y, z], ...], "image_lps_mm": [[x,
+//! y, z], ...]}` (needle-tip positions from FK in the robot base frame, and the same
+//! fiducials in the image).
+
+use crate::io::load_labels;
+use crate::patient::{CtPatientConfig, patient_from_volume};
+use crate::plan::{PlanOptions, plan};
+use crate::register::{RegisterOptions, register_points};
+use crate::segment::label_mask;
+use anyhow::{Context, bail};
+use clap::Parser;
+use collision::scene::{Scene, SceneConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Vector3;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Flags of `ctbot plan`.
+#[derive(Parser, Debug)]
+#[command(
+    name = "ctbot plan",
+    about = "Plan needle paths to a target in a CT scan"
+)]
+pub struct Args {
+    /// The CT: a DICOM folder, an .nrrd/.nhdr or a .nii/.nii.gz file.
+    #[arg(long)]
+    pub ct: PathBuf,
+    /// The target in LPS mm: X,Y,Z.
+    #[arg(long, value_parser = parse_point, conflicts_with = "target_label", required_unless_present = "target_label", allow_hyphen_values = true)]
+    pub target: Option<[f64; 3]>,
+    /// A label map (.nrrd/.nii); the target is the centroid of label --label.
+    #[arg(long)]
+    pub target_label: Option<PathBuf>,
+    /// The label id of the target in --target-label.
+    #[arg(long, default_value_t = 1)]
+    pub label: u32,
+    /// DICOM SeriesInstanceUID (default: the series with the most slices).
+    #[arg(long)]
+    pub series: Option<String>,
+    /// Paired fiducials for the robot-to-CT registration (JSON); without it the scan is
+    /// at the nominal placement.
+    #[arg(long)]
+    pub registration: Option<PathBuf>,
+    /// Scene configuration (TOML, the collision crate's SceneConfig); the patient is the CT.
+    #[arg(long)]
+    pub scene: Option<PathBuf>,
+    /// Number of plans.
+    #[arg(short, long, default_value_t = 5)]
+    pub k: usize,
+    /// Write the plans as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write PNG slices and a PLY scene of the best plan into this folder.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn parse_point(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    if v.len() != 3 || !v.iter().all(|x| x.is_finite()) {
+        return Err(format!("{s:?}: expected three numbers X,Y,Z"));
+    }
+    Ok([v[0], v[1], v[2]])
+}
+
+#[derive(serde::Deserialize)]
+struct Fiducials {
+    robot_m: Vec<[f64; 3]>,
+    image_lps_mm: Vec<[f64; 3]>,
+}
+
+fn spinner(quiet: bool, msg: &'static str) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new_spinner().with_message(msg);
+    pb.enable_steady_tick(Duration::from_millis(100));
+    pb
+}
+
+/// Runs `ctbot plan`.
+pub fn run(a: &Args) -> anyhow::Result<()> {
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(0).with_style(
+            ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        )
+    };
+    bar.set_message("reading the CT");
+    let volume = crate::io::load_ct(&a.ct, a.series.as_deref(), &bar)?;
+    bar.finish_and_clear();
+    let target = match (&a.target, &a.target_label) {
+        (Some(t), _) => Vector3::from(*t),
+        (None, Some(f)) => {
+            let labels = load_labels(f)?;
+            label_mask(&labels, a.label, &volume.grid)
+                .centroid()
+                .with_context(|| format!("{}: no voxel with label {}", f.display(), a.label))?
+        }
+        (None, None) => bail!("give --target X,Y,Z or --target-label FILE"),
+    };
+    let mut scene_cfg = match &a.scene {
+        Some(p) => toml::from_str::<SceneConfig>(
+            &std::fs::read_to_string(p).with_context(|| p.display().to_string())?,
+        )
+        .with_context(|| p.display().to_string())?,
+        None => SceneConfig::default(),
+    };
+    scene_cfg.patient = collision::scene::PatientConfig::None;
+    let registration = match &a.registration {
+        Some(p) => {
+            let f: Fiducials = serde_json::from_str(
+                &std::fs::read_to_string(p).with_context(|| p.display().to_string())?,
+            )
+            .with_context(|| p.display().to_string())?;
+            let r = register_points(
+                &f.robot_m
+                    .iter()
+                    .map(|v| Vector3::from(*v))
+                    .collect::<Vec<_>>(),
+                &f.image_lps_mm
+                    .iter()
+                    .map(|v| Vector3::from(*v))
+                    .collect::<Vec<_>>(),
+                &RegisterOptions::default(),
+            )?;
+            println!(
+                "registration: FRE {:.2} mm, leave-one-out TRE {}, outliers {:?}",
+                r.fre_mm,
+                r.tre_loo_mm
+                    .map(|t| format!("{t:.2} mm"))
+                    .unwrap_or("n/a (3 points)".into()),
+                r.outliers
+            );
+            if !r.outliers.is_empty() {
+                bail!(
+                    "fiducials {:?} look wrong (leave-one-out errors {:?} mm): re-pick them",
+                    r.outliers,
+                    r.loo_errors_mm
+                );
+            }
+            Some(r)
+        }
+        None => None,
+    };
+    let sp = spinner(a.quiet, "segmenting and meshing");
+    let cfg = CtPatientConfig {
+        target_lps_mm: Some([target.x, target.y, target.z]),
+        registration,
+        ..CtPatientConfig::default()
+    };
+    let patient = patient_from_volume(volume, &cfg, &scene_cfg)?;
+    sp.finish_and_clear();
+    println!("{}", patient.segmentation.fov.summary());
+    let sp = spinner(a.quiet, "building the scene");
+    let scene = Scene::from_structures(&scene_cfg, patient.structures.clone())?;
+    sp.finish_and_clear();
+    let model = kinematics::RobotModel::new(scene_cfg.robot.model)
+        .map_err(|e| anyhow::anyhow!("robot model: {e:?}"))?;
+    let sp = spinner(a.quiet, "planning");
+    let o = PlanOptions {
+        k: a.k,
+        ..PlanOptions::default()
+    };
+    let result = plan(
+        &patient.volume,
+        &patient.segmentation,
+        &patient.placement,
+        &scene,
+        &model,
+        &target,
+        cfg.segment.padding_below_hu,
+        &o,
+    )?;
+    sp.finish_and_clear();
+    if result.nominal {
+        println!(
+            "NOMINAL placement (no registration): supine, centred in the bore, target at scene z = {} m",
+            crate::patient::NOMINAL_TARGET_Z_M
+        );
+    }
+    println!(
+        "{} plan(s) of {} directions; feasible cone {:.1} deg about {:?} ({} directions); rejected: {}",
+        result.plans.len(),
+        result.candidates,
+        result.cone.half_angle_deg,
+        result.cone.axis.map(|v| (v * 1000.0).round() / 1000.0),
+        result.cone.directions,
+        result.rejected
+    );
+    for (i, p) in result.plans.iter().enumerate() {
+        println!(
+            "#{i}: entry {:?} mm, depth {:.1} mm, bone clearance {:.1} mm, robot clearance {:.1} mm, lung {:.1} mm, cost {:.1}",
+            p.entry_lps_mm.map(|v| (v * 10.0).round() / 10.0),
+            p.depth_mm,
+            p.bone_clearance_mm,
+            p.robot_clearance_mm,
+            p.lung_mm,
+            p.cost
+        );
+    }
+    if let Some(j) = &a.json {
+        std::fs::write(j, serde_json::to_string_pretty(&result)?)
+            .with_context(|| j.display().to_string())?;
+    }
+    if let Some(d) = &a.report {
+        let files = crate::report::write_report(&patient, &scene, &result.plans[0], d)
+            .map_err(anyhow::Error::msg)?;
+        for f in files {
+            println!("wrote {}", f.display());
+        }
+    }
+    Ok(())
+}
