@@ -40,6 +40,7 @@ create_exception!(
 );
 
 mod controller;
+mod imaging;
 mod log;
 mod scene;
 mod workspace;
@@ -775,5 +776,6 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("CollisionError", m.py().get_type::<scene::CollisionError>())?;
     m.add_class::<workspace::WorkspaceResult>()?;
     m.add_function(wrap_pyfunction!(workspace::workspace, m)?)?;
+    imaging::register(m)?;
     Ok(())
 }
