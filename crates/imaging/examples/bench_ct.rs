@@ -46,7 +46,11 @@ fn main() -> anyhow::Result<()> {
             let t = Instant::now();
             let seg = imaging::segment(&s.volume, &Default::default())?;
             let t_seg = t.elapsed().as_secs_f64();
-            println!("dims {:?}: read {t_read:.2} s, segment {t_seg:.2} s, load+segment {:.2} s", s.volume.grid.dims, t_read + t_seg);
+            println!(
+                "dims {:?}: read {t_read:.2} s, segment {t_seg:.2} s, load+segment {:.2} s",
+                s.volume.grid.dims,
+                t_read + t_seg
+            );
             let cfg = SceneConfig::default();
             let pl = Placement::nominal(&seg, Some(&target), &cfg.table);
             let t = Instant::now();
@@ -59,9 +63,19 @@ fn main() -> anyhow::Result<()> {
             let t = Instant::now();
             let scene = Scene::from_structures(&cfg, st)?;
             println!("scene {:.2} s", t.elapsed().as_secs_f64());
-            let model = kinematics::RobotModel::new(cfg.robot.model).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let model = kinematics::RobotModel::new(cfg.robot.model)
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
             let t = Instant::now();
-            let r = plan(&s.volume, &seg, &pl, &scene, &model, &target, -1500.0, &PlanOptions::default())?;
+            let r = plan(
+                &s.volume,
+                &seg,
+                &pl,
+                &scene,
+                &model,
+                &target,
+                -1500.0,
+                &PlanOptions::default(),
+            )?;
             println!(
                 "plan {:.2} s: {} plans of {} directions, rejected {}",
                 t.elapsed().as_secs_f64(),

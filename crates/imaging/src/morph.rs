@@ -80,6 +80,32 @@ fn filter_axis(src: &[u8], dims: [usize; 3], axis: usize, r: usize, erode: bool)
     out
 }
 
+/// Calls `f` with the linear index of each 6-neighbour of voxel `v` inside the grid.
+#[inline]
+pub fn neighbours6(v: usize, dims: [usize; 3], mut f: impl FnMut(usize)) {
+    let (nx, ny, nz) = (dims[0], dims[1], dims[2]);
+    let plane = nx * ny;
+    let (i, j, k) = (v % nx, (v / nx) % ny, v / plane);
+    if i > 0 {
+        f(v - 1);
+    }
+    if i + 1 < nx {
+        f(v + 1);
+    }
+    if j > 0 {
+        f(v - nx);
+    }
+    if j + 1 < ny {
+        f(v + nx);
+    }
+    if k > 0 {
+        f(v - plane);
+    }
+    if k + 1 < nz {
+        f(v + plane);
+    }
+}
+
 /// Labels the 6-connected components of a 0/1 mask: returns the label of each voxel
 /// (0 = unset, components numbered from 1) and each component's voxel count
 /// (`sizes[label - 1]`).
@@ -87,8 +113,6 @@ pub fn components(mask: &[u8], dims: [usize; 3]) -> (Vec<u32>, Vec<usize>) {
     let mut label = vec![0u32; mask.len()];
     let mut sizes = Vec::new();
     let mut stack: Vec<usize> = Vec::new();
-    let (nx, ny, nz) = (dims[0], dims[1], dims[2]);
-    let plane = nx * ny;
     for seed in 0..mask.len() {
         if mask[seed] == 0 || label[seed] != 0 {
             continue;
@@ -99,33 +123,12 @@ pub fn components(mask: &[u8], dims: [usize; 3]) -> (Vec<u32>, Vec<usize>) {
         stack.push(seed);
         while let Some(v) = stack.pop() {
             size += 1;
-            let i = v % nx;
-            let j = (v / nx) % ny;
-            let k = v / plane;
-            let mut visit = |u: usize| {
+            neighbours6(v, dims, |u| {
                 if mask[u] != 0 && label[u] == 0 {
                     label[u] = id;
                     stack.push(u);
                 }
-            };
-            if i > 0 {
-                visit(v - 1);
-            }
-            if i + 1 < nx {
-                visit(v + 1);
-            }
-            if j > 0 {
-                visit(v - nx);
-            }
-            if j + 1 < ny {
-                visit(v + nx);
-            }
-            if k > 0 {
-                visit(v - plane);
-            }
-            if k + 1 < nz {
-                visit(v + plane);
-            }
+            });
         }
         sizes.push(size);
     }

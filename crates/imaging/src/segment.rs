@@ -11,7 +11,7 @@
 //!   of view, or on the image's side borders, are *cut* skin: the body continues beyond
 //!   the image there, and the planner never enters through them.
 
-use crate::morph::{box_filter, fill_holes_2d, keep_components, largest_component};
+use crate::morph::{box_filter, fill_holes_2d, keep_components, largest_component, neighbours6};
 use crate::volume::{Mask, Volume};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -205,24 +205,7 @@ fn skin(ct: &Volume, body: &[u8], o: &SegmentOptions) -> (Vec<u8>, FovReport) {
                             }
                         }
                     };
-                    if i > 0 {
-                        look(idx - 1);
-                    }
-                    if i + 1 < nx {
-                        look(idx + 1);
-                    }
-                    if j > 0 {
-                        look(idx - nx);
-                    }
-                    if j + 1 < ny {
-                        look(idx + nx);
-                    }
-                    if k > 0 {
-                        look(idx - plane);
-                    }
-                    if k + 1 < nz {
-                        look(idx + plane);
-                    }
+                    neighbours6(idx, g.dims, &mut look);
                     if edge {
                         ncut += 1;
                         cut = true;
