@@ -20,7 +20,6 @@ use crate::input::{InputEvent, InputReading, KeyAction};
 use crate::session::{Driver, View};
 use collision::phantom::StructureKind;
 use collision::scene::Scene;
-use kinematics::ik::{self, IkOptions, SolveOptions, Target};
 use kinematics::{
     JointVector, Pose, Real, RobotModel, Vector3, fk_frame6, fk_tip, rotation_vector,
 };
@@ -85,8 +84,6 @@ pub fn plan_biopsy(
     target: &Vector3,
     o: &PlanOptions,
 ) -> Result<BiopsyPlan, String> {
-    let base = *scene.base_pose();
-    let inv = base.inverse();
     let mut tried = 0;
     let mut reasons: std::collections::BTreeMap<&'static str, usize> = Default::default();
     // Candidate directions: tilt from +y (posterior, into the chest) toward -z (feet)
@@ -139,42 +136,17 @@ pub fn plan_biopsy(
                 .or_default() += 1;
             continue;
         }
-        let pre = entry - d * o.standoff;
-        let t = Target::Needle {
-            tip: inv * kinematics::Point3::from(pre) - kinematics::Point3::origin(),
-            axis: inv.rotation * d,
+        // IK for the pre-insertion pose and the collision check of every millimetre
+        // of the insertion: the imaging planner's reach check.
+        let reach = imaging::reach::ReachOptions {
+            standoff: o.standoff,
+            q7_start: o.q7_start,
+            margin: o.margin,
+            attempts: 8,
         };
-        let mut found = None;
-        for attempt in 0..8u64 {
-            let mut seed = JointVector::zeros();
-            seed[6] = o.q7_start;
-            let so = SolveOptions {
-                ik: IkOptions {
-                    locked: 1 << 6,
-                    ..IkOptions::default()
-                },
-                seed: 0xB10C + attempt * 7919,
-                max_restarts: 20,
-                ..SolveOptions::default()
-            };
-            let Ok(sol) = ik::solve(model, &seed, &t, &so) else {
-                continue;
-            };
-            if scene.check(&sol.q, o.margin).is_err() {
-                continue;
-            }
-            // Every millimetre of the insertion must be allowed.
-            let n = ((q7_target - o.q7_start) / 0.001).ceil() as usize;
-            let ok = (0..=n).all(|i| {
-                let mut q = sol.q;
-                q[6] = (o.q7_start + i as Real * 0.001).min(q7_target);
-                scene.check(&q, o.margin).is_ok()
-            });
-            if ok {
-                found = Some(sol.q);
-                break;
-            }
-        }
+        let found = imaging::reach::needle_configuration(scene, model, &entry, &d, depth, &reach)
+            .ok()
+            .map(|c| c.q_pre);
         let Some(q_pre) = found else {
             *reasons
                 .entry("no collision-free configuration")
