@@ -2,13 +2,13 @@
 //!
 //! - [`volume`]: the volume type on a grid in patient coordinates (LPS, mm).
 //! - [`io`]: DICOM series, NRRD and NIfTI import with typed errors (and writers).
-//! - [`segment`]: body (couch removed), lungs, bone, visible skin, field-of-view cut.
+//! - [`mod@segment`]: body (couch removed), lungs, bone, visible skin, field-of-view cut.
 //! - [`surface`]: closed, validated meshes of the masks for the collision scene.
 //! - [`patient`]: where the scan is in the scene (nominal or registered) and the CT
 //!   patient of the scene ([`patient::scene_patient_from_ct`]).
 //! - [`register`]: rigid robot-to-CT registration from paired points.
 //! - [`reach`]: IK and collision check of a needle placement.
-//! - [`plan`]: the needle planner on the image.
+//! - [`mod@plan`]: the needle planner on the image.
 //! - [`report`]: PNG slices and the PLY scene of a plan; [`cli`]: `ctbot plan`.
 //! - [`synth`]: a synthetic CT of the MIRD phantom for tests and benchmarks.
 //! - [`morph`]: morphology, components, hole filling, distance transform.
