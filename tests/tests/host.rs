@@ -248,7 +248,7 @@ impl Proxy {
 fn link_drop_stops_the_robot_and_the_host_reconnects() {
     use std::time::{Duration, Instant};
     use teleop_host::link::{Link, LinkCommand, LinkEvent};
-    let key = app::random_key();
+    let key = app::random_key().expect("random key");
     let board = app::start_sim_board(&key).expect("board");
     let proxy = Proxy::start(board.local_addr().to_string());
     let mut opts = app::link_options(&Config::default(), proxy.addr.clone(), key);
@@ -328,7 +328,7 @@ fn mirror_mode_tracks_the_board() {
     use teleop_host::input::script::{ScriptPlayer, parse_script};
     use teleop_host::session::{self, Mode, MultiDriver};
     let cfg = Config::default();
-    let key = app::random_key();
+    let key = app::random_key().expect("random key");
     let board = app::start_sim_board(&key).expect("board");
     let link = app::link_options(&cfg, board.local_addr().to_string(), key);
     let opts = app::session_options(

@@ -1,6 +1,7 @@
 //! Daemon configuration: validated structs parsed from TOML (`hps-controller
 //! print-default-config` prints the defaults with every field).
 
+use crate::hal::LimitWiring;
 use crate::mock::MockConfig;
 use crate::{N_AXES, ParamError};
 use kinematics::{JointVector, N_JOINTS, RobotModel, mixing};
@@ -53,6 +54,9 @@ pub enum CounterResetPolicy {
     Unhome,
 }
 
+/// Environment variable that may hold the pre-shared key (hex) instead of a key file.
+pub const KEY_ENV: &str = "HPS_CONTROLLER_KEY";
+
 /// Network server.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -60,16 +64,30 @@ pub struct ServerConfig {
     /// Listen address (loopback by default; the daemon never binds everywhere unless
     /// told to).
     pub bind: String,
-    /// File holding the pre-shared key as hex (preferred).
+    /// File holding the pre-shared key as hex (at least 32 bytes; mode 0600 or
+    /// stricter). The environment variable `HPS_CONTROLLER_KEY` takes precedence.
     pub key_file: Option<PathBuf>,
-    /// The pre-shared key as hex (for tests and simulation).
-    pub key_hex: Option<String>,
-    /// Most sessions (commander + observers) at once.
+    /// Most authenticated sessions (commander + observers) at once.
     pub max_clients: usize,
+    /// Most connections in the handshake at once (their own pool: they never take a
+    /// session slot).
+    pub max_pending: usize,
+    /// Most connections in the handshake from one address.
+    pub max_pending_per_peer: usize,
+    /// Most open sockets of any kind; beyond, connections are closed at accept.
+    pub max_connections: usize,
     /// Highest status rate a client may ask for, Hz.
     pub max_status_rate_hz: u16,
-    /// Time allowed for the handshake, ms.
+    /// Time allowed for the handshake, ms (at most 500).
     pub handshake_timeout_ms: u64,
+    /// The commander loses the lease after this many communication timeouts without a
+    /// valid frame (and at once when the loop latches CommTimeout during its lease).
+    pub lease_silence_factor: f64,
+    /// Back-off after the first failed authentication from an address, ms; it doubles
+    /// with each further failure.
+    pub auth_backoff_base_ms: u64,
+    /// Longest back-off, ms.
+    pub auth_backoff_max_ms: u64,
 }
 
 impl Default for ServerConfig {
@@ -77,10 +95,15 @@ impl Default for ServerConfig {
         ServerConfig {
             bind: "127.0.0.1:1125".into(),
             key_file: Some(PathBuf::from("/etc/ctbot/psk.hex")),
-            key_hex: None,
             max_clients: 8,
+            max_pending: 4,
+            max_pending_per_peer: 2,
+            max_connections: 16,
             max_status_rate_hz: 1000,
-            handshake_timeout_ms: 2000,
+            handshake_timeout_ms: 500,
+            lease_silence_factor: 20.0,
+            auth_backoff_base_ms: 200,
+            auth_backoff_max_ms: 30_000,
         }
     }
 }
@@ -110,53 +133,6 @@ impl Default for RtConfig {
             cpu: Some(1),
             overrun_streak_limit: 5,
         }
-    }
-}
-
-/// Limit switch wiring: which input line carries the switch of each axis and whether it
-/// is active-high (board-specific).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LimitWiring {
-    /// Input bit of the switch of axis i.
-    pub bit: [u8; N_AXES],
-    /// Whether the switch of axis i reads 1 when active.
-    pub active_high: [bool; N_AXES],
-}
-
-impl Default for LimitWiring {
-    /// The DE0-Nano-SoC board: switches 0,1,2,3,6,7 active-low on bits 0,3,2,1,5,4;
-    /// switches 4 and 5 active-high on bits 7 and 6.
-    fn default() -> Self {
-        LimitWiring {
-            bit: [0, 3, 2, 1, 7, 6, 5, 4],
-            active_high: [false, false, false, false, true, true, false, false],
-        }
-    }
-}
-
-impl LimitWiring {
-    /// Active switches (bit i = axis i) from the input lines.
-    pub fn decode(&self, lines: u8) -> u8 {
-        let mut active = 0;
-        for i in 0..N_AXES {
-            let level = lines & (1 << (self.bit[i] & 7)) != 0;
-            if level == self.active_high[i] {
-                active |= 1 << i;
-            }
-        }
-        active
-    }
-    /// Input lines from active switches (what the hardware shows; used by the mock).
-    pub fn encode(&self, active: u8) -> u8 {
-        let mut lines = 0;
-        for i in 0..N_AXES {
-            let a = active & (1 << i) != 0;
-            if a == self.active_high[i] {
-                lines |= 1 << (self.bit[i] & 7);
-            }
-        }
-        lines
     }
 }
 
@@ -235,6 +211,15 @@ pub struct ControlConfig {
     pub current_calibration_samples: u32,
     /// Amps per ADC count (INA169 1 V/A into 1 mV/LSB).
     pub amps_per_count: f64,
+    /// Period of the host's setpoints, ms (the step limit: no motor may move further
+    /// between two setpoints than its velocity limit times this period times
+    /// `step_margin`).
+    pub setpoint_period_ms: f64,
+    /// Margin of the step limit (late or bunched setpoints).
+    pub step_margin: f64,
+    /// SetParam may raise a gain (kp, ki, kd, kff, integrator limit) to at most this
+    /// factor times its value in this file.
+    pub gain_ceiling_factor: f64,
 }
 
 impl Default for ControlConfig {
@@ -249,6 +234,9 @@ impl Default for ControlConfig {
             homing_timeout_s: 60.0,
             current_calibration_samples: 300,
             amps_per_count: 0.001,
+            setpoint_period_ms: 2.5,
+            step_margin: 4.0,
+            gain_ceiling_factor: 4.0,
         }
     }
 }
@@ -403,8 +391,38 @@ impl Config {
         {
             return bad("control timeouts and amps_per_count must be positive".into());
         }
-        if self.server.max_clients == 0 {
-            return bad("server.max_clients must be >= 1".into());
+        if !(c.setpoint_period_ms > 0.0 && c.step_margin >= 1.0 && c.gain_ceiling_factor >= 1.0) {
+            return bad(
+                "control.setpoint_period_ms > 0, step_margin >= 1 and gain_ceiling_factor >= 1 required"
+                    .into(),
+            );
+        }
+        let sv = &self.server;
+        if sv.max_clients == 0 || sv.max_pending == 0 || sv.max_pending_per_peer == 0 {
+            return bad(
+                "server.max_clients, max_pending and max_pending_per_peer must be >= 1".into(),
+            );
+        }
+        if sv.max_connections < sv.max_clients + sv.max_pending {
+            return bad(format!(
+                "server.max_connections {} must be >= max_clients + max_pending ({})",
+                sv.max_connections,
+                sv.max_clients + sv.max_pending
+            ));
+        }
+        if !(1..=500).contains(&sv.handshake_timeout_ms) {
+            return bad(format!(
+                "server.handshake_timeout_ms {} not in 1..=500",
+                sv.handshake_timeout_ms
+            ));
+        }
+        if !(sv.lease_silence_factor >= 1.0 && sv.lease_silence_factor.is_finite()) {
+            return bad("server.lease_silence_factor must be >= 1".into());
+        }
+        if sv.auth_backoff_base_ms == 0 || sv.auth_backoff_max_ms < sv.auth_backoff_base_ms {
+            return bad(
+                "server.auth_backoff_base_ms must be >= 1 and <= auth_backoff_max_ms".into(),
+            );
         }
         for (i, a) in self.axes.iter().enumerate() {
             for (id, v) in [
@@ -453,28 +471,21 @@ impl Config {
         Ok(())
     }
 
-    /// The pre-shared key from `key_hex` or `key_file`.
+    /// The pre-shared key: from the environment variable [`KEY_ENV`] if set, else
+    /// from `server.key_file` (refused if the group or others may read it). Never from
+    /// the command line, where `/proc/PID/cmdline` would show it to every user.
     pub fn load_key(&self) -> Result<Vec<u8>, ConfigError> {
-        let text = match (&self.server.key_hex, &self.server.key_file) {
-            (Some(h), _) => h.clone(),
-            (None, Some(p)) => std::fs::read_to_string(p)
-                .map_err(|e| ConfigError::Key(format!("{}: {e}", p.display())))?,
-            (None, None) => {
-                return Err(ConfigError::Key(
-                    "set server.key_file or server.key_hex".into(),
-                ));
-            }
-        };
-        let mut buf = [0u8; 256];
-        let n = protocol::auth::parse_hex_key(&text, &mut buf)
-            .ok_or_else(|| ConfigError::Key("not a hex string of at most 256 bytes".into()))?;
-        if n < protocol::auth::MIN_KEY_LEN {
-            return Err(ConfigError::Key(format!(
-                "{n} bytes; at least {} required",
-                protocol::auth::MIN_KEY_LEN
-            )));
+        if let Some(k) = protocol::auth::key_from_env(KEY_ENV) {
+            return k.map_err(|e| ConfigError::Key(e.to_string()));
         }
-        Ok(buf[..n].to_vec())
+        match &self.server.key_file {
+            Some(p) => {
+                protocol::auth::load_key_file(p).map_err(|e| ConfigError::Key(e.to_string()))
+            }
+            None => Err(ConfigError::Key(format!(
+                "set server.key_file or the environment variable {KEY_ENV}"
+            ))),
+        }
     }
 }
 
@@ -518,16 +529,6 @@ mod tests {
     }
 
     #[test]
-    fn wiring_decode_inverts_encode_and_matches_board() {
-        let w = LimitWiring::default();
-        for a in 0..=255u8 {
-            assert_eq!(w.decode(w.encode(a)), a);
-        }
-        // Nothing active: active-low lines high, active-high lines (bits 7, 6) low.
-        assert_eq!(w.encode(0), 0b0011_1111);
-    }
-
-    #[test]
     fn model_soft_limits_cover_the_joint_box() {
         let l = soft_limits_from_model(&RobotModel::paper());
         // q1 = 5.73e-3 m1: 0.15 m -> 26.18 rad -> 26.18 * 958000 / 2 pi counts.
@@ -536,21 +537,26 @@ mod tests {
         for (lo, hi) in l {
             assert!(lo < hi);
         }
-        let k = Config {
-            server: ServerConfig {
-                key_hex: Some("00112233445566778899aabbccddeeff".into()),
-                ..Default::default()
-            },
-            ..Default::default()
-        };
-        assert_eq!(k.load_key().expect("key").len(), 16);
-        let short = Config {
-            server: ServerConfig {
-                key_hex: Some("0011".into()),
-                ..Default::default()
-            },
-            ..Default::default()
-        };
-        assert!(matches!(short.load_key(), Err(ConfigError::Key(_))));
+        let dir = std::env::temp_dir().join(format!("hps-config-key-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("psk.hex");
+        std::fs::write(&path, "0f".repeat(32)).expect("key");
+        let mut k = Config::default();
+        k.server.key_file = Some(path.clone());
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o640)).expect("chmod");
+        let e = k.load_key().expect_err("group-readable key refused");
+        assert!(e.to_string().contains("chmod 600"), "{e}");
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).expect("chmod");
+        assert_eq!(k.load_key().expect("key").len(), 32);
+        std::fs::write(&path, "0f".repeat(16)).expect("short key");
+        assert!(matches!(k.load_key(), Err(ConfigError::Key(_))));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut slow = Config::default();
+        slow.server.handshake_timeout_ms = 2000;
+        assert!(
+            slow.validate().is_err(),
+            "handshake deadline above 500 ms refused"
+        );
     }
 }

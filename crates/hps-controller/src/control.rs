@@ -16,14 +16,13 @@
 //! ```
 
 use crate::clock::Nanos;
-use crate::config::{
-    AxisConfig, Config, ControlConfig, CounterResetPolicy, LimitWiring, check_axis_param,
-};
+use crate::config::{AxisConfig, Config, ControlConfig, CounterResetPolicy, check_axis_param};
 use crate::encoder::{EncoderEvent, EncoderTracker};
+use crate::hal::LimitWiring;
 use crate::hal::{Board, FPGA_WATCHDOG_NS, Inputs, N_ADC};
 use crate::pid::{Pid, RateLimiter};
 use crate::shared::{Action, ActionResult, CommandSnapshot, LoopStatus};
-use crate::{N_AXES, ParamError};
+use crate::{N_AXES, ParamError, SetParamError};
 use protocol::{FaultCode, LoopTiming, NackCode, ParamId, ParamRef, State};
 
 /// Timing of the cycle, measured by the loop that calls [`Controller::step`].
@@ -75,6 +74,9 @@ const FAR: f64 = 1.0e12;
 pub struct Controller {
     axes: [AxisConfig; N_AXES],
     ctl: ControlConfig,
+    /// The configuration file's values: ceilings of SetParam.
+    file_axes: [AxisConfig; N_AXES],
+    file_ctl: ControlConfig,
     wiring: LimitWiring,
     dt: f64,
     overrun_limit: u32,
@@ -115,6 +117,8 @@ impl Controller {
         Controller {
             axes: cfg.axes,
             ctl: cfg.control.clone(),
+            file_axes: cfg.axes,
+            file_ctl: cfg.control.clone(),
             wiring: cfg.limit_wiring,
             dt: cfg.rt.period_us as f64 * 1e-6,
             overrun_limit: cfg.rt.overrun_streak_limit,
@@ -562,13 +566,17 @@ impl Controller {
                 }
                 None => Refused(NackCode::InvalidValue),
             },
-            Action::SetParam(p, v) => match self.set_param(p, v) {
-                core::result::Result::Ok(()) => {
-                    self.out.param_value = self.param(p).unwrap_or(v);
-                    Ok
+            Action::SetParam(p, v) => {
+                let old = self.param(p).unwrap_or(f64::NAN);
+                match self.set_param(p, v) {
+                    core::result::Result::Ok(()) => {
+                        self.out.param_old = old;
+                        self.out.param_value = self.param(p).unwrap_or(v);
+                        Ok
+                    }
+                    Err(e) => Refused(e.nack_code()),
                 }
-                Err(_) => Refused(NackCode::InvalidValue),
-            },
+            }
         }
     }
 
@@ -660,11 +668,50 @@ impl Controller {
         })
     }
 
-    /// Writes a parameter after checking its range.
-    pub fn set_param(&mut self, p: ParamRef, v: f64) -> Result<(), ParamError> {
+    /// Writes a parameter after checking its range and its ceiling.
+    ///
+    /// The ceilings come from the configuration file the controller was built from, and
+    /// the network cannot change them: safety limits (soft limits, velocity,
+    /// acceleration, following error, current, PWM, communication timeouts) can only be
+    /// narrowed relative to the file, and only while the drives are disabled
+    /// (Disabled or Fault); gains may be set between 0 and `gain_ceiling_factor` times
+    /// their file value in any state.
+    pub fn set_param(&mut self, p: ParamRef, v: f64) -> Result<(), SetParamError> {
         check_axis_param(p.id, v)?;
         let err = ParamError { id: p.id, value: v };
-        let a = self.axes.get_mut(p.axis as usize).ok_or(err)?;
+        let i = p.axis as usize;
+        let file = self.file_axes.get(i).ok_or(err)?;
+        let fc = &self.file_ctl;
+        let g = self.ctl.gain_ceiling_factor;
+        // (ceiling, whether larger is wider) per parameter.
+        let (ceiling, safety, upper) = match p.id {
+            ParamId::Kp => (file.kp * g, false, true),
+            ParamId::Ki => (file.ki * g, false, true),
+            ParamId::Kd => (file.kd * g, false, true),
+            ParamId::Kff => (file.kff * g, false, true),
+            ParamId::IntegratorLimit => (file.integrator_limit * g, false, true),
+            ParamId::DerivativeFilter => (1.0, false, true),
+            ParamId::MaxDuty => (file.max_duty, true, true),
+            ParamId::VelocityLimit => (file.velocity_limit, true, true),
+            ParamId::AccelerationLimit => (file.acceleration_limit, true, true),
+            ParamId::FollowingErrorLimit => (file.following_error_limit, true, true),
+            ParamId::CurrentLimit => (file.current_limit, true, true),
+            ParamId::SoftMax => (file.soft_max, true, true),
+            ParamId::SoftMin => (file.soft_min, true, false),
+            ParamId::CommTimeout => (fc.comm_timeout_ms * 1e-3, true, true),
+            ParamId::CommGrace => (fc.comm_grace_ms * 1e-3, true, true),
+        };
+        if (upper && v > ceiling) || (!upper && v < ceiling) {
+            return Err(SetParamError::BeyondCeiling {
+                id: p.id,
+                value: v,
+                ceiling,
+            });
+        }
+        if safety && !matches!(self.state, State::Disabled | State::Fault) {
+            return Err(SetParamError::Armed(p.id));
+        }
+        let a = &mut self.axes[i];
         match p.id {
             ParamId::Kp => a.kp = v,
             ParamId::Ki => a.ki = v,
@@ -677,13 +724,25 @@ impl Controller {
             ParamId::AccelerationLimit => a.acceleration_limit = v,
             ParamId::SoftMin if v < a.soft_max => a.soft_min = v,
             ParamId::SoftMax if v > a.soft_min => a.soft_max = v,
-            ParamId::SoftMin | ParamId::SoftMax => return Err(err),
+            ParamId::SoftMin | ParamId::SoftMax => return Err(err.into()),
             ParamId::FollowingErrorLimit => a.following_error_limit = v,
             ParamId::CurrentLimit => a.current_limit = v,
             ParamId::CommTimeout => self.ctl.comm_timeout_ms = v * 1e3,
             ParamId::CommGrace => self.ctl.comm_grace_ms = v * 1e3,
         }
         Ok(())
+    }
+
+    /// Latches the Shutdown fault (the daemon is stopping): PWM zero from now on.
+    pub fn shut_down(&mut self) {
+        self.latch(FaultCode::Shutdown, NO_AXIS, 0.0);
+        self.duty = [0; N_AXES];
+        let s = &mut self.out.status;
+        s.state = self.state;
+        s.fault = self.fault.code;
+        s.fault_axis = self.fault.axis;
+        s.outputs_enabled = false;
+        s.pwm = self.duty;
     }
 
     fn publish(&mut self, now: Nanos, cmd: &CommandSnapshot, timing: &CycleTiming) {
@@ -720,6 +779,7 @@ impl Controller {
                 0.0
             };
             self.out.soft_min[i] = self.axes[i].soft_min;
+            self.out.velocity_limit[i] = self.axes[i].velocity_limit;
             self.out.soft_max[i] = self.axes[i].soft_max;
         }
         s.pwm = self.duty;

@@ -6,8 +6,8 @@ use crate::config::{Config, ConfigError};
 use crate::control::Controller;
 use crate::hal::Board;
 use crate::mock::{MockBoard, MockHandle};
-use crate::rt::{LoopExit, LoopHandle, RtApplied, RtError, spawn_loop};
-use crate::server::{ServerShared, serve};
+use crate::rt::{LoopEnd, LoopExit, LoopHandle, RtApplied, RtError, spawn_loop};
+use crate::server::{ServerSetup, ServerShared, serve};
 use crate::shared::{CommandSnapshot, LoopStatus, triple_buffer};
 use kinematics::RobotModel;
 use std::net::SocketAddr;
@@ -75,18 +75,32 @@ impl<B> DaemonHandle<B> {
         self.control.as_ref().map(|c| c.rt).unwrap_or_default()
     }
 
-    /// Clean shutdown: stop accepting and close sessions, then stop the loop (PWM zero,
-    /// disable mask), join every thread, and hand back the board (dropping it unmaps).
+    /// Waits up to `timeout` for the control loop to end on its own (a panic in the
+    /// cycle, which has already cut the PWM); `None` while it runs.
+    pub fn wait_loop_end(&self, timeout: std::time::Duration) -> Option<LoopEnd> {
+        match &self.control {
+            Some(c) => c.wait_end(timeout),
+            None => {
+                std::thread::sleep(timeout);
+                None
+            }
+        }
+    }
+
+    /// Clean shutdown: stop the loop first (PWM zero, disable mask, Shutdown fault
+    /// latched), then let every session send its final status and close, join every
+    /// thread, and hand back the board (dropping it unmaps).
     pub fn shutdown(mut self) -> Option<LoopExit<B>> {
         self.stop_all()
     }
 
     fn stop_all(&mut self) -> Option<LoopExit<B>> {
+        let exit = self.control.take().and_then(|c| c.stop());
         let _ = self.shutdown.send(true);
         if let Some(t) = self.server.take() {
             let _ = t.join();
         }
-        self.control.take().and_then(|c| c.stop())
+        exit
     }
 }
 
@@ -160,11 +174,16 @@ pub fn start<B: Board + Send + 'static>(
     let control = spawn_loop(board, ctl, cfg.rt.clone(), cmd_r, st_w, plant_clock)?;
 
     let shared = ServerShared::new(
-        cfg.server.clone(),
-        key,
-        RobotModel::paper(),
-        cfg.control.enabled_mask,
-        cfg.control.require_homing,
+        ServerSetup {
+            cfg: cfg.server.clone(),
+            key,
+            model: RobotModel::paper(),
+            enabled_mask: cfg.control.enabled_mask,
+            require_homing: cfg.control.require_homing,
+            comm_timeout: std::time::Duration::from_secs_f64(cfg.control.comm_timeout_ms * 1e-3),
+            setpoint_period_s: cfg.control.setpoint_period_ms * 1e-3,
+            step_margin: cfg.control.step_margin,
+        },
         cmd_w,
         st_r,
     );

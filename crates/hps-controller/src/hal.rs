@@ -70,3 +70,65 @@ pub trait Board {
     /// Sets the board LEDs (state indication).
     fn set_leds(&mut self, leds: u8) -> Result<(), Self::Error>;
 }
+
+/// Limit switch wiring: which input line carries the switch of each axis and whether it
+/// is active-high (board-specific).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitWiring {
+    /// Input bit of the switch of axis i.
+    pub bit: [u8; N_AXES],
+    /// Whether the switch of axis i reads 1 when active.
+    pub active_high: [bool; N_AXES],
+}
+
+impl Default for LimitWiring {
+    /// The DE0-Nano-SoC board: switches 0,1,2,3,6,7 active-low on bits 0,3,2,1,5,4;
+    /// switches 4 and 5 active-high on bits 7 and 6.
+    fn default() -> Self {
+        LimitWiring {
+            bit: [0, 3, 2, 1, 7, 6, 5, 4],
+            active_high: [false, false, false, false, true, true, false, false],
+        }
+    }
+}
+
+impl LimitWiring {
+    /// Active switches (bit i = axis i) from the input lines.
+    pub fn decode(&self, lines: u8) -> u8 {
+        let mut active = 0;
+        for i in 0..N_AXES {
+            let level = lines & (1 << (self.bit[i] & 7)) != 0;
+            if level == self.active_high[i] {
+                active |= 1 << i;
+            }
+        }
+        active
+    }
+    /// Input lines from active switches (what the hardware shows; used by the mock).
+    pub fn encode(&self, active: u8) -> u8 {
+        let mut lines = 0;
+        for i in 0..N_AXES {
+            let a = active & (1 << i) != 0;
+            if a == self.active_high[i] {
+                lines |= 1 << (self.bit[i] & 7);
+            }
+        }
+        lines
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wiring_decode_inverts_encode_and_matches_board() {
+        let w = LimitWiring::default();
+        for a in 0..=255u8 {
+            assert_eq!(w.decode(w.encode(a)), a);
+        }
+        // Nothing active: active-low lines high, active-high lines (bits 7, 6) low.
+        assert_eq!(w.encode(0), 0b0011_1111);
+    }
+}

@@ -10,8 +10,8 @@
 //! - [`control::Controller`]: one call per cycle (read, supervise, shape + PID, write,
 //!   pet the watchdog), the state machine, homing and the latched faults.
 //! - [`rt`]: the real-time thread; [`shared`]: wait-free snapshot exchange.
-//! - [`server`]: the tokio TCP server (handshake, HMAC authentication, one command
-//!   lease); [`daemon`]: start everything, including the in-process simulation
+//! - [`server`]: the tokio TCP server (handshake pool, authenticated sessions, board-side
+//!   setpoint limits, one command lease); [`daemon`]: start everything, including the in-process simulation
 //!   ([`daemon::start_sim`]) used by the host's sim mode.
 //!
 //! The client lives in [`protocol::client`] (blocking, std).
@@ -43,4 +43,37 @@ pub struct ParamError {
     pub id: protocol::ParamId,
     /// Refused value.
     pub value: f64,
+}
+
+/// Why a SetParam was refused.
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
+pub enum SetParamError {
+    /// The value is outside the parameter's natural range.
+    #[error(transparent)]
+    Range(#[from] ParamError),
+    /// The value lies beyond the ceiling from the configuration file (a safety limit
+    /// can only be narrowed; a gain only raised up to its factor).
+    #[error("parameter {id:?}: {value} beyond the configured ceiling {ceiling}")]
+    BeyondCeiling {
+        /// Parameter.
+        id: protocol::ParamId,
+        /// Refused value.
+        value: f64,
+        /// The ceiling.
+        ceiling: f64,
+    },
+    /// Safety limits change only while the drives are disabled.
+    #[error("parameter {0:?} is a safety limit: change it only while disarmed")]
+    Armed(protocol::ParamId),
+}
+
+impl SetParamError {
+    /// The Nack code the board answers with.
+    pub fn nack_code(&self) -> protocol::NackCode {
+        match self {
+            SetParamError::Range(_) => protocol::NackCode::InvalidValue,
+            SetParamError::BeyondCeiling { .. } => protocol::NackCode::BeyondCeiling,
+            SetParamError::Armed(_) => protocol::NackCode::InvalidState,
+        }
+    }
 }

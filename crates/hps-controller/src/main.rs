@@ -3,8 +3,12 @@
 //! ```text
 //! hps-controller print-default-config > /etc/ctbot/hps.toml
 //! hps-controller --config /etc/ctbot/hps.toml --fpga devmem
-//! hps-controller --fpga mock --key-hex 00112233445566778899aabbccddeeff   # laptop sim
+//! HPS_CONTROLLER_KEY=$(cat psk.hex) hps-controller --fpga mock   # laptop sim
 //! ```
+//!
+//! The pre-shared key comes from `server.key_file` (mode 0600) or the environment
+//! variable `HPS_CONTROLLER_KEY`, never from the command line. Exit status 70 after a
+//! panic in the real-time thread (the PWM was cut in that cycle).
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -34,9 +38,6 @@ struct Cli {
     /// Listen address (overrides server.bind).
     #[arg(long)]
     bind: Option<String>,
-    /// Pre-shared key as hex (overrides the config; prefer server.key_file).
-    #[arg(long)]
-    key_hex: Option<String>,
     /// Real-time policy (overrides rt.policy).
     #[arg(long, value_enum)]
     rt: Option<RtArg>,
@@ -46,6 +47,9 @@ struct Cli {
     #[command(subcommand)]
     cmd: Option<Cmd>,
 }
+
+/// Exit status after a panic in the real-time thread.
+const EXIT_RT_PANIC: i32 = 70;
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum RtArg {
@@ -87,7 +91,12 @@ fn run<B: Board + Send + 'static>(
             .with_context(|| format!("writing {}", p.display()))?;
     }
     while !stop.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(20));
+        if let Some(end) = handle.wait_loop_end(Duration::from_millis(20)) {
+            eprintln!(
+                "hps-controller: real-time thread ended ({end:?}); PWM cut and drives disabled, exiting"
+            );
+            std::process::exit(EXIT_RT_PANIC);
+        }
     }
     eprintln!("hps-controller: signal received, shutting down");
     let exit = handle
@@ -121,9 +130,6 @@ fn main() -> Result<()> {
     };
     if let Some(b) = &cli.bind {
         cfg.server.bind = b.clone();
-    }
-    if let Some(k) = &cli.key_hex {
-        cfg.server.key_hex = Some(k.clone());
     }
     if let Some(r) = cli.rt {
         cfg.rt.policy = match r {

@@ -22,8 +22,7 @@
 //! (MAX14870 brake), so a coasting motor brakes on its back-EMF.
 
 use crate::clock::{Clock, Nanos};
-use crate::config::LimitWiring;
-use crate::hal::{Board, BoardError, BoardErrorKind, Inputs, MAX_DUTY, N_ADC};
+use crate::hal::{Board, BoardError, BoardErrorKind, Inputs, LimitWiring, MAX_DUTY, N_ADC};
 use crate::{N_AUX, N_AXES};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
@@ -95,6 +94,9 @@ pub struct MockConfig {
     /// FPGA watchdog timeout, ms (the hardware: 15). Simulations on a loaded machine
     /// may raise it.
     pub watchdog_timeout_ms: f64,
+    /// Simulated software fault: the board access panics once the plant's time passes
+    /// this many ms (tests of the daemon's crash handling; `None` in normal use).
+    pub panic_after_ms: Option<f64>,
 }
 
 impl Default for MockConfig {
@@ -107,6 +109,7 @@ impl Default for MockConfig {
             adc_noise: 6,
             seed: 0x5EED_CAFE,
             watchdog_timeout_ms: 15.0,
+            panic_after_ms: None,
         }
     }
 }
@@ -418,6 +421,15 @@ impl<C: Clock> MockBoard<C> {
 
     fn advance(&mut self) {
         let now = self.clock.now_ns();
+        if let Some(ms) = self.cfg.panic_after_ms
+            && now as f64 >= ms * 1e6
+        {
+            self.cfg.panic_after_ms = None;
+            panic!(
+                "simulated software fault at {} ms (mock.panic_after_ms)",
+                now / 1_000_000
+            );
+        }
         while self.t + SUBSTEP_NS <= now {
             self.step(SUBSTEP_NS);
         }

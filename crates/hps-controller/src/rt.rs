@@ -249,11 +249,26 @@ pub struct LoopExit<B> {
 pub struct LoopHandle<B> {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<LoopExit<B>>>,
+    ended: std::sync::Mutex<std::sync::mpsc::Receiver<LoopEnd>>,
     /// Real-time measures in effect.
     pub rt: RtApplied,
 }
 
+/// How the loop thread ended on its own.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LoopEnd {
+    /// A panic in the cycle: PWM was cut and the disable mask applied in that cycle.
+    Panicked,
+}
+
 impl<B> LoopHandle<B> {
+    /// Waits up to `timeout` for the loop to end on its own (a panic); `None` while it
+    /// runs. The daemon's main thread blocks here, so it learns of a crash at once.
+    pub fn wait_end(&self, timeout: std::time::Duration) -> Option<LoopEnd> {
+        let rx = self.ended.lock().unwrap_or_else(|p| p.into_inner());
+        rx.recv_timeout(timeout).ok()
+    }
+
     /// Stops the loop (it zeroes the PWM and applies the disable mask on its way out)
     /// and joins it.
     pub fn stop(mut self) -> Option<LoopExit<B>> {
@@ -291,6 +306,7 @@ pub fn spawn_loop<B: Board + Send + 'static>(
     // Readers see a running, Disabled controller from the start (not the empty default).
     status.publish(ctl.status());
     let (tx, rx) = std::sync::mpsc::channel::<Result<RtApplied, RtError>>();
+    let (end_tx, end_rx) = std::sync::mpsc::channel::<LoopEnd>();
     let thread = std::thread::Builder::new()
         .name("hps-rt".into())
         .spawn(move || {
@@ -327,8 +343,31 @@ pub fn spawn_loop<B: Board + Send + 'static>(
                     overrun,
                     stats: stats.snapshot(),
                 };
-                let out = ctl.step(&mut board, wake, &cmd, &timing);
-                status.publish(out);
+                let stepped = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    *ctl.step(&mut board, wake, &cmd, &timing)
+                }));
+                let out = match stepped {
+                    Ok(out) => out,
+                    Err(_) => {
+                        // A bug in the cycle: outputs off in this same cycle, then stop
+                        // and tell the main thread (the daemon exits non-zero).
+                        let _ = board.write_pwm(&[0; N_AXES]);
+                        let _ = board.set_disabled(true);
+                        let mut last = *ctl.status();
+                        last.running = false;
+                        last.status.outputs_enabled = false;
+                        last.status.pwm = [0; N_AXES];
+                        status.publish(&last);
+                        let _ = end_tx.send(LoopEnd::Panicked);
+                        return LoopExit {
+                            board,
+                            stats,
+                            last,
+                            rt,
+                        };
+                    }
+                };
+                status.publish(&out);
                 stats.record_compute(MonotonicClock::read().saturating_sub(wake));
                 next += period;
                 if wake > next {
@@ -339,6 +378,7 @@ pub fn spawn_loop<B: Board + Send + 'static>(
             // Shutdown: PWM zero and disable mask before anything else goes away.
             let _ = board.write_pwm(&[0; N_AXES]);
             let _ = board.set_disabled(true);
+            ctl.shut_down();
             let mut last = *ctl.status();
             last.running = false;
             last.status.outputs_enabled = false;
@@ -356,6 +396,7 @@ pub fn spawn_loop<B: Board + Send + 'static>(
         Ok(Ok(rt)) => Ok(LoopHandle {
             stop,
             thread: Some(thread),
+            ended: std::sync::Mutex::new(end_rx),
             rt,
         }),
         Ok(Err(e)) => {

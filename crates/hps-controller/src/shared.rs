@@ -153,10 +153,14 @@ pub struct LoopStatus {
     pub action_result: ActionResult,
     /// Parameter value after a GetParam/SetParam.
     pub param_value: f64,
+    /// Parameter value before the last SetParam (for the change log).
+    pub param_old: f64,
     /// Soft limits in force, counts (the server checks setpoints against them).
     pub soft_min: [f64; N_AXES],
     /// Upper soft limits, counts.
     pub soft_max: [f64; N_AXES],
+    /// Velocity limits in force, counts/s (the server's step limit derives from them).
+    pub velocity_limit: [f64; N_AXES],
     /// The loop is running (false after shutdown).
     pub running: bool,
 }
@@ -168,6 +172,8 @@ impl Default for LoopStatus {
             action_ack: 0,
             action_result: ActionResult::Ok,
             param_value: 0.0,
+            param_old: 0.0,
+            velocity_limit: [0.0; N_AXES],
             soft_min: [0.0; N_AXES],
             soft_max: [0.0; N_AXES],
             running: false,

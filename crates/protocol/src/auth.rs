@@ -1,93 +1,11 @@
-//! Challenge-response authentication with a pre-shared key (HMAC-SHA256).
-//!
-//! ```text
-//! host  -> board  Hello   { version, role, rate, client_nonce (16 B) }
-//! board -> host   Welcome { version, challenge (32 B, random per session) }
-//! host  -> board  Auth    { host_mac  = HMAC(key, "ctbot-host-v1" | challenge | client_nonce | role) }
-//! board -> host   AuthResult { ok, granted,
-//!                              board_mac = HMAC(key, "ctbot-board-v1" | client_nonce | challenge | granted) }
-//! ```
-//!
-//! The board's random challenge stops replay of an old `Auth`; the host's nonce lets the
-//! host check that it talks to a board that knows the key. Tags are compared in constant
-//! time.
+//! Pre-shared keys: parsing, and (feature `std`) loading them safely from a file or an
+//! environment variable. The handshake and key schedule are in [`crate::session`].
 
-use crate::Role;
-use hmac::{Hmac, KeyInit, Mac};
-use sha2::Sha256;
+/// Smallest accepted pre-shared key, bytes (256 bits).
+pub const MIN_KEY_LEN: usize = 32;
 
-type HmacSha256 = Hmac<Sha256>;
-
-/// Length of an authentication tag.
-pub const MAC_LEN: usize = 32;
-
-/// Smallest accepted pre-shared key, bytes.
-pub const MIN_KEY_LEN: usize = 16;
-
-fn mac(key: &[u8], label: &[u8], a: &[u8], b: &[u8], role: Role) -> HmacSha256 {
-    // HMAC accepts keys of any length; new_from_slice cannot fail for HMAC.
-    let mut m = match HmacSha256::new_from_slice(key) {
-        Ok(m) => m,
-        Err(_) => HmacSha256::new(&Default::default()),
-    };
-    m.update(label);
-    m.update(a);
-    m.update(b);
-    m.update(&[role.as_u8()]);
-    m
-}
-
-/// The host's tag over the board's challenge.
-pub fn host_mac(
-    key: &[u8],
-    challenge: &[u8; 32],
-    client_nonce: &[u8; 16],
-    role: Role,
-) -> [u8; MAC_LEN] {
-    mac(key, b"ctbot-host-v1", challenge, client_nonce, role)
-        .finalize()
-        .into_bytes()
-        .into()
-}
-
-/// Constant-time check of a host tag.
-pub fn verify_host_mac(
-    key: &[u8],
-    challenge: &[u8; 32],
-    client_nonce: &[u8; 16],
-    role: Role,
-    tag: &[u8; MAC_LEN],
-) -> bool {
-    mac(key, b"ctbot-host-v1", challenge, client_nonce, role)
-        .verify_slice(tag)
-        .is_ok()
-}
-
-/// The board's tag proving it knows the key too.
-pub fn board_mac(
-    key: &[u8],
-    challenge: &[u8; 32],
-    client_nonce: &[u8; 16],
-    granted: Role,
-) -> [u8; MAC_LEN] {
-    mac(key, b"ctbot-board-v1", client_nonce, challenge, granted)
-        .finalize()
-        .into_bytes()
-        .into()
-}
-
-/// Constant-time check of a board tag.
-pub fn verify_board_mac(
-    key: &[u8],
-    challenge: &[u8; 32],
-    client_nonce: &[u8; 16],
-    granted: Role,
-    tag: &[u8; MAC_LEN],
-) -> bool {
-    mac(key, b"ctbot-board-v1", client_nonce, challenge, granted)
-        .verify_slice(tag)
-        .is_ok()
-}
+/// Largest accepted pre-shared key, bytes.
+pub const MAX_KEY_LEN: usize = 256;
 
 /// Parses a key written as hexadecimal (whitespace ignored). Returns the number of bytes
 /// written to `out`, or `None` on a malformed string or one longer than `out`.
@@ -112,29 +30,152 @@ pub fn parse_hex_key(s: &str, out: &mut [u8]) -> Option<usize> {
     if hi.is_some() { None } else { Some(n) }
 }
 
+#[cfg(feature = "std")]
+pub use keyfile::*;
+
+#[cfg(feature = "std")]
+mod keyfile {
+    use super::{MAX_KEY_LEN, MIN_KEY_LEN, parse_hex_key};
+    use std::path::Path;
+    use std::string::String;
+    use std::vec::Vec;
+
+    /// Why a key could not be used.
+    #[derive(Debug)]
+    pub enum KeyError {
+        /// The file could not be read.
+        Read {
+            /// The file.
+            path: std::path::PathBuf,
+            /// OS error.
+            source: std::io::Error,
+        },
+        /// The file may be read by other users.
+        Permissions {
+            /// The file.
+            path: std::path::PathBuf,
+            /// Its permission bits.
+            mode: u32,
+        },
+        /// Not hexadecimal, or longer than [`MAX_KEY_LEN`] bytes.
+        Malformed {
+            /// Where the key came from.
+            source: String,
+        },
+        /// Shorter than [`MIN_KEY_LEN`] bytes.
+        TooShort {
+            /// Where the key came from.
+            source: String,
+            /// Its length, bytes.
+            len: usize,
+        },
+    }
+
+    impl core::fmt::Display for KeyError {
+        fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            match self {
+                KeyError::Read { path, source } => {
+                    write!(f, "key file {}: {source}", path.display())
+                }
+                KeyError::Permissions { path, mode } => write!(
+                    f,
+                    "key file {} is readable by group or others (mode {:04o}); run `chmod 600 {}`",
+                    path.display(),
+                    mode & 0o7777,
+                    path.display()
+                ),
+                KeyError::Malformed { source } => write!(
+                    f,
+                    "key from {source}: expected an even number of hex digits (at most {} bytes)",
+                    MAX_KEY_LEN
+                ),
+                KeyError::TooShort { source, len } => write!(
+                    f,
+                    "key from {source}: {len} bytes is too short (at least {MIN_KEY_LEN} bytes, {} hex digits)",
+                    2 * MIN_KEY_LEN
+                ),
+            }
+        }
+    }
+
+    impl std::error::Error for KeyError {}
+
+    /// Parses a hex key and checks its length; `source` names it in errors.
+    pub fn key_from_hex(text: &str, source: &str) -> Result<Vec<u8>, KeyError> {
+        let mut buf = [0u8; MAX_KEY_LEN];
+        let n = parse_hex_key(text, &mut buf).ok_or_else(|| KeyError::Malformed {
+            source: source.into(),
+        })?;
+        if n < MIN_KEY_LEN {
+            return Err(KeyError::TooShort {
+                source: source.into(),
+                len: n,
+            });
+        }
+        Ok(buf[..n].to_vec())
+    }
+
+    /// Reads a hex key file, refusing one that the group or others may read.
+    pub fn load_key_file(path: &Path) -> Result<Vec<u8>, KeyError> {
+        use std::os::unix::fs::PermissionsExt;
+        let read_err = |source| KeyError::Read {
+            path: path.into(),
+            source,
+        };
+        let meta = std::fs::metadata(path).map_err(read_err)?;
+        let mode = meta.permissions().mode();
+        if mode & 0o077 != 0 {
+            return Err(KeyError::Permissions {
+                path: path.into(),
+                mode,
+            });
+        }
+        let text = std::fs::read_to_string(path).map_err(read_err)?;
+        key_from_hex(&text, &std::format!("{}", path.display()))
+    }
+
+    /// The hex key in environment variable `var`, if set.
+    pub fn key_from_env(var: &str) -> Option<Result<Vec<u8>, KeyError>> {
+        let v = std::env::var(var).ok()?;
+        Some(key_from_hex(&v, &std::format!("${var}")))
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+        use std::os::unix::fs::PermissionsExt;
+
+        #[test]
+        fn key_files_must_be_private_and_long_enough() {
+            let dir = std::env::temp_dir().join(std::format!("ctbot-key-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).expect("dir");
+            let p = dir.join("psk.hex");
+            std::fs::write(&p, "ab".repeat(32)).expect("write");
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o644)).expect("chmod");
+            let e = load_key_file(&p).expect_err("0644 refused");
+            let msg = std::format!("{e}");
+            assert!(
+                msg.contains("mode 0644")
+                    && msg.contains(&std::format!("chmod 600 {}", p.display())),
+                "{msg}"
+            );
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).expect("chmod");
+            assert_eq!(load_key_file(&p).expect("0600 accepted"), [0xab; 32]);
+            std::fs::write(&p, "ab".repeat(31)).expect("write");
+            assert!(matches!(
+                load_key_file(&p),
+                Err(KeyError::TooShort { len: 31, .. })
+            ));
+            std::fs::write(&p, "xyz").expect("write");
+            assert!(matches!(load_key_file(&p), Err(KeyError::Malformed { .. })));
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn tags_verify_and_differ_by_role_and_key() {
-        let key = b"0123456789abcdef0123";
-        let ch = [7u8; 32];
-        let nonce = [3u8; 16];
-        let t = host_mac(key, &ch, &nonce, Role::Commander);
-        assert!(verify_host_mac(key, &ch, &nonce, Role::Commander, &t));
-        assert!(!verify_host_mac(key, &ch, &nonce, Role::Observer, &t));
-        assert!(!verify_host_mac(
-            b"another key of 16+",
-            &ch,
-            &nonce,
-            Role::Commander,
-            &t
-        ));
-        let b = board_mac(key, &ch, &nonce, Role::Commander);
-        assert_ne!(b, t, "host and board tags are domain-separated");
-        assert!(verify_board_mac(key, &ch, &nonce, Role::Commander, &b));
-    }
 
     #[test]
     fn hex_keys() {

@@ -3,14 +3,14 @@
 //!
 //! ```no_run
 //! use protocol::client::{Client, ClientOptions};
-//! let key = b"a pre-shared key of 16+ bytes";
-//! let mut c = Client::connect("127.0.0.1:1125", key, ClientOptions::default())?;
+//! let key = protocol::auth::load_key_file("/etc/ctbot/psk.hex".as_ref())?;
+//! let mut c = Client::connect("127.0.0.1:1125", &key, ClientOptions::default())?;
 //! c.arm()?;
 //! c.send_counts([1000, 0, 0, 0, 0, 0, 0, 0])?;
 //! let status = c.recv_status()?;
 //! println!("{:?} at {:?}", status.state, status.position);
 //! c.disarm()?;
-//! # Ok::<(), protocol::client::ClientError>(())
+//! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!
 //! Requests that change state (`arm`, `disarm`, `reset_fault`, `home`, parameters)
@@ -18,12 +18,18 @@
 //! rejected setpoint produces a Nack that is returned by [`Client::take_nacks`].
 //! The daemon disables the drives when neither arrives within its communication
 //! timeout (default 50 ms hold, then disable after the grace period), so a commander
-//! must send one of them at least every ~20 ms.
+//! must send one of them at least every ~20 ms. Setpoints must also be close to the
+//! previous one (the board's per-setpoint step limit): move in small steps.
+//!
+//! Every frame after the handshake is sealed (see [`crate::session`]); a frame from the
+//! board that does not verify ends the session with [`ClientError::Decode`].
 
+use crate::random::{self, RandomError};
+use crate::session::{HandshakeError, HostHandshake, NONCE_LEN, Session};
 use crate::{
-    Auth, DecodeError, EncodeError, Frame, HEADER_LEN, Heartbeat, Hello, Home, MAX_FRAME, Message,
+    DecodeError, EncodeError, Frame, HEADER_LEN, Heartbeat, Hello, Home, MAX_FRAME, Message,
     MsgType, Nack, NackCode, PROTOCOL_VERSION, ParamId, ParamRef, ParamValue, RejectReason, Role,
-    Setpoints, Status, Units, Version, auth, decode_frame, encode_frame, frame_len_from_header,
+    Setpoints, Status, Units, Version, Welcome, auth, parse_header,
 };
 use std::io::{self, Read, Write};
 use std::net::{Shutdown, TcpStream, ToSocketAddrs};
@@ -35,7 +41,7 @@ use std::vec::Vec;
 pub enum ClientError {
     /// Socket error.
     Io(io::Error),
-    /// The board sent bytes that are not a valid frame.
+    /// The board sent bytes that are not a valid frame of this session.
     Decode(DecodeError),
     /// A message could not be encoded (NaN or out-of-range field).
     Encode(EncodeError),
@@ -46,8 +52,17 @@ pub enum ClientError {
         /// The board's protocol version.
         board_version: Version,
     },
+    /// The board speaks an older wire format (protocol 1.x): update its daemon.
+    OldBoard {
+        /// The wire version byte the board sent.
+        wire_version: u8,
+    },
+    /// The key is shorter than [`auth::MIN_KEY_LEN`] bytes.
+    KeyTooShort(usize),
     /// The board refused the key, or its own proof was wrong.
     AuthFailed,
+    /// The operating system's random source failed (no nonce, no session).
+    Random(RandomError),
     /// The board refused a request.
     Nack(NackCode),
     /// Nothing arrived in time.
@@ -69,13 +84,27 @@ impl core::fmt::Display for ClientError {
                 board_version,
             } => write!(
                 f,
-                "board rejected the session: {reason:?} (board protocol {}.{}, ours {}.{})",
+                "board rejected the session: {reason} (board protocol {}.{}, ours {}.{})",
                 board_version.major,
                 board_version.minor,
                 PROTOCOL_VERSION.major,
                 PROTOCOL_VERSION.minor
             ),
-            ClientError::AuthFailed => write!(f, "authentication failed"),
+            ClientError::OldBoard { wire_version } => write!(
+                f,
+                "the board speaks wire format {wire_version} (protocol 1.x); this client needs protocol {}.{}: update the board daemon",
+                PROTOCOL_VERSION.major, PROTOCOL_VERSION.minor
+            ),
+            ClientError::KeyTooShort(n) => write!(
+                f,
+                "pre-shared key of {n} bytes is too short (at least {} bytes)",
+                auth::MIN_KEY_LEN
+            ),
+            ClientError::AuthFailed => write!(
+                f,
+                "authentication failed (wrong pre-shared key, or a handshake message was altered)"
+            ),
+            ClientError::Random(e) => write!(f, "{e}"),
             ClientError::Nack(c) => write!(f, "board refused the request: {c:?}"),
             ClientError::Timeout => write!(f, "timed out waiting for the board"),
             ClientError::Closed => write!(f, "connection closed by the board"),
@@ -94,6 +123,31 @@ impl From<io::Error> for ClientError {
             | io::ErrorKind::ConnectionReset
             | io::ErrorKind::BrokenPipe => ClientError::Closed,
             _ => ClientError::Io(e),
+        }
+    }
+}
+
+impl From<HandshakeError> for ClientError {
+    fn from(e: HandshakeError) -> Self {
+        match e {
+            HandshakeError::Decode(DecodeError::UnsupportedWireVersion(v)) if v < 2 => {
+                ClientError::OldBoard { wire_version: v }
+            }
+            HandshakeError::Decode(d) => ClientError::Decode(d),
+            HandshakeError::Unexpected(t) => ClientError::Unexpected(t),
+            HandshakeError::Rejected {
+                reason,
+                board_version,
+            } => ClientError::Rejected {
+                reason,
+                board_version,
+            },
+            HandshakeError::VersionMismatch { peer } => ClientError::Rejected {
+                reason: RejectReason::VersionMismatch,
+                board_version: peer,
+            },
+            HandshakeError::AuthFailed => ClientError::AuthFailed,
+            HandshakeError::Encode(e) => ClientError::Encode(e),
         }
     }
 }
@@ -120,33 +174,79 @@ impl Default for ClientOptions {
     }
 }
 
+/// TCP keepalive and user timeout: a dead peer (pulled cable) is noticed within a few
+/// seconds instead of TCP's minutes of retransmissions.
+pub fn configure_socket(stream: &TcpStream) -> io::Result<()> {
+    let s = socket2::SockRef::from(stream);
+    s.set_tcp_nodelay(true)?;
+    s.set_tcp_keepalive(
+        &socket2::TcpKeepalive::new()
+            .with_time(Duration::from_secs(1))
+            .with_interval(Duration::from_secs(1))
+            .with_retries(3),
+    )?;
+    s.set_tcp_user_timeout(Some(Duration::from_secs(3)))?;
+    Ok(())
+}
+
 /// An authenticated session with the board.
 pub struct Client {
     stream: TcpStream,
-    seq: u32,
+    session: Session,
     rx: Vec<u8>,
     role: Role,
     latest: Option<Status>,
     nacks: Vec<Nack>,
     timeout: Duration,
     setpoint_seq: u32,
-    welcome: crate::Welcome,
+    welcome: Welcome,
 }
 
-fn random_nonce() -> [u8; 16] {
-    let mut n = [0u8; 16];
-    if std::fs::File::open("/dev/urandom")
-        .and_then(|mut f| f.read_exact(&mut n))
-        .is_err()
-    {
-        // Fall back to time-derived bytes: the nonce only protects the board's proof.
-        let t = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0);
-        n.copy_from_slice(&t.to_le_bytes());
+/// Reads one whole frame (any wire version's header is validated by `parse_header`)
+/// into `rx`; returns its length.
+fn read_frame(
+    stream: &mut TcpStream,
+    rx: &mut Vec<u8>,
+    deadline: Instant,
+) -> Result<usize, ClientError> {
+    loop {
+        if rx.len() >= HEADER_LEN {
+            let h = parse_header(rx).map_err(|e| match e {
+                DecodeError::UnsupportedWireVersion(v) if v < 2 => {
+                    ClientError::OldBoard { wire_version: v }
+                }
+                e => ClientError::Decode(e),
+            })?;
+            if rx.len() >= h.frame_len {
+                return Ok(h.frame_len);
+            }
+        } else if rx.len() >= 3 && rx[..2] == crate::MAGIC && rx[2] < 2 {
+            // A 1.x board's short frame: its header alone says enough.
+            return Err(ClientError::OldBoard {
+                wire_version: rx[2],
+            });
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            return Err(ClientError::Timeout);
+        }
+        stream.set_read_timeout(Some(deadline - now))?;
+        let mut tmp = [0u8; 2048];
+        let n = match stream.read(&mut tmp) {
+            Ok(0) => {
+                // A 1.x board answers with a short legacy frame, then closes.
+                if rx.len() >= 3 && rx[..2] == crate::MAGIC && rx[2] < 2 {
+                    return Err(ClientError::OldBoard {
+                        wire_version: rx[2],
+                    });
+                }
+                return Err(ClientError::Closed);
+            }
+            Ok(n) => n,
+            Err(e) => return Err(e.into()),
+        };
+        rx.extend_from_slice(&tmp[..n]);
     }
-    n
 }
 
 impl Client {
@@ -156,76 +256,56 @@ impl Client {
         key: &[u8],
         opts: ClientOptions,
     ) -> Result<Client, ClientError> {
+        if key.len() < auth::MIN_KEY_LEN {
+            return Err(ClientError::KeyTooShort(key.len()));
+        }
         let stream = TcpStream::connect(addr)?;
-        stream.set_nodelay(true)?;
+        configure_socket(&stream)?;
         Self::handshake(stream, key, opts, PROTOCOL_VERSION)
     }
 
     /// Like [`Client::connect`] on an existing stream, announcing `version` (tests use
     /// this to check the rejection of incompatible peers).
     pub fn handshake(
-        stream: TcpStream,
+        mut stream: TcpStream,
         key: &[u8],
         opts: ClientOptions,
         version: Version,
     ) -> Result<Client, ClientError> {
-        let mut c = Client {
+        let deadline = Instant::now() + opts.timeout;
+        let client_nonce: [u8; NONCE_LEN] = random::bytes().map_err(ClientError::Random)?;
+        let mut out = [0u8; MAX_FRAME];
+        let (hs, n) = HostHandshake::start(
+            Hello {
+                version,
+                role: opts.role,
+                status_rate_hz: opts.status_rate_hz,
+                client_nonce,
+            },
+            &mut out,
+        )
+        .map_err(ClientError::Encode)?;
+        stream.write_all(&out[..n])?;
+        let mut rx = Vec::with_capacity(4 * MAX_FRAME);
+        let len = read_frame(&mut stream, &mut rx, deadline)?;
+        let (hs, n) = hs.on_welcome(key, &rx[..len], &mut out)?;
+        rx.drain(..len);
+        stream.write_all(&out[..n])?;
+        let welcome = *hs.welcome();
+        let len = read_frame(&mut stream, &mut rx, deadline)?;
+        let (session, role) = hs.on_result(&rx[..len])?;
+        rx.drain(..len);
+        Ok(Client {
             stream,
-            seq: 0,
-            rx: Vec::with_capacity(4 * MAX_FRAME),
-            role: Role::Observer,
+            session,
+            rx,
+            role,
             latest: None,
             nacks: Vec::new(),
             timeout: opts.timeout,
             setpoint_seq: 0,
-            welcome: crate::Welcome {
-                version,
-                challenge: [0; 32],
-                n_axes: 0,
-                enabled_mask: 0,
-            },
-        };
-        let nonce = random_nonce();
-        c.send(&Message::Hello(Hello {
-            version,
-            role: opts.role,
-            status_rate_hz: opts.status_rate_hz,
-            client_nonce: nonce,
-        }))?;
-        let welcome = match c.recv_frame(opts.timeout)?.message {
-            Message::Welcome(w) => w,
-            Message::Reject(r) => {
-                return Err(ClientError::Rejected {
-                    reason: r.reason,
-                    board_version: r.version,
-                });
-            }
-            other => return Err(ClientError::Unexpected(other.msg_type())),
-        };
-        c.welcome = welcome;
-        let mac = auth::host_mac(key, &welcome.challenge, &nonce, opts.role);
-        c.send(&Message::Auth(Auth { mac }))?;
-        loop {
-            match c.recv_frame(opts.timeout)?.message {
-                Message::AuthResult(r) => {
-                    if !r.ok
-                        || !auth::verify_board_mac(
-                            key,
-                            &welcome.challenge,
-                            &nonce,
-                            r.granted,
-                            &r.board_mac,
-                        )
-                    {
-                        return Err(ClientError::AuthFailed);
-                    }
-                    c.role = r.granted;
-                    return Ok(c);
-                }
-                Message::Status(_) => continue,
-                other => return Err(ClientError::Unexpected(other.msg_type())),
-            }
-        }
+            welcome,
+        })
     }
 
     /// The granted role.
@@ -234,55 +314,66 @@ impl Client {
     }
 
     /// The board's handshake answer (axes, enabled mask, version).
-    pub fn welcome(&self) -> &crate::Welcome {
+    pub fn welcome(&self) -> &Welcome {
         &self.welcome
     }
 
-    /// Sends a message; returns its frame sequence number.
-    pub fn send(&mut self, msg: &Message) -> Result<u32, ClientError> {
+    /// Seals and sends a message; returns its frame counter.
+    pub fn send(&mut self, msg: &Message) -> Result<u64, ClientError> {
         let mut buf = [0u8; MAX_FRAME];
-        self.seq = self.seq.wrapping_add(1);
-        let n = encode_frame(self.seq, msg, &mut buf).map_err(ClientError::Encode)?;
+        let (n, counter) = self
+            .session
+            .tx
+            .seal(msg, &mut buf)
+            .map_err(ClientError::Encode)?;
         self.stream.write_all(&buf[..n])?;
-        Ok(self.seq)
+        Ok(counter)
     }
 
     /// Writes raw bytes to the socket (diagnostics and robustness tests: lets a caller
-    /// send deliberately malformed frames).
+    /// send deliberately malformed or forged frames).
     pub fn send_raw(&mut self, bytes: &[u8]) -> Result<(), ClientError> {
         self.stream.write_all(bytes)?;
         Ok(())
     }
 
+    /// Seals a frame of arbitrary content with this session's next counter and sends it
+    /// (robustness tests: what a peer holding the key could send; see
+    /// [`crate::session::Sealer::seal_bytes`]).
+    pub fn send_sealed_raw(&mut self, frame: &mut [u8]) -> Result<u64, ClientError> {
+        let c = self
+            .session
+            .tx
+            .seal_bytes(frame)
+            .map_err(ClientError::Encode)?;
+        self.stream.write_all(frame)?;
+        Ok(c)
+    }
+
+    /// Seals `msg` without sending it and without using up a counter of this session
+    /// (tests: a captured frame to replay or tamper with).
+    pub fn seal_copy(&self, msg: &Message) -> Result<Vec<u8>, ClientError> {
+        let mut buf = [0u8; MAX_FRAME];
+        let mut tx = self.session.tx.clone();
+        let (n, _) = tx.seal(msg, &mut buf).map_err(ClientError::Encode)?;
+        Ok(buf[..n].to_vec())
+    }
+
     /// Receives the next frame of any type (updating the latest status and Nack list).
     pub fn recv_frame(&mut self, timeout: Duration) -> Result<Frame, ClientError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if self.rx.len() >= HEADER_LEN {
-                let total = frame_len_from_header(&self.rx).map_err(ClientError::Decode)?;
-                if self.rx.len() >= total {
-                    let (frame, used) = decode_frame(&self.rx).map_err(ClientError::Decode)?;
-                    self.rx.drain(..used);
-                    match frame.message {
-                        Message::Status(s) => self.latest = Some(s),
-                        Message::Nack(n) => self.nacks.push(n),
-                        _ => {}
-                    }
-                    return Ok(frame);
-                }
-            }
-            let now = Instant::now();
-            if now >= deadline {
-                return Err(ClientError::Timeout);
-            }
-            self.stream.set_read_timeout(Some(deadline - now))?;
-            let mut tmp = [0u8; 2048];
-            let n = self.stream.read(&mut tmp)?;
-            if n == 0 {
-                return Err(ClientError::Closed);
-            }
-            self.rx.extend_from_slice(&tmp[..n]);
+        let len = read_frame(&mut self.stream, &mut self.rx, Instant::now() + timeout)?;
+        let (frame, used) = self
+            .session
+            .rx
+            .open(&self.rx[..len])
+            .map_err(ClientError::Decode)?;
+        self.rx.drain(..used);
+        match frame.message {
+            Message::Status(s) => self.latest = Some(s),
+            Message::Nack(n) => self.nacks.push(n),
+            _ => {}
         }
+        Ok(frame)
     }
 
     fn request(&mut self, msg: &Message) -> Result<Message, ClientError> {

@@ -2,30 +2,36 @@
 //! (`hps-controller`).
 //!
 //! `no_std` and allocation-free (the optional `std` feature adds the blocking TCP
-//! [`client`]). Every frame is
+//! [`client`], key files and the CSPRNG helper). Every frame is
 //!
 //! ```text
 //! offset size field
 //! 0      2    magic "CT"
-//! 2      1    wire format version (WIRE_VERSION)
+//! 2      1    wire format version (WIRE_VERSION = 2)
 //! 3      1    message type (MsgType)
-//! 4      4    sequence number (u32, sender-local, incremented per frame)
-//! 8      2    payload length (u16, <= MAX_PAYLOAD, exact per message type)
-//! 10     n    payload (little-endian fields)
-//! 10+n   4    CRC-32 (IEEE) of bytes 0 .. 10+n
+//! 4      8    frame counter (u64; 0 in the handshake, then strictly increasing per direction)
+//! 12     2    payload length (u16, <= MAX_PAYLOAD, exact per message type)
+//! 14     n    payload (little-endian fields)
+//! 14+n   16   trailer: handshake frames a SHA-256 checksum (first 16 bytes),
+//!             session frames HMAC-SHA256(direction key, bytes 0 .. 14+n) (first 16 bytes)
 //! ```
 //!
-//! The session starts with a handshake: the host sends [`Hello`] (protocol version and
-//! requested [`Role`]); the board answers [`Welcome`] with a random challenge or
-//! [`Reject`] with a [`RejectReason`] (e.g. an incompatible version). The host proves
-//! knowledge of the pre-shared key with [`Auth`] (HMAC-SHA256, see [`auth`]); the board
-//! answers [`AuthResult`] with the granted role and its own proof. Only the one
-//! [`Role::Commander`] may move the robot; observers receive [`Status`] only.
+//! The session starts with a mutual handshake ([`session`]): the host sends [`Hello`]
+//! (protocol version, requested [`Role`], a random nonce); the board answers [`Welcome`]
+//! with a random challenge or [`Reject`] with a [`RejectReason`] (an old 1.x peer gets
+//! its refusal in its own frame format, [`encode_legacy_reject`]). Both derive
+//! per-direction session keys with HKDF-SHA256 from the pre-shared key, both random
+//! values and the transcript; [`Auth`] and [`AuthResult`] carry the two Finished tags
+//! that prove knowledge of the key and that nobody altered the handshake. From then on
+//! every frame in both directions is sealed ([`session::Sealer`] / [`session::Opener`]):
+//! a frame with a wrong tag, or a counter not above the last one, ends the session.
+//! Only the one [`Role::Commander`] may move the robot; observers receive [`Status`].
 //!
 //! Setpoints ([`Setpoints`]) travel in motor encoder counts ([`Units::Counts`]) or in
 //! joint units ([`Units::Joint`], metres / radians of q1..q7, the eighth value in counts),
 //! which the board converts with its kinematic model. Decoding never panics: malformed,
-//! truncated, oversized, out-of-range or non-finite input yields a [`DecodeError`].
+//! truncated, oversized, out-of-range, non-finite or unauthenticated input yields a
+//! [`DecodeError`].
 #![no_std]
 #![cfg_attr(docsrs, feature(doc_cfg))]
 
@@ -37,17 +43,20 @@ pub mod auth;
 pub mod client;
 mod frame;
 mod message;
+#[cfg(feature = "std")]
+pub mod random;
+pub mod session;
 mod wire;
 
 pub use frame::{
-    CRC_LEN, Frame, HEADER_LEN, MAGIC, MAX_FRAME, MAX_PAYLOAD, WIRE_VERSION, decode_frame,
-    encode_frame, frame_len_from_header,
+    Frame, HEADER_LEN, Header, LEGACY_REJECT_LEN, MAGIC, MAX_FRAME, MAX_PAYLOAD, TAG_LEN,
+    WIRE_VERSION, decode_plain, encode_legacy_reject, encode_plain, legacy_frame_len, parse_header,
 };
 pub use message::*;
 
 /// Protocol version carried by [`Hello`] and [`Welcome`]. Peers with a different major
 /// version are rejected during the handshake.
-pub const PROTOCOL_VERSION: Version = Version { major: 1, minor: 0 };
+pub const PROTOCOL_VERSION: Version = Version { major: 2, minor: 0 };
 
 /// Number of motor axes on the board (7 used + 1 spare).
 pub const N_AXES: usize = 8;
@@ -75,13 +84,22 @@ pub enum DecodeError {
     UnsupportedWireVersion(u8),
     /// The payload length exceeds [`MAX_PAYLOAD`].
     Oversized(usize),
-    /// The CRC does not match.
-    BadCrc {
-        /// CRC carried by the frame.
-        got: u32,
-        /// CRC computed over the received bytes.
-        computed: u32,
+    /// The checksum of a plain (handshake) frame does not match.
+    BadChecksum,
+    /// The authentication tag of a sealed frame does not verify: the frame was altered,
+    /// injected, or belongs to another session or direction.
+    BadTag,
+    /// A sealed frame's counter is not above the last accepted one (replay or reorder).
+    Replayed {
+        /// Counter carried by the frame.
+        counter: u64,
+        /// The last accepted counter.
+        last: u64,
     },
+    /// A session message arrived in a plain frame (before the session exists).
+    ExpectedHandshake(MsgType),
+    /// A handshake message arrived inside an established session.
+    UnexpectedHandshake(MsgType),
     /// Unknown message type byte.
     UnknownType(u8),
     /// The payload length does not match the message type.
@@ -123,11 +141,16 @@ impl core::fmt::Display for DecodeError {
                 write!(f, "unsupported wire version {v} (expected {WIRE_VERSION})")
             }
             DecodeError::Oversized(n) => write!(f, "payload of {n} bytes exceeds {MAX_PAYLOAD}"),
-            DecodeError::BadCrc { got, computed } => {
-                write!(
-                    f,
-                    "CRC mismatch: frame {got:#010x}, computed {computed:#010x}"
-                )
+            DecodeError::BadChecksum => write!(f, "handshake frame checksum mismatch"),
+            DecodeError::BadTag => write!(f, "authentication tag does not verify"),
+            DecodeError::Replayed { counter, last } => {
+                write!(f, "frame counter {counter} not above the last one ({last})")
+            }
+            DecodeError::ExpectedHandshake(t) => {
+                write!(f, "{t:?} before the session is established")
+            }
+            DecodeError::UnexpectedHandshake(t) => {
+                write!(f, "handshake message {t:?} inside a session")
             }
             DecodeError::UnknownType(t) => write!(f, "unknown message type {t:#04x}"),
             DecodeError::BadLength { msg, got, expected } => {
@@ -155,6 +178,12 @@ pub enum EncodeError {
     /// A field cannot be represented (NaN, infinity or out of range); the frame would be
     /// rejected by the peer, so it is not produced.
     InvalidField(&'static str),
+    /// A session message cannot travel in a plain frame.
+    RequiresSession(MsgType),
+    /// A handshake message cannot travel in a sealed frame.
+    HandshakeOnly(MsgType),
+    /// The frame counter would wrap (after 2^64 - 1 frames): the session must end.
+    CounterExhausted,
 }
 
 impl core::fmt::Display for EncodeError {
@@ -166,6 +195,11 @@ impl core::fmt::Display for EncodeError {
             EncodeError::InvalidField(field) => {
                 write!(f, "field {field} is not encodable (NaN or out of range)")
             }
+            EncodeError::RequiresSession(t) => {
+                write!(f, "{t:?} travels only in an established session")
+            }
+            EncodeError::HandshakeOnly(t) => write!(f, "{t:?} belongs to the handshake"),
+            EncodeError::CounterExhausted => write!(f, "frame counter exhausted"),
         }
     }
 }

@@ -31,7 +31,7 @@ wire_enum!(
     MsgType, "msg_type" {
         /// Host -> board: open a session.
         Hello = 0x01,
-        /// Host -> board: HMAC proof of the pre-shared key.
+        /// Host -> board: proof of the pre-shared key (the host's Finished tag).
         Auth = 0x02,
         /// Host -> board: enable the drives and hold the measured position.
         Arm = 0x10,
@@ -146,8 +146,26 @@ wire_enum!(
         TooManyClients = 2,
         /// The first frame was not a `Hello`.
         ExpectedHello = 3,
+        /// Too many failed authentications from this address recently: retry later.
+        Backoff = 4,
+        /// Too many unauthenticated connections are open (from this address or in total).
+        Busy = 5,
     }
 );
+
+impl core::fmt::Display for RejectReason {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            RejectReason::VersionMismatch => "incompatible protocol version",
+            RejectReason::TooManyClients => "too many sessions open",
+            RejectReason::ExpectedHello => "the first frame was not a Hello",
+            RejectReason::Backoff => {
+                "too many failed authentications from this address; retry in a few seconds"
+            }
+            RejectReason::Busy => "too many unauthenticated connections; retry shortly",
+        })
+    }
+}
 
 wire_enum!(
     /// Why the board refused a request.
@@ -172,6 +190,13 @@ wire_enum!(
         Unsupported = 9,
         /// Homing required before following setpoints.
         NotHomed = 10,
+        /// The setpoint, converted to joints with the board's kinematic model, lies
+        /// outside a joint limit.
+        JointLimit = 11,
+        /// The setpoint is too far from the previous one (per-setpoint step limit).
+        StepLimit = 12,
+        /// A parameter value lies beyond the ceiling of the board's configuration file.
+        BeyondCeiling = 13,
     }
 );
 
@@ -230,8 +255,8 @@ pub struct Hello {
     pub role: Role,
     /// Requested status rate, Hz (0: no stream; the board caps it at 1000).
     pub status_rate_hz: u16,
-    /// Host nonce, mixed into both authentication MACs.
-    pub client_nonce: [u8; 16],
+    /// Host nonce (random per session), mixed into the session keys.
+    pub client_nonce: [u8; 32],
 }
 
 /// Board -> host: handshake accepted.
@@ -239,7 +264,7 @@ pub struct Hello {
 pub struct Welcome {
     /// The board's protocol version.
     pub version: Version,
-    /// Random challenge the host must MAC.
+    /// Board challenge (random per session), mixed into the session keys.
     pub challenge: [u8; 32],
     /// Number of axes on the board.
     pub n_axes: u8,
@@ -256,10 +281,10 @@ pub struct Reject {
     pub version: Version,
 }
 
-/// Host -> board: the authentication proof, see [`crate::auth::host_mac`].
+/// Host -> board: the authentication proof (see [`crate::session`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Auth {
-    /// HMAC-SHA256 tag.
+    /// The host's Finished tag (HMAC-SHA256).
     pub mac: [u8; 32],
 }
 
@@ -270,7 +295,7 @@ pub struct AuthResult {
     pub ok: bool,
     /// The role granted (Observer if the lease is taken).
     pub granted: Role,
-    /// The board's own proof, see [`crate::auth::board_mac`] (zero when `ok` is false).
+    /// The board's Finished tag (see [`crate::session`]; zero when `ok` is false).
     pub board_mac: [u8; 32],
 }
 
@@ -324,8 +349,8 @@ pub struct ParamValue {
 /// Board -> host: request `request_seq` succeeded.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Ack {
-    /// Frame sequence number of the request.
-    pub request_seq: u32,
+    /// Frame counter of the request.
+    pub request_seq: u64,
     /// Message type of the request.
     pub request: MsgType,
 }
@@ -333,8 +358,8 @@ pub struct Ack {
 /// Board -> host: request `request_seq` was refused.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Nack {
-    /// Frame sequence number of the request (0 if it could not be decoded).
-    pub request_seq: u32,
+    /// Frame counter of the request.
+    pub request_seq: u64,
     /// Message type of the request (Nack itself when unknown).
     pub request: MsgType,
     /// Why.
@@ -501,10 +526,23 @@ const STATUS_LEN: usize = 8
     + (8 + 4 * 5 + 4 * N_HIST_BINS);
 
 impl MsgType {
+    /// Whether this message belongs to the handshake (travels in plain frames); every
+    /// other message travels only in sealed frames of an established session.
+    pub fn is_handshake(self) -> bool {
+        matches!(
+            self,
+            MsgType::Hello
+                | MsgType::Welcome
+                | MsgType::Reject
+                | MsgType::Auth
+                | MsgType::AuthResult
+        )
+    }
+
     /// Exact payload length of this message type.
     pub fn payload_len(self) -> usize {
         match self {
-            MsgType::Hello => 4 + 1 + 2 + 16,
+            MsgType::Hello => 4 + 1 + 2 + 32,
             MsgType::Auth => 32,
             MsgType::Arm | MsgType::Disarm | MsgType::ResetFault => 0,
             MsgType::Home => 1,
@@ -515,8 +553,8 @@ impl MsgType {
             MsgType::Welcome => 4 + 32 + 1 + 1,
             MsgType::Reject => 1 + 4,
             MsgType::AuthResult => 1 + 1 + 32,
-            MsgType::Ack => 4 + 1,
-            MsgType::Nack => 4 + 1 + 1,
+            MsgType::Ack => 8 + 1,
+            MsgType::Nack => 8 + 1 + 1,
             MsgType::Status => STATUS_LEN,
         }
     }
@@ -640,11 +678,11 @@ impl Message {
                 w.bytes(&a.board_mac);
             }
             Message::Ack(a) => {
-                w.u32(a.request_seq);
+                w.u64(a.request_seq);
                 w.u8(a.request.as_u8());
             }
             Message::Nack(n) => {
-                w.u32(n.request_seq);
+                w.u64(n.request_seq);
                 w.u8(n.request.as_u8());
                 w.u8(n.code.as_u8());
             }
@@ -725,11 +763,11 @@ impl Message {
                 board_mac: r.array()?,
             }),
             MsgType::Ack => Message::Ack(Ack {
-                request_seq: r.u32()?,
+                request_seq: r.u64()?,
                 request: MsgType::from_u8(r.u8()?)?,
             }),
             MsgType::Nack => Message::Nack(Nack {
-                request_seq: r.u32()?,
+                request_seq: r.u64()?,
                 request: MsgType::from_u8(r.u8()?)?,
                 code: NackCode::from_u8(r.u8()?)?,
             }),

@@ -1,6 +1,8 @@
-//! Round-trip properties and malformed-input handling of the wire protocol.
+//! Round-trip properties and malformed-input handling of the wire protocol, in plain
+//! (handshake) and sealed (session) frames.
 
 use proptest::prelude::*;
+use protocol::session::{BoardAwaitAuth, HostHandshake, Opener, Sealer, Session};
 use protocol::*;
 
 fn arb_enum<T: Copy + core::fmt::Debug + 'static>(all: &'static [T]) -> impl Strategy<Value = T> {
@@ -99,13 +101,13 @@ fn arb_status() -> impl Strategy<Value = Status> {
         })
 }
 
-fn arb_message() -> impl Strategy<Value = Message> {
+fn arb_handshake() -> impl Strategy<Value = Message> {
     prop_oneof![
         (
             arb_version(),
             arb_enum(Role::ALL),
             any::<u16>(),
-            any::<[u8; 16]>()
+            any::<[u8; 32]>()
         )
             .prop_map(
                 |(version, role, status_rate_hz, client_nonce)| Message::Hello(Hello {
@@ -116,17 +118,6 @@ fn arb_message() -> impl Strategy<Value = Message> {
                 })
             ),
         any::<[u8; 32]>().prop_map(|mac| Message::Auth(Auth { mac })),
-        Just(Message::Arm),
-        Just(Message::Disarm),
-        Just(Message::ResetFault),
-        any::<u8>().prop_map(|axis_mask| Message::Home(Home { axis_mask })),
-        arb_setpoints().prop_map(Message::Setpoints),
-        any::<u64>().prop_map(|host_time_ns| Message::Heartbeat(Heartbeat { host_time_ns })),
-        arb_param_ref().prop_map(Message::GetParam),
-        (arb_param_ref(), -1e12f64..1e12)
-            .prop_map(|(param, value)| Message::SetParam(ParamValue { param, value })),
-        (arb_param_ref(), -1e12f64..1e12)
-            .prop_map(|(param, value)| Message::ParamValue(ParamValue { param, value })),
         (arb_version(), any::<[u8; 32]>(), any::<u8>(), any::<u8>()).prop_map(
             |(version, challenge, n_axes, enabled_mask)| Message::Welcome(Welcome {
                 version,
@@ -144,14 +135,30 @@ fn arb_message() -> impl Strategy<Value = Message> {
                 board_mac
             })
         ),
-        (any::<u32>(), arb_enum(MsgType::ALL)).prop_map(|(request_seq, request)| Message::Ack(
+    ]
+}
+
+fn arb_session_message() -> impl Strategy<Value = Message> {
+    prop_oneof![
+        Just(Message::Arm),
+        Just(Message::Disarm),
+        Just(Message::ResetFault),
+        any::<u8>().prop_map(|axis_mask| Message::Home(Home { axis_mask })),
+        arb_setpoints().prop_map(Message::Setpoints),
+        any::<u64>().prop_map(|host_time_ns| Message::Heartbeat(Heartbeat { host_time_ns })),
+        arb_param_ref().prop_map(Message::GetParam),
+        (arb_param_ref(), -1e12f64..1e12)
+            .prop_map(|(param, value)| Message::SetParam(ParamValue { param, value })),
+        (arb_param_ref(), -1e12f64..1e12)
+            .prop_map(|(param, value)| Message::ParamValue(ParamValue { param, value })),
+        (any::<u64>(), arb_enum(MsgType::ALL)).prop_map(|(request_seq, request)| Message::Ack(
             Ack {
                 request_seq,
                 request
             }
         )),
         (
-            any::<u32>(),
+            any::<u64>(),
             arb_enum(MsgType::ALL),
             arb_enum(NackCode::ALL)
         )
@@ -164,75 +171,131 @@ fn arb_message() -> impl Strategy<Value = Message> {
     ]
 }
 
-fn encode(seq: u32, m: &Message) -> Vec<u8> {
+fn arb_message() -> impl Strategy<Value = Message> {
+    prop_oneof![arb_handshake(), arb_session_message()]
+}
+
+const PSK: &[u8; 32] = b"protocol test key of 32 bytes ok";
+
+/// An established session: (host side, board side).
+fn sessions() -> (Session, Session) {
+    let mut a = [0u8; MAX_FRAME];
+    let mut b = [0u8; MAX_FRAME];
+    let hello = Hello {
+        version: PROTOCOL_VERSION,
+        role: Role::Commander,
+        status_rate_hz: 10,
+        client_nonce: [5; 32],
+    };
+    let (h, n) = HostHandshake::start(hello, &mut a).expect("hello");
+    let (bw, m) =
+        BoardAwaitAuth::on_hello(PSK, &a[..n], [6; 32], 8, 0x7F, &mut b).expect("welcome");
+    let (ha, n) = h.on_welcome(PSK, &b[..m], &mut a).expect("auth");
+    let (board, m) = bw
+        .on_auth(&a[..n])
+        .expect("verified")
+        .finish(Role::Commander, &mut b)
+        .expect("result");
+    let (host, _) = ha.on_result(&b[..m]).expect("session");
+    (host, board)
+}
+
+/// The frame of `m`: plain for handshake messages, sealed by `tx` otherwise.
+fn encode(tx: &mut Sealer, m: &Message) -> Vec<u8> {
     let mut buf = [0u8; MAX_FRAME];
-    let n = encode_frame(seq, m, &mut buf).expect("valid message encodes");
+    let n = if m.msg_type().is_handshake() {
+        encode_plain(m, &mut buf).expect("valid message encodes")
+    } else {
+        tx.seal(m, &mut buf).expect("valid message encodes").0
+    };
     buf[..n].to_vec()
 }
 
-/// Re-seals a frame whose header or payload was modified so that only the semantic
-/// checks can reject it.
-fn reseal(frame: &mut [u8]) {
-    let n = frame.len() - CRC_LEN;
-    let crc = crc32fast::hash(&frame[..n]);
-    frame[n..].copy_from_slice(&crc.to_le_bytes());
+fn decode(rx: &mut Opener, bytes: &[u8]) -> Result<(Frame, usize), DecodeError> {
+    match parse_header(bytes) {
+        Ok(h) if h.msg_type.is_handshake() => decode_plain(bytes),
+        _ => rx.open(bytes),
+    }
+}
+
+/// Re-computes the checksum of a plain frame whose header or payload was modified, so
+/// that only the semantic checks can reject it.
+fn rechecksum(frame: &mut [u8]) {
+    use sha2::Digest;
+    let n = frame.len() - TAG_LEN;
+    let d = sha2::Sha256::digest(&frame[..n]);
+    frame[n..].copy_from_slice(&d[..TAG_LEN]);
 }
 
 proptest! {
     #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
     #[test]
-    fn decode_encode_roundtrip(seq in any::<u32>(), m in arb_message()) {
-        let bytes = encode(seq, &m);
-        prop_assert_eq!(frame_len_from_header(&bytes), Ok(bytes.len()));
-        let (f, used) = decode_frame(&bytes).expect("decodes");
+    fn decode_encode_roundtrip(m in arb_message(), skip in 0u64..5) {
+        let (mut host, mut board) = sessions();
+        for _ in 0..skip {
+            let _ = encode(&mut host.tx, &Message::Arm);
+        }
+        let bytes = encode(&mut host.tx, &m);
+        prop_assert_eq!(parse_header(&bytes).map(|h| h.frame_len), Ok(bytes.len()));
+        let (f, used) = decode(&mut board.rx, &bytes).expect("decodes");
         prop_assert_eq!(used, bytes.len());
-        prop_assert_eq!(f.seq, seq);
+        let want = if m.msg_type().is_handshake() { 0 } else { skip + 1 };
+        prop_assert_eq!(f.counter, want);
         prop_assert_eq!(f.message, m);
     }
 
     #[test]
     fn every_truncation_is_incomplete(m in arb_message(), cut in 0usize..600) {
-        let bytes = encode(1, &m);
+        let (mut host, mut board) = sessions();
+        let bytes = encode(&mut host.tx, &m);
         let cut = cut % bytes.len();
-        let incomplete = matches!(decode_frame(&bytes[..cut]), Err(DecodeError::Incomplete { .. }));
+        let incomplete = matches!(decode(&mut board.rx, &bytes[..cut]), Err(DecodeError::Incomplete { .. }));
         prop_assert!(incomplete, "cut at {}", cut);
     }
 
     #[test]
     fn any_single_bit_flip_is_rejected(m in arb_message(), bit in 0usize..5000) {
-        let mut bytes = encode(9, &m);
+        let (mut host, mut board) = sessions();
+        let mut bytes = encode(&mut host.tx, &m);
         let bit = bit % (bytes.len() * 8);
         bytes[bit / 8] ^= 1 << (bit % 8);
-        prop_assert!(decode_frame(&bytes).is_err(), "flipped bit {} accepted", bit);
+        prop_assert!(decode(&mut board.rx, &bytes).is_err(), "flipped bit {} accepted", bit);
     }
 
     #[test]
-    fn resealed_garbage_payload_never_panics(t in any::<u8>(), payload in prop::collection::vec(any::<u8>(), 0..400)) {
+    fn garbage_payload_behind_a_valid_tag_never_panics(t in any::<u8>(), payload in prop::collection::vec(any::<u8>(), 0..400)) {
+        let (mut host, mut board) = sessions();
         let mut f = Vec::new();
         f.extend_from_slice(&MAGIC);
         f.push(WIRE_VERSION);
         f.push(t);
-        f.extend_from_slice(&7u32.to_le_bytes());
+        f.extend_from_slice(&0u64.to_le_bytes());
         f.extend_from_slice(&(payload.len() as u16).to_le_bytes());
         f.extend_from_slice(&payload);
-        f.extend_from_slice(&[0; 4]);
-        reseal(&mut f);
+        f.extend_from_slice(&[0; TAG_LEN]);
+        host.tx.seal_bytes(&mut f).expect("seal");
         // Either a valid message of exactly that layout or a typed error; never a panic.
-        if let Ok((frame, used)) = decode_frame(&f) {
+        if let Ok((frame, used)) = board.rx.open(&f) {
             prop_assert_eq!(used, f.len());
             prop_assert_eq!(frame.message.msg_type().payload_len(), payload.len());
         }
+        let mut g = f.clone();
+        rechecksum(&mut g);
+        let _ = decode_plain(&g);
     }
 
     #[test]
     fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..700)) {
-        let _ = decode_frame(&bytes);
+        let (_, mut board) = sessions();
+        let _ = decode_plain(&bytes);
+        let _ = board.rx.open(&bytes);
     }
 }
 
-fn setpoint_frame(values: [f64; 8], units: Units) -> Vec<u8> {
-    // Encode a valid frame, then patch the raw f64s (the encoder refuses invalid values).
+/// A sealed Setpoints frame with raw f64 values patched in (the encoder refuses
+/// invalid values, a peer holding the key might not).
+fn setpoint_frame(tx: &mut Sealer, values: [f64; 8], units: Units) -> Vec<u8> {
     let sp = Setpoints {
         seq: 1,
         host_time_ns: 2,
@@ -240,22 +303,25 @@ fn setpoint_frame(values: [f64; 8], units: Units) -> Vec<u8> {
         axis_mask: 0xFF,
         values: [0.0; 8],
     };
-    let mut f = encode(3, &Message::Setpoints(sp));
+    let mut f = encode(&mut tx.clone(), &Message::Setpoints(sp));
     for (i, v) in values.iter().enumerate() {
         let o = HEADER_LEN + 14 + 8 * i;
         f[o..o + 8].copy_from_slice(&v.to_le_bytes());
     }
-    reseal(&mut f);
+    tx.seal_bytes(&mut f).expect("seal");
     f
 }
 
 #[test]
 fn nan_and_infinite_setpoints_are_typed_errors() {
+    let (mut host, mut board) = sessions();
     for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
         let mut v = [0.0; 8];
         v[3] = bad;
         assert_eq!(
-            decode_frame(&setpoint_frame(v, Units::Counts)),
+            board
+                .rx
+                .open(&setpoint_frame(&mut host.tx, v, Units::Counts)),
             Err(DecodeError::NotFinite { field: "setpoint" })
         );
     }
@@ -263,22 +329,32 @@ fn nan_and_infinite_setpoints_are_typed_errors() {
 
 #[test]
 fn out_of_range_setpoints_are_typed_errors() {
+    let (mut host, mut board) = sessions();
     let mut v = [0.0; 8];
     v[0] = 2.0e16;
     assert_eq!(
-        decode_frame(&setpoint_frame(v, Units::Counts)),
+        board
+            .rx
+            .open(&setpoint_frame(&mut host.tx, v, Units::Counts)),
         Err(DecodeError::OutOfRange { field: "setpoint" })
     );
     let mut v = [0.0; 8];
     v[6] = 1.0e4;
     assert_eq!(
-        decode_frame(&setpoint_frame(v, Units::Joint)),
+        board
+            .rx
+            .open(&setpoint_frame(&mut host.tx, v, Units::Joint)),
         Err(DecodeError::OutOfRange { field: "setpoint" })
     );
     // The spare axis stays in counts even in joint units.
     let mut v = [0.0; 8];
     v[7] = 1.0e6;
-    assert!(decode_frame(&setpoint_frame(v, Units::Joint)).is_ok());
+    assert!(
+        board
+            .rx
+            .open(&setpoint_frame(&mut host.tx, v, Units::Joint))
+            .is_ok()
+    );
     // The encoder refuses to produce such frames in the first place.
     let sp = Setpoints {
         seq: 1,
@@ -288,52 +364,112 @@ fn out_of_range_setpoints_are_typed_errors() {
         values: [f64::NAN; 8],
     };
     assert_eq!(
-        encode_frame(1, &Message::Setpoints(sp), &mut [0u8; MAX_FRAME]),
+        host.tx.seal(&Message::Setpoints(sp), &mut [0u8; MAX_FRAME]),
         Err(EncodeError::InvalidField("setpoint"))
     );
 }
 
 #[test]
 fn header_errors_are_typed() {
-    let good = encode(5, &Message::Arm);
+    let (mut host, mut board) = sessions();
+    let good = encode(&mut host.tx, &Message::Arm);
     let mut f = good.clone();
     f[0] = b'X';
-    assert_eq!(decode_frame(&f), Err(DecodeError::BadMagic));
+    assert_eq!(board.rx.open(&f), Err(DecodeError::BadMagic));
     let mut f = good.clone();
     f[2] = 9;
     assert_eq!(
-        decode_frame(&f),
+        board.rx.open(&f),
         Err(DecodeError::UnsupportedWireVersion(9))
     );
     let mut f = good.clone();
-    f[8..10].copy_from_slice(&600u16.to_le_bytes());
-    assert_eq!(frame_len_from_header(&f), Err(DecodeError::Oversized(600)));
+    f[12..14].copy_from_slice(&600u16.to_le_bytes());
+    assert_eq!(parse_header(&f), Err(DecodeError::Oversized(600)));
     let mut f = good.clone();
     f[3] = 0x55;
-    reseal(&mut f);
-    assert_eq!(decode_frame(&f), Err(DecodeError::UnknownType(0x55)));
+    assert_eq!(board.rx.open(&f), Err(DecodeError::UnknownType(0x55)));
     let mut f = good.clone();
     let n = f.len();
     f[n - 1] ^= 0xFF;
-    assert!(matches!(decode_frame(&f), Err(DecodeError::BadCrc { .. })));
+    assert_eq!(board.rx.open(&f), Err(DecodeError::BadTag));
     // A known type with the wrong payload length.
-    let mut f = encode(5, &Message::Home(Home { axis_mask: 3 }));
+    let mut f = encode(&mut host.tx, &Message::Home(Home { axis_mask: 3 }));
     f[3] = MsgType::Arm.as_u8();
-    reseal(&mut f);
     assert_eq!(
-        decode_frame(&f),
+        board.rx.open(&f),
         Err(DecodeError::BadLength {
             msg: MsgType::Arm,
             got: 1,
             expected: 0
         })
     );
+    // A plain frame with a wrong checksum.
+    let mut h = encode(&mut host.tx, &Message::Auth(Auth { mac: [1; 32] }));
+    let n = h.len();
+    h[n - 1] ^= 1;
+    assert_eq!(decode_plain(&h), Err(DecodeError::BadChecksum));
+}
+
+#[test]
+fn session_and_handshake_messages_stay_in_their_frames() {
+    let (mut host, mut board) = sessions();
+    // A session message in a plain frame (a relay without the key trying to inject).
+    let mut f = encode(&mut host.tx.clone(), &Message::Arm);
+    f[4..12].copy_from_slice(&0u64.to_le_bytes());
+    rechecksum(&mut f);
+    assert_eq!(
+        decode_plain(&f),
+        Err(DecodeError::ExpectedHandshake(MsgType::Arm))
+    );
+    assert_eq!(board.rx.open(&f), Err(DecodeError::BadTag));
+    assert_eq!(
+        encode_plain(&Message::Arm, &mut [0u8; MAX_FRAME]),
+        Err(EncodeError::RequiresSession(MsgType::Arm))
+    );
+    // A handshake message inside the session.
+    let hello = encode(&mut host.tx, &Message::Auth(Auth { mac: [0; 32] }));
+    assert_eq!(
+        board.rx.open(&hello),
+        Err(DecodeError::UnexpectedHandshake(MsgType::Auth))
+    );
+    assert_eq!(
+        host.tx
+            .seal(&Message::Auth(Auth { mac: [0; 32] }), &mut [0u8; MAX_FRAME]),
+        Err(EncodeError::HandshakeOnly(MsgType::Auth))
+    );
+}
+
+#[test]
+fn counters_must_strictly_increase() {
+    let (mut host, mut board) = sessions();
+    let a = encode(&mut host.tx, &Message::Arm);
+    let b = encode(&mut host.tx, &Message::Disarm);
+    let c = encode(&mut host.tx, &Message::ResetFault);
+    assert!(board.rx.open(&b).is_ok());
+    assert_eq!(
+        board.rx.open(&a),
+        Err(DecodeError::Replayed {
+            counter: 1,
+            last: 2
+        })
+    );
+    assert_eq!(
+        board.rx.open(&b),
+        Err(DecodeError::Replayed {
+            counter: 2,
+            last: 2
+        })
+    );
+    // A gap is allowed (the board drops status frames when a client reads slowly).
+    let (f, _) = board.rx.open(&c).expect("later counter");
+    assert_eq!(f.counter, 3);
 }
 
 #[test]
 fn invalid_enum_values_are_typed_errors() {
+    let (mut host, mut board) = sessions();
     let mut f = encode(
-        1,
+        &mut host.tx.clone(),
         &Message::Setpoints(Setpoints {
             seq: 1,
             host_time_ns: 0,
@@ -343,44 +479,59 @@ fn invalid_enum_values_are_typed_errors() {
         }),
     );
     f[HEADER_LEN + 12] = 7; // units
-    reseal(&mut f);
+    host.tx.seal_bytes(&mut f).expect("seal");
     assert_eq!(
-        decode_frame(&f),
+        board.rx.open(&f),
         Err(DecodeError::InvalidEnum {
             field: "units",
             value: 7
         })
     );
     let mut f = encode(
-        1,
+        &mut host.tx.clone(),
         &Message::GetParam(ParamRef {
             axis: 0,
             id: ParamId::Kp,
         }),
     );
     f[HEADER_LEN] = 8; // axis out of range
-    reseal(&mut f);
+    host.tx.seal_bytes(&mut f).expect("seal");
     assert_eq!(
-        decode_frame(&f),
+        board.rx.open(&f),
         Err(DecodeError::OutOfRange { field: "axis" })
     );
 }
 
 #[test]
 fn two_frames_back_to_back_decode_in_order() {
-    let mut s = encode(1, &Message::Arm);
+    let (mut host, mut board) = sessions();
+    let mut s = encode(&mut host.tx, &Message::Arm);
     s.extend(encode(
-        2,
+        &mut host.tx,
         &Message::Heartbeat(Heartbeat { host_time_ns: 42 }),
     ));
-    let (a, n) = decode_frame(&s).expect("first");
-    let (b, m) = decode_frame(&s[n..]).expect("second");
-    assert_eq!((a.seq, a.message), (1, Message::Arm));
+    let (a, n) = board.rx.open(&s).expect("first");
+    let (b, m) = board.rx.open(&s[n..]).expect("second");
+    assert_eq!((a.counter, a.message), (1, Message::Arm));
     assert_eq!(
-        (b.seq, b.message),
+        (b.counter, b.message),
         (2, Message::Heartbeat(Heartbeat { host_time_ns: 42 }))
     );
     assert_eq!(n + m, s.len());
+}
+
+#[test]
+fn an_old_peer_gets_its_refusal_in_its_own_format() {
+    let f = encode_legacy_reject(PROTOCOL_VERSION);
+    assert_eq!(legacy_frame_len(&f), Some(f.len()));
+    assert_eq!(&f[..4], &[b'C', b'T', 1, MsgType::Reject.as_u8()]);
+    assert_eq!(f[10], RejectReason::VersionMismatch.as_u8());
+    assert_eq!(u16::from_le_bytes([f[11], f[12]]), PROTOCOL_VERSION.major);
+    // Its own parser sees a wire-version-1 frame, not garbage.
+    assert_eq!(
+        parse_header(&f),
+        Err(DecodeError::UnsupportedWireVersion(1))
+    );
 }
 
 #[test]

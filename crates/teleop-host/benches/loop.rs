@@ -4,7 +4,8 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use kinematics::{JointVector, RobotModel, mixing};
-use protocol::{MAX_FRAME, Message, Setpoints, Units, encode_frame};
+use protocol::session::Sealer;
+use protocol::{MAX_FRAME, Message, Setpoints, Units};
 use std::hint::black_box;
 use teleop_host::app;
 use teleop_host::config::Config;
@@ -33,6 +34,7 @@ fn bench(c: &mut Criterion) {
     let mut teleop = Teleop::new(model, TeleopParams::default(), q0);
     let mut k = 0u64;
     let mut buf = [0u8; MAX_FRAME];
+    let mut sealer = Sealer::with_key(&[7; 32]);
     c.bench_function("loop_iteration_mird", |b| {
         b.iter(|| {
             k += 1;
@@ -78,7 +80,7 @@ fn bench(c: &mut Criterion) {
                 axis_mask: 0x7F,
                 values,
             });
-            black_box(encode_frame(k as u32, &msg, &mut buf).expect("encode"))
+            black_box(sealer.seal(&msg, &mut buf).expect("seal"))
         })
     });
 }

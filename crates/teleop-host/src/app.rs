@@ -67,14 +67,12 @@ pub fn teleop_params(cfg: &Config) -> TeleopParams {
     }
 }
 
-/// A random pre-shared key for a simulated board.
-pub fn random_key() -> Vec<u8> {
-    let mut k = vec![0u8; 32];
-    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
-        use std::io::Read;
-        let _ = f.read_exact(&mut k);
-    }
-    k
+/// A random pre-shared key for a simulated board (the OS CSPRNG; an error, never a
+/// predictable key, when it fails).
+pub fn random_key() -> Result<Vec<u8>, AppError> {
+    protocol::random::bytes::<32>()
+        .map(|k| k.to_vec())
+        .map_err(|e| AppError::Key(e.to_string()))
 }
 
 /// Starts the real board daemon with its mock FPGA plant on a loopback port.
@@ -179,7 +177,7 @@ pub fn run_demo(
     let mut pilot = Pilot::new(model, &scene, plan.clone(), gcfg.scale, gcfg.deadzone)
         .map_err(AppError::Plan)?;
     let setup_s = t0.elapsed().as_secs_f64();
-    let key = random_key();
+    let key = random_key()?;
     let board = start_sim_board(&key)?;
     let link = link_options(cfg, board.local_addr().to_string(), key);
     let opts = session_options(

@@ -472,7 +472,7 @@ fn teleop(
     let scene = app::build_scene(cfg)?;
     let (mode, board, addr, key) = match mode {
         ModeArg::Sim => {
-            let key = app::random_key();
+            let key = app::random_key()?;
             let b = app::start_sim_board(&key)?;
             let a = b.local_addr().to_string();
             (Mode::Sim, Some(b), a, key)

@@ -152,7 +152,12 @@ fn disconnected_motor_trips_following_error() {
 fn soft_limit_trips_when_the_position_leaves_the_range() {
     let mut sim = armed_at_rest(&test_config());
     let p = sim.last().status.position[2] as f64;
-    // Shrink the range under the axis (as a parameter change would).
+    // Shrink the range under the axis (as a parameter change would; safety limits
+    // change only while disarmed, so the fault trips at re-arming).
+    assert_eq!(
+        sim.action(Action::Disarm),
+        hps_controller::shared::ActionResult::Ok
+    );
     assert_eq!(
         sim.action(Action::SetParam(
             ParamRef {
@@ -163,7 +168,11 @@ fn soft_limit_trips_when_the_position_leaves_the_range() {
         )),
         hps_controller::shared::ActionResult::Ok
     );
-    // The same cycle that applied the parameter latched the fault.
+    assert_eq!(
+        sim.action(Action::Arm),
+        hps_controller::shared::ActionResult::Ok
+    );
+    // The same cycle that armed latched the fault.
     assert_safe(&mut sim, FaultCode::SoftLimit, 2);
     assert_eq!(sim.last().status.fault_value, p);
     assert_positions_survived(&mut sim, 1);

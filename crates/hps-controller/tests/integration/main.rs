@@ -20,12 +20,8 @@ pub fn test_config() -> Config {
     let mut c = Config::default();
     c.rt.policy = RtPolicy::Off;
     c.server.bind = "127.0.0.1:0".into();
-    c.server.key_hex = Some(KEY_HEX.into());
     c
 }
-
-/// The test pre-shared key.
-pub const KEY_HEX: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
 
 /// The key as bytes.
 pub fn key() -> Vec<u8> {

@@ -1,18 +1,16 @@
 //! The server in-process on the simulated board (real time, loopback).
 
-use crate::{KEY_HEX, key};
+use crate::key;
 use hps_controller::config::Config;
 
 fn sim_config() -> Config {
-    let mut c = Config::simulation();
-    c.server.key_hex = Some(KEY_HEX.into());
-    c
+    Config::simulation()
 }
 use hps_controller::daemon::{DaemonHandle, SimBoard, start_sim};
 use protocol::client::{Client, ClientError, ClientOptions};
 use protocol::{
-    CRC_LEN, FaultCode, HEADER_LEN, MAX_FRAME, Message, NackCode, PROTOCOL_VERSION, RejectReason,
-    Role, Setpoints, State, Units, Version, encode_frame,
+    FaultCode, HEADER_LEN, MAX_FRAME, Message, NackCode, PROTOCOL_VERSION, RejectReason, Role,
+    Setpoints, State, Units, Version, encode_plain,
 };
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
@@ -46,6 +44,10 @@ fn daemon() -> Daemon {
     let mut cfg = sim_config();
     // The test threads themselves may be descheduled for tens of ms.
     cfg.control.comm_timeout_ms = 200.0;
+    // Back-off after a failed authentication is tested against the binary
+    // (tests/tests/link_security.rs); here it would only delay the next test client.
+    cfg.server.auth_backoff_base_ms = 1;
+    cfg.server.auth_backoff_max_ms = 1;
     let d = start_sim(&cfg, &key(), "127.0.0.1:0").expect("daemon starts");
     Daemon { d: Some(d), _g: g }
 }
@@ -81,6 +83,17 @@ fn wait_status(
     }
 }
 
+/// Moves from `from` to `to` in small steps (the board refuses larger ones), one
+/// setpoint every 2 ms.
+fn ramp(c: &mut Client, units: Units, from: [f64; 8], to: [f64; 8], steps: usize) {
+    for k in 1..=steps {
+        let f = k as f64 / steps as f64;
+        let v: [f64; 8] = core::array::from_fn(|i| from[i] + f * (to[i] - from[i]));
+        c.send_setpoints(units, 0xFF, v).expect("setpoints");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
 #[test]
 fn commander_arms_moves_in_joint_units_and_disarms() {
     let d = daemon();
@@ -92,7 +105,7 @@ fn commander_arms_moves_in_joint_units_and_disarms() {
     let mut q = [0.0; 8];
     q[0] = 0.005;
     q[3] = 0.05;
-    c.send_setpoints(Units::Joint, 0xFF, q).expect("setpoints");
+    ramp(&mut c, Units::Joint, [0.0; 8], q, 150);
     let expected = kinematics::mixing::counts_from_joints(
         &kinematics::RobotModel::paper(),
         &kinematics::JointVector::from_fn(|i, _| q[i]),
@@ -133,17 +146,18 @@ fn wrong_key_and_wrong_version_are_refused() {
     let d = daemon();
     let e = Client::connect(
         d.local_addr(),
-        b"not the right key at all",
+        b"not the right key, though 32 long",
         opts(Role::Commander),
     )
     .err();
     assert!(matches!(e, Some(ClientError::AuthFailed)), "{e:?}");
+    std::thread::sleep(Duration::from_millis(5));
     let stream = TcpStream::connect(d.local_addr()).expect("tcp");
     let e = Client::handshake(
         stream,
         &key(),
         opts(Role::Commander),
-        Version { major: 2, minor: 0 },
+        Version { major: 1, minor: 0 },
     )
     .err();
     match e {
@@ -169,7 +183,7 @@ fn wrong_key_and_wrong_version_are_refused() {
 }
 
 #[test]
-fn unauthenticated_commands_are_refused_and_counted() {
+fn a_session_message_before_authentication_ends_the_handshake() {
     use std::io::{Read, Write};
     let d = daemon();
     let mut s = TcpStream::connect(d.local_addr()).expect("tcp");
@@ -180,36 +194,48 @@ fn unauthenticated_commands_are_refused_and_counted() {
         version: PROTOCOL_VERSION,
         role: Role::Commander,
         status_rate_hz: 0,
-        client_nonce: [1; 16],
+        client_nonce: [1; 32],
     };
-    let n = encode_frame(1, &Message::Hello(hello), &mut buf).expect("encode");
+    let n = encode_plain(&Message::Hello(hello), &mut buf).expect("encode");
     s.write_all(&buf[..n]).expect("send");
-    let mut rx = vec![0u8; 4096];
-    let mut have = 0;
-    let mut frames = Vec::new();
-    let n = encode_frame(2, &Message::Arm, &mut buf).expect("encode");
-    s.write_all(&buf[..n]).expect("send arm");
-    while frames.len() < 2 {
-        let k = s.read(&mut rx[have..]).expect("read");
-        assert!(k > 0, "closed early");
-        have += k;
-        while let Ok((f, used)) = protocol::decode_frame(&rx[..have]) {
-            frames.push(f.message);
-            rx.copy_within(used..have, 0);
-            have -= used;
+    // An Arm in a plain frame with a valid checksum: what a relay without the key can
+    // produce. It can be neither encoded nor accepted.
+    let mut arm = buf[..n].to_vec();
+    arm[3] = protocol::MsgType::Arm.as_u8();
+    arm.truncate(HEADER_LEN);
+    arm[12..14].copy_from_slice(&0u16.to_le_bytes());
+    arm.extend_from_slice(&[0u8; protocol::TAG_LEN]);
+    s.write_all(&arm).expect("send arm");
+    let mut rx = Vec::new();
+    let mut tmp = [0u8; 4096];
+    loop {
+        match s.read(&mut tmp) {
+            Ok(0) => break,
+            Ok(k) => rx.extend_from_slice(&tmp[..k]),
+            Err(e) => panic!("the board did not close the connection: {e}"),
         }
     }
-    assert!(matches!(frames[0], Message::Welcome(_)));
-    match frames[1] {
-        Message::Nack(n) => assert_eq!((n.request_seq, n.code), (2, NackCode::NotAuthenticated)),
-        ref other => panic!("expected a Nack, got {other:?}"),
+    let (first, _) = protocol::decode_plain(&rx).expect("a Welcome");
+    assert!(matches!(first.message, Message::Welcome(_)));
+    // The server counts the failure right after closing: wait for it (bounded).
+    let deadline = Instant::now() + Duration::from_secs(2);
+    let counted = || {
+        d.server()
+            .counters
+            .handshake_failures
+            .load(std::sync::atomic::Ordering::Relaxed)
+    };
+    while counted() == 0 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
     }
+    assert_eq!(counted(), 1);
     assert_eq!(
         d.server()
             .counters
-            .unauthenticated_commands
+            .auth_failures
             .load(std::sync::atomic::Ordering::Relaxed),
-        1
+        0,
+        "a protocol violation is not a failed authentication"
     );
     assert_eq!(d.status().status.state, State::Disabled, "no motion");
 }
@@ -249,70 +275,25 @@ fn second_client_only_observes() {
     );
 }
 
-fn reseal(f: &mut [u8]) {
-    let n = f.len() - CRC_LEN;
-    let crc = crc32fast_hash(&f[..n]);
-    f[n..].copy_from_slice(&crc.to_le_bytes());
-}
-
-/// CRC-32 (IEEE), bitwise; avoids a dev-dependency for one use.
-fn crc32fast_hash(data: &[u8]) -> u32 {
-    let mut crc = 0xFFFF_FFFFu32;
-    for &b in data {
-        crc ^= b as u32;
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
-        }
-    }
-    !crc
-}
-
 #[test]
-fn malformed_nan_and_out_of_range_setpoints_are_refused_without_motion() {
+fn out_of_range_setpoints_are_refused_and_a_nan_ends_the_session_without_motion() {
     let d = daemon();
     let mut c = Client::connect(d.local_addr(), &key(), opts(Role::Commander)).expect("connect");
     c.arm().expect("arm");
     let start = wait_status(&mut c, 2, |s| s.state == State::Enabled);
-    let mut buf = [0u8; MAX_FRAME];
-    let sp = Setpoints {
-        seq: 1,
-        host_time_ns: 0,
-        units: Units::Counts,
-        axis_mask: 0xFF,
-        values: [0.0; 8],
-    };
-    let n = encode_frame(77, &Message::Setpoints(sp), &mut buf).expect("encode");
-    // NaN in a setpoint (the client refuses to encode it, so patch the bytes).
-    let mut f = buf[..n].to_vec();
-    f[HEADER_LEN + 14..HEADER_LEN + 22].copy_from_slice(&f64::NAN.to_le_bytes());
-    reseal(&mut f);
-    c.send_raw(&f).expect("send NaN");
-    // Undefined units byte.
-    let mut g = buf[..n].to_vec();
-    g[HEADER_LEN + 12] = 9;
-    reseal(&mut g);
-    c.send_raw(&g).expect("send bad enum");
-    // Beyond the soft limit of axis 0.
+    // Beyond the soft limit of axis 0, and a huge step.
     c.send_counts([100_000_000, 0, 0, 0, 0, 0, 0, 0])
         .expect("send out of range");
+    c.send_counts([start.position[0] + 50_000, 0, 0, 0, 0, 0, 0, 0])
+        .expect("send huge step");
     let deadline = Instant::now() + Duration::from_secs(3);
     let mut codes = Vec::new();
-    while codes.len() < 3 && Instant::now() < deadline {
+    while codes.len() < 2 && Instant::now() < deadline {
+        c.heartbeat().expect("heartbeat");
         let _ = c.recv_status();
         codes.extend(c.take_nacks().into_iter().map(|n| n.code));
     }
-    assert_eq!(
-        codes,
-        vec![
-            NackCode::Malformed,
-            NackCode::Malformed,
-            NackCode::OutOfRange
-        ]
-    );
+    assert_eq!(codes, vec![NackCode::OutOfRange, NackCode::StepLimit]);
     let s = c.recv_status().expect("status");
     assert_eq!(s.state, State::Enabled, "still holding, never activated");
     assert_eq!(s.target, start.target);
@@ -322,12 +303,18 @@ fn malformed_nan_and_out_of_range_setpoints_are_refused_without_motion() {
             "no motion on axis {i}"
         );
     }
-    // A framing error (bad CRC) ends the session; the lease is released and the board
-    // holds, then disables.
-    let mut h = buf[..n].to_vec();
-    let last = h.len() - 1;
-    h[last] ^= 0xFF;
-    c.send_raw(&h).expect("send bad crc");
+    // A NaN behind a valid tag (only a key holder can send it): the frame is refused,
+    // the session ends, the lease is released and the board holds, then disables.
+    let sp = Setpoints {
+        seq: 1,
+        host_time_ns: 0,
+        units: Units::Counts,
+        axis_mask: 0xFF,
+        values: [0.0; 8],
+    };
+    let mut f = c.seal_copy(&Message::Setpoints(sp)).expect("frame");
+    f[HEADER_LEN + 14..HEADER_LEN + 22].copy_from_slice(&f64::NAN.to_le_bytes());
+    c.send_sealed_raw(&mut f).expect("send NaN");
     let mut obs = Client::connect(d.local_addr(), &key(), opts(Role::Observer)).expect("observer");
     let s = wait_status(&mut obs, 5, |s| s.state == State::Fault);
     assert_eq!(s.fault, FaultCode::CommTimeout);
@@ -336,9 +323,9 @@ fn malformed_nan_and_out_of_range_setpoints_are_refused_without_motion() {
     assert!(
         d.server()
             .counters
-            .malformed_frames
+            .bad_frames
             .load(std::sync::atomic::Ordering::Relaxed)
-            >= 3
+            >= 1
     );
 }
 
@@ -347,8 +334,8 @@ fn dropped_commander_link_ends_disabled_with_zero_pwm() {
     let d = daemon();
     let mut c = Client::connect(d.local_addr(), &key(), opts(Role::Commander)).expect("connect");
     c.arm().expect("arm");
-    c.send_counts([20_000, 20_000, 20_000, 20_000, 20_000, 20_000, 20_000, 0])
-        .expect("move");
+    let goal = [0.002, -0.002, 0.02, 0.02, -0.02, 0.02, 0.002, 0.0];
+    ramp(&mut c, Units::Joint, [0.0; 8], goal, 100);
     let _ = wait_status(&mut c, 3, |s| s.position[0] > 5_000);
     let dropped = Instant::now();
     drop(c); // no disarm, no goodbye
