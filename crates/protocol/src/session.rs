@@ -178,6 +178,15 @@ pub struct Opener {
 }
 
 impl Opener {
+    /// An opener over a raw direction key (benchmarks, tests and fuzzing; a session
+    /// gets its keys from the handshake).
+    pub fn with_key(key: &[u8; 32]) -> Opener {
+        Opener {
+            mac: keyed(key),
+            last: 0,
+        }
+    }
+
     /// Verifies and decodes one sealed frame from the start of `buf`; returns it and
     /// the bytes consumed.
     ///
