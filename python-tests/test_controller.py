@@ -11,7 +11,7 @@ import pytest
 import ctbot
 
 REPO = Path(__file__).resolve().parent.parent
-KEY = "00112233445566778899aabbccddeeff"
+KEY = "00112233445566778899aabbccddeeff" * 2
 
 
 def daemon_binary() -> Path:
@@ -28,9 +28,12 @@ def daemon_binary() -> Path:
 def daemon(tmp_path):
     # Timeouts relaxed for a shared CI machine, as in tests/tests/controller.rs; the exact
     # values are tested in simulated time by the hps-controller crate.
+    key_file = tmp_path / "psk.hex"
+    key_file.write_text(KEY)
+    key_file.chmod(0o600)
     cfg = tmp_path / "hps.toml"
     cfg.write_text(
-        f'[server]\nbind = "127.0.0.1:0"\nkey_hex = "{KEY}"\n\n[rt]\npolicy = "off"\noverrun_streak_limit = 0\n\n'
+        f'[server]\nbind = "127.0.0.1:0"\nkey_file = "{key_file}"\n\n[rt]\npolicy = "off"\noverrun_streak_limit = 0\n\n'
         "[control]\nstall_fault_ms = 250.0\ncomm_timeout_ms = 200.0\n\n[mock]\nwatchdog_timeout_ms = 250.0\n"
     )
     addr_file = tmp_path / "addr"
@@ -56,6 +59,10 @@ def test_arm_move_read_status_disarm(daemon):
     with ctbot.Controller(daemon, KEY) as c:
         assert c.role == "commander"
         c.arm()
+        # The board refuses large steps between setpoints: ramp there.
+        for f in np.linspace(0.0, 1.0, 150):
+            c.send_joints(f * q)
+            time.sleep(0.002)
         deadline = time.time() + 10
         while True:
             c.send_joints(q)
@@ -79,7 +86,7 @@ def test_arm_move_read_status_disarm(daemon):
 
 def test_wrong_key_is_refused(daemon):
     with pytest.raises(ctbot.LinkError):
-        ctbot.Controller(daemon, "ffeeddccbbaa99887766554433221100")
+        ctbot.Controller(daemon, "ffeeddccbbaa99887766554433221100" * 2)
 
 
 def test_second_client_only_observes(daemon):
