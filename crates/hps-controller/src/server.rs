@@ -972,6 +972,24 @@ async fn run_session(
     let _ = tokio::time::timeout(Duration::from_millis(200), writer).await;
 }
 
+/// Refuses a connection at the door: counted, logged (rate-limited), answered with a
+/// Reject so a legitimate client can say why.
+async fn refuse(
+    shared: &ServerShared,
+    stream: tokio::net::TcpStream,
+    peer: SocketAddr,
+    why: &'static str,
+    reason: RejectReason,
+) {
+    shared
+        .counters
+        .refused_connections
+        .fetch_add(1, Ordering::Relaxed);
+    shared.event(peer.ip(), why, format_args!("connection {peer} refused"));
+    let (_, mut wr) = stream.into_split();
+    send_plain(&mut wr, &reject(reason)).await;
+}
+
 /// One accepted socket: handshake pool, then session.
 async fn connection(
     shared: Arc<ServerShared>,
@@ -982,32 +1000,24 @@ async fn connection(
     let ip = peer.ip();
     let id = shared.next_id.fetch_add(1, Ordering::Relaxed);
     if shared.in_backoff(ip) {
-        shared
-            .counters
-            .refused_connections
-            .fetch_add(1, Ordering::Relaxed);
-        shared.event(
-            ip,
-            "connection refused (authentication back-off)",
-            format_args!("{peer}"),
-        );
-        let (_, mut wr) = stream.into_split();
-        send_plain(&mut wr, &reject(RejectReason::Backoff)).await;
-        return;
+        return refuse(
+            &shared,
+            stream,
+            peer,
+            "authentication back-off",
+            RejectReason::Backoff,
+        )
+        .await;
     }
     let Some((hello_seen, evict)) = shared.admit(id, ip) else {
-        shared
-            .counters
-            .refused_connections
-            .fetch_add(1, Ordering::Relaxed);
-        shared.event(
-            ip,
-            "connection refused (handshake pool full)",
-            format_args!("{peer}"),
-        );
-        let (_, mut wr) = stream.into_split();
-        send_plain(&mut wr, &reject(RejectReason::Busy)).await;
-        return;
+        return refuse(
+            &shared,
+            stream,
+            peer,
+            "handshake pool full",
+            RejectReason::Busy,
+        )
+        .await;
     };
     let deadline = Duration::from_millis(shared.cfg.handshake_timeout_ms);
     let est = tokio::select! {
@@ -1039,17 +1049,9 @@ async fn connection(
 
 fn configure(stream: &tokio::net::TcpStream) -> std::io::Result<()> {
     let s = socket2::SockRef::from(stream);
-    s.set_tcp_nodelay(true)?;
-    s.set_tcp_keepalive(
-        &socket2::TcpKeepalive::new()
-            .with_time(Duration::from_secs(1))
-            .with_interval(Duration::from_secs(1))
-            .with_retries(3),
-    )?;
-    s.set_tcp_user_timeout(Some(Duration::from_secs(3)))?;
+    protocol::client::configure_socket(&s)?;
     // Bounded kernel memory per connection.
-    s.set_recv_buffer_size(16 * 1024)?;
-    Ok(())
+    s.set_recv_buffer_size(16 * 1024)
 }
 
 /// Accepts connections until `shutdown` turns true.

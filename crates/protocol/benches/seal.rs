@@ -6,31 +6,21 @@
 //! `cargo bench -p protocol --bench seal --target armv7-unknown-linux-gnueabihf`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use protocol::session::{BoardAwaitAuth, HostHandshake, Session};
+use protocol::session::{Session, establish_in_memory};
 use protocol::{Hello, MAX_FRAME, Message, PROTOCOL_VERSION, Role, Setpoints, Status, Units};
 use std::hint::black_box;
 
 const PSK: &[u8; 32] = b"benchmark pre-shared key 32 byte";
 
 fn handshake() -> (Session, Session) {
-    let mut a = [0u8; MAX_FRAME];
-    let mut b = [0u8; MAX_FRAME];
     let hello = Hello {
         version: PROTOCOL_VERSION,
         role: Role::Commander,
         status_rate_hz: 250,
         client_nonce: [1; 32],
     };
-    let (h, n) = HostHandshake::start(hello, &mut a).expect("hello");
-    let (bw, m) =
-        BoardAwaitAuth::on_hello(PSK, &a[..n], [2; 32], 8, 0x7F, &mut b).expect("welcome");
-    let (ha, n) = h.on_welcome(PSK, &b[..m], &mut a).expect("auth");
-    let (board, m) = bw
-        .on_auth(&a[..n])
-        .expect("verified")
-        .finish(Role::Commander, &mut b)
-        .expect("result");
-    let (host, _) = ha.on_result(&b[..m]).expect("session");
+    let (host, board, _) =
+        establish_in_memory(PSK, hello, [2; 32], Role::Commander).expect("handshake");
     (host, board)
 }
 

@@ -82,14 +82,7 @@ impl core::fmt::Display for ClientError {
             ClientError::Rejected {
                 reason,
                 board_version,
-            } => write!(
-                f,
-                "board rejected the session: {reason} (board protocol {}.{}, ours {}.{})",
-                board_version.major,
-                board_version.minor,
-                PROTOCOL_VERSION.major,
-                PROTOCOL_VERSION.minor
-            ),
+            } => crate::session::fmt_rejected(f, *reason, *board_version),
             ClientError::OldBoard { wire_version } => write!(
                 f,
                 "the board speaks wire format {wire_version} (protocol 1.x); this client needs protocol {}.{}: update the board daemon",
@@ -174,10 +167,10 @@ impl Default for ClientOptions {
     }
 }
 
-/// TCP keepalive and user timeout: a dead peer (pulled cable) is noticed within a few
-/// seconds instead of TCP's minutes of retransmissions.
-pub fn configure_socket(stream: &TcpStream) -> io::Result<()> {
-    let s = socket2::SockRef::from(stream);
+/// No delay, TCP keepalive and a user timeout on a socket (both ends of the link use
+/// it): a dead peer (pulled cable) is noticed within a few seconds instead of TCP's
+/// minutes of retransmissions.
+pub fn configure_socket(s: &socket2::SockRef<'_>) -> io::Result<()> {
     s.set_tcp_nodelay(true)?;
     s.set_tcp_keepalive(
         &socket2::TcpKeepalive::new()
@@ -185,8 +178,7 @@ pub fn configure_socket(stream: &TcpStream) -> io::Result<()> {
             .with_interval(Duration::from_secs(1))
             .with_retries(3),
     )?;
-    s.set_tcp_user_timeout(Some(Duration::from_secs(3)))?;
-    Ok(())
+    s.set_tcp_user_timeout(Some(Duration::from_secs(3)))
 }
 
 /// An authenticated session with the board.
@@ -260,7 +252,7 @@ impl Client {
             return Err(ClientError::KeyTooShort(key.len()));
         }
         let stream = TcpStream::connect(addr)?;
-        configure_socket(&stream)?;
+        configure_socket(&socket2::SockRef::from(&stream))?;
         Self::handshake(stream, key, opts, PROTOCOL_VERSION)
     }
 

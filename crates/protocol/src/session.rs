@@ -290,14 +290,7 @@ impl core::fmt::Display for HandshakeError {
             HandshakeError::Rejected {
                 reason,
                 board_version,
-            } => write!(
-                f,
-                "board rejected the session: {reason} (board protocol {}.{}, ours {}.{})",
-                board_version.major,
-                board_version.minor,
-                PROTOCOL_VERSION.major,
-                PROTOCOL_VERSION.minor
-            ),
+            } => fmt_rejected(f, *reason, *board_version),
             HandshakeError::VersionMismatch { peer } => write!(
                 f,
                 "incompatible protocol {}.{} (ours {}.{})",
@@ -313,6 +306,47 @@ impl core::fmt::Display for HandshakeError {
 }
 
 impl core::error::Error for HandshakeError {}
+
+/// The message of a refused handshake (shared with the std client's error).
+pub(crate) fn fmt_rejected(
+    f: &mut core::fmt::Formatter<'_>,
+    reason: RejectReason,
+    board_version: Version,
+) -> core::fmt::Result {
+    write!(
+        f,
+        "board rejected the session: {reason} (board protocol {}.{}, ours {}.{})",
+        board_version.major, board_version.minor, PROTOCOL_VERSION.major, PROTOCOL_VERSION.minor
+    )
+}
+
+/// Runs a whole handshake in memory and returns (host session, board session, granted
+/// role): benchmarks and tests of the sealed path start from here. `hello` and
+/// `challenge` stand for the two sides' random values.
+pub fn establish_in_memory(
+    psk: &[u8],
+    hello: Hello,
+    challenge: [u8; NONCE_LEN],
+    granted: Role,
+) -> Result<(Session, Session, Role), HandshakeError> {
+    let mut a = [0u8; crate::MAX_FRAME];
+    let mut b = [0u8; crate::MAX_FRAME];
+    let (h, n) = HostHandshake::start(hello, &mut a)?;
+    let (bw, m) = BoardAwaitAuth::on_hello(psk, &a[..n], challenge, 8, 0x7F, &mut b).map_err(
+        |r| match r {
+            BoardRefusal::Reject(r) => HandshakeError::Rejected {
+                reason: r.reason,
+                board_version: r.version,
+            },
+            BoardRefusal::Legacy => HandshakeError::Decode(DecodeError::UnsupportedWireVersion(1)),
+            BoardRefusal::Close(e) => e,
+        },
+    )?;
+    let (ha, n) = h.on_welcome(psk, &b[..m], &mut a)?;
+    let (board, m) = bw.on_auth(&a[..n])?.finish(granted, &mut b)?;
+    let (host, role) = ha.on_result(&b[..m])?;
+    Ok((host, board, role))
+}
 
 impl From<DecodeError> for HandshakeError {
     fn from(e: DecodeError) -> Self {
@@ -573,24 +607,16 @@ mod tests {
         }
     }
 
-    /// A whole handshake; returns (host session, board session, granted role).
-    fn handshake(host_psk: &[u8], board_psk: &[u8]) -> Result<(Session, Session), HandshakeError> {
-        let mut a = [0u8; MAX_FRAME];
-        let mut b = [0u8; MAX_FRAME];
-        let (h, n) = HostHandshake::start(hello(Role::Commander), &mut a)?;
-        let (bw, m) = BoardAwaitAuth::on_hello(board_psk, &a[..n], [9; NONCE_LEN], 8, 0x7F, &mut b)
-            .map_err(|_| HandshakeError::AuthFailed)?;
-        let (ha, n) = h.on_welcome(host_psk, &b[..m], &mut a)?;
-        let v = bw.on_auth(&a[..n])?;
-        let (board, m) = v.finish(Role::Commander, &mut b)?;
-        let (host, role) = ha.on_result(&b[..m])?;
+    fn handshake(psk: &[u8]) -> Result<(Session, Session), HandshakeError> {
+        let (host, board, role) =
+            establish_in_memory(psk, hello(Role::Commander), [9; NONCE_LEN], Role::Commander)?;
         assert_eq!(role, Role::Commander);
         Ok((host, board))
     }
 
     #[test]
     fn handshake_then_sealed_frames_both_ways() {
-        let (mut host, mut board) = handshake(PSK, PSK).expect("handshake");
+        let (mut host, mut board) = handshake(PSK).expect("handshake");
         let mut buf = [0u8; MAX_FRAME];
         let sp = Message::Setpoints(crate::Setpoints {
             seq: 1,
@@ -626,17 +652,20 @@ mod tests {
     }
 
     #[test]
-    fn wrong_key_fails_on_both_sides() {
+    fn wrong_key_fails() {
         let other = b"another key, also 32 bytes long!";
-        assert_eq!(
-            handshake(other, PSK).err(),
-            Some(HandshakeError::AuthFailed)
-        );
+        let mut a = [0u8; MAX_FRAME];
+        let mut b = [0u8; MAX_FRAME];
+        let (h, n) = HostHandshake::start(hello(Role::Commander), &mut a).expect("hello");
+        let (bw, m) =
+            BoardAwaitAuth::on_hello(PSK, &a[..n], [9; NONCE_LEN], 8, 0x7F, &mut b).expect("w");
+        let (_, n) = h.on_welcome(other, &b[..m], &mut a).expect("auth");
+        assert_eq!(bw.on_auth(&a[..n]).err(), Some(HandshakeError::AuthFailed));
     }
 
     #[test]
     fn sessions_have_distinct_keys() {
-        let (mut h1, _) = handshake(PSK, PSK).expect("1");
+        let (mut h1, _) = handshake(PSK).expect("1");
         // Same nonces, but a different challenge: different keys.
         let mut a = [0u8; MAX_FRAME];
         let mut b = [0u8; MAX_FRAME];

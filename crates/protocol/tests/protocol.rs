@@ -2,7 +2,7 @@
 //! (handshake) and sealed (session) frames.
 
 use proptest::prelude::*;
-use protocol::session::{BoardAwaitAuth, HostHandshake, Opener, Sealer, Session};
+use protocol::session::{Opener, Sealer, Session, establish_in_memory};
 use protocol::*;
 
 fn arb_enum<T: Copy + core::fmt::Debug + 'static>(all: &'static [T]) -> impl Strategy<Value = T> {
@@ -179,24 +179,14 @@ const PSK: &[u8; 32] = b"protocol test key of 32 bytes ok";
 
 /// An established session: (host side, board side).
 fn sessions() -> (Session, Session) {
-    let mut a = [0u8; MAX_FRAME];
-    let mut b = [0u8; MAX_FRAME];
     let hello = Hello {
         version: PROTOCOL_VERSION,
         role: Role::Commander,
         status_rate_hz: 10,
         client_nonce: [5; 32],
     };
-    let (h, n) = HostHandshake::start(hello, &mut a).expect("hello");
-    let (bw, m) =
-        BoardAwaitAuth::on_hello(PSK, &a[..n], [6; 32], 8, 0x7F, &mut b).expect("welcome");
-    let (ha, n) = h.on_welcome(PSK, &b[..m], &mut a).expect("auth");
-    let (board, m) = bw
-        .on_auth(&a[..n])
-        .expect("verified")
-        .finish(Role::Commander, &mut b)
-        .expect("result");
-    let (host, _) = ha.on_result(&b[..m]).expect("session");
+    let (host, board, _) =
+        establish_in_memory(PSK, hello, [6; 32], Role::Commander).expect("session");
     (host, board)
 }
 

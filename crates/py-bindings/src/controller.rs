@@ -79,9 +79,10 @@ impl Controller {
 #[pymethods]
 impl Controller {
     /// Connects to `address` ("host:port"), performs the version handshake and
-    /// authenticates with the pre-shared `key` (raw bytes, or a str of hex digits as in
-    /// the daemon's key file). `role` is "commander"
-    /// (asks for the single command lease) or "observer".
+    /// authenticates with the pre-shared `key` (at least 32 bytes: raw bytes, or a str
+    /// of hex digits as in the daemon's key file); every frame after that is
+    /// authenticated. `role` is "commander" (asks for the single command lease) or
+    /// "observer".
     #[new]
     #[pyo3(signature = (address, key, role = "commander", status_rate_hz = 250, timeout = 2.0))]
     fn new(
@@ -93,13 +94,8 @@ impl Controller {
         timeout: f64,
     ) -> PyResult<Self> {
         let key: Vec<u8> = if let Ok(s) = key.extract::<String>() {
-            let mut buf = [0u8; 64];
-            let n = protocol::auth::parse_hex_key(&s, &mut buf).ok_or_else(|| {
-                InvalidInputError::new_err(
-                    "key: a str key must be hex digits (an even number, at most 128)",
-                )
-            })?;
-            buf[..n].to_vec()
+            protocol::auth::key_from_hex(&s, "key")
+                .map_err(|e| InvalidInputError::new_err(e.to_string()))?
         } else {
             key.extract::<Vec<u8>>()
                 .map_err(|_| InvalidInputError::new_err("key must be bytes or str"))?
@@ -181,7 +177,9 @@ impl Controller {
     }
 
     /// Sends joint setpoints q1..q7 (m, rad); the board converts them with its mixing
-    /// matrix and checks its soft limits. Returns the setpoint sequence number.
+    /// matrix and checks its soft limits, its joint limits and its step limit (move in
+    /// small steps, e.g. one setpoint every few ms). Returns the setpoint sequence
+    /// number.
     fn send_joints(&self, py: Python<'_>, q: &Bound<'_, PyAny>) -> PyResult<u32> {
         let q = crate::joint_vector(q, "q")?;
         let mut v = [0.0; N_AXES];

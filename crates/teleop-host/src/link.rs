@@ -1,9 +1,9 @@
 //! The link to the board daemon.
 //!
 //! A dedicated thread owns the protocol client (`protocol::client::Client`: version
-//! handshake, HMAC-SHA256 authentication, the command lease) so the 400 Hz loop never
-//! waits on the network: the loop hands it commands through a channel and reads the
-//! latest board status, the connection state and the link latency from a shared
+//! handshake, per-session keys, every frame authenticated, the command lease) so the
+//! 400 Hz loop never waits on the network: the loop hands it commands through a channel
+//! and reads the latest board status, the connection state and the link latency from a shared
 //! snapshot. The thread sends a heartbeat whenever no setpoint went out for
 //! `heartbeat` (the board disables its drives after its communication timeout), and
 //! reconnects with exponential backoff after a failure; after a reconnect the board is
