@@ -39,7 +39,7 @@ fn round_trip(c: &mut Criterion, name: &str, msg: Message) {
 fn bench(c: &mut Criterion) {
     round_trip(
         c,
-        "seal+open Setpoints (92-byte frame)",
+        "seal+open Setpoints (108-byte frame)",
         Message::Setpoints(Setpoints {
             seq: 1,
             host_time_ns: 2,
