@@ -110,6 +110,11 @@ impl SetpointLimits {
     }
 }
 
+/// The step limit grows with the time since the last accepted setpoint up to this many
+/// setpoint periods (a host that stalled for a few cycles catches up; a target far away
+/// is still refused).
+const MAX_CATCH_UP: f64 = 10.0;
+
 /// Per-address bookkeeping: failed authentications (back-off), unauthenticated
 /// connections, and the rate limiter of log lines.
 #[derive(Debug, Default)]
@@ -163,6 +168,8 @@ struct Commands {
     /// The commander's last accepted targets (reference of the step limit while the
     /// loop is Active; otherwise the loop's own target is the reference).
     last_target: Option<[i64; N_AXES]>,
+    /// When they were accepted.
+    last_accept: Option<Instant>,
 }
 
 /// Everything [`ServerShared::new`] needs besides the loop's buffers.
@@ -203,6 +210,7 @@ impl ServerShared {
                 writer: commands,
                 snap: CommandSnapshot::default(),
                 last_target: None,
+                last_accept: None,
             }),
             status: Mutex::new(status),
             lease: Mutex::new(None),
@@ -253,6 +261,7 @@ impl ServerShared {
             let mut g = self.commands();
             let c = &mut *g;
             c.last_target = None;
+            c.last_accept = None;
             c.snap.lease_active = true;
             c.snap.alive = c.snap.alive.wrapping_add(1);
             c.writer.publish(&c.snap);
@@ -270,6 +279,7 @@ impl ServerShared {
             let mut g = self.commands();
             let c = &mut *g;
             c.last_target = None;
+            c.last_accept = None;
             c.snap.lease_active = false;
             c.writer.publish(&c.snap);
             true
@@ -417,10 +427,19 @@ impl ServerShared {
             return Err(NackCode::InvalidState);
         }
         let counts = self.convert(sp)?;
-        let reference = match self.commands().last_target {
-            Some(t) if st.status.state == State::Active => t,
-            _ => st.status.target,
+        let (reference, since) = {
+            let c = self.commands();
+            let r = match c.last_target {
+                Some(t) if st.status.state == State::Active => t,
+                _ => st.status.target,
+            };
+            (r, c.last_accept.map(|t| t.elapsed().as_secs_f64()))
         };
+        // A host that stalled may catch up, up to MAX_CATCH_UP periods' worth of motion.
+        let period = self.limits.setpoint_period_s;
+        let dt = since
+            .unwrap_or(f64::INFINITY)
+            .clamp(period, MAX_CATCH_UP * period);
         let mut full = reference;
         for i in 0..N_AXES {
             let commanded = sp.axis_mask & (1 << i) != 0 && self.enabled_mask & (1 << i) != 0;
@@ -431,9 +450,7 @@ impl ServerShared {
             if !(st.soft_min[i]..=st.soft_max[i]).contains(&(c as f64)) {
                 return Err(NackCode::OutOfRange);
             }
-            let step =
-                (st.velocity_limit[i] * self.limits.setpoint_period_s * self.limits.step_margin)
-                    .max(1.0);
+            let step = (st.velocity_limit[i] * dt * self.limits.step_margin).max(1.0);
             if (c - reference[i]).abs() as f64 > step {
                 return Err(NackCode::StepLimit);
             }
@@ -771,6 +788,7 @@ impl Session<'_> {
                 let mut g = self.shared.commands();
                 let c = &mut *g;
                 c.last_target = Some(full);
+                c.last_accept = Some(Instant::now());
                 c.snap.targets = full;
                 c.snap.target_mask = sp.axis_mask;
                 c.snap.host_setpoint_seq = sp.seq;
