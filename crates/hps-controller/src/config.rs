@@ -213,7 +213,7 @@ pub struct ControlConfig {
     pub amps_per_count: f64,
     /// Period of the host's setpoints, ms (the step limit: no motor may move further
     /// between two setpoints than its velocity limit times the time between them,
-    /// clamped to 1..10 periods, times `step_margin`).
+    /// clamped to 1..40 periods, times `step_margin`).
     pub setpoint_period_ms: f64,
     /// Margin of the step limit (late or bunched setpoints).
     pub step_margin: f64,

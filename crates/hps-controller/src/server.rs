@@ -113,7 +113,7 @@ impl SetpointLimits {
 /// The step limit grows with the time since the last accepted setpoint up to this many
 /// setpoint periods (a host that stalled for a few cycles catches up; a target far away
 /// is still refused).
-const MAX_CATCH_UP: f64 = 10.0;
+const MAX_CATCH_UP: f64 = 40.0;
 
 /// Per-address bookkeeping: failed authentications (back-off), unauthenticated
 /// connections, and the rate limiter of log lines.

@@ -284,7 +284,7 @@ fn out_of_range_setpoints_are_refused_and_a_nan_ends_the_session_without_motion(
     // Beyond the soft limit of axis 0, and a huge step.
     c.send_counts([100_000_000, 0, 0, 0, 0, 0, 0, 0])
         .expect("send out of range");
-    c.send_counts([start.position[0] + 50_000, 0, 0, 0, 0, 0, 0, 0])
+    c.send_counts([start.position[0] + 500_000, 0, 0, 0, 0, 0, 0, 0])
         .expect("send huge step");
     let deadline = Instant::now() + Duration::from_secs(3);
     let mut codes = Vec::new();
