@@ -279,26 +279,17 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
 
 /// The pre-shared key of the link: `link.key` (hex) or the hex file `link.key_file`.
 pub fn link_key(cfg: &Config) -> Result<Vec<u8>, AppError> {
-    let text = if !cfg.link.key.is_empty() {
-        cfg.link.key.clone()
+    use protocol::auth::{key_from_hex, load_key_file};
+    let key = if !cfg.link.key.is_empty() {
+        key_from_hex(&cfg.link.key, "link.key")
     } else if !cfg.link.key_file.is_empty() {
-        std::fs::read_to_string(&cfg.link.key_file)
-            .map_err(|e| AppError::Key(format!("link.key_file {}: {e}", cfg.link.key_file)))?
+        load_key_file(Path::new(&cfg.link.key_file))
     } else {
         return Err(AppError::Key(
             "set link.key or link.key_file (hex) to talk to a board".into(),
         ));
     };
-    let mut buf = [0u8; 64];
-    let n = protocol::auth::parse_hex_key(&text, &mut buf).ok_or_else(|| {
-        AppError::Key("link key: expected an even number of hex digits (at most 128)".into())
-    })?;
-    if n < 16 {
-        return Err(AppError::Key(format!(
-            "link key: {n} bytes is too short (at least 16)"
-        )));
-    }
-    Ok(buf[..n].to_vec())
+    key.map_err(|e| AppError::Key(e.to_string()))
 }
 
 /// The robot of a configuration as URDF: the kinematic chain with its limits and the
@@ -309,4 +300,30 @@ pub fn urdf(cfg: &Config) -> Result<String, AppError> {
     g.model = cfg.robot;
     collision::robot::robot_urdf(&g, "ctbot", true)
         .map_err(|e| AppError::Scene(SceneError::from(e)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn the_link_key_file_must_be_private_and_the_key_long_enough() {
+        let dir = std::env::temp_dir().join(format!("ctbot-linkkey-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let p = dir.join("link.hex");
+        std::fs::write(&p, "5a".repeat(32)).expect("write");
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o644)).expect("chmod");
+        let mut cfg = Config::default();
+        cfg.link.key_file = p.display().to_string();
+        let e = link_key(&cfg).expect_err("a 0644 key file is refused");
+        assert!(e.to_string().contains("chmod 600"), "{e}");
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).expect("chmod");
+        assert_eq!(link_key(&cfg).expect("a private key file"), vec![0x5a; 32]);
+        cfg.link.key_file.clear();
+        cfg.link.key = "5a".repeat(16);
+        let e = link_key(&cfg).expect_err("16 bytes are too short");
+        assert!(e.to_string().contains("too short"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

@@ -330,9 +330,10 @@ pub struct Link {
     pub address: String,
     /// TCP port.
     pub port: u16,
-    /// File holding the shared authentication key (hex); empty = use `key`.
+    /// File holding the shared authentication key (hex, at least 32 bytes), readable by
+    /// its owner only (mode 0600); empty = use `key`.
     pub key_file: String,
-    /// The shared key in hex (at least 32 hex digits); empty = use `key_file`.
+    /// The shared key in hex (at least 64 hex digits, 32 bytes); empty = use `key_file`.
     pub key: String,
     /// Heartbeat period (ms).
     pub heartbeat_ms: u64,
