@@ -1,0 +1,46 @@
+//! Rate-limited logging of security events: the first of each kind per peer and second
+//! in full, the rest summarised once a second.
+
+use super::{ServerShared, log};
+use std::net::IpAddr;
+
+impl ServerShared {
+    /// Logs an event of `kind` for `ip`: the first of each kind per second in full, the
+    /// rest counted and summarised by [`ServerShared::flush_logs`].
+    pub(super) fn event(&self, ip: IpAddr, kind: &'static str, detail: std::fmt::Arguments<'_>) {
+        let first = self.peer(ip, |p| {
+            match p.logged.iter_mut().find(|(k, _)| *k == kind) {
+                Some((_, n)) => {
+                    *n += 1;
+                    false
+                }
+                None => {
+                    p.logged.push((kind, 0));
+                    true
+                }
+            }
+        });
+        if first {
+            log(format_args!("{ip}: {kind}: {detail}"));
+        }
+    }
+
+    /// Prints one summary line per peer and kind with suppressed events, then opens a
+    /// new one-second window.
+    pub(super) fn flush_logs(&self) {
+        let mut lines = Vec::new();
+        {
+            let mut peers = self.peers.lock().unwrap_or_else(|p| p.into_inner());
+            for (ip, p) in peers.iter_mut() {
+                for (kind, n) in p.logged.drain(..) {
+                    if n > 0 {
+                        lines.push(format!("{ip}: {kind}: {n} more in the last second"));
+                    }
+                }
+            }
+        }
+        for l in lines {
+            log(format_args!("{l}"));
+        }
+    }
+}

@@ -1,0 +1,341 @@
+//! An authenticated session: the writer task that seals outgoing frames, the commands
+//! of the lease holder, the status stream, and how a session ends.
+
+use super::handshake::{Established, read_frame};
+use super::{ServerShared, log};
+use crate::shared::{Action, ActionResult};
+use protocol::session::Sealer;
+use protocol::{
+    Ack, DecodeError, FaultCode, MAX_FRAME, Message, MsgType, Nack, NackCode, ParamValue, Role,
+    State,
+};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+use tokio::io::AsyncWriteExt;
+use tokio::net::tcp::OwnedWriteHalf;
+use tokio::sync::{mpsc, watch};
+
+/// A writer task owns the socket's write half and the session's sealer, so frames are
+/// sealed in the order they are written (the counter never goes backwards on the wire).
+/// The channel is bounded: memory per connection is fixed.
+const OUT_QUEUE: usize = 16;
+
+async fn writer_task(mut wr: OwnedWriteHalf, mut sealer: Sealer, mut rx: mpsc::Receiver<Message>) {
+    let mut buf = [0u8; MAX_FRAME];
+    while let Some(msg) = rx.recv().await {
+        let n = match sealer.seal(&msg, &mut buf) {
+            Ok((n, _)) => n,
+            Err(e) => {
+                log(format_args!("cannot seal {:?}: {e}", msg.msg_type()));
+                continue;
+            }
+        };
+        if wr.write_all(&buf[..n]).await.is_err() {
+            break;
+        }
+    }
+    let _ = wr.shutdown().await;
+}
+
+struct Session<'a> {
+    shared: &'a ServerShared,
+    peer: SocketAddr,
+    out: mpsc::Sender<Message>,
+    commander: bool,
+    id: u64,
+}
+
+impl Session<'_> {
+    async fn send(&self, msg: Message) -> bool {
+        self.out.send(msg).await.is_ok()
+    }
+
+    async fn nack(&self, seq: u64, request: MsgType, code: NackCode) -> bool {
+        self.send(Message::Nack(Nack {
+            request_seq: seq,
+            request,
+            code,
+        }))
+        .await
+    }
+
+    /// Posts an action and waits (up to 250 ms) for the loop to process it.
+    async fn action(&self, action: Action) -> (ActionResult, f64, f64) {
+        let snap = self.shared.update(|s| {
+            s.action_seq = s.action_seq.wrapping_add(1);
+            s.action = action;
+            s.alive = s.alive.wrapping_add(1);
+        });
+        for _ in 0..250 {
+            let st = self.shared.status();
+            if st.action_ack == snap.action_seq {
+                return (st.action_result, st.param_value, st.param_old);
+            }
+            if !st.running {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        (ActionResult::Refused(NackCode::Timeout), 0.0, 0.0)
+    }
+
+    /// Handles one message of an authenticated session; returns false to close.
+    async fn command(&mut self, seq: u64, msg: Message) -> bool {
+        let t = msg.msg_type();
+        let ip = self.peer.ip();
+        let is_command = matches!(
+            msg,
+            Message::Arm
+                | Message::Disarm
+                | Message::ResetFault
+                | Message::Home(_)
+                | Message::Setpoints(_)
+                | Message::Heartbeat(_)
+                | Message::SetParam(_)
+                | Message::GetParam(_)
+        );
+        if !is_command {
+            return self.nack(seq, t, NackCode::Unsupported).await;
+        }
+        if !self.commander {
+            self.shared
+                .counters
+                .observer_commands
+                .fetch_add(1, Ordering::Relaxed);
+            self.shared.event(
+                ip,
+                "command refused (no lease)",
+                format_args!("{t:?} from {}", self.peer),
+            );
+            return self.nack(seq, t, NackCode::NotLeaseHolder).await;
+        }
+        let action = match msg {
+            Message::Heartbeat(_) => {
+                self.shared.update(|s| s.alive = s.alive.wrapping_add(1));
+                return true;
+            }
+            Message::Setpoints(sp) => {
+                let st = self.shared.status();
+                // Even a refused setpoint proves the commander alive.
+                self.shared.update(|s| s.alive = s.alive.wrapping_add(1));
+                let full = match self.shared.check_setpoint(&sp, &st) {
+                    Ok(f) => f,
+                    Err(code) => {
+                        self.shared
+                            .counters
+                            .refused_setpoints
+                            .fetch_add(1, Ordering::Relaxed);
+                        self.shared.event(
+                            ip,
+                            "setpoint refused",
+                            format_args!("{code:?} (setpoint {})", sp.seq),
+                        );
+                        return self.nack(seq, t, code).await;
+                    }
+                };
+                let mut g = self.shared.commands();
+                let c = &mut *g;
+                c.last_target = Some(full);
+                c.last_accept = Some(Instant::now());
+                c.snap.targets = full;
+                c.snap.target_mask = sp.axis_mask;
+                c.snap.host_setpoint_seq = sp.seq;
+                c.snap.setpoint_seq = c.snap.setpoint_seq.wrapping_add(1);
+                c.snap.alive = c.snap.alive.wrapping_add(1);
+                c.writer.publish(&c.snap);
+                return true;
+            }
+            Message::Arm => Action::Arm,
+            Message::Disarm => Action::Disarm,
+            Message::ResetFault => Action::ResetFault,
+            Message::Home(h) => Action::Home(h.axis_mask),
+            Message::GetParam(p) => Action::GetParam(p),
+            Message::SetParam(p) => Action::SetParam(p.param, p.value),
+            _ => return self.nack(seq, t, NackCode::Unsupported).await,
+        };
+        let (result, value, old) = self.action(action).await;
+        match (result, msg) {
+            (ActionResult::Ok, Message::GetParam(p)) => {
+                self.send(Message::ParamValue(ParamValue { param: p, value }))
+                    .await
+            }
+            (ActionResult::Ok, Message::SetParam(p)) => {
+                log(format_args!(
+                    "{}: SetParam axis {} {:?}: {old} -> {value}",
+                    self.peer, p.param.axis, p.param.id
+                ));
+                self.send(Message::ParamValue(ParamValue {
+                    param: p.param,
+                    value,
+                }))
+                .await
+            }
+            (ActionResult::Ok, _) => {
+                self.send(Message::Ack(Ack {
+                    request_seq: seq,
+                    request: t,
+                }))
+                .await
+            }
+            (ActionResult::Refused(code), Message::SetParam(p)) => {
+                self.shared.event(
+                    ip,
+                    "SetParam refused",
+                    format_args!(
+                        "axis {} {:?} = {}: {code:?}",
+                        p.param.axis, p.param.id, p.value
+                    ),
+                );
+                self.nack(seq, t, code).await
+            }
+            (ActionResult::Refused(code), _) => self.nack(seq, t, code).await,
+        }
+    }
+}
+
+/// Why a session ended.
+enum End {
+    Closed,
+    BadFrame(DecodeError),
+    Silent(Duration),
+    CommTimeout,
+    Shutdown,
+}
+
+pub(super) async fn run_session(
+    shared: Arc<ServerShared>,
+    est: Established,
+    peer: SocketAddr,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let Established {
+        mut rd,
+        wr,
+        sealer,
+        mut opener,
+        granted,
+        status_rate_hz,
+        id,
+    } = est;
+    let ip = peer.ip();
+    let (tx, rx) = mpsc::channel::<Message>(OUT_QUEUE);
+    let writer = tokio::spawn(writer_task(wr, sealer, rx));
+    let mut s = Session {
+        shared: &shared,
+        peer,
+        out: tx.clone(),
+        commander: granted == Role::Commander,
+        id,
+    };
+    log(format_args!("{peer}: authenticated as {granted:?}"));
+
+    // Status stream; a full queue drops a status (the counter skips, which is allowed).
+    let rate = status_rate_hz.min(shared.cfg.max_status_rate_hz);
+    let ticker = (rate > 0).then(|| {
+        let sh = shared.clone();
+        let tx2 = tx.clone();
+        tokio::spawn(async move {
+            let mut iv = tokio::time::interval(Duration::from_nanos(1_000_000_000 / rate as u64));
+            iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            loop {
+                iv.tick().await;
+                let st = sh.status().status;
+                match tx2.try_send(Message::Status(st)) {
+                    Ok(()) | Err(mpsc::error::TrySendError::Full(_)) => {}
+                    Err(mpsc::error::TrySendError::Closed(_)) => break,
+                }
+            }
+        })
+    });
+
+    let silence = shared.comm_timeout.mul_f64(shared.cfg.lease_silence_factor);
+    let mut last_valid = Instant::now();
+    // A CommTimeout fault counts against this commander only if it latched during its
+    // lease (a new commander takes over a faulted robot to reset it).
+    let mut comm_fault_clear = shared.status().status.fault != FaultCode::CommTimeout;
+    let mut watch_tick = tokio::time::interval(Duration::from_millis(20));
+    watch_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut buf = [0u8; MAX_FRAME];
+    let end = loop {
+        let frame = tokio::select! {
+            f = read_frame(&mut rd, &mut buf) => f,
+            _ = shutdown.changed() => break End::Shutdown,
+            _ = watch_tick.tick(), if s.commander => {
+                let st = shared.status().status;
+                if st.fault != FaultCode::CommTimeout {
+                    comm_fault_clear = true;
+                } else if comm_fault_clear {
+                    break End::CommTimeout;
+                }
+                let quiet = last_valid.elapsed();
+                if quiet >= silence {
+                    break End::Silent(quiet);
+                }
+                continue;
+            }
+        };
+        let len = match frame {
+            None => break End::Closed,
+            Some(Err(e)) => break End::BadFrame(e),
+            Some(Ok(n)) => n,
+        };
+        match opener.open(&buf[..len]) {
+            Ok((f, _)) => {
+                last_valid = Instant::now();
+                if !s.command(f.counter, f.message).await {
+                    break End::Closed;
+                }
+            }
+            Err(e) => break End::BadFrame(e),
+        }
+    };
+    if let Some(t) = ticker {
+        t.abort();
+    }
+    match end {
+        End::BadFrame(e) => {
+            shared.counters.bad_frames.fetch_add(1, Ordering::Relaxed);
+            shared.event(
+                ip,
+                "session ended by an invalid frame",
+                format_args!("{e} ({peer})"),
+            );
+        }
+        End::Silent(d) => {
+            shared
+                .counters
+                .leases_revoked
+                .fetch_add(1, Ordering::Relaxed);
+            log(format_args!(
+                "{peer}: commander silent for {} ms; lease released",
+                d.as_millis()
+            ));
+        }
+        End::CommTimeout => {
+            shared
+                .counters
+                .leases_revoked
+                .fetch_add(1, Ordering::Relaxed);
+            log(format_args!(
+                "{peer}: communication timeout latched; lease released"
+            ));
+        }
+        End::Shutdown => {
+            // The loop has stopped (Fault Shutdown, PWM zero): the last word.
+            let mut st = shared.status().status;
+            st.fault = FaultCode::Shutdown;
+            st.state = State::Fault;
+            let _ =
+                tokio::time::timeout(Duration::from_millis(100), s.send(Message::Status(st))).await;
+        }
+        End::Closed => {}
+    }
+    if s.commander && shared.release_lease(s.id) {
+        log(format_args!("{peer}: commander left; lease released"));
+    }
+    drop(s);
+    drop(tx);
+    let _ = tokio::time::timeout(Duration::from_millis(200), writer).await;
+}

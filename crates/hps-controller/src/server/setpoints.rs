@@ -1,0 +1,134 @@
+//! The board's own setpoint checks: conversion of joint-unit setpoints to counts, then
+//! soft limits, the step limit and the joint limits of the kinematic model.
+
+use super::ServerShared;
+use crate::N_AXES;
+use crate::shared::LoopStatus;
+use kinematics::{JointVector, N_JOINTS, RobotModel, mixing};
+use protocol::{NackCode, Setpoints, State, Units};
+
+/// The board's joint-space limits, from its kinematic model and configuration.
+#[derive(Clone, Copy, Debug)]
+pub struct SetpointLimits {
+    /// Lower joint limits (m / rad), widened by the rounding tolerance.
+    pub lower: [f64; N_JOINTS],
+    /// Upper joint limits, widened by the rounding tolerance.
+    pub upper: [f64; N_JOINTS],
+    /// Setpoint period the step limit assumes, s.
+    pub setpoint_period_s: f64,
+    /// Factor on velocity limit x period for the largest step.
+    pub step_margin: f64,
+}
+
+impl SetpointLimits {
+    /// Limits of `model`, with a tolerance of one count per motor (the rounding of a
+    /// joint target to counts can move it that far beyond the limit).
+    pub fn new(model: &RobotModel, setpoint_period_s: f64, step_margin: f64) -> Self {
+        let lo = model.lower_limits();
+        let hi = model.upper_limits();
+        let m = model.mixing();
+        let mut lower = [0.0; N_JOINTS];
+        let mut upper = [0.0; N_JOINTS];
+        for j in 0..N_JOINTS {
+            let tol: f64 = (0..N_JOINTS)
+                .map(|i| m[(j, i)].abs() * model.params().drives[i].rad_per_count())
+                .sum();
+            lower[j] = lo[j] - tol;
+            upper[j] = hi[j] + tol;
+        }
+        SetpointLimits {
+            lower,
+            upper,
+            setpoint_period_s,
+            step_margin,
+        }
+    }
+}
+
+/// The step limit grows with the time since the last accepted setpoint up to this many
+/// setpoint periods (a host that stalled for a few cycles catches up; a target far away
+/// is still refused).
+const MAX_CATCH_UP: f64 = 40.0;
+
+impl ServerShared {
+    fn convert(&self, sp: &Setpoints) -> Result<[i64; N_AXES], NackCode> {
+        let mut counts = [0i64; N_AXES];
+        match sp.units {
+            Units::Counts => {
+                for (c, v) in counts.iter_mut().zip(sp.values.iter()) {
+                    *c = v.round() as i64;
+                }
+            }
+            Units::Joint => {
+                let q = JointVector::from_fn(|i, _| sp.values[i]);
+                let m = mixing::counts_from_joints(&self.model, &q)
+                    .map_err(|_| NackCode::OutOfRange)?;
+                counts[..m.len()].copy_from_slice(&m);
+                counts[N_AXES - 1] = sp.values[N_AXES - 1].round() as i64;
+            }
+        }
+        Ok(counts)
+    }
+
+    /// Checks a setpoint against every limit the board owns; returns the full target
+    /// (unmasked axes keep their reference) or the reason to refuse it.
+    pub(super) fn check_setpoint(
+        &self,
+        sp: &Setpoints,
+        st: &LoopStatus,
+    ) -> Result<[i64; N_AXES], NackCode> {
+        if !matches!(st.status.state, State::Enabled | State::Active) {
+            return Err(NackCode::InvalidState);
+        }
+        let counts = self.convert(sp)?;
+        let (reference, since) = {
+            let c = self.commands();
+            let r = match c.last_target {
+                Some(t) if st.status.state == State::Active => t,
+                _ => st.status.target,
+            };
+            (r, c.last_accept.map(|t| t.elapsed().as_secs_f64()))
+        };
+        // A host that stalled may catch up, up to MAX_CATCH_UP periods' worth of motion.
+        let period = self.limits.setpoint_period_s;
+        let dt = since
+            .unwrap_or(f64::INFINITY)
+            .clamp(period, MAX_CATCH_UP * period);
+        let mut full = reference;
+        for i in 0..N_AXES {
+            let commanded = sp.axis_mask & (1 << i) != 0 && self.enabled_mask & (1 << i) != 0;
+            if !commanded {
+                continue;
+            }
+            let c = counts[i];
+            if !(st.soft_min[i]..=st.soft_max[i]).contains(&(c as f64)) {
+                return Err(NackCode::OutOfRange);
+            }
+            let step = (st.velocity_limit[i] * dt * self.limits.step_margin).max(1.0);
+            if (c - reference[i]).abs() as f64 > step {
+                return Err(NackCode::StepLimit);
+            }
+            if self.require_homing && st.status.homed_mask & (1 << i) == 0 {
+                return Err(NackCode::NotHomed);
+            }
+            full[i] = c;
+        }
+        // Joint limits after the mixing inverse. A joint already beyond its limit (the
+        // robot powered up there) may only move back towards the range.
+        let joints = |c: &[i64; N_AXES]| {
+            let mut m: kinematics::CountVector = [0; N_JOINTS];
+            m.copy_from_slice(&c[..N_JOINTS]);
+            mixing::joints_from_counts(&self.model, &m)
+        };
+        let (q, q_ref) = (joints(&full), joints(&reference));
+        let l = &self.limits;
+        let beyond = |j: usize, v: f64| (l.lower[j] - v).max(v - l.upper[j]).max(0.0);
+        for j in 0..N_JOINTS {
+            let v = beyond(j, q[j]);
+            if v > 0.0 && v > beyond(j, q_ref[j]) {
+                return Err(NackCode::JointLimit);
+            }
+        }
+        Ok(full)
+    }
+}
