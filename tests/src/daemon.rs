@@ -193,19 +193,15 @@ pub fn connect(addr: &str, role: Role) -> Client {
 /// Waits (bounded) for a status satisfying `pred`; a commander keeps the communication
 /// watchdog alive meanwhile.
 pub fn wait_status(c: &mut Client, secs: u64, mut pred: impl FnMut(&Status) -> bool) -> Status {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if c.role() == Role::Commander {
-            c.heartbeat().expect("heartbeat");
-        }
-        let s = c.recv_status().expect("status");
-        if pred(&s) {
-            return s;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "condition not reached; last status {s:?}"
-        );
+    match c
+        .wait_status(Duration::from_secs(secs), &mut pred)
+        .expect("status")
+    {
+        Some(s) => s,
+        None => panic!(
+            "condition not reached in {secs} s; last status {:?}",
+            c.latest_status()
+        ),
     }
 }
 

@@ -476,6 +476,27 @@ impl Client {
         }
     }
 
+    /// Reads status frames until one satisfies `pred` and returns it, or `Ok(None)` once
+    /// `within` has passed. A commander sends heartbeats meanwhile, so its communication
+    /// watchdog stays fed while it waits.
+    pub fn wait_status(
+        &mut self,
+        within: Duration,
+        mut pred: impl FnMut(&Status) -> bool,
+    ) -> Result<Option<Status>, ClientError> {
+        let deadline = Instant::now() + within;
+        while Instant::now() < deadline {
+            if self.role() == Role::Commander {
+                self.heartbeat()?;
+            }
+            let s = self.recv_status()?;
+            if pred(&s) {
+                return Ok(Some(s));
+            }
+        }
+        Ok(None)
+    }
+
     /// The most recent status received so far, if any.
     pub fn latest_status(&self) -> Option<&Status> {
         self.latest.as_ref()

@@ -67,19 +67,15 @@ fn wait_status(
     secs: u64,
     mut pred: impl FnMut(&protocol::Status) -> bool,
 ) -> protocol::Status {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if c.role() == Role::Commander {
-            c.heartbeat().expect("heartbeat");
-        }
-        let s = c.recv_status().expect("status");
-        if pred(&s) {
-            return s;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "condition not reached; last status {s:?}"
-        );
+    match c
+        .wait_status(Duration::from_secs(secs), &mut pred)
+        .expect("status")
+    {
+        Some(s) => s,
+        None => panic!(
+            "condition not reached in {secs} s; last status {:?}",
+            c.latest_status()
+        ),
     }
 }
 
