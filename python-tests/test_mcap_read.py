@@ -40,6 +40,7 @@ EXPECTED_COUNTS = {
     "/log": 2,
     "/teleop/cycle": 10,
     "/session/info": 1,
+    "/ct/registration": 1,
 }
 
 EXPECTED_SCHEMAS = {
@@ -124,6 +125,10 @@ def test_messages_decode_as_foxglove_json(sample):
                 assert msg["level"] in (2, 4)
             elif channel.topic == "/joints/commanded":
                 assert len(msg["q"]) == 7
+            elif channel.topic == "/ct/registration":
+                assert msg["nominal"] is False and msg["points"] == 3
+                assert msg["tre_loo_mm"] is None
+                assert set(msg["base_from_lps"]) == {"position", "orientation"}
     assert counts == EXPECTED_COUNTS
 
 

@@ -65,7 +65,8 @@ pub struct Args {
     pub quiet: bool,
 }
 
-fn parse_point(s: &str) -> Result<[f64; 3], String> {
+/// Parses `X,Y,Z` (three finite numbers).
+pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> = s
         .split(',')
         .map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}")))

@@ -13,9 +13,9 @@
 //! `z = NOMINAL_TARGET_Z_M`, the level where the default robot base reaches the chest.
 //! Every plan made on a nominal placement says so.
 
-use crate::io::{ImportError, load_ct};
+use crate::io::{ImportError, load_ct, load_labels};
 use crate::register::Registration;
-use crate::segment::{SegmentError, SegmentOptions, Segmentation, segment};
+use crate::segment::{SegmentError, SegmentOptions, Segmentation, label_mask, segment};
 use crate::surface::mask_surface;
 use crate::volume::{Mask, Volume};
 use collision::mesh::{MeshError, RepairReport};
@@ -125,7 +125,7 @@ pub fn mask_bounds(m: &Mask) -> (Vector3<f64>, Vector3<f64>) {
 
 /// Mesh resolutions of the CT structures (mm) and which structures go into the scene.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SurfaceOptions {
     /// Body surface step (mm). Default 8.
     pub body_step_mm: f64,
@@ -140,6 +140,8 @@ pub struct SurfaceOptions {
     /// whole chest has some 10^5 triangles, which makes the scene's distance fields slow
     /// to build; enable it when the teleoperation gate must also know the bone.
     pub bone: bool,
+    /// Organ-at-risk surface step (mm). Default 4.
+    pub organ_step_mm: f64,
 }
 
 impl Default for SurfaceOptions {
@@ -150,14 +152,15 @@ impl Default for SurfaceOptions {
             bone_step_mm: 3.0,
             lungs: true,
             bone: false,
+            organ_step_mm: 4.0,
         }
     }
 }
 
 /// The patient structures of the scene from a segmentation: "skin" (the body surface,
-/// closed across the field-of-view cut), "lungs" and "bone" (kind `Other`: the needle
-/// may not enter it). Each is validated like a user's mesh; the repair reports follow
-/// the structures.
+/// closed across the field-of-view cut), "lungs", "bone" and each organ at risk (kind
+/// `Other`: the needle may not enter them). Each is validated like a user's mesh; the
+/// repair reports follow the structures.
 pub fn ct_structures(
     seg: &Segmentation,
     placement: &Placement,
@@ -166,6 +169,9 @@ pub fn ct_structures(
     let to_scene = |p: &Vector3<f64>| placement.to_scene(p);
     let mut jobs: Vec<(&str, StructureKind, &Mask, f64)> =
         vec![("skin", StructureKind::Skin, &seg.body, o.body_step_mm)];
+    for (name, m) in &seg.organs_at_risk {
+        jobs.push((name, StructureKind::Other, m, o.organ_step_mm));
+    }
     if o.lungs && seg.lungs.data.contains(&1) {
         jobs.push(("lungs", StructureKind::Lung, &seg.lungs, o.lung_step_mm));
     }
@@ -192,6 +198,49 @@ pub fn ct_structures(
 
 type TriMeshOut = collision::mesh::TriMesh;
 
+/// An organ at risk given as a label map (`.nrrd`/`.nhdr` or `.nii`/`.nii.gz`, on any grid
+/// overlapping the CT): the voxels of `label` become a structure the needle must not
+/// enter, in the planner and in the teleoperation gate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OrganAtRisk {
+    /// The label map.
+    pub path: PathBuf,
+    /// The label id of the organ. Default 1.
+    #[serde(default = "first_label")]
+    pub label: u32,
+    /// The structure's name (default: `organ_at_risk_<index>`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+}
+
+fn first_label() -> u32 {
+    1
+}
+
+/// Loads the organs at risk onto the CT grid: their names and masks.
+pub fn organ_masks(
+    organs: &[OrganAtRisk],
+    grid: &crate::volume::Grid,
+) -> Result<Vec<(String, Mask)>, CtError> {
+    organs
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            let labels = load_labels(&o.path)?;
+            let m = label_mask(&labels, o.label, grid);
+            if !m.data.contains(&1) {
+                return Err(CtError::EmptyLabel {
+                    path: o.path.display().to_string(),
+                    label: o.label,
+                });
+            }
+            let name = o.name.clone().unwrap_or(format!("organ_at_risk_{i}"));
+            Ok((name, m))
+        })
+        .collect()
+}
+
 /// The `[scene.patient] kind = "ct"` settings: where the scan is and how it becomes the
 /// scene's patient.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -209,6 +258,8 @@ pub struct CtPatientConfig {
     pub registration: Option<Registration>,
     /// The target (LPS mm) the nominal placement brings into reach.
     pub target_lps_mm: Option<[f64; 3]>,
+    /// Organ-at-risk label maps.
+    pub organs_at_risk: Vec<OrganAtRisk>,
 }
 
 /// Why a CT patient could not be built.
@@ -226,6 +277,14 @@ pub enum CtError {
     /// The scene configuration is invalid.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// An organ-at-risk label map has no voxel of its label inside the CT.
+    #[error("{path}: no voxel with label {label} inside the CT")]
+    EmptyLabel {
+        /// The label map.
+        path: String,
+        /// The label id.
+        label: u32,
+    },
 }
 
 /// A CT ready for the scene: the volume, its segmentation, its placement and the patient
@@ -262,7 +321,8 @@ pub fn patient_from_volume(
     cfg: &CtPatientConfig,
     scene: &SceneConfig,
 ) -> Result<CtPatient, CtError> {
-    let segmentation = segment(&volume, &cfg.segment)?;
+    let mut segmentation = segment(&volume, &cfg.segment)?;
+    segmentation.organs_at_risk = organ_masks(&cfg.organs_at_risk, &volume.grid)?;
     let placement = match &cfg.registration {
         Some(r) => Placement::registered(r, scene)?,
         None => Placement::nominal(

@@ -15,9 +15,11 @@
 //! 4. **bone**: the path crosses no bone and keeps `min_bone_clearance_mm` from it
 //!    (exact Euclidean distance transform of the bone mask on a grid of
 //!    `grid_step_mm` around the target);
-//! 5. **robot**: the robot places the needle on it, collision-free, through the whole
+//! 5. **organs at risk**: the path crosses no organ-at-risk label
+//!    ([`Segmentation::organs_at_risk`]);
+//! 6. **robot**: the robot places the needle on it, collision-free, through the whole
 //!    insertion ([`crate::reach::needle_configuration`]), checked for the best
-//!    `max_robot_checks` candidates of steps 1-4.
+//!    `max_robot_checks` candidates of steps 1-5.
 //!
 //! Ranking (lower is better):
 //! `cost = 20 * max(0, pleural crossings - 1) + 0.5 * aerated lung crossed (mm)
@@ -136,6 +138,9 @@ pub struct Rejections {
     pub bone_in_the_way: usize,
     /// The path passes closer to bone than the clearance.
     pub bone_too_close: usize,
+    /// The path crosses an organ at risk.
+    #[serde(default)]
+    pub organ_at_risk: usize,
     /// No IK solution for the pre-insertion pose.
     pub out_of_reach: usize,
     /// Every configuration found collides.
@@ -148,12 +153,13 @@ impl std::fmt::Display for Rejections {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "angle limits {}, too deep {}, entry not on visible skin {}, bone in the way {}, bone closer than the clearance {}, out of reach {}, robot collides {}, not checked {}",
+            "angle limits {}, too deep {}, entry not on visible skin {}, bone in the way {}, bone closer than the clearance {}, organ at risk in the way {}, out of reach {}, robot collides {}, not checked {}",
             self.angle,
             self.too_deep,
             self.entry_not_visible,
             self.bone_in_the_way,
             self.bone_too_close,
+            self.organ_at_risk,
             self.out_of_reach,
             self.robot_collides,
             self.not_checked
@@ -190,6 +196,9 @@ pub enum PlanError {
     /// The target is in bone.
     #[error("target {0:?} (LPS mm) is in bone")]
     TargetInBone([f64; 3]),
+    /// The target is in an organ at risk.
+    #[error("target {0:?} (LPS mm) is in the organ at risk {1}")]
+    TargetInOrganAtRisk([f64; 3], String),
     /// An option is out of range.
     #[error("plan option {0}")]
     Option(&'static str),
@@ -265,6 +274,7 @@ enum ImageCheck {
     NotVisible,
     BoneInTheWay,
     BoneTooClose,
+    OrganAtRisk,
 }
 
 /// Outward normal of the body at `p` from the mask's occupancy around it.
@@ -315,6 +325,9 @@ pub fn plan(
     if seg.bone.contains(&t) {
         return Err(PlanError::TargetInBone(ta));
     }
+    if let Some((name, _)) = seg.organs_at_risk.iter().find(|(_, m)| m.contains(&t)) {
+        return Err(PlanError::TargetInOrganAtRisk(ta, name.clone()));
+    }
     let min_sp = ct
         .grid
         .spacing
@@ -339,6 +352,7 @@ pub fn plan(
             return ImageCheck::Angle;
         }
         let (mut bone, mut lung_mm, mut crossings) = (f64::INFINITY, 0.0, 0usize);
+        let mut organ = false;
         let mut in_lung = seg.lungs.contains(&t);
         let mut s = 0.0;
         let exit = loop {
@@ -347,6 +361,7 @@ pub fn plan(
                 break p;
             }
             bone = bone.min(field.at(&p));
+            organ = organ || seg.organs_at_risk.iter().any(|(_, m)| m.contains(&p));
             let l = seg.lungs.contains(&p);
             if l {
                 lung_mm += ds;
@@ -384,6 +399,9 @@ pub fn plan(
         if bone < o.min_bone_clearance_mm {
             return ImageCheck::BoneTooClose;
         }
+        if organ {
+            return ImageCheck::OrganAtRisk;
+        }
         let cost = 20.0 * crossings.saturating_sub(1) as f64
             + 0.5 * lung_mm
             + 0.1 * depth
@@ -412,6 +430,7 @@ pub fn plan(
             ImageCheck::NotVisible => rej.entry_not_visible += 1,
             ImageCheck::BoneInTheWay => rej.bone_in_the_way += 1,
             ImageCheck::BoneTooClose => rej.bone_too_close += 1,
+            ImageCheck::OrganAtRisk => rej.organ_at_risk += 1,
         }
     }
     cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 /// Thresholds and sizes of the segmentation.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SegmentOptions {
     /// Body threshold (HU). Default -400.
     pub body_hu: f32,
@@ -107,6 +107,10 @@ pub struct Segmentation {
     pub visible_skin: Mask,
     /// The field-of-view report.
     pub fov: FovReport,
+    /// Organs at risk from user label maps (name, mask on the CT grid; see
+    /// [`crate::patient::organ_masks`]): the needle may not cross them. Empty after
+    /// [`segment`].
+    pub organs_at_risk: Vec<(String, Mask)>,
 }
 
 /// Why a segmentation failed.
@@ -175,6 +179,7 @@ pub fn segment(ct: &Volume, o: &SegmentOptions) -> Result<Segmentation, SegmentE
         bone: m(bone),
         visible_skin: m(visible),
         fov,
+        organs_at_risk: Vec::new(),
     })
 }
 

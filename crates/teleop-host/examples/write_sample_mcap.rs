@@ -9,9 +9,9 @@ use kinematics::{JointVector, Pose, RobotModel, fk_frame6, fk_tip};
 use std::path::PathBuf;
 use teleop_host::input::{InputEvent, InputReading, KeyAction};
 use teleop_host::recording::{
-    CollisionDistances, Color, CubePrimitive, CylinderPrimitive, DistancePair, Fault, FoxPose,
-    LogLevel, LoopTiming, Recorder, RecorderOptions, SceneEntity, SceneUpdate, SessionInfo, Stream,
-    TeleopCycle, Time, TriangleListPrimitive, Vector3,
+    CollisionDistances, Color, CtRegistration, CubePrimitive, CylinderPrimitive, DistancePair,
+    Fault, FoxPose, LogLevel, LoopTiming, Recorder, RecorderOptions, SceneEntity, SceneUpdate,
+    SessionInfo, Stream, TeleopCycle, Time, TriangleListPrimitive, Vector3,
 };
 
 /// Number of loop iterations recorded (10 ms apart).
@@ -103,6 +103,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             rate_hz: 400.0,
             margin_m: 0.002,
             base_pose: FoxPose::from_pose(&Pose::identity()),
+        },
+    )?;
+    rec.record_ct_registration(
+        t0,
+        &CtRegistration {
+            timestamp: Time::from_ns(t0),
+            scan: "chest.nrrd".into(),
+            nominal: false,
+            scene_from_lps: FoxPose::from_pose(&Pose::identity()),
+            base_from_lps: FoxPose::from_pose(&Pose::identity()),
+            fre_mm: Some(0.4),
+            tre_loo_mm: None,
+            points: 3,
         },
     )?;
     for ev in [

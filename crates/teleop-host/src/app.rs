@@ -45,6 +45,14 @@ pub enum AppError {
     /// A replay input is inconsistent.
     #[error("replay: {0}")]
     Replay(String),
+    /// The CT patient could not be built (the message names the file).
+    #[error("CT patient {path}: {message}")]
+    Ct {
+        /// The scan or label map.
+        path: String,
+        /// What went wrong.
+        message: String,
+    },
 }
 
 /// The robot model of a configuration.
@@ -52,11 +60,24 @@ pub fn model(cfg: &Config) -> Result<RobotModel, AppError> {
     RobotModel::new(cfg.robot).map_err(AppError::Model)
 }
 
-/// Builds the collision scene of a configuration (1-2 s for the MIRD phantom).
+/// Builds the collision scene of a configuration (1-2 s for the MIRD phantom; a CT
+/// patient is loaded, segmented and placed by [`crate::ct::build`]).
 pub fn build_scene(cfg: &Config) -> Result<Arc<Scene>, AppError> {
-    let mut sc = cfg.scene.clone();
+    Ok(build_session_scene(cfg)?.0)
+}
+
+/// [`build_scene`] with, for a CT patient, its placement for `/ct/registration`
+/// (`SessionOptions::ct_registration`).
+pub fn build_session_scene(
+    cfg: &Config,
+) -> Result<(Arc<Scene>, Option<crate::recording::CtRegistration>), AppError> {
+    if cfg.scene.ct.is_some() {
+        let ct = crate::ct::build(cfg, &indicatif::ProgressBar::hidden())?;
+        return Ok((ct.scene, Some(ct.registration)));
+    }
+    let mut sc = cfg.scene.scene.clone();
     sc.robot.model = cfg.robot;
-    Ok(Arc::new(Scene::new(&sc)?))
+    Ok((Arc::new(Scene::new(&sc)?), None))
 }
 
 /// The resolved settings of a configuration.
@@ -119,6 +140,7 @@ pub fn session_options(
         divergence_threshold: settings.divergence_threshold,
         stop: run.stop,
         joint_speed: settings.joint_speed,
+        ct_registration: None,
     }
 }
 
@@ -154,36 +176,73 @@ pub fn run_demo(
 ) -> Result<DemoOutcome, AppError> {
     let t0 = std::time::Instant::now();
     let settings = settings(cfg)?;
-    let model = settings.model;
     let scene = build_scene(cfg)?;
     let plan = plan_biopsy(
         &scene,
-        &model,
+        &settings.model,
         &Vector3::from(RUL_TARGET),
         &PlanOptions::default(),
     )
     .map_err(AppError::Plan)?;
+    fly(
+        &settings,
+        scene,
+        plan,
+        DemoRun {
+            record,
+            print_status,
+            stop,
+            ct_registration: None,
+            t0,
+        },
+    )
+}
+
+/// How a planned demo session runs.
+pub struct DemoRun {
+    /// Recording file (None: no recording).
+    pub record: Option<PathBuf>,
+    /// Print the status line to stderr.
+    pub print_status: bool,
+    /// Set to stop the session from another thread (Ctrl-C).
+    pub stop: Arc<AtomicBool>,
+    /// The CT scan's placement, recorded in CT sessions.
+    pub ct_registration: Option<crate::recording::CtRegistration>,
+    /// When the set-up (scene, planning) started.
+    pub t0: std::time::Instant,
+}
+
+/// Runs the scripted operator on `plan`: starts the real daemon with its mock FPGA,
+/// pre-positions, aligns, inserts, retracts and records.
+pub fn fly(
+    settings: &Settings,
+    scene: Arc<Scene>,
+    plan: BiopsyPlan,
+    run: DemoRun,
+) -> Result<DemoOutcome, AppError> {
+    let model = settings.model;
     let mut gcfg = settings.guard.clone();
     gcfg.deadman = DeadmanSource::Key;
     let mut pilot = Pilot::new(model, &scene, plan.clone(), gcfg.scale, gcfg.deadzone)
         .map_err(AppError::Plan)?;
-    let setup_s = t0.elapsed().as_secs_f64();
+    let setup_s = run.t0.elapsed().as_secs_f64();
     let key = random_key()?;
     let board = start_sim_board(&key)?;
     let link = settings.link_options(board.local_addr().to_string(), key);
-    let opts = session_options(
-        &settings,
+    let mut opts = session_options(
+        settings,
         scene,
         link,
         SessionRun {
             mode: Mode::Sim,
-            record,
+            record: run.record,
             auto_arm: true,
             max_duration: 120.0,
-            print_status,
-            stop,
+            print_status: run.print_status,
+            stop: run.stop,
         },
     );
+    opts.ct_registration = run.ct_registration;
     let session = session::run(opts, &mut pilot, InputGuard::new(gcfg))?;
     drop(board);
     Ok(DemoOutcome {

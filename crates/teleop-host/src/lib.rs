@@ -11,7 +11,8 @@
 //!   encoding; one type per message, its schema derived by [`schema`]) and a typed reader.
 //! - [`teleop`]: the loop law; [`gate`]: the collision scene as its gate; [`cycle`]: one
 //!   host cycle as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
-//!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay).
+//!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay);
+//!   [`ct`]: a CT scan as the patient (scene, placement, the demo on its plan).
 //!
 //! See `docs/TELEOP.md`.
 
@@ -19,6 +20,7 @@
 pub mod schema;
 pub mod app;
 pub mod config;
+pub mod ct;
 pub mod cycle;
 pub mod demo;
 pub mod gate;

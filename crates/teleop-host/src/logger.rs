@@ -55,6 +55,8 @@ pub struct LoggerOptions {
     pub dt: f64,
     /// UNIX time (ns) of session time 0: recordings carry wall time.
     pub wall0_ns: u64,
+    /// The CT scan's placement, recorded with the static scene (CT sessions only).
+    pub ct_registration: Option<crate::recording::CtRegistration>,
 }
 
 /// The loop's end of the recorder thread.
@@ -305,6 +307,15 @@ impl Worker {
         }
         if k == 0 {
             r.record_scene(tn, &scene_view::static_scene(scene, ts))?;
+            if let Some(reg) = &self.opts.ct_registration {
+                r.record_ct_registration(
+                    tn,
+                    &crate::recording::CtRegistration {
+                        timestamp: ts,
+                        ..reg.clone()
+                    },
+                )?;
+            }
         }
         if k.is_multiple_of(40) {
             r.write(topic::TF, tn, &scene_view::base_transform(scene, ts))?;

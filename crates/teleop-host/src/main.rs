@@ -41,6 +41,21 @@ enum Command {
         /// Do not print the live status line.
         #[arg(long)]
         quiet: bool,
+        /// A CT scan as the patient instead of the phantom.
+        #[command(flatten)]
+        ct: teleop_host::ct::CtDemoArgs,
+    },
+    /// Robot-to-CT registration from paired fiducials: a CSV with one pair a line,
+    /// robot x,y,z (needle tip from FK, base frame, m) then image x,y,z (LPS mm); prints
+    /// FRE, leave-one-out TRE and outliers and writes the [registration] section of the
+    /// session configuration (refused when a fiducial is an outlier).
+    Register {
+        /// The CSV of paired points.
+        #[arg(long)]
+        points: PathBuf,
+        /// Write the [registration] TOML snippet here ("-" or omitted: standard output).
+        #[arg(long, short = 'o')]
+        out: Option<PathBuf>,
     },
     /// Teleoperate: the real board (robot), the real board mirrored by the simulation
     /// (mirror), or the board daemon with its mock FPGA (sim).
@@ -190,7 +205,10 @@ fn main() -> Result<()> {
     }
     let cli = Cli::parse_from(&argv);
     match cli.command {
-        Command::Demo { out, quiet } => demo(&cli_config(&cli.config, &cli.set)?, out, quiet),
+        Command::Demo { out, quiet, ct } => {
+            demo(&cli_config(&cli.config, &cli.set)?, out, quiet, &ct)
+        }
+        Command::Register { points, out } => register(&points, out),
         Command::Teleop {
             mode,
             input,
@@ -429,11 +447,57 @@ fn ctrl_c() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
     Ok(stop)
 }
 
-fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
+fn register(points: &std::path::Path, out: Option<PathBuf>) -> Result<()> {
+    let (r, section) = teleop_host::ct::register_csv(points)?;
+    eprintln!(
+        "registration of {} fiducials: FRE {:.2} mm, leave-one-out TRE {}, no outliers",
+        r.residuals_mm.len(),
+        r.fre_mm,
+        r.tre_loo_mm
+            .map(|t| format!("{t:.2} mm"))
+            .unwrap_or("n/a (3 points)".into())
+    );
+    let text = section.to_toml_snippet();
+    match out {
+        Some(p) if p.as_os_str() != "-" => {
+            std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+            eprintln!(
+                "wrote {} (add it to the session configuration)",
+                p.display()
+            );
+        }
+        _ => print!("{text}"),
+    }
+    Ok(())
+}
+
+fn demo(
+    cfg: &Config,
+    out: Option<PathBuf>,
+    quiet: bool,
+    ct: &teleop_host::ct::CtDemoArgs,
+) -> Result<()> {
     use teleop_host::app;
     let dir = out.unwrap_or_else(|| cfg.recording.directory.clone());
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let path = app::recording_path(&dir, "demo");
+    if ct.is_ct(cfg) {
+        let (cfg, target) = ct.apply(cfg);
+        eprintln!("ctbot demo: loading, segmenting and placing the scan, planning ...");
+        let run = app::DemoRun {
+            record: Some(path),
+            print_status: !quiet,
+            stop: ctrl_c()?,
+            ct_registration: None,
+            t0: Instant::now(),
+        };
+        let o = teleop_host::ct::run_demo(&cfg, target.as_ref(), run, &spinner(quiet))?;
+        println!("plan");
+        for line in o.summary() {
+            println!("{line}");
+        }
+        return demo_result(&o.demo);
+    }
     eprintln!(
         "ctbot demo: building the MIRD phantom scene and planning a right-upper-lobe biopsy ..."
     );
@@ -466,6 +530,21 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
         "  bone clearance    {:.1} mm (path to ribs, spine, heart, scapulae)",
         mm(p.bone_clearance)
     );
+    demo_result(&o)
+}
+
+fn spinner(quiet: bool) -> indicatif::ProgressBar {
+    if quiet {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new_spinner().with_message("reading the CT");
+    pb.enable_steady_tick(Duration::from_millis(100));
+    pb
+}
+
+/// The result lines of a demo session.
+fn demo_result(o: &teleop_host::app::DemoOutcome) -> Result<()> {
+    let mm = |v: f64| v * 1e3;
     println!("result");
     match o.pilot.tip_error {
         Some(e) => println!(
@@ -559,7 +638,7 @@ fn teleop(
         )?));
     }
     eprintln!("ctbot teleop: building the collision scene ...");
-    let scene = app::build_scene(cfg)?;
+    let (scene, ct_registration) = app::build_session_scene(cfg)?;
     let (mode, board, addr, key) = match mode {
         ModeArg::Sim => {
             let key = app::random_key()?;
@@ -591,7 +670,7 @@ fn teleop(
         }
     };
     let link = settings.link_options(addr, key);
-    let opts = app::session_options(
+    let mut opts = app::session_options(
         &settings,
         scene,
         link,
@@ -604,6 +683,7 @@ fn teleop(
             stop: ctrl_c()?,
         },
     );
+    opts.ct_registration = ct_registration;
     let mut driver = MultiDriver::new(sources, end);
     let guard = InputGuard::new(settings.guard.clone());
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");

@@ -39,6 +39,13 @@ impl<T: JsonSchema> JsonSchema for Vec<T> {
     }
 }
 
+/// `None` is JSON `null`.
+impl<T: JsonSchema> JsonSchema for Option<T> {
+    fn schema() -> Value {
+        json!({"anyOf": [T::schema(), {"type": "null"}]})
+    }
+}
+
 impl<T: JsonSchema, const N: usize> JsonSchema for [T; N] {
     fn schema() -> Value {
         json!({"type": "array", "items": T::schema(), "minItems": N, "maxItems": N})

@@ -52,6 +52,8 @@ pub struct SessionOptions {
     pub stop: Arc<AtomicBool>,
     /// Joint speed of [`Driver::joint_goal`] moves: per joint, m/s or rad/s.
     pub joint_speed: JointVector,
+    /// The CT scan's placement, recorded on `/ct/registration` (CT sessions only).
+    pub ct_registration: Option<crate::recording::CtRegistration>,
 }
 
 /// What a session measured.
@@ -151,6 +153,7 @@ pub fn run(
         mode: opts.mode,
         dt,
         wall0_ns,
+        ct_registration: opts.ct_registration.clone(),
     })?;
     let link = Link::start(opts.link.clone());
     let mut host = HostCycle::new(

@@ -1,9 +1,10 @@
 //! The host's one TOML configuration file.
 //!
 //! Sections: `robot` (the kinematic model, `kinematics::ModelParams`), `limits`,
-//! `devices`, `link`, `recording`. Every key is optional and defaults to the values
-//! printed by [`default_toml`] (`ctbot config`); unknown keys are errors. The collision
-//! scene is not part of this file yet: the collision crate owns its scene description.
+//! `devices`, `link`, `recording`, `scene` (the collision crate's scene, whose patient
+//! may be a CT scan: `ct`) and `registration` (robot-to-CT). Every key is optional and
+//! defaults to the values printed by [`default_toml`] (`ctbot config`); unknown keys are
+//! errors.
 //!
 //! Loading goes: defaults (as a TOML table) <- the file, merged table by table (a value,
 //! including an array such as `robot.joints` or a key list of `devices.keyboard.map`,
@@ -16,11 +17,13 @@
 //! range checks), `parse` (merging, overrides, key checks, loading) and `default_toml`
 //! (the commented default file); everything is re-exported here.
 
+mod ct;
 mod default_toml;
 mod parse;
 mod types;
 mod validate;
 
+pub use ct::{CT_KIND, CtScan, RegistrationSection, SceneSection};
 pub use default_toml::default_toml;
 pub use parse::{apply_override, load_config, merge, parse_config};
 pub use types::*;

@@ -93,11 +93,16 @@ fn check_robot_keys(root: &toml::Table) -> Result<(), ConfigError> {
 }
 
 /// Merges `over` into `base`: tables merge key by key, every other value (arrays too)
-/// replaces the base value.
+/// replaces the base value, and so does a table that names another `kind` (a tagged
+/// table such as `[scene.patient]` keeps none of the other kind's keys).
 pub fn merge(base: &mut toml::Table, over: toml::Table) {
     for (k, v) in over {
         match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (Some(toml::Value::Table(b)), toml::Value::Table(o))
+                if o.get("kind").is_none_or(|kind| b.get("kind") == Some(kind)) =>
+            {
+                merge(b, o)
+            }
             (_, v) => {
                 base.insert(k, v);
             }

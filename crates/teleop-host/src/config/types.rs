@@ -28,9 +28,13 @@ pub struct Config {
     #[serde(default)]
     pub robot: ModelParams,
     /// The collision scene: bore, table, patient, robot geometry and base pose
-    /// (`collision::scene::SceneConfig`; see docs/COLLISION.md).
+    /// (`collision::scene::SceneConfig`; see docs/COLLISION.md); the patient may also be
+    /// a CT scan (`kind = "ct"`, see docs/IMAGING.md).
     #[serde(default)]
-    pub scene: collision::scene::SceneConfig,
+    pub scene: super::ct::SceneSection,
+    /// The robot-to-CT registration (`ctbot register`); absent: the nominal placement.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub registration: Option<super::ct::RegistrationSection>,
 }
 
 /// Motion limits.

@@ -44,6 +44,7 @@ impl Config {
     /// Checks every value; the first problem is returned with its key path.
     pub fn validate(&self) -> Result<(), ConfigError> {
         RobotModel::new(self.robot).map_err(|e| invalid("robot", e.to_string()))?;
+        super::ct::validate(&self.scene, self.registration.as_ref())?;
 
         let l = &self.limits;
         positive("limits.cartesian_speed_max_m_s", l.cartesian_speed_max_m_s)?;

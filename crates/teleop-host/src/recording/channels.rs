@@ -3,8 +3,8 @@
 //! `ctbot.BoardStatus` messages.
 
 use super::messages::{
-    CollisionDistances, Fault, FrameTransform, JointState, Log, LoopTiming, MotorCounts,
-    PoseInFrame, SceneUpdate, SessionInfo, TeleopCycle,
+    CollisionDistances, CtRegistration, Fault, FrameTransform, JointState, Log, LoopTiming,
+    MotorCounts, PoseInFrame, SceneUpdate, SessionInfo, TeleopCycle,
 };
 use crate::input::{InputEvent, InputReading};
 use crate::schema::{JsonSchema, Message};
@@ -71,6 +71,8 @@ pub mod topic {
     pub const TELEOP_CYCLE: &str = "/teleop/cycle";
     /// Session metadata: mode, start configuration, scene.
     pub const SESSION: &str = "/session/info";
+    /// The CT scan's placement (registration or nominal), in CT sessions.
+    pub const CT_REGISTRATION: &str = "/ct/registration";
 }
 
 /// `ctbot.InputEvent`: the flat JSON form of an [`InputEvent`] ([`input_event_json`]).
@@ -174,6 +176,10 @@ pub const CHANNELS: &[ChannelSpec] = &[
     ChannelSpec::of::<SessionInfo>(
         topic::SESSION,
         "session metadata: mode, start configuration, loop rate",
+    ),
+    ChannelSpec::of::<CtRegistration>(
+        topic::CT_REGISTRATION,
+        "the CT scan's placement: registration (LPS -> base, FRE, TRE, fiducials) or nominal",
     ),
 ];
 

@@ -450,6 +450,31 @@ schema_struct! {
 }
 
 schema_struct! {
+    /// `ctbot.CtRegistration`: where the session's CT scan is. Poses map LPS (in metres:
+    /// the image's mm / 1000) to the scene and to the robot base frame.
+    #[derive(Clone, Debug, PartialEq)]
+    message = "ctbot.CtRegistration", "The CT scan's placement: the robot-to-CT registration or the nominal placement";
+    pub struct CtRegistration {
+        /// Time.
+        pub timestamp: Time,
+        /// The scan (DICOM folder, NRRD or NIfTI file).
+        pub scan: String,
+        /// True without a registration: the documented nominal placement, not a measured one.
+        pub nominal: bool,
+        /// Scene <- LPS (m).
+        pub scene_from_lps: FoxPose,
+        /// Robot base <- LPS (m): the registration's rigid transform.
+        pub base_from_lps: FoxPose,
+        /// Fiducial registration error (RMS, mm); null when nominal.
+        pub fre_mm: Option<f64>,
+        /// Leave-one-out target registration error estimate (RMS, mm); null when nominal or with 3 fiducials.
+        pub tre_loo_mm: Option<f64>,
+        /// Fiducial pairs of the registration (0 when nominal).
+        pub points: u32,
+    }
+}
+
+schema_struct! {
     /// `ctbot.LoopTiming`.
     #[derive(Clone, Debug, PartialEq)]
     message = "ctbot.LoopTiming", "Timing of the teleoperation loop";

@@ -4,8 +4,8 @@
 use super::RecordError;
 use super::channels::{CHANNELS, input_event_json, topic};
 use super::messages::{
-    CollisionDistances, Fault, FoxPose, FrameTransform, JointState, Log, LogLevel, LoopTiming,
-    MotorCounts, PoseInFrame, SceneUpdate, SessionInfo, Stream, TeleopCycle, Time,
+    CollisionDistances, CtRegistration, Fault, FoxPose, FrameTransform, JointState, Log, LogLevel,
+    LoopTiming, MotorCounts, PoseInFrame, SceneUpdate, SessionInfo, Stream, TeleopCycle, Time,
 };
 use crate::config::Compression;
 use crate::input::{InputEvent, InputReading};
@@ -341,6 +341,15 @@ impl Recorder {
     /// Records the session metadata on `/session/info`.
     pub fn record_session(&mut self, log_time_ns: u64, s: &SessionInfo) -> Result<(), RecordError> {
         self.write(topic::SESSION, log_time_ns, s)
+    }
+
+    /// Records the CT scan's placement on `/ct/registration`.
+    pub fn record_ct_registration(
+        &mut self,
+        log_time_ns: u64,
+        r: &CtRegistration,
+    ) -> Result<(), RecordError> {
+        self.write(topic::CT_REGISTRATION, log_time_ns, r)
     }
 
     /// Records a log line on `/log`.

@@ -2,6 +2,7 @@
 
 mod common;
 mod config_cli;
+mod ct;
 mod hid_reports;
 mod recording;
 mod script;
