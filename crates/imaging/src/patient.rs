@@ -140,7 +140,8 @@ pub struct SurfaceOptions {
     /// whole chest has some 10^5 triangles, which makes the scene's distance fields slow
     /// to build; enable it when the teleoperation gate must also know the bone.
     pub bone: bool,
-    /// Organ-at-risk surface step (mm). Default 4.
+    /// Organ-at-risk surface step (mm; at least the voxel spacing is used). Default 2:
+    /// organs at risk may be small (a vessel), and a coarser step smooths them away.
     pub organ_step_mm: f64,
 }
 
@@ -152,7 +153,7 @@ impl Default for SurfaceOptions {
             bone_step_mm: 3.0,
             lungs: true,
             bone: false,
-            organ_step_mm: 4.0,
+            organ_step_mm: 2.0,
         }
     }
 }
@@ -218,6 +219,10 @@ fn first_label() -> u32 {
     1
 }
 
+/// Smallest bounding-box diagonal of an organ at risk (mm): the collision scene's mesh
+/// check takes patient structures of 5 cm to 5 m.
+pub const MIN_ORGAN_MM: f64 = 50.0;
+
 /// Loads the organs at risk onto the CT grid: their names and masks.
 pub fn organ_masks(
     organs: &[OrganAtRisk],
@@ -233,6 +238,15 @@ pub fn organ_masks(
                 return Err(CtError::EmptyLabel {
                     path: o.path.display().to_string(),
                     label: o.label,
+                });
+            }
+            let (lo, hi) = mask_bounds(&m);
+            let size_mm = (hi - lo).norm() + grid.spacing.iter().sum::<f64>() / 3.0;
+            if size_mm < MIN_ORGAN_MM {
+                return Err(CtError::OrganTooSmall {
+                    path: o.path.display().to_string(),
+                    label: o.label,
+                    size_mm,
                 });
             }
             let name = o.name.clone().unwrap_or(format!("organ_at_risk_{i}"));
@@ -277,6 +291,18 @@ pub enum CtError {
     /// The scene configuration is invalid.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// An organ at risk is smaller than the scene's meshes can be.
+    #[error(
+        "{path}: label {label} is {size_mm:.0} mm across; organs at risk must be at least {MIN_ORGAN_MM} mm (bounding-box diagonal): dilate the label"
+    )]
+    OrganTooSmall {
+        /// The label map.
+        path: String,
+        /// The label id.
+        label: u32,
+        /// Its bounding-box diagonal (mm).
+        size_mm: f64,
+    },
     /// An organ-at-risk label map has no voxel of its label inside the CT.
     #[error("{path}: no voxel with label {label} inside the CT")]
     EmptyLabel {

@@ -237,3 +237,131 @@ fn infeasible_targets_say_why() {
         Err(PlanError::TargetOutsideImage(_))
     ));
 }
+
+/// An organ-at-risk label map across the best path: the planner goes around it and
+/// counts the paths it ruled out; in the scene it is a structure the needle may not
+/// enter, so the gate refuses the old plan's configuration.
+#[test]
+fn organs_at_risk_are_avoided_by_the_planner_and_refused_by_the_gate() {
+    use imaging::patient::{OrganAtRisk, SurfaceOptions, ct_structures, organ_masks};
+    let w = world();
+    let run = |seg: &imaging::Segmentation, scene: &Scene| {
+        plan(
+            &w.patient.volume,
+            seg,
+            &w.patient.placement,
+            scene,
+            &w.model,
+            &Vector3::from(TARGET),
+            SegmentOptions::default().padding_below_hu,
+            &PlanOptions {
+                k: 1,
+                ..PlanOptions::default()
+            },
+        )
+        .expect("plans")
+    };
+    let before = run(&w.patient.segmentation, &w.scene);
+    let p0 = &before.plans[0];
+    let (entry, target) = (Vector3::from(p0.entry_lps_mm), Vector3::from(TARGET));
+    // A 16 mm sphere (label 3) half-way along the path, on a 2 mm label grid (the
+    // scene's meshes are at least 5 cm across).
+    let centre = (entry + target) / 2.0;
+    let radius = 16.0;
+    let n = 19;
+    let step = 2.0;
+    let o = centre - Vector3::repeat(step * (n - 1) as f64 / 2.0);
+    let grid = imaging::Grid::axis_aligned([n; 3], [step; 3], [o.x, o.y, o.z]);
+    let (label_grid, grid_len) = (grid.clone(), grid.len());
+    let data = (0..grid.len())
+        .map(|idx| {
+            let [i, j, k] = grid.ijk(idx);
+            let p = grid.to_lps(&Vector3::new(i as f64, j as f64, k as f64));
+            if (p - centre).norm() <= radius {
+                3.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let dir = crate::common::temp_dir("oar");
+    let path = dir.join("vessel.nrrd");
+    imaging::io::nrrd::write_nrrd(&imaging::Volume { grid, data }, &path, true).expect("label map");
+    let organs = [OrganAtRisk {
+        path: path.clone(),
+        label: 3,
+        name: Some("vessel".into()),
+    }];
+    let mut seg = w.patient.segmentation.clone();
+    seg.organs_at_risk = organ_masks(&organs, &w.patient.volume.grid).expect("organ mask");
+    let (structures, _) =
+        ct_structures(&seg, &w.patient.placement, &SurfaceOptions::default()).expect("structures");
+    let scene = Scene::from_structures(&SceneConfig::default(), structures).expect("scene");
+    let after = run(&seg, &scene);
+    assert!(after.rejected.organ_at_risk > 0, "{}", after.rejected);
+    let p1 = &after.plans[0];
+    let (e1, d1) = (Vector3::from(p1.entry_lps_mm), Vector3::from(p1.direction));
+    let s = (centre - e1).dot(&d1).clamp(0.0, p1.depth_mm);
+    let miss = (e1 + d1 * s - centre).norm();
+    assert!(
+        miss > radius,
+        "the new path passes {miss} mm from the organ's centre"
+    );
+    // The gate: the needle may not enter the organ's structure.
+    let pl = &w.patient.placement;
+    let d0 = pl.dir_to_scene(&Vector3::from(p0.direction));
+    let start = pl.to_scene(&entry) - d0 * 0.01;
+    let hits = scene.path_hits(&start, &d0, p0.depth_mm * 1e-3 + 0.01);
+    let vessel = hits
+        .iter()
+        .find(|h| h.name == "vessel")
+        .expect("organ in the scene");
+    assert!(!vessel.needle_allowed && vessel.first_hit.is_some());
+    let q0 = kinematics::JointVector::from_column_slice(&p0.q);
+    assert!(w.scene.check(&q0, 0.0).is_ok(), "the old plan was free");
+    assert!(
+        scene.check(&q0, 0.0).is_err(),
+        "the old plan now crosses the organ"
+    );
+    // A label that is not in the map is an error naming the file.
+    let e = organ_masks(
+        &[OrganAtRisk {
+            label: 4,
+            ..organs[0].clone()
+        }],
+        &w.patient.volume.grid,
+    )
+    .expect_err("no label 4");
+    assert!(
+        e.to_string().contains("vessel.nrrd") && e.to_string().contains("label 4"),
+        "{e}"
+    );
+    // An organ smaller than the scene's meshes can be is refused, naming the file.
+    let small: Vec<f32> = (0..grid_len)
+        .map(|idx| if idx == grid_len / 2 { 3.0 } else { 0.0 })
+        .collect();
+    let small_path = dir.join("dot.nrrd");
+    imaging::io::nrrd::write_nrrd(
+        &imaging::Volume {
+            grid: label_grid,
+            data: small,
+        },
+        &small_path,
+        false,
+    )
+    .expect("small label map");
+    let e = organ_masks(
+        &[OrganAtRisk {
+            path: small_path,
+            label: 3,
+            name: None,
+        }],
+        &w.patient.volume.grid,
+    )
+    .expect_err("too small");
+    assert!(
+        e.to_string().contains("dot.nrrd") && e.to_string().contains("at least"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
