@@ -53,3 +53,12 @@ def test_errors(sample, tmp_path):
     bad.write_bytes(b"not an mcap file at all")
     with pytest.raises(ctbot.LogError):
         ctbot.read_log(bad)
+
+
+def test_ct_registration_channel(sample):
+    ch = ctbot.read_log(sample)["/ct/registration"]
+    assert ch.schema == "ctbot.CtRegistration"
+    msg = ch.messages[0]
+    assert msg["nominal"] is False and msg["points"] == 3 and msg["tre_loo_mm"] is None
+    assert msg["fre_mm"] == pytest.approx(0.4)
+    assert ch.field("base_from_lps.orientation.w")[0] == pytest.approx(1.0)
