@@ -234,3 +234,80 @@ fn ctbot_demo_ct_runs_on_the_nominal_placement_and_names_a_bad_scan() {
     assert!(e.to_string().contains("bad.nrrd"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `ctbot register` writes the `[registration]` snippet from a CSV of pairs and refuses
+/// a fiducial that does not fit the others.
+#[test]
+fn ctbot_register_writes_the_section_and_refuses_an_outlier() {
+    let dir = temp_dir("ct-register");
+    let r = nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3);
+    let t = Vector3::new(0.2, -0.1, 0.4);
+    let image = [
+        [-100.0, -80.0, 500.0],
+        [100.0, -80.0, 510.0],
+        [-90.0, 50.0, 620.0],
+        [95.0, 40.0, 630.0],
+        [0.0, -120.0, 560.0],
+    ];
+    let csv = |bad: Option<usize>| {
+        let mut s = String::from("# robot m, image LPS mm\n");
+        for (i, p) in image.iter().enumerate() {
+            let mut q = r * (Vector3::from(*p) * 1e-3) + t;
+            if bad == Some(i) {
+                q.x += 0.015;
+            }
+            s.push_str(&format!(
+                "{},{},{},{},{},{}\n",
+                q.x, q.y, q.z, p[0], p[1], p[2]
+            ));
+        }
+        s
+    };
+    let good = dir.join("good.csv");
+    std::fs::write(&good, csv(None)).expect("csv");
+    let snippet = dir.join("registration.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_ctbot"))
+        .args(["register", "--points"])
+        .arg(&good)
+        .arg("-o")
+        .arg(&snippet)
+        .output()
+        .expect("ctbot register");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("FRE 0.00 mm"));
+    let cfg = ct_config(
+        Path::new("scan.nrrd"),
+        &std::fs::read_to_string(&snippet).expect("snippet"),
+    );
+    let reg = cfg.registration.expect("[registration] parses");
+    assert_eq!(reg.points, 5);
+    let m = nalgebra::Matrix3::from_fn(|i, j| reg.rotation[i][j]);
+    assert!((m - r.matrix()).amax() < 1e-9);
+    assert!((Vector3::from(reg.translation_m) - t).norm() < 1e-9);
+
+    let bad = dir.join("bad.csv");
+    std::fs::write(&bad, csv(Some(2))).expect("csv");
+    let out = Command::new(env!("CARGO_BIN_EXE_ctbot"))
+        .args(["register", "--points"])
+        .arg(&bad)
+        .output()
+        .expect("ctbot register");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("bad.csv") && stderr.contains("fiducials [2]"),
+        "{stderr}"
+    );
+    assert!(
+        out.stdout.is_empty(),
+        "no snippet for a refused registration"
+    );
+    std::fs::write(&bad, "1,2,3,4,5\n").expect("csv");
+    let e = ct::register_csv(&bad).expect_err("5 numbers");
+    assert!(e.to_string().contains("line 1: expected 6 numbers"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
