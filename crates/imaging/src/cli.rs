@@ -3,6 +3,7 @@
 //! ```text
 //! ctbot plan --ct scan/ --target -85,-30,570 --json plans.json --report out/
 //! ctbot plan --ct ct.nrrd --target-label nodule.nii.gz --registration fiducials.json
+//! ctbot plan --ct ct.nrrd --target -85,-30,570 --organ-at-risk vessels.nii.gz:2
 //! ```
 //!
 //! The registration file is JSON: `{"robot_m": [[x, y, z], ...], "image_lps_mm": [[x,
@@ -10,7 +11,7 @@
 //! fiducials in the image).
 
 use crate::io::load_labels;
-use crate::patient::{CtPatientConfig, patient_from_volume};
+use crate::patient::{CtPatientConfig, OrganAtRisk, patient_from_volume};
 use crate::plan::{PlanOptions, plan};
 use crate::register::{RegisterOptions, register_points};
 use crate::segment::label_mask;
@@ -41,6 +42,10 @@ pub struct Args {
     /// The label id of the target in --target-label.
     #[arg(long, default_value_t = 1)]
     pub label: u32,
+    /// An organ-at-risk label map the needle must not cross, FILE or FILE:LABEL (label
+    /// default 1; repeatable).
+    #[arg(long = "organ-at-risk", value_name = "FILE[:LABEL]", value_parser = parse_organ)]
+    pub organs_at_risk: Vec<OrganAtRisk>,
     /// DICOM SeriesInstanceUID (default: the series with the most slices).
     #[arg(long)]
     pub series: Option<String>,
@@ -75,6 +80,25 @@ pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
         return Err(format!("{s:?}: expected three numbers X,Y,Z"));
     }
     Ok([v[0], v[1], v[2]])
+}
+
+/// Parses `FILE` or `FILE:LABEL` into an organ at risk.
+fn parse_organ(s: &str) -> Result<OrganAtRisk, String> {
+    let (path, label) = match s.rsplit_once(':') {
+        Some((p, l)) if l.chars().all(|c| c.is_ascii_digit()) && !l.is_empty() => (
+            p,
+            l.parse::<u32>().map_err(|e| format!("{s:?}: label: {e}"))?,
+        ),
+        _ => (s, 1),
+    };
+    if label == 0 {
+        return Err(format!("{s:?}: label 0 is the background"));
+    }
+    Ok(OrganAtRisk {
+        path: PathBuf::from(path),
+        label,
+        name: None,
+    })
 }
 
 #[derive(serde::Deserialize)]
@@ -163,6 +187,7 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
     let cfg = CtPatientConfig {
         target_lps_mm: Some([target.x, target.y, target.z]),
         registration,
+        organs_at_risk: a.organs_at_risk.clone(),
         ..CtPatientConfig::default()
     };
     let patient = patient_from_volume(volume, &cfg, &scene_cfg)?;

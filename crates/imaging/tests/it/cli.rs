@@ -86,5 +86,30 @@ fn plan_command_writes_json_and_report() {
     .expect("args");
     let e = run(&outside).expect_err("outside the body");
     assert!(e.to_string().contains("outside the body"), "{e}");
+    // Organs at risk: FILE or FILE:LABEL; a missing map is an error naming it.
+    let with_organ = |organ: &str| {
+        Args::try_parse_from([
+            "ctbot plan",
+            "--ct",
+            series.to_str().expect("utf8"),
+            "--target",
+            "-85,-30,570",
+            "--organ-at-risk",
+            organ,
+            "--quiet",
+        ])
+    };
+    let a = with_organ("/nonexistent/aorta.nii.gz:2").expect("args");
+    assert_eq!(a.organs_at_risk[0].label, 2);
+    assert_eq!(
+        with_organ("aorta.nrrd").expect("args").organs_at_risk[0].label,
+        1
+    );
+    assert!(
+        with_organ("aorta.nrrd:0").is_err(),
+        "label 0 is the background"
+    );
+    let e = run(&a).expect_err("missing label map");
+    assert!(e.to_string().contains("aorta.nii.gz"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
