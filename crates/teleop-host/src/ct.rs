@@ -275,7 +275,7 @@ pub fn register_csv(path: &Path) -> Result<(Registration, RegistrationSection), 
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct CtDemoArgs {
     /// A CT scan as the patient (DICOM folder, .nrrd/.nhdr or .nii/.nii.gz): sets
-    /// [scene.patient] kind = "ct" with this path; the demo goes to the best plan of the
+    /// `[scene.patient] kind = "ct"` with this path; the demo goes to the best plan of the
     /// imaging planner.
     #[arg(long)]
     pub ct: Option<PathBuf>,

@@ -47,13 +47,13 @@ enum Command {
     },
     /// Robot-to-CT registration from paired fiducials: a CSV with one pair a line,
     /// robot x,y,z (needle tip from FK, base frame, m) then image x,y,z (LPS mm); prints
-    /// FRE, leave-one-out TRE and outliers and writes the [registration] section of the
+    /// FRE, leave-one-out TRE and outliers and writes the `[registration]` section of the
     /// session configuration (refused when a fiducial is an outlier).
     Register {
         /// The CSV of paired points.
         #[arg(long)]
         points: PathBuf,
-        /// Write the [registration] TOML snippet here ("-" or omitted: standard output).
+        /// Write the `[registration]` TOML snippet here ("-" or omitted: standard output).
         #[arg(long, short = 'o')]
         out: Option<PathBuf>,
     },
