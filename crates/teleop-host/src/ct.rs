@@ -154,7 +154,8 @@ pub struct CtDemoOutcome {
 
 /// `ctbot demo --ct`: the scan of `[scene.patient] kind = "ct"` as the scene, the
 /// imaging planner's best plan to `target` (default the scan's `target_lps_mm`), then
-/// the scripted session to it ([`fly`]).
+/// the scripted session to it ([`fly`]). `progress` shows the set-up and is cleared
+/// before the session.
 pub fn run_demo(
     cfg: &Config,
     target: Option<&CtTarget>,
@@ -176,6 +177,7 @@ pub fn run_demo(
     let padding = ct.segment.padding_below_hu;
     let settings = settings(&cfg)?;
     let built = build(&cfg, progress)?;
+    progress.set_message("planning");
     let o = PlanOptions {
         k: 3,
         ..PlanOptions::default()
@@ -192,6 +194,7 @@ pub fn run_demo(
         &o,
     )
     .map_err(|e| AppError::Plan(e.to_string()))?;
+    progress.finish_and_clear();
     let best = plans
         .plans
         .first()

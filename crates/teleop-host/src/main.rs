@@ -491,7 +491,10 @@ fn demo(
             ct_registration: None,
             t0: Instant::now(),
         };
-        let o = teleop_host::ct::run_demo(&cfg, target.as_ref(), run, &spinner(quiet))?;
+        let sp = spinner(quiet);
+        let o = teleop_host::ct::run_demo(&cfg, target.as_ref(), run, &sp);
+        sp.finish_and_clear();
+        let o = o?;
         println!("plan");
         for line in o.summary() {
             println!("{line}");
@@ -537,7 +540,8 @@ fn spinner(quiet: bool) -> indicatif::ProgressBar {
     if quiet {
         return indicatif::ProgressBar::hidden();
     }
-    let pb = indicatif::ProgressBar::new_spinner().with_message("reading the CT");
+    let pb = indicatif::ProgressBar::new_spinner()
+        .with_message("reading, segmenting and placing the CT");
     pb.enable_steady_tick(Duration::from_millis(100));
     pb
 }
