@@ -55,6 +55,30 @@ fn fill_column(j: &mut Jacobian, i: usize, kind: JointKind, z: &Vector3, lever: 
     }
 }
 
+/// Geometric Jacobian at a point `p` (base frame) rigidly fixed to the frame of
+/// [`crate::fk_all`] index `frame` (frame `frame + 1`; the tip, index 7, rides on frame
+/// 7), from the frames [`crate::fk_all`] computed: joints `0..=min(frame, 6)` move it, the
+/// others have zero columns. For velocity dampers on a robot part's witness point.
+pub fn jacobian_at_point(
+    model: &RobotModel,
+    frames: &[Pose; 8],
+    frame: usize,
+    p: &Vector3,
+) -> Jacobian {
+    let mut j = Jacobian::zeros();
+    for (i, f) in frames.iter().enumerate().take((frame + 1).min(N_JOINTS)) {
+        let z: Vector3 = f.rotation.matrix().column(2).into_owned();
+        fill_column(
+            &mut j,
+            i,
+            model.joint(i).kind,
+            &z,
+            &(p - f.translation.vector),
+        );
+    }
+    j
+}
+
 /// Geometric Jacobian from frames already computed by [`crate::fk_all`] (saves a second FK when
 /// the caller needs both).
 pub fn jacobian_from_frames(
@@ -78,4 +102,32 @@ pub fn jacobian_from_frames(
         );
     }
     j
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fk::fk_all;
+
+    #[test]
+    fn the_point_jacobian_is_the_tip_jacobian_at_the_tip_and_a_finite_difference_elsewhere() {
+        let m = RobotModel::paper();
+        let q = JointVector::from_column_slice(&[0.02, -0.01, 0.3, 0.2, -0.3, 0.1, 0.02]);
+        let frames = fk_all(&m, &q);
+        let tip = frames[7].translation.vector;
+        let jt = jacobian_at_point(&m, &frames, 7, &tip);
+        assert!((jt - jacobian(&m, &q, JacobianPoint::Tip)).abs().max() < 1e-12);
+        // A point fixed in frame 5 (index 4): its velocity by finite differences.
+        let local = Vector3::new(0.03, -0.01, 0.02);
+        let at = |q: &JointVector| fk_all(&m, q)[4] * nalgebra::Point3::from(local);
+        let p = at(&q).coords;
+        let j = jacobian_at_point(&m, &frames, 4, &p);
+        for i in 0..N_JOINTS {
+            let mut qh = q;
+            qh[i] += 1e-7;
+            let fd = (at(&qh).coords - p) / 1e-7;
+            let col: Vector3 = j.fixed_view::<3, 1>(0, i).into_owned();
+            assert!((fd - col).norm() < 1e-6, "joint {i}: {fd} vs {col}");
+        }
+    }
 }

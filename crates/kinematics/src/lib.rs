@@ -29,6 +29,6 @@ pub mod urdf;
 
 pub use fk::{fk_all, fk_frame6, fk_tip};
 pub use ik::{IkError, IkOptions, IkSolution, IkStep, SolveOptions, Target, TaskFrame};
-pub use jacobian::{JacobianPoint, jacobian};
+pub use jacobian::{JacobianPoint, jacobian, jacobian_at_point};
 pub use math::*;
 pub use model::{DhRow, Drive, Joint, JointKind, ModelError, ModelParams, RobotModel};

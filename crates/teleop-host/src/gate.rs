@@ -62,6 +62,10 @@ impl Gate for SceneGate {
         self.last = [Some((*q, c)), self.last[0]];
         c
     }
+
+    fn collision_scene(&self) -> Option<&Scene> {
+        Some(&self.scene)
+    }
 }
 
 impl SceneGate {

@@ -12,12 +12,15 @@
 //! - [`teleop`]: the loop law; [`gate`]: the collision scene as its gate; [`cycle`]: one
 //!   host cycle as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
 //!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay).
+//! - [`qp`]: the constrained QP step (clarabel) with collision dampers; [`command`]: the
+//!   command frames and the pivot.
 //!
 //! See `docs/TELEOP.md`.
 
 #[macro_use]
 pub mod schema;
 pub mod app;
+pub mod command;
 pub mod config;
 pub mod cycle;
 pub mod demo;
@@ -25,6 +28,7 @@ pub mod gate;
 pub mod input;
 pub mod link;
 pub mod logger;
+pub mod qp;
 pub mod recording;
 pub mod scene_view;
 pub mod session;

@@ -21,11 +21,18 @@
 //!
 //! The target is re-seeded from the commanded configuration whenever motion is held, so
 //! the arm never jumps to catch up with a target that moved while it could not follow.
+//!
+//! The twist is first turned from its command frame (and the pivot) into the frame-6
+//! twist ([`crate::command`]). With [`Solver::Qp`] steps 3 to 5 are one constrained QP
+//! instead ([`crate::qp`]); the gate stays the last check.
 
+use crate::command::{CommandFrame, frame6_twist};
+use crate::qp::{QpParams, QpRequest, QpStep, Solver};
+use collision::scene::Scene;
 use kinematics::ik::{self, IkOptions, Target, TaskFrame};
 use kinematics::{
-    JacobianPoint, JointVector, Pose, Real, RobotModel, Rotation3, Vector3, fk_frame6, fk_tip,
-    jacobian,
+    JacobianPoint, JointVector, Pose, Real, RobotModel, Rotation3, Vector3, fk_all, fk_frame6,
+    fk_tip, jacobian,
 };
 
 /// The robot part and what it is closest to (or collides with): two small ids, named
@@ -51,6 +58,12 @@ pub struct Clearance {
 pub trait Gate {
     /// Clearance of configuration `q`.
     fn clearance(&mut self, q: &JointVector) -> Clearance;
+
+    /// The collision scene behind the gate, for the QP's near pairs (none by default: the
+    /// QP then has no dampers and relies on the gate alone).
+    fn collision_scene(&self) -> Option<&Scene> {
+        None
+    }
 }
 
 /// Tuning of the loop (from the host configuration's `limits`).
@@ -74,6 +87,17 @@ pub struct TeleopParams {
     pub stop_distance: Real,
     /// Exponential rate of the collision scaling (1/m).
     pub collision_rate: Real,
+    /// The step: damped least squares or the QP.
+    pub solver: Solver,
+    /// The QP's weights, distances and limits.
+    pub qp: QpParams,
+    /// The frame the device's twist is expressed in.
+    pub frame: CommandFrame,
+    /// Rotation base <- patient axes (the registration's, or the scene frame's).
+    pub patient_rotation: Rotation3,
+    /// Pivot mode: the pivot is the point this far (m) ahead of the needle tip along its
+    /// axis, fixed when the loop is re-seeded (armed); `None`: no pivot.
+    pub pivot_offset: Option<Real>,
 }
 
 impl Default for TeleopParams {
@@ -88,6 +112,11 @@ impl Default for TeleopParams {
             slow_distance: 0.02,
             stop_distance: 0.002,
             collision_rate: 300.0,
+            solver: Solver::Dls,
+            qp: QpParams::default(),
+            frame: CommandFrame::Base,
+            patient_rotation: Rotation3::identity(),
+            pivot_offset: None,
         }
     }
 }
@@ -167,6 +196,9 @@ pub struct Teleop {
     ik: IkOptions,
     q: JointVector,
     target: Pose,
+    qp: Option<Box<QpStep>>,
+    pivot: Option<Vector3>,
+    gate_refusals: u64,
 }
 
 /// Condition number of the 6x6 frame-6 Jacobian (joints 1..6), orientation rows scaled by
@@ -198,7 +230,7 @@ impl Teleop {
     pub fn new(model: RobotModel, params: TeleopParams, q: JointVector) -> Self {
         let q = model.clamp(&q);
         let target = fk_frame6(&model, &q);
-        Self {
+        let mut t = Self {
             model,
             params,
             ik: IkOptions {
@@ -207,7 +239,27 @@ impl Teleop {
             },
             q,
             target,
-        }
+            qp: (params.solver == Solver::Qp).then(|| Box::new(QpStep::new(params.qp))),
+            pivot: None,
+            gate_refusals: 0,
+        };
+        t.reseed(&q);
+        t
+    }
+
+    /// The pivot point (base frame), in pivot mode.
+    pub fn pivot(&self) -> Option<Vector3> {
+        self.pivot
+    }
+
+    /// Candidates the gate refused so far (the QP should make this rare).
+    pub fn gate_refusals(&self) -> u64 {
+        self.gate_refusals
+    }
+
+    /// The QP state, with [`Solver::Qp`].
+    pub fn qp(&self) -> Option<&QpStep> {
+        self.qp.as_deref()
     }
 
     /// The commanded configuration.
@@ -225,6 +277,13 @@ impl Teleop {
     pub fn reseed(&mut self, q: &JointVector) {
         self.q = self.model.clamp(q);
         self.target = fk_frame6(&self.model, &self.q);
+        if let Some(qp) = &mut self.qp {
+            qp.forget();
+        }
+        self.pivot = self.params.pivot_offset.map(|off| {
+            let tip = fk_tip(&self.model, &self.q);
+            tip.translation.vector + tip.rotation.matrix().column(2) * off
+        });
     }
 
     /// The needle axis (tip z) at the commanded configuration.
@@ -287,6 +346,9 @@ impl Teleop {
         let cond_here = condition_number(&self.model, &self.q);
         let hold = |s: &mut Self, status, clearance: Clearance, cond| {
             s.target = fk_frame6(&s.model, &s.q);
+            if let Some(qp) = &mut s.qp {
+                qp.forget();
+            }
             CycleOutput {
                 q: s.q,
                 status,
@@ -312,6 +374,18 @@ impl Teleop {
         if w.norm() > p.max_angular_speed {
             w *= p.max_angular_speed / w.norm();
         }
+        if p.frame != CommandFrame::Base || self.pivot.is_some() {
+            let frames = fk_all(&self.model, &self.q);
+            (v, w) = frame6_twist(
+                p.frame,
+                &p.patient_rotation,
+                self.pivot.as_ref(),
+                &frames,
+                &v,
+                &w,
+                p.dt,
+            );
+        }
         let mut status = MotionStatus::Following;
         let inside = here.needle_depth.is_some();
         if inside {
@@ -331,6 +405,17 @@ impl Teleop {
                 here,
                 cond_here,
             );
+        }
+        if let Some(mut qp) = self.qp.take() {
+            let req = QpRequest {
+                v,
+                w,
+                u7: (q7 - self.q[6]) / p.dt,
+                inside,
+            };
+            let out = self.qp_cycle(&mut qp, &req, here, gate);
+            self.qp = Some(qp);
+            return out;
         }
         let candidate_target = |scale: Real, base: &Pose| -> Pose {
             let dp = v * (p.dt * scale);
@@ -387,6 +472,7 @@ impl Teleop {
             return hold(self, status, here, cond_here);
         };
         if clearance.collides {
+            self.gate_refusals += 1;
             return hold(self, MotionStatus::HaltForCollision, here, cond_here);
         }
         if at_limit != 0 && status == MotionStatus::Following {
@@ -409,10 +495,50 @@ impl Teleop {
     }
 }
 
+impl Teleop {
+    /// The QP step of one cycle, then the gate.
+    fn qp_cycle(
+        &mut self,
+        qp: &mut QpStep,
+        req: &QpRequest,
+        here: Clearance,
+        gate: &mut dyn Gate,
+    ) -> CycleOutput {
+        let o = qp.step(
+            &self.model,
+            &self.params,
+            &self.q,
+            req,
+            gate.collision_scene(),
+        );
+        let clearance = if o.q == self.q {
+            here
+        } else {
+            gate.clearance(&o.q)
+        };
+        let (q, status, scale, clearance) = if clearance.collides {
+            self.gate_refusals += 1;
+            qp.forget();
+            (self.q, MotionStatus::HaltForCollision, 0.0, here)
+        } else {
+            (o.q, o.status, o.scale, clearance)
+        };
+        self.q = q;
+        self.target = fk_frame6(&self.model, &self.q);
+        CycleOutput {
+            q,
+            status,
+            scale,
+            clearance,
+            condition: condition_number(&self.model, &q),
+            target: self.target,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use kinematics::fk_all;
 
     /// A wall `x = wall_x` that no robot frame origin may pass, and a "skin" plane
     /// `z = skin_z` beyond which the needle tip counts as inside the patient.
@@ -594,5 +720,89 @@ mod tests {
         }
         // 100 insertion steps of 0.1 mm.
         assert!((t.q()[6] - (q[6] + 100.0 * 1e-4)).abs() < 1e-12);
+    }
+
+    fn qp_params() -> TeleopParams {
+        TeleopParams {
+            solver: Solver::Qp,
+            ..TeleopParams::default()
+        }
+    }
+
+    #[test]
+    fn the_qp_step_follows_the_needle_and_keeps_its_axis() {
+        let (m, q) = start();
+        let mut t = Teleop::new(m, qp_params(), q);
+        let mut gate = Wall::far(m);
+        let tip0 = fk_tip(&m, &q);
+        for _ in 0..400 {
+            let o = t.cycle(&input([0.0, 0.008, 0.0, 0.0, 0.0, 0.0], 0.5), &mut gate);
+            assert_eq!(o.status, MotionStatus::Following);
+        }
+        let tip = fk_tip(&m, t.q());
+        let moved = tip.translation.vector - tip0.translation.vector;
+        // 4 mm along y, less the acceleration ramp of the first cycles.
+        assert!(
+            (moved - Vector3::new(0.0, 0.004, 0.0)).norm() < 5e-5,
+            "{moved}"
+        );
+        let axis = |p: &Pose| p.rotation.matrix().column(2).into_owned();
+        assert!(axis(&tip).angle(&axis(&tip0)) < 1e-4);
+        assert_eq!(t.gate_refusals(), 0);
+        // A rotation command turns the needle axis at the commanded rate (roll free).
+        let a0 = axis(&fk_tip(&m, t.q()));
+        for _ in 0..400 {
+            t.cycle(&input([0.0, 0.0, 0.0, 0.1, 0.0, 0.0], 1.0), &mut gate);
+        }
+        let a1 = axis(&fk_tip(&m, t.q()));
+        let expected = euler2mat(&Vector3::new(0.1, 0.0, 0.0)) * a0;
+        assert!(a1.angle(&expected) < 3e-3, "{}", a1.angle(&expected));
+    }
+
+    #[test]
+    fn the_qp_step_keeps_the_insertion_lock() {
+        let (m, q) = start();
+        let tip0 = fk_tip(&m, &q);
+        let mut t = Teleop::new(m, qp_params(), q);
+        let mut gate = Wall {
+            wall_x: 10.0,
+            skin_z: tip0.translation.vector.z - 0.005,
+            model: m,
+        };
+        let axis = tip0.rotation.matrix().column(2).into_owned();
+        for k in 0..200u32 {
+            let mut inp = input([0.01, -0.01, 0.005, 0.2, 0.1, -0.1], 1.0);
+            inp.insert_steps = if k.is_multiple_of(2) { 1 } else { 0 };
+            let o = t.cycle(&inp, &mut gate);
+            assert_eq!(
+                o.status,
+                MotionStatus::InsertionLocked,
+                "cycle {k} {:?} {}",
+                o.q,
+                o.scale
+            );
+            let tip = fk_tip(&m, &o.q);
+            let d = tip.translation.vector - tip0.translation.vector;
+            let lateral = (d - axis * d.dot(&axis)).norm();
+            assert!(lateral < 2e-6, "sideways motion {lateral} at cycle {k}");
+            assert!(tip.rotation.matrix().column(2).into_owned().angle(&axis) < 1e-5);
+        }
+        assert!(
+            (t.q()[6] - (q[6] + 100.0 * 1e-4)).abs() < 1e-9,
+            "{}",
+            t.q()[6]
+        );
+    }
+
+    #[test]
+    fn the_qp_step_stays_inside_the_joint_limits() {
+        let (m, mut q) = start();
+        q[3] = 0.8;
+        let mut t = Teleop::new(m, qp_params(), q);
+        let mut gate = Wall::far(m);
+        for _ in 0..2000 {
+            let o = t.cycle(&input([0.01, 0.01, -0.01, 0.2, -0.2, 0.2], 1.0), &mut gate);
+            assert!(m.within_limits(&o.q), "{:?}", o.q);
+        }
     }
 }

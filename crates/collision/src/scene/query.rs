@@ -21,6 +21,10 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::ops::ControlFlow;
 
+#[path = "near.rs"]
+mod near;
+pub use near::{NEAR_CAPACITY, NearPairs};
+
 /// A static obstacle.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Obstacle {

@@ -1,0 +1,585 @@
+//! The constrained differential-IK step (the `qp` solver of the loop): one convex QP per
+//! cycle, solved with clarabel, over the seven joint velocities and a task scale.
+//!
+//! ```text
+//! minimize    |W (T qdot - s u - c)|^2  +  w_s U (1 - s)^2  +  lambda |qdot - qdot_sec|^2
+//! subject to  lo <= qdot <= hi            (joint limits, speed and acceleration limits)
+//!             0 <= s <= 1                 (the task is scaled down, never reversed)
+//!             n_k' J_k qdot >= -xi (d_k - d_s) / (d_i - d_s)   for every pair with d_k < d_i
+//!             lateral tip velocity = 0, angular velocity = 0    while the tip is inside
+//! ```
+//!
+//! - `T` is the task Jacobian: frame 6 (6-D, the paper's task) or the needle (tip position
+//!   and axis, 5-D: the angular rows are projected off the needle axis, so the roll is
+//!   free), plus a row `qdot_7 = u_7` for the insertion (not scaled: every key step is
+//!   taken whole or the cycle holds); `u` the commanded task velocity
+//!   (m/s, rad/s), `c` the drift correction toward the integrated target (error / dt);
+//!   `W` weighs the angular rows by a length (m/rad). `U = |W u|^2` makes the scale cost
+//!   independent of the speed.
+//! - `qdot_sec` is the secondary motion, projected into the null space of the task: away
+//!   from near obstacles (clearance), toward the middle of the joint ranges, toward more
+//!   manipulability (`ln |det J6|`).
+//! - The dampers use the witness points of every near pair ([`collision::scene::NearPairs`])
+//!   with the Jacobian of the point on the part (minus the other part's for a self pair).
+//!
+//! Infeasibility is handled explicitly in levels (`QpLevel`): the full problem; then the
+//! acceleration limits dropped and no damper demanding an escape (a stop is always
+//! feasible); then a hold. The gate still checks the result.
+
+pub mod problem;
+
+use crate::teleop::{MotionStatus, TeleopParams};
+use collision::scene::{NearPairs, Other, PartDistance, Scene};
+use kinematics::jacobian::jacobian_from_frames;
+use kinematics::{
+    JacobianPoint, JointVector, Pose, Real, RobotModel, Vector3, fk_all, jacobian_at_point,
+};
+use nalgebra::{Matrix3, SMatrix, SVector};
+use problem::{N_VARS, Problem, ProblemData};
+use serde::{Deserialize, Serialize};
+
+/// Which loop step the session uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Solver {
+    /// Damped least squares toward the frame-6 target, then singularity and collision
+    /// scaling (the paper's loop).
+    #[default]
+    Dls,
+    /// The constrained QP of this module.
+    Qp,
+}
+
+/// What the QP tracks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QpTask {
+    /// The needle line: tip position and axis (5-D), roll about the needle free.
+    #[default]
+    Needle,
+    /// The full frame-6 pose (6-D), as the paper's law.
+    Frame6,
+}
+
+/// Weights, distances and limits of the QP (config `teleop.qp`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct QpParams {
+    /// What the QP tracks.
+    pub task: QpTask,
+    /// Length (m/rad) weighing the angular task rows against the linear ones.
+    pub angular_length_m: Real,
+    /// Weight of the insertion row against the linear rows.
+    pub insertion_weight: Real,
+    /// Weight `w_s` of the task scale's shortfall `(1 - s)^2`, relative to the tracking.
+    pub scale_weight: Real,
+    /// Damping `lambda` of the joint velocities ((m/s)^2 per (rad/s)^2).
+    pub damping: Real,
+    /// Safety distance `d_s` of the dampers (m): no approach below it.
+    pub safety_distance_m: Real,
+    /// Influence distance `d_i` (m): pairs nearer than this get a damper.
+    pub influence_distance_m: Real,
+    /// Approach speed `xi` allowed at the influence distance (m/s).
+    pub damper_speed_m_s: Real,
+    /// Secondary: escape speed from a pair at the safety distance (m/s).
+    pub clearance_gain_m_s: Real,
+    /// Secondary: speed toward mid-range at a joint limit, as a fraction of the joint's
+    /// speed limit.
+    pub joint_limit_gain: Real,
+    /// Secondary: rate of increase of `ln |det J6|` asked for (1/s).
+    pub manipulability_gain: Real,
+    /// Joint speed limits (m/s, rad/s).
+    pub joint_speed_max: [Real; 7],
+    /// Acceleration limits of q1..q6 (m/s^2, rad/s^2); q7 moves by the insertion key
+    /// steps and has none.
+    pub joint_acceleration_max: [Real; 6],
+    /// Tracking error (m, or rad times `angular_length_m`) beyond which the target is
+    /// re-seeded from the command.
+    pub reseed_error_m: Real,
+}
+
+impl Default for QpParams {
+    fn default() -> Self {
+        Self {
+            task: QpTask::Needle,
+            angular_length_m: 0.1,
+            insertion_weight: 1.0,
+            scale_weight: 0.05,
+            damping: 1e-7,
+            safety_distance_m: 0.004,
+            influence_distance_m: 0.03,
+            damper_speed_m_s: 0.01,
+            clearance_gain_m_s: 0.005,
+            joint_limit_gain: 0.2,
+            manipulability_gain: 0.05,
+            joint_speed_max: [0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.05],
+            joint_acceleration_max: [0.5, 0.5, 5.0, 5.0, 5.0, 5.0],
+            reseed_error_m: 0.001,
+        }
+    }
+}
+
+/// How the cycle's problem was solved.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum QpLevel {
+    /// No motion was requested; no problem was solved.
+    #[default]
+    Idle,
+    /// The full problem.
+    Full,
+    /// The full problem had no solution: acceleration limits dropped, no damper demands
+    /// an escape.
+    Relaxed,
+    /// No solution at all: the command holds.
+    Held,
+}
+
+/// The motion one cycle asks of the QP (base frame).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct QpRequest {
+    /// Linear velocity of frame 6's origin (m/s).
+    pub v: Vector3,
+    /// Angular velocity (rad/s).
+    pub w: Vector3,
+    /// Insertion speed (m/s) of q7.
+    pub u7: Real,
+    /// The needle tip is inside the patient: the insertion lock holds.
+    pub inside: bool,
+}
+
+/// What one QP step found (before the gate).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct QpOutcome {
+    /// The next configuration (within the joint limits).
+    pub q: JointVector,
+    /// The task scale `s` reached (0..1).
+    pub scale: Real,
+    /// The status a person reads.
+    pub status: MotionStatus,
+    /// How it was solved.
+    pub level: QpLevel,
+    /// Near pairs that got a damper.
+    pub dampers: usize,
+}
+
+/// The QP state of a loop: two solvers built once (with and without the insertion lock),
+/// the value buffers, the near pairs, the previous joint velocity and the task target.
+pub struct QpStep {
+    params: QpParams,
+    free: Problem,
+    locked: Problem,
+    data: ProblemData,
+    near: NearPairs,
+    prev_qd: JointVector,
+    target: Option<Pose>,
+    /// Cycles per level (Full, Relaxed, Held), for the benchmarks and the comparison.
+    pub levels: [u64; 3],
+}
+
+impl Clone for QpStep {
+    fn clone(&self) -> Self {
+        let mut c = QpStep::new(self.params);
+        c.prev_qd = self.prev_qd;
+        c.target = self.target;
+        c.levels = self.levels;
+        c
+    }
+}
+
+impl std::fmt::Debug for QpStep {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("QpStep")
+            .field("params", &self.params)
+            .field("prev_qd", &self.prev_qd)
+            .field("levels", &self.levels)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Narrowest velocity box given to the solver (m/s or rad/s).
+const MIN_BOX: Real = 2e-4;
+
+type Mat7 = SMatrix<Real, 7, 7>;
+type Vec7 = SVector<Real, 7>;
+
+/// `log` of a rotation as a rotation vector (rad).
+fn rotation_vector(r: &kinematics::Rotation3) -> Vector3 {
+    r.scaled_axis()
+}
+
+/// `ln |det J6|` of the frame-6 Jacobian (joints 1..6, angular rows times 0.1 m/rad),
+/// the manipulability measure.
+fn log_manipulability(model: &RobotModel, q: &JointVector) -> Real {
+    let j = kinematics::jacobian(model, q, JacobianPoint::Frame6);
+    let mut m = j.fixed_columns::<6>(0).into_owned();
+    for r in 3..6 {
+        for c in 0..6 {
+            m[(r, c)] *= 0.1;
+        }
+    }
+    m.determinant().abs().max(1e-300).ln()
+}
+
+impl QpStep {
+    /// A QP step with `params` (two clarabel solvers are built here, once).
+    pub fn new(params: QpParams) -> Self {
+        Self {
+            params,
+            free: Problem::new(false),
+            locked: Problem::new(true),
+            data: ProblemData::default(),
+            near: NearPairs::default(),
+            prev_qd: JointVector::zeros(),
+            target: None,
+            levels: [0; 3],
+        }
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &QpParams {
+        &self.params
+    }
+
+    /// Forgets the target and the previous velocity (after a hold or a re-seed): the next
+    /// step starts from rest at the commanded configuration.
+    pub fn forget(&mut self) {
+        self.target = None;
+        self.prev_qd = JointVector::zeros();
+    }
+
+    /// The near pairs of the last step (scene frame).
+    pub fn near(&self) -> &NearPairs {
+        &self.near
+    }
+
+    /// One step from the commanded configuration `q`. `scene` gives the near pairs
+    /// (none without a scene).
+    pub fn step(
+        &mut self,
+        model: &RobotModel,
+        tp: &TeleopParams,
+        q: &JointVector,
+        req: &QpRequest,
+        scene: Option<&Scene>,
+    ) -> QpOutcome {
+        let p = self.params;
+        let dt = tp.dt;
+        let frames = fk_all(model, q);
+        let axis: Vector3 = frames[7].rotation.matrix().column(2).into_owned();
+        let p6 = frames[5].translation.vector;
+        let (task_pose, jt) = match p.task {
+            QpTask::Frame6 => (
+                frames[5],
+                jacobian_from_frames(model, &frames, JacobianPoint::Frame6),
+            ),
+            QpTask::Needle => (
+                frames[7],
+                jacobian_from_frames(model, &frames, JacobianPoint::Tip),
+            ),
+        };
+        let pt = task_pose.translation.vector;
+        let u_lin = req.v + req.w.cross(&(pt - p6));
+        // The insertion moves the needle task's tip by itself, unscaled.
+        let insertion = if p.task == QpTask::Needle {
+            axis * req.u7
+        } else {
+            Vector3::zeros()
+        };
+        let target = *self.target.get_or_insert(task_pose);
+        let c_lin = (target.translation.vector - pt) / dt + insertion;
+        let c_ang = rotation_vector(&(target.rotation * task_pose.rotation.inverse())) / dt;
+        let proj = match p.task {
+            QpTask::Needle => Matrix3::identity() - axis * axis.transpose(),
+            QpTask::Frame6 => Matrix3::identity(),
+        };
+        let l = p.angular_length_m;
+        // The weighted task rows M z - m0 (z = [qdot; s]).
+        let mut m = SMatrix::<Real, 7, N_VARS>::zeros();
+        let mut m0 = Vec7::zeros();
+        let ja = proj * jt.fixed_rows::<3>(3) * l;
+        let ua = proj * req.w * l;
+        let ca = proj * c_ang * l;
+        for r in 0..3 {
+            for j in 0..7 {
+                m[(r, j)] = jt[(r, j)];
+                m[(3 + r, j)] = ja[(r, j)];
+            }
+            m[(r, 7)] = -u_lin[r];
+            m[(3 + r, 7)] = -ua[r];
+            m0[r] = c_lin[r];
+            m0[3 + r] = ca[r];
+        }
+        let wi = p.insertion_weight.sqrt();
+        m[(6, 6)] = wi;
+        m0[6] = wi * req.u7;
+        let u_norm2 = u_lin.norm_squared() + ua.norm_squared() + wi * wi * req.u7 * req.u7;
+
+        // Secondary motion: joint limits, clearance, manipulability.
+        let mut sec = Vec7::zeros();
+        for i in 0..6 {
+            let jl = model.joint(i);
+            let half = 0.5 * (jl.upper - jl.lower);
+            if half > 0.0 {
+                let x = (q[i] - 0.5 * (jl.upper + jl.lower)) / half;
+                sec[i] -= p.joint_limit_gain * x * x * x * p.joint_speed_max[i];
+            }
+        }
+        if p.manipulability_gain > 0.0 {
+            let f0 = log_manipulability(model, q);
+            let mut g = Vec7::zeros();
+            for i in 0..6 {
+                let mut qh = *q;
+                qh[i] += 1e-6;
+                g[i] = (log_manipulability(model, &qh) - f0) / 1e-6;
+            }
+            sec += g * (p.manipulability_gain / (g.norm_squared() + 1.0));
+        }
+        // Dampers (and the clearance term) from the near pairs.
+        let d = &mut self.data;
+        d.damper_a = [[0.0; 7]; problem::DAMPER_ROWS];
+        d.damper_b = [1.0; problem::DAMPER_ROWS];
+        let mut dampers = 0;
+        let (di, ds) = (p.influence_distance_m, p.safety_distance_m);
+        let mut escape = [false; problem::DAMPER_ROWS];
+        if let Some(scene) = scene {
+            scene.near_pairs(q, di, &mut self.near);
+            let base = scene.base_pose();
+            let inv = base.inverse();
+            for (k, pd) in self.near.as_slice().iter().enumerate() {
+                let Some(row) = damper_row(model, scene, &frames, &inv, pd) else {
+                    continue;
+                };
+                let b = p.damper_speed_m_s * (pd.distance - ds) / (di - ds);
+                d.damper_a[k] = core::array::from_fn(|j| -row[j]);
+                d.damper_b[k] = b;
+                escape[k] = b > 0.0;
+                dampers += 1;
+                let f = ((di - pd.distance) / (di - ds)).clamp(0.0, 1.0);
+                let g2 = row.norm_squared();
+                if g2 > 1e-12 {
+                    sec += row * (p.clearance_gain_m_s * f * f / g2);
+                }
+            }
+        } else {
+            self.near.clear();
+        }
+        // Only in the null space of the task (and of the insertion row).
+        let t7: Mat7 = m.fixed_columns::<7>(0).into_owned();
+        let sec = match t7.pseudo_inverse(1e-9) {
+            Ok(pinv) => (Mat7::identity() - pinv * t7) * sec,
+            Err(_) => Vec7::zeros(),
+        };
+
+        // Cost: P = 2 (M'M + diag(lambda, .., w_s U)), c = -2 M' m0 - 2 w_s U e_s - 2 lambda sec.
+        let mtm = m.transpose() * m;
+        let mtm0 = m.transpose() * m0;
+        let ws = p.scale_weight * u_norm2 + 1e-12;
+        for i in 0..N_VARS {
+            for j in 0..N_VARS {
+                d.p[i][j] = 2.0 * mtm[(i, j)];
+            }
+            d.c[i] = -2.0 * mtm0[i];
+        }
+        for i in 0..7 {
+            d.p[i][i] += 2.0 * p.damping;
+            d.c[i] -= 2.0 * p.damping * sec[i];
+        }
+        d.p[7][7] += 2.0 * ws;
+        d.c[7] -= 2.0 * ws;
+        // The same optimum with a cost of order one (the solver's tolerances are absolute).
+        let k = 1.0 / (u_norm2 + 1e-10);
+        for i in 0..N_VARS {
+            for j in 0..N_VARS {
+                d.p[i][j] *= k;
+            }
+            d.c[i] *= k;
+        }
+
+        // The insertion lock: no lateral tip velocity, no rotation.
+        if req.inside {
+            let jtip = jacobian_from_frames(model, &frames, JacobianPoint::Tip);
+            let e1 = axis
+                .cross(&Vector3::x())
+                .try_normalize(1e-6)
+                .unwrap_or_else(|| axis.cross(&Vector3::y()).normalize());
+            let e2 = axis.cross(&e1);
+            for j in 0..7 {
+                let lin: Vector3 = jtip.fixed_view::<3, 1>(0, j).into_owned();
+                d.lock_a[0][j] = e1.dot(&lin);
+                d.lock_a[1][j] = e2.dot(&lin);
+                for r in 0..3 {
+                    d.lock_a[2 + r][j] = jtip[(3 + r, j)];
+                }
+            }
+            d.lock_b = [0.0; problem::LOCK_ROWS];
+        }
+
+        // Levels: full, relaxed, held.
+        let mut level = QpLevel::Full;
+        let mut z = None;
+        for relaxed in [false, true] {
+            self.bounds(model, q, req.u7, dt, !relaxed);
+            if relaxed {
+                for (k, e) in escape.iter().enumerate() {
+                    if *e {
+                        self.data.damper_b[k] = 0.0;
+                    }
+                }
+                level = QpLevel::Relaxed;
+            }
+            let pr = if req.inside {
+                &mut self.locked
+            } else {
+                &mut self.free
+            };
+            if let Ok(sol) = pr.solve(&self.data) {
+                z = Some(sol);
+                break;
+            }
+        }
+        let Some(z) = z else {
+            self.levels[2] += 1;
+            self.forget();
+            return QpOutcome {
+                q: *q,
+                scale: 0.0,
+                status: if dampers > 0 {
+                    MotionStatus::HaltForCollision
+                } else {
+                    MotionStatus::JointBound
+                },
+                level: QpLevel::Held,
+                dampers,
+            };
+        };
+        self.levels[if level == QpLevel::Full { 0 } else { 1 }] += 1;
+        let d = &self.data;
+        let mut qd = JointVector::from_fn(|i, _| z[i].clamp(d.lo[i], d.hi[i]));
+        qd[6] = qd[6].clamp(req.u7.min(0.0), req.u7.max(0.0));
+        // A key step taken to the solver's tolerance is taken exactly.
+        if (qd[6] - req.u7).abs() <= 1e-3 * req.u7.abs() {
+            qd[6] = req.u7;
+        }
+        let s = z[7].clamp(0.0, 1.0);
+        let q_new = model.clamp(&(q + qd * dt));
+        self.prev_qd = (q_new - q) / dt;
+        // The target advances by the scaled command; it is re-seeded when the arm could
+        // not follow it.
+        let mut next = target;
+        next.translation.vector += u_lin * (s * dt);
+        if p.task == QpTask::Needle {
+            next.translation.vector += axis * (q_new[6] - q[6]);
+        }
+        next.rotation = crate::teleop::euler2mat(&(req.w * (s * dt))) * next.rotation;
+        let reached = match p.task {
+            QpTask::Frame6 => kinematics::fk_frame6(model, &q_new),
+            QpTask::Needle => kinematics::fk_tip(model, &q_new),
+        };
+        let e_lin = (next.translation.vector - reached.translation.vector).norm();
+        let e_ang = (proj * rotation_vector(&(next.rotation * reached.rotation.inverse()))).norm();
+        self.target = if e_lin.max(e_ang * l) > p.reseed_error_m {
+            Some(reached)
+        } else {
+            Some(next)
+        };
+        let status = if s >= 0.999 {
+            if req.inside {
+                MotionStatus::InsertionLocked
+            } else {
+                MotionStatus::Following
+            }
+        } else if dampers > 0 {
+            if s <= 1e-3 {
+                MotionStatus::HaltForCollision
+            } else {
+                MotionStatus::DecelerateForCollision
+            }
+        } else if (0..7).any(|i| {
+            let j = model.joint(i);
+            q_new[i] <= j.lower || q_new[i] >= j.upper
+        }) {
+            MotionStatus::JointBound
+        } else if req.inside {
+            MotionStatus::InsertionLocked
+        } else {
+            MotionStatus::Following
+        };
+        QpOutcome {
+            q: q_new,
+            scale: s,
+            status,
+            level,
+            dampers,
+        }
+    }
+
+    /// Writes the variable bounds: joint limits as velocity bounds, speed limits and (when
+    /// `accel`) the acceleration limits around the previous velocity; q7 between 0 and
+    /// the requested insertion speed; the scale in [0, 1].
+    fn bounds(&mut self, model: &RobotModel, q: &JointVector, u7: Real, dt: Real, accel: bool) {
+        let p = &self.params;
+        let d = &mut self.data;
+        for i in 0..7 {
+            let j = model.joint(i);
+            let vmax = p.joint_speed_max[i];
+            let mut lo = (-vmax).max((j.lower - q[i]) / dt).min(0.0);
+            let mut hi = vmax.min((j.upper - q[i]) / dt).max(0.0);
+            if i == 6 {
+                lo = lo.max(u7.min(0.0));
+                hi = hi.min(u7.max(0.0));
+            }
+            // q7 moves by the insertion key steps (the paper's 0.1 mm): no acceleration
+            // limit, so a single step is taken in one cycle.
+            if accel && i < 6 {
+                let (alo, ahi) = (
+                    self.prev_qd[i] - p.joint_acceleration_max[i] * dt,
+                    self.prev_qd[i] + p.joint_acceleration_max[i] * dt,
+                );
+                // The acceleration limit yields to the joint and speed limits.
+                if alo <= hi && ahi >= lo {
+                    lo = lo.max(alo);
+                    hi = hi.min(ahi);
+                }
+            }
+            // An interior-point method needs an interior: a box narrower than
+            // `MIN_BOX` (a joint at a limit, q7 without a key step) is widened to it; the
+            // configuration is clamped to the limits and q7 to its request afterwards.
+            if hi - lo < MIN_BOX {
+                let mid = 0.5 * (hi + lo);
+                lo = mid - 0.5 * MIN_BOX;
+                hi = mid + 0.5 * MIN_BOX;
+            }
+            d.lo[i] = lo;
+            d.hi[i] = hi;
+        }
+        d.lo[7] = 0.0;
+        d.hi[7] = 1.0;
+    }
+}
+
+/// The damper row `n' (J_part - J_other)` (rate of the pair's distance per joint
+/// velocity, base frame) of a near pair, or `None` when its normal is undefined.
+fn damper_row(
+    model: &RobotModel,
+    scene: &Scene,
+    frames: &[Pose; 8],
+    inv_base: &Pose,
+    pd: &PartDistance,
+) -> Option<Vec7> {
+    let diff = Vector3::from(pd.on_part) - Vector3::from(pd.on_other);
+    let len = diff.norm();
+    if len < 1e-9 {
+        return None;
+    }
+    let n_scene = diff * (pd.distance.signum() / len);
+    let n = inv_base.rotation * n_scene;
+    let point = |w: &[f64; 3]| (inv_base * nalgebra::Point3::from(Vector3::from(*w))).coords;
+    let (fa, _) = scene.robot().local(pd.part);
+    let ja = jacobian_at_point(model, frames, fa, &point(&pd.on_part));
+    let mut row = ja.fixed_rows::<3>(0).transpose() * n;
+    if let Other::Part(b) = pd.other {
+        let (fb, _) = scene.robot().local(b);
+        let jb = jacobian_at_point(model, frames, fb, &point(&pd.on_other));
+        row -= jb.fixed_rows::<3>(0).transpose() * n;
+    }
+    Some(row)
+}
