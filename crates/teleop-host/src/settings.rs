@@ -59,6 +59,20 @@ pub struct Settings {
     pub joint_speed: JointVector,
 }
 
+/// Rotation robot base <- patient axes: the registration's (base <- LPS) when one is
+/// configured, otherwise base <- scene frame.
+fn patient_rotation(cfg: &Config) -> Result<kinematics::Rotation3, ConfigError> {
+    if let Some(r) = &cfg.motion.registration_rotation {
+        let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
+        return Ok(kinematics::Rotation3::from_matrix_unchecked(m));
+    }
+    let base = cfg.scene.base.pose().map_err(|e| ConfigError::Invalid {
+        key: "scene.base".into(),
+        message: e.to_string(),
+    })?;
+    Ok(base.rotation.inverse())
+}
+
 impl Settings {
     /// Resolves a validated configuration.
     pub fn resolve(cfg: &Config) -> Result<Self, ConfigError> {
@@ -85,6 +99,11 @@ impl Settings {
                 slow_distance: l.collision.slow_distance_m,
                 stop_distance: l.collision.stop_distance_m,
                 collision_rate: l.collision.rate_per_m,
+                solver: cfg.motion.solver,
+                qp: cfg.motion.qp,
+                frame: cfg.motion.frame,
+                patient_rotation: patient_rotation(cfg)?,
+                pivot_offset: cfg.motion.pivot.then_some(cfg.motion.pivot_offset_m),
                 ..TeleopParams::default()
             },
             guard: GuardConfig {
@@ -167,9 +186,16 @@ mod tests {
         assert_eq!(s.spacenav.timeout, Duration::from_millis(300));
         assert_eq!(
             s.teleop,
-            TeleopParams::default(),
+            TeleopParams {
+                patient_rotation: s.teleop.patient_rotation,
+                ..TeleopParams::default()
+            },
             "the loop's defaults are the file's defaults"
         );
+        // Without a registration the patient frame is the scene frame.
+        let base = Config::default().scene.base.pose().expect("base");
+        let r = base.rotation * s.teleop.patient_rotation;
+        assert!((r.matrix() - nalgebra::Matrix3::identity()).abs().max() < 1e-12);
         assert_eq!(s.margin, 0.002);
         assert_eq!(s.joint_speed[2], 0.1);
     }

@@ -61,6 +61,83 @@ const COMMENTS: &[(&str, &str)] = &[
     ("limits.collision.slow_distance_m", ""),
     ("limits.collision.stop_distance_m", ""),
     ("limits.collision.rate_per_m", ""),
+    (
+        "motion",
+        "The loop's step (see docs/TELEOP.md, \"The QP step\").",
+    ),
+    (
+        "motion.solver",
+        "\"dls\": damped least squares toward the frame-6 target with singularity and collision\n\
+         scaling (the paper's loop); \"qp\": the constrained QP (clarabel) with collision dampers.",
+    ),
+    (
+        "motion.frame",
+        "Frame of the device's twist: \"base\" (robot base, about frame 6), \"tool\" (needle tip\n\
+         axes, about the tip) or \"patient\" (the CT's axes through motion.registration_rotation =\n\
+         [[..], [..], [..]] (base <- LPS, rows) when set, else the scene frame).",
+    ),
+    (
+        "motion.pivot",
+        "Pivot mode (virtual RCM): the needle line keeps passing through the point\n\
+         pivot_offset_m ahead of the tip, fixed when the loop is armed.",
+    ),
+    ("motion.pivot_offset_m", ""),
+    (
+        "motion.qp",
+        "The QP: minimise |W (T qdot - s u - c)|^2 + scale_weight U (1 - s)^2 + damping |qdot - qdot_sec|^2.",
+    ),
+    (
+        "motion.qp.task",
+        "\"needle\": tip position and axis (5-D, roll free); \"frame6\": the frame-6 pose (6-D).",
+    ),
+    (
+        "motion.qp.angular_length_m",
+        "Length (m/rad) weighing the angular task rows against the linear ones.",
+    ),
+    (
+        "motion.qp.insertion_weight",
+        "Weight of the insertion row (q7 follows the key steps) against the linear rows.",
+    ),
+    (
+        "motion.qp.scale_weight",
+        "Weight of the task scale's shortfall (1 - s)^2: small keeps the commanded direction and\n\
+         scales the speed down when a constraint blocks it.",
+    ),
+    (
+        "motion.qp.damping",
+        "Damping of the joint velocities against the tracking ((m/s)^2 per (rad/s)^2).",
+    ),
+    (
+        "motion.qp.safety_distance_m",
+        "Velocity dampers: for every pair nearer than influence_distance_m the approach speed is\n\
+         at most damper_speed_m_s (d - safety_distance_m) / (influence_distance_m - safety_distance_m).",
+    ),
+    ("motion.qp.influence_distance_m", ""),
+    ("motion.qp.damper_speed_m_s", ""),
+    (
+        "motion.qp.clearance_gain_m_s",
+        "Null space: escape speed from a pair at the safety distance (m/s).",
+    ),
+    (
+        "motion.qp.joint_limit_gain",
+        "Null space: speed toward mid-range at a joint limit (fraction of the joint's speed limit).",
+    ),
+    (
+        "motion.qp.manipulability_gain",
+        "Null space: rate of increase of ln |det J6| asked for (1/s).",
+    ),
+    (
+        "motion.qp.joint_speed_max",
+        "Joint speed limits [q1..q7]: m/s for the prismatic joints, rad/s for the revolute ones.",
+    ),
+    (
+        "motion.qp.joint_acceleration_max",
+        "Acceleration limits [q1..q6] (m/s^2, rad/s^2); q7 moves by the insertion key steps.",
+    ),
+    (
+        "motion.qp.reseed_error_m",
+        "Tracking error (m) beyond which the target is re-seeded from the command.",
+    ),
     ("devices", "Input devices and input safety."),
     (
         "devices.input",
@@ -283,7 +360,7 @@ mod tests {
         let mut paths = Vec::new();
         key_paths("", &table, &mut paths);
         for p in &paths {
-            let host = ["limits", "devices", "link", "recording"]
+            let host = ["limits", "motion", "devices", "link", "recording"]
                 .iter()
                 .any(|s| p == s || p.starts_with(&format!("{s}.")));
             if host && !p.starts_with("devices.keyboard.map.") {

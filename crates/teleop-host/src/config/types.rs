@@ -31,6 +31,42 @@ pub struct Config {
     /// (`collision::scene::SceneConfig`; see docs/COLLISION.md).
     #[serde(default)]
     pub scene: collision::scene::SceneConfig,
+    /// The loop's step: solver, command frame, pivot, the QP's weights.
+    #[serde(default)]
+    pub motion: Motion,
+}
+
+/// The loop's step (`[motion]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Motion {
+    /// `dls` (damped least squares, the paper's loop) or `qp` (the constrained QP).
+    pub solver: crate::qp::Solver,
+    /// The frame of the device's twist: `base`, `tool` or `patient`.
+    pub frame: crate::command::CommandFrame,
+    /// Pivot mode: the needle line keeps passing through a fixed point.
+    pub pivot: bool,
+    /// The pivot is this far (m) ahead of the tip along the needle when the loop is armed.
+    pub pivot_offset_m: f64,
+    /// Rotation robot base <- CT (LPS) of a registration (rows), for the `patient` frame;
+    /// without it the patient frame is the scene frame.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub registration_rotation: Option<[[f64; 3]; 3]>,
+    /// The QP's weights, distances and limits.
+    pub qp: crate::qp::QpParams,
+}
+
+impl Default for Motion {
+    fn default() -> Self {
+        Self {
+            solver: crate::qp::Solver::Dls,
+            frame: crate::command::CommandFrame::Base,
+            pivot: false,
+            pivot_offset_m: 0.0,
+            registration_rotation: None,
+            qp: crate::qp::QpParams::default(),
+        }
+    }
 }
 
 /// Motion limits.

@@ -61,8 +61,10 @@ pub enum QpTask {
     Frame6,
 }
 
-/// Weights, distances and limits of the QP (config `teleop.qp`).
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// Weights, distances and limits of the QP (config `motion.qp`; this `Default` is the
+/// configuration's default).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct QpParams {
     /// What the QP tracks.
     pub task: QpTask,
