@@ -787,10 +787,12 @@ mod tests {
             assert!(lateral < 2e-6, "sideways motion {lateral} at cycle {k}");
             assert!(tip.rotation.matrix().column(2).into_owned().angle(&axis) < 1e-5);
         }
+        // 100 insertion steps of 0.1 mm, scaled with the task only while the arm's
+        // acceleration ramps up.
+        let inserted = t.q()[6] - q[6];
         assert!(
-            (t.q()[6] - (q[6] + 100.0 * 1e-4)).abs() < 1e-9,
-            "{}",
-            t.q()[6]
+            inserted <= 100.0 * 1e-4 + 1e-12 && inserted > 99.0 * 1e-4,
+            "{inserted}"
         );
     }
 

@@ -326,7 +326,7 @@ mod tests {
             (
                 &["motion.qp.influence_distance_m=0.002"],
                 "motion.qp.influence_distance_m",
-                "must be > motion.qp.safety_distance_m (0.004), got 0.002",
+                "must be > motion.qp.safety_distance_m (0.0025), got 0.002",
             ),
             (
                 &["motion.registration_rotation=[[1, 0, 0], [0, 1, 0], [0, 0, -1]]"],

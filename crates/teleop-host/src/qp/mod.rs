@@ -11,8 +11,8 @@
 //!
 //! - `T` is the task Jacobian: frame 6 (6-D, the paper's task) or the needle (tip position
 //!   and axis, 5-D: the angular rows are projected off the needle axis, so the roll is
-//!   free), plus a row `qdot_7 = u_7` for the insertion (not scaled: every key step is
-//!   taken whole or the cycle holds); `u` the commanded task velocity
+//!   free), plus a row `qdot_7 = s u_7` for the insertion (scaled with the task: a
+//!   blocked insertion slows, it never slides sideways); `u` the commanded task velocity
 //!   (m/s, rad/s), `c` the drift correction toward the integrated target (error / dt);
 //!   `W` weighs the angular rows by a length (m/rad). `U = |W u|^2` makes the scale cost
 //!   independent of the speed.
@@ -107,9 +107,9 @@ impl Default for QpParams {
             insertion_weight: 1.0,
             scale_weight: 0.05,
             damping: 1e-7,
-            safety_distance_m: 0.004,
-            influence_distance_m: 0.03,
-            damper_speed_m_s: 0.01,
+            safety_distance_m: 0.0025,
+            influence_distance_m: 0.02,
+            damper_speed_m_s: 0.02,
             clearance_gain_m_s: 0.005,
             joint_limit_gain: 0.2,
             manipulability_gain: 0.05,
@@ -279,15 +279,14 @@ impl QpStep {
             ),
         };
         let pt = task_pose.translation.vector;
-        let u_lin = req.v + req.w.cross(&(pt - p6));
-        // The insertion moves the needle task's tip by itself, unscaled.
-        let insertion = if p.task == QpTask::Needle {
-            axis * req.u7
-        } else {
-            Vector3::zeros()
-        };
+        let mut u_lin = req.v + req.w.cross(&(pt - p6));
+        // The insertion moves the needle task's tip along the needle, scaled with the
+        // rest of the task: a blocked insertion slows, it never slides sideways.
+        if p.task == QpTask::Needle {
+            u_lin += axis * req.u7;
+        }
         let target = *self.target.get_or_insert(task_pose);
-        let c_lin = (target.translation.vector - pt) / dt + insertion;
+        let c_lin = (target.translation.vector - pt) / dt;
         let c_ang = rotation_vector(&(target.rotation * task_pose.rotation.inverse())) / dt;
         let proj = match p.task {
             QpTask::Needle => Matrix3::identity() - axis * axis.transpose(),
@@ -312,7 +311,7 @@ impl QpStep {
         }
         let wi = p.insertion_weight.sqrt();
         m[(6, 6)] = wi;
-        m0[6] = wi * req.u7;
+        m[(6, 7)] = -wi * req.u7;
         let u_norm2 = u_lin.norm_squared() + ua.norm_squared() + wi * wi * req.u7 * req.u7;
 
         // Secondary motion: joint limits, clearance, manipulability.
@@ -457,10 +456,6 @@ impl QpStep {
         let d = &self.data;
         let mut qd = JointVector::from_fn(|i, _| z[i].clamp(d.lo[i], d.hi[i]));
         qd[6] = qd[6].clamp(req.u7.min(0.0), req.u7.max(0.0));
-        // A key step taken to the solver's tolerance is taken exactly.
-        if (qd[6] - req.u7).abs() <= 1e-3 * req.u7.abs() {
-            qd[6] = req.u7;
-        }
         let s = z[7].clamp(0.0, 1.0);
         let q_new = model.clamp(&(q + qd * dt));
         self.prev_qd = (q_new - q) / dt;
@@ -468,9 +463,6 @@ impl QpStep {
         // not follow it.
         let mut next = target;
         next.translation.vector += u_lin * (s * dt);
-        if p.task == QpTask::Needle {
-            next.translation.vector += axis * (q_new[6] - q[6]);
-        }
         next.rotation = crate::teleop::euler2mat(&(req.w * (s * dt))) * next.rotation;
         let reached = match p.task {
             QpTask::Frame6 => kinematics::fk_frame6(model, &q_new),
