@@ -1,0 +1,119 @@
+//! The loop's step side by side on the MIRD scene near the skin: the damped-least-squares
+//! step (`Teleop::cycle` with `dls`) and the QP step (`qp`: near pairs, dampers, one
+//! clarabel solve), each with its gate queries. Also prints, outside criterion, the
+//! median and p99 over 20 000 cycles and the heap allocations per cycle in steady state
+//! (a counting global allocator).
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use kinematics::{JointVector, RobotModel};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::hint::black_box;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+use teleop_host::app;
+use teleop_host::config::Config;
+use teleop_host::demo::{PlanOptions, RUL_TARGET, plan_biopsy};
+use teleop_host::gate::SceneGate;
+use teleop_host::qp::Solver;
+use teleop_host::teleop::{CycleInput, Teleop, TeleopParams};
+
+/// The system allocator, counting allocations.
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: every call forwards to the system allocator unchanged.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: the caller's contract is passed on.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: the caller's contract is passed on.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: the caller's contract is passed on.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// A slow circular motion of frame 6 that reverses, so the arm stays near the skin.
+fn input(k: u64) -> CycleInput {
+    let s = (k as f64 * 0.01).sin();
+    CycleInput {
+        twist: [
+            0.003 * s,
+            0.003 * (k as f64 * 0.013).cos(),
+            0.001 * s,
+            0.02 * s,
+            0.0,
+            0.0,
+        ],
+        gamma: 1.0,
+        insert_steps: 0,
+        enabled: true,
+    }
+}
+
+fn bench(c: &mut Criterion) {
+    let cfg = Config::default();
+    let model = RobotModel::paper();
+    let scene = app::build_scene(&cfg).expect("scene");
+    let plan = plan_biopsy(
+        &scene,
+        &model,
+        &kinematics::Vector3::from(RUL_TARGET),
+        &PlanOptions::default(),
+    )
+    .expect("plan");
+    let q0: JointVector = plan.q_pre;
+    let mut group = c.benchmark_group("step_mird");
+    for solver in [Solver::Dls, Solver::Qp] {
+        let params = TeleopParams {
+            solver,
+            ..TeleopParams::default()
+        };
+        let mut gate = SceneGate::new(scene.clone(), 0.002);
+        let mut t = Teleop::new(model, params, q0);
+        let name = format!("{solver:?}").to_lowercase();
+        let mut k = 0u64;
+        group.bench_function(&name, |b| {
+            b.iter(|| {
+                k += 1;
+                black_box(t.cycle(&input(k), &mut gate));
+            })
+        });
+        // Percentiles and allocations outside criterion.
+        let mut times = Vec::with_capacity(20_000);
+        let before = ALLOCATIONS.load(Ordering::Relaxed);
+        let mut dampers = 0usize;
+        for _ in 0..20_000 {
+            k += 1;
+            let inp = input(k);
+            let t0 = Instant::now();
+            black_box(t.cycle(&inp, &mut gate));
+            times.push(t0.elapsed().as_secs_f64() * 1e6);
+            dampers += t.qp().map_or(0, |q| q.near().as_slice().len());
+        }
+        let allocs = ALLOCATIONS.load(Ordering::Relaxed) - before;
+        times.sort_by(f64::total_cmp);
+        println!(
+            "{name}: median {:.1} us, p99 {:.1} us, max {:.1} us over 20000 cycles; {:.3} allocations per cycle; {:.2} near pairs per cycle",
+            times[10_000],
+            times[19_800],
+            times[19_999],
+            allocs as f64 / 20_000.0,
+            dampers as f64 / 20_000.0
+        );
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,144 @@
+//! The safety property at scale: "no commanded configuration ever collides or leaves the
+//! joint limits", over many random input streams for each step (`dls`, `qp`) on the MIRD
+//! scene.
+//!
+//! `cargo run --release -p teleop-host --example safety_streams -- N [CYCLES]` runs `N`
+//! streams per step of `CYCLES` cycles (default 60) each, from random collision-free
+//! starting configurations. Each stream is a sequence of segments of one kind, chosen at
+//! random: full deflection along one axis (into whatever is there), rapid reversals (the
+//! sign flips every cycle), random directions with gamma changes, deadman flicker (motion
+//! enabled every other cycle), a stuck axis (one axis held at full scale), insertion and
+//! retraction bursts. Prints the count, the failures and the time; exits 1 on a failure.
+
+use kinematics::rng::SplitMix64;
+use kinematics::{JointVector, RobotModel};
+use std::time::Instant;
+use teleop_host::app;
+use teleop_host::config::Config;
+use teleop_host::gate::SceneGate;
+use teleop_host::qp::Solver;
+use teleop_host::teleop::{CycleInput, Gate, Teleop, TeleopParams};
+
+/// A random number in `[lo, hi)`.
+fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
+    lo + (hi - lo) * rng.next_f64()
+}
+
+/// The input of one cycle of a segment of kind `kind` (0..6) at cycle `k` of it.
+fn segment_input(kind: u64, k: usize, dir: &[f64; 6], gamma: f64, axis: usize) -> CycleInput {
+    let full = [0.01, 0.01, 0.01, 0.2, 0.2, 0.2];
+    let mut twist = [0.0; 6];
+    let mut enabled = true;
+    let mut insert_steps = 0;
+    match kind {
+        // Full deflection along one axis.
+        0 => twist[axis] = full[axis] * dir[0].signum(),
+        // Rapid reversals.
+        1 => {
+            let sign = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
+            for i in 0..6 {
+                twist[i] = full[i] * dir[i] * sign;
+            }
+        }
+        // A random direction (gamma changes per segment).
+        2 => {
+            for i in 0..6 {
+                twist[i] = full[i] * dir[i];
+            }
+        }
+        // Deadman flicker.
+        3 => {
+            for i in 0..6 {
+                twist[i] = full[i] * dir[i];
+            }
+            enabled = k.is_multiple_of(2);
+        }
+        // A stuck axis at full scale with the others random.
+        4 => {
+            for i in 0..6 {
+                twist[i] = full[i] * dir[i];
+            }
+            twist[axis] = full[axis];
+        }
+        // Insertion and retraction bursts with some motion.
+        _ => {
+            for i in 0..3 {
+                twist[i] = full[i] * dir[i] * 0.3;
+            }
+            insert_steps = if dir[5] > 0.0 { 3 } else { -3 };
+        }
+    }
+    CycleInput {
+        twist,
+        gamma,
+        insert_steps,
+        enabled,
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let n: u64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1000);
+    let cycles: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(60);
+    let cfg = Config::default();
+    let model = RobotModel::paper();
+    let scene = match app::build_scene(&cfg) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: scene: {e}");
+            std::process::exit(1);
+        }
+    };
+    let mut failed = false;
+    for solver in [Solver::Dls, Solver::Qp] {
+        let mut rng = SplitMix64::new(0x5afe);
+        let mut gate = SceneGate::new(scene.clone(), 0.002);
+        let params = TeleopParams {
+            solver,
+            ..TeleopParams::default()
+        };
+        let started = Instant::now();
+        let (mut failures, mut total_cycles) = (0u64, 0u64);
+        for stream in 0..n {
+            // A random collision-free start.
+            let q0: JointVector = loop {
+                let q = model.random_config(&mut rng);
+                if !gate.clearance(&q).collides {
+                    break q;
+                }
+            };
+            let mut t = Teleop::new(model, params, q0);
+            let mut k = 0;
+            while k < cycles {
+                let kind = rng.next_u64() % 6;
+                let len = (5 + rng.next_u64() % 30) as usize;
+                let dir: [f64; 6] = std::array::from_fn(|_| uniform(&mut rng, -1.0, 1.0));
+                let gamma = uniform(&mut rng, 0.1, 1.0);
+                let axis = (rng.next_u64() % 6) as usize;
+                for j in 0..len.min(cycles - k) {
+                    let out = t.cycle(&segment_input(kind, j, &dir, gamma, axis), &mut gate);
+                    total_cycles += 1;
+                    if !model.within_limits(&out.q) || gate.scene().check(&out.q, 0.002).is_err() {
+                        failures += 1;
+                        if failures <= 5 {
+                            eprintln!(
+                                "{solver:?} stream {stream}: commanded {:?} (outside the limits or colliding)",
+                                out.q.as_slice()
+                            );
+                        }
+                    }
+                }
+                k += len;
+            }
+        }
+        let s = started.elapsed().as_secs_f64();
+        println!(
+            "{solver:?}: {n} streams, {total_cycles} cycles, {failures} failures, {s:.1} s ({:.1} us per cycle)",
+            s * 1e6 / total_cycles.max(1) as f64
+        );
+        failed |= failures > 0;
+    }
+    if failed {
+        std::process::exit(1);
+    }
+}
