@@ -13,12 +13,15 @@
 //!   host cycle as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
 //!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay);
 //!   [`ct`]: a CT scan as the patient (scene, placement, the demo on its plan).
+//! - [`qp`]: the constrained QP step (clarabel) with collision dampers; [`command`]: the
+//!   command frames and the pivot.
 //!
 //! See `docs/TELEOP.md`.
 
 #[macro_use]
 pub mod schema;
 pub mod app;
+pub mod command;
 pub mod config;
 pub mod ct;
 pub mod cycle;
@@ -27,6 +30,7 @@ pub mod gate;
 pub mod input;
 pub mod link;
 pub mod logger;
+pub mod qp;
 pub mod recording;
 pub mod scene_view;
 pub mod session;
