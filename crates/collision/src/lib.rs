@@ -29,8 +29,8 @@ pub use mesh::{MeshError, MeshLoadOptions, MeshUnits, RepairReport, TriMesh, loa
 pub use phantom::{PhantomConfig, Structure, StructureKind};
 pub use robot::{Capsule, CapsuleSpec, N_PARTS, PartId, RobotGeometry};
 pub use scene::{
-    BasePose, BoreConfig, Collision, ContactPair, MinDistances, NeedleState, Obstacle, Other,
-    PairDisplay, PartDistance, PathHit, PatientConfig, PlacementIssue, Scene, SceneConfig,
+    BasePose, BoreConfig, Collision, ContactPair, GateAnswer, MinDistances, NeedleState, Obstacle,
+    Other, PairDisplay, PartDistance, PathHit, PatientConfig, PlacementIssue, Scene, SceneConfig,
     SceneError, SdfConfig, TableConfig,
 };
 pub use sdf::SdfGrid;

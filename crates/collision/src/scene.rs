@@ -38,7 +38,9 @@ pub mod query;
 pub use config::{BasePose, BoreConfig, PatientConfig, SceneConfig, SdfConfig, TableConfig};
 pub use needle::{NeedleState, PathHit};
 pub use placement::PlacementIssue;
-pub use query::{Collision, ContactPair, MinDistances, Obstacle, Other, PairDisplay, PartDistance};
+pub use query::{
+    Collision, ContactPair, GateAnswer, MinDistances, Obstacle, Other, PairDisplay, PartDistance,
+};
 
 use crate::math::{PVec, Pose, Vector3, from_parry, to_parry};
 use crate::mesh::{MeshError, RepairReport, load_mesh};

@@ -65,20 +65,20 @@ impl Gate for SceneGate {
 }
 
 impl SceneGate {
+    /// One walk over the obstacles ([`Scene::gate_query`]) for the three answers.
     fn query(&mut self, q: &JointVector) -> Clearance {
         self.checks += 1;
-        let d = self.scene.min_distance(q);
-        let hit = self.scene.check(q, self.margin);
-        let needle = self.scene.needle_state(q);
-        let (pair, distance) = match &hit {
-            Err(c) => (Some(c.pair()), c.distance.min(d.nearest.distance)),
-            Ok(()) => (d.nearest.pair(), d.nearest.distance),
+        let a = self.scene.gate_query(q, self.margin);
+        let nearest = a.distances.nearest;
+        let (pair, distance) = match &a.hit {
+            Some(c) => (Some(c.pair()), c.distance.min(nearest.distance)),
+            None => (nearest.pair(), nearest.distance),
         };
         Clearance {
             distance,
-            collides: hit.is_err(),
+            collides: a.hit.is_some(),
             pair,
-            needle_depth: needle.tip_inside_skin.then_some(needle.depth),
+            needle_depth: a.needle.tip_inside_skin.then_some(a.needle.depth),
         }
     }
 }

@@ -354,9 +354,14 @@ impl Teleop {
                 MotionStatus::DecelerateForSingularity
             };
         }
-        // Collision scaling (always allow moving away).
-        let full = gate.clearance(&q_full);
-        if full.distance < here.distance && here.distance < p.slow_distance {
+        // Collision scaling (always allow moving away). The full step's clearance is
+        // needed only near an obstacle or when the full step is taken.
+        let near = here.distance < p.slow_distance;
+        let full = (near || scale >= 1.0).then(|| gate.clearance(&q_full));
+        if let Some(full) = full
+            && near
+            && full.distance < here.distance
+        {
             let s = if here.distance <= p.stop_distance {
                 0.0
             } else {
@@ -372,7 +377,7 @@ impl Teleop {
                 };
             }
         }
-        let (q_new, at_limit, clearance) = if scale >= 1.0 {
+        let (q_new, at_limit, clearance) = if let (true, Some(full)) = (scale >= 1.0, full) {
             (q_full, limit_full, full)
         } else if scale > 0.0 {
             let q7s = self.q[6] + (q7 - self.q[6]) * scale;

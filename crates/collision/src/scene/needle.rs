@@ -2,7 +2,7 @@
 //! straight line (for planning a needle path).
 
 use super::{Scene, arr};
-use crate::math::{Vector3, segment_triangle, to_parry};
+use crate::math::{Pose, Vector3, segment_triangle, to_parry};
 use crate::phantom::StructureKind;
 use crate::robot::PartId;
 use kinematics::JointVector;
@@ -56,6 +56,11 @@ impl Scene {
     /// needle below the skin and the entry point, and the structures holding the tip.
     pub fn needle_state(&self, q: &JointVector) -> NeedleState {
         let (_, tip) = self.place(q);
+        self.needle_state_at(&tip)
+    }
+
+    /// [`Scene::needle_state`] for the placed tip frame.
+    pub(super) fn needle_state_at(&self, tip: &Pose) -> NeedleState {
         let p = tip.translation.vector;
         let d = tip.rotation.matrix().column(2).into_owned();
         let tip_in: Vec<usize> = (0..self.structures.len())

@@ -10,10 +10,13 @@
 //! - `Hits` into a `Vec` ([`Scene::collisions`]) lists every pair below the margin with
 //!   exact queries;
 //! - `Nearest` ([`Scene::min_distance`]) keeps the nearest thing per part, every search
-//!   capped by the best distance found so far.
+//!   capped by the best distance found so far;
+//! - `Both` ([`Scene::gate_query`]) runs the first two of them in one walk: the nearest
+//!   things and the first pair below the margin, as [`Scene::min_distance`] and
+//!   [`Scene::check`] find them, with the needle's state from the same placement.
 
 use super::bound::{MIN_LEN, Seg, num_gradient, seg_check, seg_min};
-use super::{PatientGroup, Scene, arr};
+use super::{NeedleState, PatientGroup, Scene, arr};
 use crate::math::{Vector3, closest_segment_segment};
 use crate::robot::{Capsule, N_PARTS, PartId};
 use kinematics::JointVector;
@@ -142,6 +145,19 @@ pub struct MinDistances {
     pub parts: [PartDistance; N_PARTS],
     /// The smallest of them.
     pub nearest: PartDistance,
+}
+
+/// Result of [`Scene::gate_query`]: what [`Scene::min_distance`], [`Scene::check`] and
+/// [`Scene::needle_state`] give for the same configuration, from one placement and one
+/// walk.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GateAnswer {
+    /// As [`Scene::min_distance`].
+    pub distances: MinDistances,
+    /// The first pair below the margin, as [`Scene::check`]'s `Err`; `None` when clear.
+    pub hit: Option<Collision>,
+    /// As [`Scene::needle_state`].
+    pub needle: NeedleState,
 }
 
 /// Two non-adjacent parts at their closest axis points.
@@ -300,6 +316,16 @@ struct Nearest<'s> {
 }
 
 impl Nearest<'_> {
+    /// The per-part results and the smallest of them.
+    fn finish(self) -> MinDistances {
+        let parts = self.parts;
+        let nearest = *parts
+            .iter()
+            .min_by(|a, b| a.distance.total_cmp(&b.distance))
+            .unwrap_or(&parts[0]);
+        MinDistances { parts, nearest }
+    }
+
     fn best(&self, part: PartId) -> f64 {
         self.parts[part.index()].distance
     }
@@ -415,6 +441,42 @@ impl Visitor for Nearest<'_> {
     }
 }
 
+/// [`Scene::gate_query`]: [`Hits`] into an `Option` until the first pair below the
+/// margin, and [`Nearest`] over every pair, in one walk (which never stops early).
+struct Both<'s> {
+    hits: Hits<'s, Option<Collision>>,
+    nearest: Nearest<'s>,
+}
+
+impl Visitor for Both<'_> {
+    fn part_pair(&mut self, p: &PartPair<'_>) -> ControlFlow<()> {
+        if self.hits.sink.is_none() {
+            let _ = self.hits.part_pair(p);
+        }
+        self.nearest.part_pair(p)
+    }
+
+    fn analytic(
+        &mut self,
+        part: PartId,
+        c: &Capsule,
+        obstacle: Obstacle,
+        sdf: &impl Fn(&Vector3) -> f64,
+    ) -> ControlFlow<()> {
+        if self.hits.sink.is_none() {
+            let _ = self.hits.analytic(part, c, obstacle, sdf);
+        }
+        self.nearest.analytic(part, c, obstacle, sdf)
+    }
+
+    fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
+        if self.hits.sink.is_none() {
+            let _ = self.hits.patient(part, c, g);
+        }
+        self.nearest.patient(part, c, g)
+    }
+}
+
 impl Scene {
     /// Visits every pair of the rules in their fixed order (see the module).
     fn walk(&self, caps: &[Capsule; N_PARTS], v: &mut impl Visitor) -> ControlFlow<()> {
@@ -480,14 +542,36 @@ impl Scene {
         margin: f64,
         identify: bool,
     ) -> Result<(), Collision> {
-        let mut v = Hits {
+        let mut v = self.hits(margin, identify);
+        let _ = self.walk(caps, &mut v);
+        v.sink.map_or(Ok(()), Err)
+    }
+
+    fn hits(&self, margin: f64, identify: bool) -> Hits<'_, Option<Collision>> {
+        Hits {
             scene: self,
             margin: margin.max(0.0),
             identify,
             sink: None,
+        }
+    }
+
+    /// The three answers the teleoperation gate needs for one configuration, from one
+    /// placement and one walk over the obstacles: the nearest things
+    /// ([`Scene::min_distance`]), the first pair below `margin` ([`Scene::check`]) and
+    /// the needle's state ([`Scene::needle_state`]); each is what its own query gives.
+    pub fn gate_query(&self, q: &JointVector, margin: f64) -> GateAnswer {
+        let (caps, tip) = self.place(q);
+        let mut v = Both {
+            hits: self.hits(margin, true),
+            nearest: self.nearest_visitor(false),
         };
-        let _ = self.walk(caps, &mut v);
-        v.sink.map_or(Ok(()), Err)
+        let _ = self.walk(&caps, &mut v);
+        GateAnswer {
+            distances: v.nearest.finish(),
+            hit: v.hits.sink,
+            needle: self.needle_state_at(&tip),
+        }
     }
 
     /// Every colliding pair (clearance below `margin`), for reports; slower than
@@ -524,7 +608,13 @@ impl Scene {
 
     fn nearest(&self, q: &JointVector, exact: bool) -> MinDistances {
         let (caps, _) = self.place(q);
-        let mut v = Nearest {
+        let mut v = self.nearest_visitor(exact);
+        let _ = self.walk(&caps, &mut v);
+        v.finish()
+    }
+
+    fn nearest_visitor(&self, exact: bool) -> Nearest<'_> {
+        Nearest {
             scene: self,
             exact,
             parts: core::array::from_fn(|i| PartDistance {
@@ -534,13 +624,6 @@ impl Scene {
                 on_part: [0.0; 3],
                 on_other: [0.0; 3],
             }),
-        };
-        let _ = self.walk(&caps, &mut v);
-        let parts = v.parts;
-        let nearest = *parts
-            .iter()
-            .min_by(|a, b| a.distance.total_cmp(&b.distance))
-            .unwrap_or(&parts[0]);
-        MinDistances { parts, nearest }
+        }
     }
 }

@@ -2,6 +2,7 @@
 
 mod cli;
 mod common;
+mod gate_query;
 mod mesh_loading;
 mod phantom;
 mod placement;

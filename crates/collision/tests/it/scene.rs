@@ -140,7 +140,7 @@ fn a_link_fully_inside_the_closed_phantom_collides() {
 /// A collision-free configuration with the needle tip in the left lung, the needle
 /// crossing the rib cage in the gap between ribs 7 (top 53.5 cm) and 8 (bottom
 /// 54.9 cm), by IK from several seeds and approach directions.
-fn needle_in_left_lung(s: &Scene) -> (JointVector, Vector3) {
+pub(crate) fn needle_in_left_lung(s: &Scene) -> (JointVector, Vector3) {
     let inv = s.base_pose().inverse();
     // Middle of the rib ring at x = 0.10 m (between the two ellipses).
     let y_ring = -0.5
