@@ -3,7 +3,9 @@
 
 use super::ConfigError;
 use super::invalid;
-use super::types::{Config, DeadmanKind};
+use super::types::{
+    CollisionLimits, Config, DeadmanKind, Devices, Limits, Link, Recording, Singularity, Spacenav,
+};
 use crate::input::keyboard::KeyMap;
 use kinematics::RobotModel;
 
@@ -41,207 +43,236 @@ fn in_unit_interval(key: &str, v: f64) -> Result<(), ConfigError> {
 }
 
 impl Config {
-    /// Checks every value; the first problem is returned with its key path.
+    /// Checks every value, section by section; the first problem is returned with its key
+    /// path.
     pub fn validate(&self) -> Result<(), ConfigError> {
         RobotModel::new(self.robot).map_err(|e| invalid("robot", e.to_string()))?;
-
-        let l = &self.limits;
-        positive("limits.cartesian_speed_max_m_s", l.cartesian_speed_max_m_s)?;
-        positive("limits.angular_speed_max_rad_s", l.angular_speed_max_rad_s)?;
-        in_unit_interval("limits.gamma_min", l.gamma_min)?;
-        in_unit_interval("limits.gamma_step", l.gamma_step)?;
-        in_unit_interval("limits.gamma_default", l.gamma_default)?;
-        if l.gamma_default < l.gamma_min {
-            return Err(invalid(
-                "limits.gamma_default",
-                format!(
-                    "must be >= limits.gamma_min ({}), got {}",
-                    l.gamma_min, l.gamma_default
-                ),
-            ));
-        }
-        positive("limits.insertion_step_m", l.insertion_step_m)?;
-        if l.insertion_step_m > 0.005 {
-            return Err(invalid(
-                "limits.insertion_step_m",
-                format!(
-                    "must be at most 0.005 m (5 mm) per key press, got {}",
-                    l.insertion_step_m
-                ),
-            ));
-        }
-        let s = &l.singularity;
-        // finite() refuses NaN, so `<=` is the exact negation of `>` here.
-        if finite(
-            "limits.singularity.decelerate_condition",
-            s.decelerate_condition,
-        )? <= 1.0
-        {
-            return Err(invalid(
-                "limits.singularity.decelerate_condition",
-                format!(
-                    "must be > 1 (a condition number), got {}",
-                    s.decelerate_condition
-                ),
-            ));
-        }
-        if finite("limits.singularity.halt_condition", s.halt_condition)? <= s.decelerate_condition
-        {
-            return Err(invalid(
-                "limits.singularity.halt_condition",
-                format!(
-                    "must be > limits.singularity.decelerate_condition ({}), got {}",
-                    s.decelerate_condition, s.halt_condition
-                ),
-            ));
-        }
-
-        for (i, v) in l.joint_move_speed.iter().enumerate() {
-            positive(&format!("limits.joint_move_speed[{i}]"), *v)?;
-        }
-        positive("limits.mirror_divergence_m", l.mirror_divergence_m)?;
-        let c = &l.collision;
-        non_negative("limits.collision.margin_m", c.margin_m)?;
-        non_negative("limits.collision.stop_distance_m", c.stop_distance_m)?;
-        if finite("limits.collision.slow_distance_m", c.slow_distance_m)? <= c.stop_distance_m {
-            return Err(invalid(
-                "limits.collision.slow_distance_m",
-                format!(
-                    "must be > limits.collision.stop_distance_m ({}), got {}",
-                    c.stop_distance_m, c.slow_distance_m
-                ),
-            ));
-        }
-        positive("limits.collision.rate_per_m", c.rate_per_m)?;
-
-        let d = &self.devices;
-        let sn = &d.spacenav;
-        if sn.socket.as_os_str().is_empty() {
-            return Err(invalid("devices.spacenav.socket", "must not be empty"));
-        }
-        if sn.timeout_ms == 0 {
-            return Err(invalid("devices.spacenav.timeout_ms", "must be > 0, got 0"));
-        }
-        positive("devices.spacenav.full_scale", sn.full_scale)?;
-        let dz = finite("devices.spacenav.deadzone", sn.deadzone)?;
-        if !(0.0..1.0).contains(&dz) {
-            return Err(invalid(
-                "devices.spacenav.deadzone",
-                format!("must be in [0, 1), got {dz}"),
-            ));
-        }
-        for (i, v) in sn.scale.iter().enumerate() {
-            let key = format!("devices.spacenav.scale[{i}]");
-            if finite(&key, *v)? < 0.0 {
-                return Err(invalid(&key, format!("must be >= 0, got {v}")));
-            }
-        }
-        for (i, v) in sn.sign.iter().enumerate() {
-            if *v != 1.0 && *v != -1.0 {
-                return Err(invalid(
-                    &format!("devices.spacenav.sign[{i}]"),
-                    format!("must be 1 or -1, got {v}"),
-                ));
-            }
-        }
-        positive("devices.spacenav.stuck_timeout_s", sn.stuck_timeout_s)?;
-        for (key, b) in [
-            ("devices.spacenav.gamma_down_button", sn.gamma_down_button),
-            ("devices.spacenav.gamma_up_button", sn.gamma_up_button),
-            ("devices.deadman.button", d.deadman.button),
-        ] {
-            if b >= 32 {
-                return Err(invalid(
-                    key,
-                    format!("must be a button number 0..31, got {b}"),
-                ));
-            }
-        }
-        if sn.gamma_down_button == sn.gamma_up_button {
-            return Err(invalid(
-                "devices.spacenav.gamma_up_button",
-                format!(
-                    "must differ from devices.spacenav.gamma_down_button ({})",
-                    sn.gamma_down_button
-                ),
-            ));
-        }
-        if d.deadman.source == DeadmanKind::Button
-            && (d.deadman.button == sn.gamma_down_button || d.deadman.button == sn.gamma_up_button)
-        {
-            return Err(invalid(
-                "devices.deadman.button",
-                format!("button {} is already a gamma button", d.deadman.button),
-            ));
-        }
-        if (d.hid.vendor_id == 0) != (d.hid.product_id == 0) {
-            return Err(invalid(
-                "devices.hid.product_id",
-                "set both devices.hid.vendor_id and devices.hid.product_id, or neither",
-            ));
-        }
-        KeyMap::from_bindings(&d.keyboard.map)
-            .map_err(|e| invalid("devices.keyboard.map", e.to_string()))?;
-        positive("devices.keyboard.hold_s", d.keyboard.hold_s)?;
-
-        let k = &self.link;
-        if k.address.trim().is_empty() {
-            return Err(invalid("link.address", "must not be empty"));
-        }
-        if k.port == 0 {
-            return Err(invalid("link.port", "must be 1..65535, got 0"));
-        }
-        if !k.key.is_empty() && !k.key_file.is_empty() {
-            return Err(invalid(
-                "link.key",
-                "set link.key or link.key_file, not both",
-            ));
-        }
-        if !k.key.is_empty()
-            && (k.key.len() < 32
-                || !k.key.len().is_multiple_of(2)
-                || !k.key.bytes().all(|b| b.is_ascii_hexdigit()))
-        {
-            return Err(invalid(
-                "link.key",
-                format!(
-                    "must be an even number (>= 32) of hex digits, got {} characters",
-                    k.key.len()
-                ),
-            ));
-        }
-        if k.heartbeat_ms == 0 {
-            return Err(invalid("link.heartbeat_ms", "must be > 0, got 0"));
-        }
-        if k.timeout_ms <= k.heartbeat_ms {
-            return Err(invalid(
-                "link.timeout_ms",
-                format!(
-                    "must be > link.heartbeat_ms ({}), got {}",
-                    k.heartbeat_ms, k.timeout_ms
-                ),
-            ));
-        }
-        if k.reconnect_initial_ms == 0 {
-            return Err(invalid("link.reconnect_initial_ms", "must be > 0, got 0"));
-        }
-        if k.reconnect_max_ms < k.reconnect_initial_ms {
-            return Err(invalid(
-                "link.reconnect_max_ms",
-                format!(
-                    "must be >= link.reconnect_initial_ms ({}), got {}",
-                    k.reconnect_initial_ms, k.reconnect_max_ms
-                ),
-            ));
-        }
-
-        let r = &self.recording;
-        if r.directory.as_os_str().is_empty() {
-            return Err(invalid("recording.directory", "must not be empty"));
-        }
-        in_unit_interval("recording.flush_period_s", r.flush_period_s)?;
-        Ok(())
+        limits(&self.limits)?;
+        devices(&self.devices)?;
+        link(&self.link)?;
+        recording(&self.recording)
     }
+}
+
+/// `[limits]`: speeds, gamma, the insertion step and the subsections.
+fn limits(l: &Limits) -> Result<(), ConfigError> {
+    positive("limits.cartesian_speed_max_m_s", l.cartesian_speed_max_m_s)?;
+    positive("limits.angular_speed_max_rad_s", l.angular_speed_max_rad_s)?;
+    in_unit_interval("limits.gamma_min", l.gamma_min)?;
+    in_unit_interval("limits.gamma_step", l.gamma_step)?;
+    in_unit_interval("limits.gamma_default", l.gamma_default)?;
+    if l.gamma_default < l.gamma_min {
+        return Err(invalid(
+            "limits.gamma_default",
+            format!(
+                "must be >= limits.gamma_min ({}), got {}",
+                l.gamma_min, l.gamma_default
+            ),
+        ));
+    }
+    positive("limits.insertion_step_m", l.insertion_step_m)?;
+    if l.insertion_step_m > 0.005 {
+        return Err(invalid(
+            "limits.insertion_step_m",
+            format!(
+                "must be at most 0.005 m (5 mm) per key press, got {}",
+                l.insertion_step_m
+            ),
+        ));
+    }
+    singularity(&l.singularity)?;
+    for (i, v) in l.joint_move_speed.iter().enumerate() {
+        positive(&format!("limits.joint_move_speed[{i}]"), *v)?;
+    }
+    positive("limits.mirror_divergence_m", l.mirror_divergence_m)?;
+    collision(&l.collision)
+}
+
+/// `[limits.singularity]`: two condition numbers, in order.
+fn singularity(s: &Singularity) -> Result<(), ConfigError> {
+    // finite() refuses NaN, so `<=` is the exact negation of `>` here.
+    if finite(
+        "limits.singularity.decelerate_condition",
+        s.decelerate_condition,
+    )? <= 1.0
+    {
+        return Err(invalid(
+            "limits.singularity.decelerate_condition",
+            format!(
+                "must be > 1 (a condition number), got {}",
+                s.decelerate_condition
+            ),
+        ));
+    }
+    if finite("limits.singularity.halt_condition", s.halt_condition)? <= s.decelerate_condition {
+        return Err(invalid(
+            "limits.singularity.halt_condition",
+            format!(
+                "must be > limits.singularity.decelerate_condition ({}), got {}",
+                s.decelerate_condition, s.halt_condition
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// `[limits.collision]`: the margin and the scaling distances.
+fn collision(c: &CollisionLimits) -> Result<(), ConfigError> {
+    non_negative("limits.collision.margin_m", c.margin_m)?;
+    non_negative("limits.collision.stop_distance_m", c.stop_distance_m)?;
+    if finite("limits.collision.slow_distance_m", c.slow_distance_m)? <= c.stop_distance_m {
+        return Err(invalid(
+            "limits.collision.slow_distance_m",
+            format!(
+                "must be > limits.collision.stop_distance_m ({}), got {}",
+                c.stop_distance_m, c.slow_distance_m
+            ),
+        ));
+    }
+    positive("limits.collision.rate_per_m", c.rate_per_m)?;
+    Ok(())
+}
+
+/// `[devices]`: the spacenavd options, the buttons, HID ids and the key map.
+fn devices(d: &Devices) -> Result<(), ConfigError> {
+    let sn = &d.spacenav;
+    spacenav(sn)?;
+    for (key, b) in [
+        ("devices.spacenav.gamma_down_button", sn.gamma_down_button),
+        ("devices.spacenav.gamma_up_button", sn.gamma_up_button),
+        ("devices.deadman.button", d.deadman.button),
+    ] {
+        if b >= 32 {
+            return Err(invalid(
+                key,
+                format!("must be a button number 0..31, got {b}"),
+            ));
+        }
+    }
+    if sn.gamma_down_button == sn.gamma_up_button {
+        return Err(invalid(
+            "devices.spacenav.gamma_up_button",
+            format!(
+                "must differ from devices.spacenav.gamma_down_button ({})",
+                sn.gamma_down_button
+            ),
+        ));
+    }
+    if d.deadman.source == DeadmanKind::Button
+        && (d.deadman.button == sn.gamma_down_button || d.deadman.button == sn.gamma_up_button)
+    {
+        return Err(invalid(
+            "devices.deadman.button",
+            format!("button {} is already a gamma button", d.deadman.button),
+        ));
+    }
+    if (d.hid.vendor_id == 0) != (d.hid.product_id == 0) {
+        return Err(invalid(
+            "devices.hid.product_id",
+            "set both devices.hid.vendor_id and devices.hid.product_id, or neither",
+        ));
+    }
+    KeyMap::from_bindings(&d.keyboard.map)
+        .map_err(|e| invalid("devices.keyboard.map", e.to_string()))?;
+    positive("devices.keyboard.hold_s", d.keyboard.hold_s)?;
+    Ok(())
+}
+
+/// `[devices.spacenav]`: socket, timeout and the axis shaping.
+fn spacenav(sn: &Spacenav) -> Result<(), ConfigError> {
+    if sn.socket.as_os_str().is_empty() {
+        return Err(invalid("devices.spacenav.socket", "must not be empty"));
+    }
+    if sn.timeout_ms == 0 {
+        return Err(invalid("devices.spacenav.timeout_ms", "must be > 0, got 0"));
+    }
+    positive("devices.spacenav.full_scale", sn.full_scale)?;
+    let dz = finite("devices.spacenav.deadzone", sn.deadzone)?;
+    if !(0.0..1.0).contains(&dz) {
+        return Err(invalid(
+            "devices.spacenav.deadzone",
+            format!("must be in [0, 1), got {dz}"),
+        ));
+    }
+    for (i, v) in sn.scale.iter().enumerate() {
+        let key = format!("devices.spacenav.scale[{i}]");
+        if finite(&key, *v)? < 0.0 {
+            return Err(invalid(&key, format!("must be >= 0, got {v}")));
+        }
+    }
+    for (i, v) in sn.sign.iter().enumerate() {
+        if *v != 1.0 && *v != -1.0 {
+            return Err(invalid(
+                &format!("devices.spacenav.sign[{i}]"),
+                format!("must be 1 or -1, got {v}"),
+            ));
+        }
+    }
+    positive("devices.spacenav.stuck_timeout_s", sn.stuck_timeout_s)?;
+    Ok(())
+}
+
+/// `[link]`: address, key and the durations, in order.
+fn link(k: &Link) -> Result<(), ConfigError> {
+    if k.address.trim().is_empty() {
+        return Err(invalid("link.address", "must not be empty"));
+    }
+    if k.port == 0 {
+        return Err(invalid("link.port", "must be 1..65535, got 0"));
+    }
+    if !k.key.is_empty() && !k.key_file.is_empty() {
+        return Err(invalid(
+            "link.key",
+            "set link.key or link.key_file, not both",
+        ));
+    }
+    if !k.key.is_empty()
+        && (k.key.len() < 32
+            || !k.key.len().is_multiple_of(2)
+            || !k.key.bytes().all(|b| b.is_ascii_hexdigit()))
+    {
+        return Err(invalid(
+            "link.key",
+            format!(
+                "must be an even number (>= 32) of hex digits, got {} characters",
+                k.key.len()
+            ),
+        ));
+    }
+    if k.heartbeat_ms == 0 {
+        return Err(invalid("link.heartbeat_ms", "must be > 0, got 0"));
+    }
+    if k.timeout_ms <= k.heartbeat_ms {
+        return Err(invalid(
+            "link.timeout_ms",
+            format!(
+                "must be > link.heartbeat_ms ({}), got {}",
+                k.heartbeat_ms, k.timeout_ms
+            ),
+        ));
+    }
+    if k.reconnect_initial_ms == 0 {
+        return Err(invalid("link.reconnect_initial_ms", "must be > 0, got 0"));
+    }
+    if k.reconnect_max_ms < k.reconnect_initial_ms {
+        return Err(invalid(
+            "link.reconnect_max_ms",
+            format!(
+                "must be >= link.reconnect_initial_ms ({}), got {}",
+                k.reconnect_initial_ms, k.reconnect_max_ms
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// `[recording]`: the directory and the flush period.
+fn recording(r: &Recording) -> Result<(), ConfigError> {
+    if r.directory.as_os_str().is_empty() {
+        return Err(invalid("recording.directory", "must not be empty"));
+    }
+    in_unit_interval("recording.flush_period_s", r.flush_period_s)?;
+    Ok(())
 }
 
 #[cfg(test)]
