@@ -435,6 +435,19 @@ impl HostCycle {
                     if matches!(cmd, LinkCommand::Arm) && self.arming == Arming::Requested {
                         self.arming = Arming::Disarmed;
                     }
+                    // The board holds its last accepted setpoint (a step or joint limit
+                    // refusal): continue from where it measures the robot, so the next
+                    // setpoints start there instead of stepping on from the refused one.
+                    if matches!(cmd, LinkCommand::Setpoints { .. })
+                        && self.arming.armed()
+                        && let Some(qm) = link
+                            .status
+                            .as_ref()
+                            .map(|s| measured_joints(&model, s))
+                            .or(self.q_meas)
+                    {
+                        self.teleop.reseed(&qm);
+                    }
                 }
             }
         }
@@ -639,3 +652,6 @@ impl HostCycle {
         driver.finished(&self.view(t))
     }
 }
+
+#[cfg(test)]
+mod tests;
