@@ -554,3 +554,48 @@ def test_scene_toml_writer_round_trips():
         "a key": {"x.y": 1},
     }
     assert tomllib.loads(_toml.dumps(doc)) == doc
+
+
+def _closed_port() -> int:
+    """A loopback port nothing listens on."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ray_addresses_are_parsed_with_their_default_ports():
+    from ctbot.sweep.connect import CLIENT_PORT, GCS_PORT, head_endpoint
+
+    assert head_endpoint("local") is None and head_endpoint("auto") is None
+    assert head_endpoint("head") == ("head", GCS_PORT)
+    assert head_endpoint("head:7000") == ("head", 7000)
+    assert head_endpoint("ray://head") == ("head", CLIENT_PORT)
+    assert head_endpoint("[::1]:6380") == ("::1", 6380)
+    for bad in ["head:notaport", "head:70000", "ray://", "head/path", ""]:
+        with pytest.raises(ValueError, match="bad Ray address"):
+            head_endpoint(bad)
+
+
+def test_an_unreachable_ray_address_fails_at_once_with_the_address(body, monkeypatch):
+    from ctbot.sweep.connect import check_reachable
+
+    address = f"127.0.0.1:{_closed_port()}"
+    with pytest.raises(RuntimeError, match=f"cannot reach the Ray cluster at {address}"):
+        check_reachable(address)
+    monkeypatch.setenv("CTBOT_RAY_CONNECT_TIMEOUT", "soon")
+    with pytest.raises(ValueError, match="CTBOT_RAY_CONNECT_TIMEOUT"):
+        check_reachable(address)
+    monkeypatch.delenv("CTBOT_RAY_CONNECT_TIMEOUT")
+    # The command line: exit status 2 and the error, instead of Ray's retries.
+    spec = write_spec(body, spec_doc(**{"bore.radius": {"values": [0.33]}}), "unreachable.toml")
+    r = subprocess.run(
+        [sys.executable, "-m", "ctbot.sweep", str(spec), "--ray", address, "--no-report"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2, r.stderr
+    assert f"error: cannot reach the Ray cluster at {address}" in r.stderr
+    assert "Connection refused" in r.stderr

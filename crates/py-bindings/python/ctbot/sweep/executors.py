@@ -14,6 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Optional, Sequence
 
+from .connect import check_reachable
 from .evaluate import error_row, init_worker, local_task, ray_task, worker_env
 from .spec import Point, Spec
 
@@ -90,8 +91,10 @@ def _pool(workers: int, spec: Spec) -> ProcessPoolExecutor:
 def ray_session(address: Optional[str], **init: Any) -> bool:
     """Connects to Ray unless already connected: `address` "local" starts a Ray instance
     on this machine, anything else is passed to `ray.init(address=...)` ("auto",
-    "ray://head:10001", "head:6379"). Returns whether this call connected (and so
-    should disconnect)."""
+    "ray://head:10001", "head:6379"), after checking that the head accepts a connection
+    within a bounded time (`connect.check_reachable`): a wrong address is a
+    RuntimeError at once, not Ray's minutes of retries. Returns whether this call
+    connected (and so should disconnect)."""
     try:
         import ray
     except ImportError:
@@ -100,6 +103,7 @@ def ray_session(address: Optional[str], **init: Any) -> bool:
         return False
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init}
     if address and address != "local":
+        check_reachable(address)
         kwargs["address"] = address
     ray.init(**kwargs)
     return True
