@@ -22,10 +22,46 @@ pub(super) enum Seg {
     Unsure,
 }
 
+/// The undecided parts of a capsule axis left by [`seg_check`]: parameter intervals that
+/// together cover every point the bounds could not clear (touching intervals are merged;
+/// when the array is full the last one is widened, so the cover stays complete).
+pub(super) struct Spans {
+    n: usize,
+    s: [(f64, f64); 8],
+}
+
+impl Spans {
+    /// No span.
+    pub(super) fn new() -> Self {
+        Spans {
+            n: 0,
+            s: [(0.0, 0.0); 8],
+        }
+    }
+
+    fn add(&mut self, t0: f64, t1: f64) {
+        let full = self.n == self.s.len();
+        if let Some(last) = self.s[..self.n].last_mut()
+            && (last.1 == t0 || last.0 == t1 || full)
+        {
+            *last = (last.0.min(t0), last.1.max(t1));
+            return;
+        }
+        self.s[self.n] = (t0, t1);
+        self.n += 1;
+    }
+
+    /// The spans, as `(t0, t1)` parameter intervals.
+    pub(super) fn iter(&self) -> impl Iterator<Item = (f64, f64)> + '_ {
+        self.s[..self.n].iter().copied()
+    }
+}
+
 /// Branch-and-bound along a capsule axis: whether `min_t F(c(t)) > thresh` for a
 /// 1-Lipschitz `F`, given a lower bound `lo <= F` and an upper bound `up >= F` (for an
 /// exact analytic `F` both are `F`). `Hit` when some sampled upper bound is at or below
-/// `thresh`; `Unsure` when intervals shrink below [`MIN_LEN`] undecided.
+/// `thresh`; `Unsure` when intervals shrink below [`MIN_LEN`] undecided, with the
+/// undecided intervals in `spans`.
 #[inline]
 pub(super) fn seg_check(
     lo: &impl Fn(&Vector3) -> f64,
@@ -33,6 +69,7 @@ pub(super) fn seg_check(
     c: &Capsule,
     thresh: f64,
     min_len: f64,
+    spans: &mut Spans,
 ) -> Seg {
     let len = (c.b - c.a).norm();
     let fa = lo(&c.a);
@@ -58,6 +95,7 @@ pub(super) fn seg_check(
         if l < min_len || top + 2 > stack.len() {
             // Undecided here; keep looking elsewhere for a proven hit.
             unsure = true;
+            spans.add(t0, t1);
             continue;
         }
         let tm = 0.5 * (t0 + t1);

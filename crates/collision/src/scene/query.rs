@@ -15,7 +15,7 @@
 //!   things and the first pair below the margin, as [`Scene::min_distance`] and
 //!   [`Scene::check`] find them, with the needle's state from the same placement.
 
-use super::bound::{MIN_LEN, Seg, num_gradient, seg_check, seg_min};
+use super::bound::{MIN_LEN, Seg, Spans, num_gradient, seg_check, seg_min};
 use super::{NeedleState, PatientGroup, Scene, arr};
 use crate::math::{Vector3, closest_segment_segment};
 use crate::robot::{Capsule, N_PARTS, PartId};
@@ -195,7 +195,7 @@ fn structure(s: usize) -> Other {
 /// The clearance (m) of a capsule below `margin` from an exact analytic obstacle, if any.
 /// Refined to [`MIN_LEN`]; an undecided interval counts as touching at the margin.
 fn analytic_contact(c: &Capsule, sdf: &impl Fn(&Vector3) -> f64, margin: f64) -> Option<f64> {
-    match seg_check(sdf, sdf, c, c.radius + margin, MIN_LEN) {
+    match seg_check(sdf, sdf, c, c.radius + margin, MIN_LEN, &mut Spans::new()) {
         Seg::Clear => None,
         Seg::Hit(v) => Some(v - c.radius),
         Seg::Unsure => Some(margin),
@@ -273,6 +273,7 @@ impl<S: Sink> Visitor for Hits<'_, S> {
     fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
         let first = g.ids[0];
         let mut bound_hit = None;
+        let mut spans = Spans::new();
         if S::FIRST {
             let grid = &g.grid;
             let res = seg_check(
@@ -281,6 +282,7 @@ impl<S: Sink> Visitor for Hits<'_, S> {
                 c,
                 c.radius + self.margin,
                 0.5 * grid.delta(),
+                &mut spans,
             );
             bound_hit = match res {
                 Seg::Clear => return ControlFlow::Continue(()),
@@ -293,8 +295,42 @@ impl<S: Sink> Visitor for Hits<'_, S> {
                 return self.put(part, structure(first), d);
             }
         }
+        // Undecided by the bounds: the exact test on the parts of the axis they left
+        // open (every point below the threshold lies in one of them; a short piece has a
+        // tight box, so the mesh search visits few triangles), else on the whole axis.
+        let undecided = S::FIRST && bound_hit.is_none();
         for &s in &g.ids {
-            let (d, _, _) = self.scene.exact_capsule_structure(c, s, self.margin + 1e-6);
+            let exact = |c: &Capsule| {
+                self.scene
+                    .exact_capsule_structure(c, s, self.margin + 1e-6)
+                    .0
+            };
+            let d = if undecided {
+                // A piece whose box, grown by the threshold, misses the structure's box
+                // is farther than the threshold (and not inside it).
+                let reach = c.radius + self.margin + 1e-6;
+                let (lo, hi) = &self.scene.boxes[s];
+                let d = spans
+                    .iter()
+                    .map(|(t0, t1)| Capsule {
+                        a: c.at(t0),
+                        b: c.at(t1),
+                        radius: c.radius,
+                    })
+                    .filter(|p| {
+                        (0..3).all(|k| {
+                            p.a[k].min(p.b[k]) - reach <= hi[k]
+                                && p.a[k].max(p.b[k]) + reach >= lo[k]
+                        })
+                    })
+                    .map(|p| exact(&p))
+                    .fold(f64::INFINITY, f64::min);
+                // parry's segment/mesh query can report a short piece as intersecting
+                // when it is clear: a contact is confirmed on the whole axis.
+                if d < self.margin { exact(c) } else { d }
+            } else {
+                exact(c)
+            };
             if d < self.margin {
                 self.put(part, structure(s), d)?;
             }

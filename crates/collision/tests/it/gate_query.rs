@@ -69,6 +69,13 @@ fn one_walk_answers_like_the_three_queries_with_the_needle_in_tissue() {
         }
         let margin = 0.002 * (k % 4) as f64;
         assert_same(s, &q, margin);
+        // The check decides these near-contact cases on exact queries of the parts of
+        // the needle the bounds left open: the same first pair as the exhaustive query.
+        assert_eq!(
+            s.check(&q, margin).err().map(|c| c.pair()),
+            s.collisions(&q, margin).first().map(|c| c.pair()),
+            "at {q:?}"
+        );
         inside += usize::from(s.needle_state(&q).tip_inside_skin);
         hits += usize::from(s.check(&q, margin).is_err());
     }
