@@ -39,8 +39,8 @@ pub use config::{BasePose, BoreConfig, PatientConfig, SceneConfig, SdfConfig, Ta
 pub use needle::{NeedleState, PathHit};
 pub use placement::PlacementIssue;
 pub use query::{
-    Collision, ContactPair, MinDistances, NEAR_CAPACITY, NearPairs, Obstacle, Other, PairDisplay,
-    PartDistance,
+    Collision, ContactPair, GateAnswer, MinDistances, NEAR_CAPACITY, NearPairs, Obstacle, Other,
+    PairDisplay, PartDistance,
 };
 
 use crate::math::{PVec, Pose, Vector3, from_parry, to_parry};
