@@ -277,6 +277,53 @@ fn recording(r: &Recording) -> Result<(), ConfigError> {
     Ok(())
 }
 
+impl super::types::Motion {
+    /// Checks the `[motion]` section.
+    fn validate(&self) -> Result<(), ConfigError> {
+        finite("motion.pivot_offset_m", self.pivot_offset_m)?;
+        if let Some(r) = &self.registration_rotation {
+            let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
+            let orthonormal = (m * m.transpose() - nalgebra::Matrix3::identity())
+                .abs()
+                .max()
+                < 1e-6;
+            if !orthonormal || (m.determinant() - 1.0).abs() > 1e-6 {
+                return Err(invalid(
+                    "motion.registration_rotation",
+                    "must be a rotation (orthonormal rows, determinant 1)",
+                ));
+            }
+        }
+        let q = &self.qp;
+        positive("motion.qp.angular_length_m", q.angular_length_m)?;
+        positive("motion.qp.insertion_weight", q.insertion_weight)?;
+        positive("motion.qp.scale_weight", q.scale_weight)?;
+        positive("motion.qp.damping", q.damping)?;
+        non_negative("motion.qp.safety_distance_m", q.safety_distance_m)?;
+        if finite("motion.qp.influence_distance_m", q.influence_distance_m)? <= q.safety_distance_m
+        {
+            return Err(invalid(
+                "motion.qp.influence_distance_m",
+                format!(
+                    "must be > motion.qp.safety_distance_m ({}), got {}",
+                    q.safety_distance_m, q.influence_distance_m
+                ),
+            ));
+        }
+        positive("motion.qp.damper_speed_m_s", q.damper_speed_m_s)?;
+        non_negative("motion.qp.clearance_gain_m_s", q.clearance_gain_m_s)?;
+        non_negative("motion.qp.joint_limit_gain", q.joint_limit_gain)?;
+        non_negative("motion.qp.manipulability_gain", q.manipulability_gain)?;
+        for (i, v) in q.joint_speed_max.iter().enumerate() {
+            positive(&format!("motion.qp.joint_speed_max[{i}]"), *v)?;
+        }
+        for (i, v) in q.joint_acceleration_max.iter().enumerate() {
+            positive(&format!("motion.qp.joint_acceleration_max[{i}]"), *v)?;
+        }
+        positive("motion.qp.reseed_error_m", q.reseed_error_m)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
