@@ -1,0 +1,390 @@
+//! An OpenIGTLink server on its own thread, exchanging with its owner only through
+//! bounded, non-blocking queues.
+//!
+//! The owner (a real-time loop) calls [`Server::send`] and [`Server::try_recv`], which
+//! never wait: a full queue drops the message and counts it ([`Stats`]). The thread owns
+//! the listener and every client socket (non-blocking): it accepts up to
+//! [`ServerOptions::max_clients`] clients, encodes each outgoing message once into the
+//! write buffer of every client it goes to, writes what the sockets take, reads and
+//! decodes what arrives, and answers a malformed message with a STATUS error itself (so
+//! the owner only ever sees well-formed messages). A client whose unsent bytes exceed
+//! [`ServerOptions::max_pending_bytes`] does not read: it is dropped, never waited for.
+
+use crate::codec::{self, Body, DecodeError, DeviceName, Message, StatusCode, Timestamp};
+use std::io::{self, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// A client's number (in connection order, from 1).
+pub type ClientId = u64;
+
+/// Settings of a [`Server`].
+#[derive(Clone, Debug)]
+pub struct ServerOptions {
+    /// Clients served at once; a further one gets a STATUS `Busy` and is closed.
+    pub max_clients: usize,
+    /// Unsent bytes after which a client is dropped (it does not read).
+    pub max_pending_bytes: usize,
+    /// Capacity of each of the two queues (messages).
+    pub queue: usize,
+    /// How long the thread waits for an outgoing message before it looks at the sockets.
+    pub poll: Duration,
+}
+
+impl Default for ServerOptions {
+    fn default() -> Self {
+        Self {
+            max_clients: 4,
+            max_pending_bytes: 256 * 1024,
+            queue: 512,
+            poll: Duration::from_micros(500),
+        }
+    }
+}
+
+/// What the server thread reports to its owner.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    /// A client connected.
+    Connected(ClientId, SocketAddr),
+    /// A well-formed message from a client.
+    Message(ClientId, Message),
+    /// A malformed message from a client (it was answered with a STATUS error).
+    Malformed(ClientId, DecodeError),
+    /// A client left or was dropped, and why.
+    Dropped(ClientId, String),
+}
+
+/// Where an outgoing message goes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Target {
+    /// Every connected client.
+    All,
+    /// One client.
+    Client(ClientId),
+}
+
+/// Counters of a server.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Stats {
+    /// Clients connected now.
+    pub clients: u64,
+    /// Clients dropped because they did not read.
+    pub stuck_clients: u64,
+    /// Outgoing messages the owner could not queue (queue full).
+    pub dropped_outgoing: u64,
+    /// Incoming messages the owner did not take in time (queue full).
+    pub dropped_incoming: u64,
+    /// Messages written to clients' buffers.
+    pub sent: u64,
+}
+
+#[derive(Default)]
+struct Shared {
+    stop: AtomicBool,
+    clients: AtomicU64,
+    stuck: AtomicU64,
+    dropped_out: AtomicU64,
+    dropped_in: AtomicU64,
+    sent: AtomicU64,
+}
+
+/// A running server; dropping it stops the thread and closes every socket.
+pub struct Server {
+    addr: SocketAddr,
+    events: Receiver<Event>,
+    out: SyncSender<(Target, Message)>,
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Server {
+    /// Binds `addr` and starts the thread.
+    pub fn start(addr: impl ToSocketAddrs, opts: ServerOptions) -> io::Result<Self> {
+        let listener = TcpListener::bind(addr)?;
+        listener.set_nonblocking(true)?;
+        let addr = listener.local_addr()?;
+        let (ev_tx, events) = sync_channel(opts.queue);
+        let (out, out_rx) = sync_channel(opts.queue);
+        let shared = Arc::new(Shared::default());
+        let sh = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("igtl-server".into())
+            .spawn(move || {
+                Worker {
+                    listener,
+                    opts,
+                    events: ev_tx,
+                    out: out_rx,
+                    shared: sh,
+                    clients: Vec::new(),
+                    next_id: 1,
+                    scratch: Vec::new(),
+                    rtmp: vec![0u8; 64 * 1024],
+                }
+                .run()
+            })?;
+        Ok(Self {
+            addr,
+            events,
+            out,
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// The bound address.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The next event, if any (never waits).
+    pub fn try_recv(&self) -> Option<Event> {
+        self.events.try_recv().ok()
+    }
+
+    /// Queues `m` for `to` (never waits); `false` when the queue is full (counted).
+    pub fn send(&self, to: Target, m: Message) -> bool {
+        match self.out.try_send((to, m)) {
+            Ok(()) => true,
+            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
+                self.shared.dropped_out.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> Stats {
+        let s = &self.shared;
+        Stats {
+            clients: s.clients.load(Ordering::Relaxed),
+            stuck_clients: s.stuck.load(Ordering::Relaxed),
+            dropped_outgoing: s.dropped_out.load(Ordering::Relaxed),
+            dropped_incoming: s.dropped_in.load(Ordering::Relaxed),
+            sent: s.sent.load(Ordering::Relaxed),
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+struct Client {
+    id: ClientId,
+    stream: TcpStream,
+    rbuf: Vec<u8>,
+    wbuf: Vec<u8>,
+    gone: Option<String>,
+}
+
+struct Worker {
+    listener: TcpListener,
+    opts: ServerOptions,
+    events: SyncSender<Event>,
+    out: Receiver<(Target, Message)>,
+    shared: Arc<Shared>,
+    clients: Vec<Client>,
+    next_id: ClientId,
+    scratch: Vec<u8>,
+    rtmp: Vec<u8>,
+}
+
+/// A STATUS error answering a malformed message.
+pub fn error_status(e: &DecodeError) -> Message {
+    Message {
+        device: DeviceName::new("ERROR"),
+        timestamp: Timestamp::default(),
+        body: Body::status(e.status_code(), "MALFORMED", e.to_string()),
+    }
+}
+
+impl Worker {
+    fn event(&self, e: Event) {
+        if self.events.try_send(e).is_err() {
+            self.shared.dropped_in.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    fn run(mut self) {
+        while !self.shared.stop.load(Ordering::Relaxed) {
+            self.accept();
+            match self.out.recv_timeout(self.opts.poll) {
+                Ok(first) => {
+                    self.queue(first);
+                    while let Ok(m) = self.out.try_recv() {
+                        self.queue(m);
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+            self.write();
+            self.read();
+            self.reap();
+        }
+    }
+
+    fn accept(&mut self) {
+        loop {
+            match self.listener.accept() {
+                Ok((mut s, peer)) => {
+                    if self.clients.len() >= self.opts.max_clients {
+                        let m = Message {
+                            device: DeviceName::new("SERVER"),
+                            timestamp: Timestamp::default(),
+                            body: Body::status(StatusCode::Busy, "BUSY", "too many clients"),
+                        };
+                        let mut b = Vec::new();
+                        codec::encode(&m, &mut b);
+                        let _ = s.set_nonblocking(true).and_then(|_| s.write(&b));
+                        continue;
+                    }
+                    if s.set_nonblocking(true).is_err() {
+                        continue;
+                    }
+                    let _ = s.set_nodelay(true);
+                    let id = self.next_id;
+                    self.next_id += 1;
+                    self.clients.push(Client {
+                        id,
+                        stream: s,
+                        rbuf: Vec::new(),
+                        wbuf: Vec::new(),
+                        gone: None,
+                    });
+                    self.shared
+                        .clients
+                        .store(self.clients.len() as u64, Ordering::Relaxed);
+                    self.event(Event::Connected(id, peer));
+                }
+                Err(_) => return,
+            }
+        }
+    }
+
+    fn push(&mut self, idx: usize, bytes_from: usize) {
+        let n = self.scratch.len() - bytes_from;
+        let max = self.opts.max_pending_bytes;
+        let c = &mut self.clients[idx];
+        if c.gone.is_some() {
+            return;
+        }
+        if c.wbuf.len() + n > max {
+            c.gone = Some(format!(
+                "dropped: not reading ({} bytes unsent)",
+                c.wbuf.len() + n
+            ));
+            self.shared.stuck.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        c.wbuf.extend_from_slice(&self.scratch[bytes_from..]);
+        self.shared.sent.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn queue(&mut self, (to, m): (Target, Message)) {
+        self.scratch.clear();
+        codec::encode(&m, &mut self.scratch);
+        for i in 0..self.clients.len() {
+            if to == Target::All || to == Target::Client(self.clients[i].id) {
+                self.push(i, 0);
+            }
+        }
+    }
+
+    fn write(&mut self) {
+        for c in &mut self.clients {
+            let mut done = 0;
+            while done < c.wbuf.len() && c.gone.is_none() {
+                match c.stream.write(&c.wbuf[done..]) {
+                    Ok(0) => c.gone = Some("closed".into()),
+                    Ok(n) => done += n,
+                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
+                    Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                    Err(e) => c.gone = Some(format!("write: {e}")),
+                }
+            }
+            c.wbuf.drain(..done);
+        }
+    }
+
+    fn read(&mut self) {
+        for i in 0..self.clients.len() {
+            loop {
+                let c = &mut self.clients[i];
+                if c.gone.is_some() {
+                    break;
+                }
+                match c.stream.read(&mut self.rtmp) {
+                    Ok(0) => c.gone = Some("closed by the client".into()),
+                    Ok(n) => c.rbuf.extend_from_slice(&self.rtmp[..n]),
+                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
+                    Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                    Err(e) => c.gone = Some(format!("read: {e}")),
+                }
+            }
+            self.parse(i);
+        }
+    }
+
+    fn parse(&mut self, i: usize) {
+        let mut pos = 0;
+        let id = self.clients[i].id;
+        loop {
+            let r = codec::decode(&self.clients[i].rbuf[pos..]);
+            match r {
+                Ok(None) => break,
+                Ok(Some((m, used))) => {
+                    pos += used;
+                    self.event(Event::Message(id, m));
+                }
+                Err((e, used)) => {
+                    self.scratch.clear();
+                    codec::encode(&error_status(&e), &mut self.scratch);
+                    self.push(i, 0);
+                    self.event(Event::Malformed(id, e.clone()));
+                    if used == 0 {
+                        let c = &mut self.clients[i];
+                        // Flush the STATUS before closing: the stream cannot be resynchronised.
+                        let _ = c.stream.write(&c.wbuf);
+                        c.gone = Some(format!("dropped: {e}"));
+                        pos = c.rbuf.len();
+                        break;
+                    }
+                    pos += used;
+                }
+            }
+        }
+        self.clients[i].rbuf.drain(..pos);
+    }
+
+    fn reap(&mut self) {
+        let mut gone = Vec::new();
+        let mut k = 0;
+        while k < self.clients.len() {
+            if let Some(why) = self.clients[k].gone.take() {
+                let c = self.clients.swap_remove(k);
+                let _ = c.stream.shutdown(std::net::Shutdown::Both);
+                gone.push((c.id, why));
+            } else {
+                k += 1;
+            }
+        }
+        self.shared
+            .clients
+            .store(self.clients.len() as u64, Ordering::Relaxed);
+        for (id, why) in gone {
+            self.event(Event::Dropped(id, why));
+        }
+    }
+}
