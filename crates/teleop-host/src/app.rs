@@ -10,6 +10,7 @@ use crate::link::LinkOptions;
 use crate::recording::{JointState, RecordError, SessionInfo, TeleopCycle, read_recording, topic};
 use crate::session::{self, Mode, SessionOptions, SessionReport};
 use crate::settings::Settings;
+use crate::slicer::{SlicerDriver, SlicerOptions};
 use crate::teleop::{CycleInput, Teleop};
 use collision::scene::{Scene, SceneError};
 use hps_controller::daemon::{DaemonHandle, SimBoard, start_sim};
@@ -45,6 +46,9 @@ pub enum AppError {
     /// A replay input is inconsistent.
     #[error("replay: {0}")]
     Replay(String),
+    /// A server of the session (OpenIGTLink, live view) did not start.
+    #[error("{0}")]
+    Serve(String),
 }
 
 /// The robot model of a configuration.
@@ -144,6 +148,45 @@ pub struct DemoOutcome {
     pub setup_s: f64,
 }
 
+/// The servers a session runs besides its input.
+#[derive(Clone, Debug, Default)]
+pub struct Serve {
+    /// 3D Slicer over OpenIGTLink at this address (`--igtl`).
+    pub igtl: Option<String>,
+}
+
+/// Runs a session with `driver`; with [`Serve::igtl`], the driver is wrapped by the
+/// Slicer workflow ([`SlicerDriver`]) and the server's address is printed.
+pub fn run_session(
+    opts: SessionOptions,
+    driver: &mut dyn session::Driver,
+    guard: InputGuard,
+    scene: Arc<Scene>,
+    serve: &Serve,
+) -> Result<SessionReport, AppError> {
+    let Some(addr) = &serve.igtl else {
+        return Ok(session::run(opts, driver, guard)?);
+    };
+    let mut so = SlicerOptions::new(addr);
+    so.plan.margin = opts.gate.margin();
+    let model = opts.model;
+    let mut d = SlicerDriver::start(driver, scene, model, so)
+        .map_err(|e| AppError::Serve(format!("OpenIGTLink server at {addr}: {e}")))?;
+    eprintln!(
+        "OpenIGTLink server on {} (3D Slicer: OpenIGTLinkIF, a client connector to this address)",
+        d.local_addr()
+    );
+    let r = session::run(opts, &mut d, guard)?;
+    let st = d.stats();
+    if st.server.stuck_clients > 0 {
+        eprintln!(
+            "OpenIGTLink: {} client(s) dropped because they did not read",
+            st.server.stuck_clients
+        );
+    }
+    Ok(r)
+}
+
 /// Runs the scripted simulated biopsy: plan on the configured scene, start the real
 /// daemon with its mock FPGA, pre-position, align, insert, retract, record.
 pub fn run_demo(
@@ -151,6 +194,17 @@ pub fn run_demo(
     record: Option<PathBuf>,
     print_status: bool,
     stop: Arc<AtomicBool>,
+) -> Result<DemoOutcome, AppError> {
+    run_demo_serving(cfg, record, print_status, stop, &Serve::default())
+}
+
+/// [`run_demo`] with the servers of `serve` (Slicer can watch, stop and take over).
+pub fn run_demo_serving(
+    cfg: &Config,
+    record: Option<PathBuf>,
+    print_status: bool,
+    stop: Arc<AtomicBool>,
+    serve: &Serve,
 ) -> Result<DemoOutcome, AppError> {
     let t0 = std::time::Instant::now();
     let settings = settings(cfg)?;
@@ -173,7 +227,7 @@ pub fn run_demo(
     let link = settings.link_options(board.local_addr().to_string(), key);
     let opts = session_options(
         &settings,
-        scene,
+        scene.clone(),
         link,
         SessionRun {
             mode: Mode::Sim,
@@ -184,7 +238,7 @@ pub fn run_demo(
             stop,
         },
     );
-    let session = session::run(opts, &mut pilot, InputGuard::new(gcfg))?;
+    let session = run_session(opts, &mut pilot, InputGuard::new(gcfg), scene, serve)?;
     drop(board);
     Ok(DemoOutcome {
         plan,

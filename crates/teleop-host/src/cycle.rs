@@ -57,6 +57,8 @@ pub struct View {
     pub depth: Option<f64>,
     /// Current gamma.
     pub gamma: f64,
+    /// The last board status (state, fault), once one arrived.
+    pub board: Option<Status>,
 }
 
 /// Something that produces input for the loop: a device or a scripted operator.
@@ -384,6 +386,7 @@ impl HostCycle {
             status: self.status,
             depth: self.depth,
             gamma: self.guard.gamma(),
+            board: self.last_status,
         }
     }
 

@@ -12,6 +12,7 @@
 //! - [`teleop`]: the loop law; [`gate`]: the collision scene as its gate; [`cycle`]: one
 //!   host cycle as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
 //!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay).
+//! - [`slicer`]: 3D Slicer over OpenIGTLink (`--igtl`): the workflow and the pose stream.
 //!
 //! See `docs/TELEOP.md`.
 
@@ -29,4 +30,5 @@ pub mod recording;
 pub mod scene_view;
 pub mod session;
 pub mod settings;
+pub mod slicer;
 pub mod teleop;

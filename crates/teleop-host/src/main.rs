@@ -41,6 +41,9 @@ enum Command {
         /// Do not print the live status line.
         #[arg(long)]
         quiet: bool,
+        /// Serve 3D Slicer over OpenIGTLink (default address 127.0.0.1:18944).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::slicer::DEFAULT_ADDRESS)]
+        igtl: Option<String>,
     },
     /// Teleoperate: the real board (robot), the real board mirrored by the simulation
     /// (mirror), or the board daemon with its mock FPGA (sim).
@@ -66,6 +69,9 @@ enum Command {
         /// Do not record.
         #[arg(long)]
         no_record: bool,
+        /// Serve 3D Slicer over OpenIGTLink (default address 127.0.0.1:18944).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::slicer::DEFAULT_ADDRESS)]
+        igtl: Option<String>,
     },
     /// Replay a session recording through the teleoperation loop and check that it
     /// reproduces the recorded commanded joints.
@@ -190,7 +196,12 @@ fn main() -> Result<()> {
     }
     let cli = Cli::parse_from(&argv);
     match cli.command {
-        Command::Demo { out, quiet } => demo(&cli_config(&cli.config, &cli.set)?, out, quiet),
+        Command::Demo { out, quiet, igtl } => demo(
+            &cli_config(&cli.config, &cli.set)?,
+            out,
+            quiet,
+            &teleop_host::app::Serve { igtl },
+        ),
         Command::Teleop {
             mode,
             input,
@@ -199,6 +210,7 @@ fn main() -> Result<()> {
             duration,
             out,
             no_record,
+            igtl,
         } => teleop(
             &cli_config(&cli.config, &cli.set)?,
             mode,
@@ -207,6 +219,7 @@ fn main() -> Result<()> {
             address,
             duration,
             if no_record { None } else { Some(out) },
+            &teleop_host::app::Serve { igtl },
         ),
         Command::Replay { file } => {
             let cfg = cli_config(&cli.config, &cli.set)?;
@@ -429,7 +442,12 @@ fn ctrl_c() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
     Ok(stop)
 }
 
-fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
+fn demo(
+    cfg: &Config,
+    out: Option<PathBuf>,
+    quiet: bool,
+    serve: &teleop_host::app::Serve,
+) -> Result<()> {
     use teleop_host::app;
     let dir = out.unwrap_or_else(|| cfg.recording.directory.clone());
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -437,7 +455,7 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
     eprintln!(
         "ctbot demo: building the MIRD phantom scene and planning a right-upper-lobe biopsy ..."
     );
-    let o = app::run_demo(cfg, Some(path), !quiet, ctrl_c()?)?;
+    let o = app::run_demo_serving(cfg, Some(path), !quiet, ctrl_c()?, serve)?;
     let p = &o.plan;
     let mm = |v: f64| v * 1e3;
     println!("plan");
@@ -519,6 +537,8 @@ fn demo(cfg: &Config, out: Option<PathBuf>, quiet: bool) -> Result<()> {
     Ok(())
 }
 
+// The flags of `ctbot teleop`, one argument each.
+#[allow(clippy::too_many_arguments)]
 fn teleop(
     cfg: &Config,
     mode: ModeArg,
@@ -527,6 +547,7 @@ fn teleop(
     address: Option<String>,
     duration: Option<f64>,
     out: Option<Option<PathBuf>>,
+    serve: &teleop_host::app::Serve,
 ) -> Result<()> {
     use teleop_host::app;
     use teleop_host::input::InputGuard;
@@ -593,7 +614,7 @@ fn teleop(
     let link = settings.link_options(addr, key);
     let opts = app::session_options(
         &settings,
-        scene,
+        scene.clone(),
         link,
         app::SessionRun {
             mode,
@@ -607,7 +628,7 @@ fn teleop(
     let mut driver = MultiDriver::new(sources, end);
     let guard = InputGuard::new(settings.guard.clone());
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
-    let r = teleop_host::session::run(opts, &mut driver, guard)?;
+    let r = app::run_session(opts, &mut driver, guard, scene, serve)?;
     drop(board);
     println!(
         "session {:.1} s, {} cycles ({} late), min clearance {}, link latency {}",

@@ -1,0 +1,324 @@
+//! 3D Slicer over OpenIGTLink: the server of `--igtl`, the ProstateBRP-style workflow
+//! ([`workflow`]) and the pose stream, as a [`Driver`] around the session's own input.
+//!
+//! [`SlicerDriver`] is what the loop polls. Each cycle it takes the messages the server
+//! thread ([`igtl::Server`]) decoded (never waiting: bounded queues), runs them through
+//! the [`Workflow`], and turns its decisions into the loop's ordinary inputs: key actions
+//! (arm, stop) for the input guard and a joint-space goal for the collision-gated joint
+//! move. The session's own input (SpaceMouse, keyboard, script, the demo's operator)
+//! drives before any command and in `MANUAL`; in the other phases its motion and
+//! insertion are withheld (its stop, arm and disarm keys always pass). Nothing from Slicer
+//! reaches the board except through `HostCycle::step`: the guard, the law with its
+//! insertion lock, the gate and the mirror check apply as for the SpaceMouse.
+//!
+//! Stream: every [`SlicerOptions::stream_period_s`] (50 Hz) the needle tip (frame 8) as
+//! TRANSFORM `NeedleTip` and the needle base (frame 6, the needle guide, which q7 does not
+//! move) as TRANSFORM `NeedleBase`, from the measured joints (the commanded ones before
+//! the first board status), in the CT frame once calibrated; and the robot state as
+//! STATUS `ROBOT` when it changes and every [`SlicerOptions::status_period_s`]. The
+//! timestamps are the wall-clock instant the loop handed the message over.
+
+pub mod frames;
+pub mod workflow;
+
+use crate::cycle::{Driver, View};
+use crate::demo::{BiopsyPlan, PlanOptions, plan_biopsy};
+use crate::input::{InputError, InputEvent, InputReading, KeyAction};
+use collision::scene::Scene;
+use igtl::{
+    Body, DeviceName, Event, Message, Server, ServerOptions, StatusCode, Target, Timestamp,
+};
+use kinematics::{JointVector, RobotModel, fk_frame6, fk_tip};
+use protocol::{FaultCode, State};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, TryRecvError};
+pub use workflow::{Phase, Targeted, Workflow};
+
+/// The OpenIGTLink port by convention, on loopback.
+pub const DEFAULT_ADDRESS: &str = "127.0.0.1:18944";
+
+/// Messages taken from the server per cycle (the rest wait for the next cycles).
+const MESSAGES_PER_CYCLE: usize = 32;
+
+/// Settings of the Slicer connection.
+#[derive(Clone, Debug)]
+pub struct SlicerOptions {
+    /// Address to listen on.
+    pub address: String,
+    /// Period of the pose stream (s).
+    pub stream_period_s: f64,
+    /// Period of the `ROBOT` status when nothing changes (s).
+    pub status_period_s: f64,
+    /// Planner settings of TARGETING.
+    pub plan: PlanOptions,
+    /// The server's queues and limits.
+    pub server: ServerOptions,
+}
+
+impl SlicerOptions {
+    /// The defaults at `address` (50 Hz stream, status every 0.5 s).
+    pub fn new(address: &str) -> Self {
+        Self {
+            address: address.to_string(),
+            stream_period_s: 0.02,
+            status_period_s: 0.5,
+            plan: PlanOptions::default(),
+            server: ServerOptions::default(),
+        }
+    }
+}
+
+/// What the Slicer connection counted over a session.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SlicerStats {
+    /// Messages taken from clients.
+    pub received: u64,
+    /// The server's counters.
+    pub server: igtl::Stats,
+}
+
+/// The session's input with Slicer's workflow around it (see the module documentation).
+pub struct SlicerDriver<'a> {
+    inner: &'a mut dyn Driver,
+    server: Server,
+    workflow: Workflow,
+    model: RobotModel,
+    scene: Arc<Scene>,
+    opts: SlicerOptions,
+    planner: Option<Receiver<Result<BiopsyPlan, String>>>,
+    last_stream: f64,
+    last_status: f64,
+    last_state: Option<(Phase, bool, Option<State>, FaultCode)>,
+    received: u64,
+}
+
+fn now_stamp() -> Timestamp {
+    Timestamp::from_nanos(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0),
+    )
+}
+
+impl<'a> SlicerDriver<'a> {
+    /// Starts the server at `opts.address` around `inner`, planning on `scene`.
+    pub fn start(
+        inner: &'a mut dyn Driver,
+        scene: Arc<Scene>,
+        model: RobotModel,
+        opts: SlicerOptions,
+    ) -> std::io::Result<Self> {
+        let server = Server::start(opts.address.as_str(), opts.server.clone())?;
+        Ok(Self {
+            inner,
+            server,
+            workflow: Workflow::new(*scene.base_pose()),
+            model,
+            scene,
+            opts,
+            planner: None,
+            last_stream: f64::NEG_INFINITY,
+            last_status: f64::NEG_INFINITY,
+            last_state: None,
+            received: 0,
+        })
+    }
+
+    /// The address the server listens on.
+    pub fn local_addr(&self) -> std::net::SocketAddr {
+        self.server.local_addr()
+    }
+
+    /// The workflow.
+    pub fn workflow(&self) -> &Workflow {
+        &self.workflow
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> SlicerStats {
+        SlicerStats {
+            received: self.received,
+            server: self.server.stats(),
+        }
+    }
+
+    fn send(&self, mut m: Message, stamp: Timestamp) {
+        m.timestamp = stamp;
+        self.server.send(Target::All, m);
+    }
+
+    fn plan(&mut self) {
+        if let Some(rx) = &self.planner {
+            match rx.try_recv() {
+                Ok(r) => {
+                    self.workflow.plan_done(r);
+                    self.planner = None;
+                }
+                Err(TryRecvError::Empty) => {}
+                Err(TryRecvError::Disconnected) => {
+                    self.workflow.plan_done(Err("the planner failed".into()));
+                    self.planner = None;
+                }
+            }
+        }
+        if let Some(target) = self.workflow.plan_request.take() {
+            let (tx, rx) = std::sync::mpsc::sync_channel(1);
+            let (scene, model, o) = (self.scene.clone(), self.model, self.opts.plan);
+            let spawned = std::thread::Builder::new()
+                .name("slicer-planner".into())
+                .spawn(move || {
+                    let _ = tx.send(plan_biopsy(&scene, &model, &target, &o));
+                });
+            match spawned {
+                Ok(_) => self.planner = Some(rx),
+                Err(e) => self
+                    .workflow
+                    .plan_done(Err(format!("could not start the planner: {e}"))),
+            }
+        }
+    }
+
+    fn robot_status(&self, v: &View) -> Message {
+        let phase = self.workflow.phase();
+        let board = v.board.map(|s| s.state);
+        let fault = v.board.map(|s| s.fault).unwrap_or(FaultCode::None);
+        let code = if board == Some(State::Fault) {
+            StatusCode::HardwareFailure
+        } else if phase == Phase::Emergency {
+            StatusCode::Panic
+        } else if !v.armed {
+            StatusCode::NotReady
+        } else if phase == Phase::Manual {
+            StatusCode::ManualMode
+        } else {
+            StatusCode::Ok
+        };
+        Message {
+            device: DeviceName::new("ROBOT"),
+            timestamp: Timestamp::default(),
+            body: Body::status(
+                code,
+                phase.name(),
+                format!(
+                    "phase={}; armed={}; board={}; fault={fault:?}; frame={}; motion={:?}",
+                    phase.name(),
+                    v.armed,
+                    board
+                        .map(|b| format!("{b:?}"))
+                        .unwrap_or_else(|| "unknown".into()),
+                    self.workflow.frames().streamed_frame(),
+                    v.status,
+                ),
+            ),
+        }
+    }
+
+    fn stream(&mut self, v: &View, stamp: Timestamp) {
+        if v.t - self.last_stream >= self.opts.stream_period_s - 1e-9 {
+            self.last_stream = v.t;
+            let q = v.q_meas.unwrap_or(v.q_cmd);
+            let f = self.workflow.frames();
+            for (name, pose) in [
+                ("NeedleTip", fk_tip(&self.model, &q)),
+                ("NeedleBase", fk_frame6(&self.model, &q)),
+            ] {
+                let m = Message {
+                    device: DeviceName::new(name),
+                    timestamp: stamp,
+                    body: Body::Transform(frames::igtl_from_pose(&f.streamed(&pose))),
+                };
+                self.server.send(Target::All, m);
+            }
+        }
+        let state = (
+            self.workflow.phase(),
+            v.armed,
+            v.board.map(|s| s.state),
+            v.board.map(|s| s.fault).unwrap_or(FaultCode::None),
+        );
+        if self.last_state != Some(state) || v.t - self.last_status >= self.opts.status_period_s {
+            self.last_state = Some(state);
+            self.last_status = v.t;
+            self.send(self.robot_status(v), stamp);
+        }
+    }
+}
+
+fn withheld(e: &InputEvent) -> bool {
+    matches!(
+        e,
+        InputEvent::KeyDown(KeyAction::Insert | KeyAction::Retract)
+            | InputEvent::KeyUp(KeyAction::Insert | KeyAction::Retract)
+    )
+}
+
+impl Driver for SlicerDriver<'_> {
+    fn poll(
+        &mut self,
+        view: &View,
+        events: &mut Vec<InputEvent>,
+    ) -> Result<InputReading, InputError> {
+        for _ in 0..MESSAGES_PER_CYCLE {
+            match self.server.try_recv() {
+                Some(Event::Message(_, m)) => {
+                    self.received += 1;
+                    self.workflow.handle(&m, view);
+                }
+                // A new client gets the robot state at once.
+                Some(Event::Connected(..)) => self.last_state = None,
+                Some(Event::Malformed(..) | Event::Dropped(..)) => {}
+                None => break,
+            }
+        }
+        self.plan();
+        let divergence = view.q_meas.map(|m| {
+            (fk_tip(&self.model, &view.q_cmd).translation.vector
+                - fk_tip(&self.model, &m).translation.vector)
+                .norm()
+        });
+        self.workflow.tick(view, divergence);
+        let start = events.len();
+        let mut reading = self.inner.poll(view, events)?;
+        if !self.workflow.device_allowed() {
+            reading.axes = [0.0; 6];
+            let mut k = start;
+            while k < events.len() {
+                if withheld(&events[k]) {
+                    events.remove(k);
+                    continue;
+                }
+                if let InputEvent::Motion { axes, .. } = &mut events[k] {
+                    *axes = [0.0; 6];
+                }
+                k += 1;
+            }
+        }
+        for k in self.workflow.keys.drain(..) {
+            events.push(InputEvent::KeyDown(k));
+            events.push(InputEvent::KeyUp(k));
+        }
+        let stamp = now_stamp();
+        for m in std::mem::take(&mut self.workflow.replies) {
+            self.send(m, stamp);
+        }
+        self.stream(view, stamp);
+        Ok(reading)
+    }
+
+    fn finished(&self, view: &View) -> bool {
+        self.inner.finished(view)
+    }
+
+    fn name(&self) -> String {
+        format!("{} + 3D Slicer (OpenIGTLink)", self.inner.name())
+    }
+
+    fn joint_goal(&mut self, view: &View) -> Option<JointVector> {
+        match self.workflow.goal() {
+            Some(g) => Some(g),
+            None if self.workflow.device_allowed() => self.inner.joint_goal(view),
+            None => None,
+        }
+    }
+}
