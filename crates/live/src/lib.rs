@@ -6,8 +6,12 @@
 //! the JSON payload).
 //!
 //! The owner calls [`LiveServer::publish`], which never waits: a full queue drops the
-//! message and counts it. A client whose unsent bytes exceed
-//! [`LiveOptions::max_pending_bytes`] does not read: it is dropped, never waited for.
+//! message and counts it. A client that has had unsent bytes for
+//! [`LiveOptions::stall`] without taking any, or whose unsent bytes exceed
+//! [`LiveOptions::max_pending_bytes`], does not read: it is dropped, never waited for.
+//! The first and the last message of each [`LiveOptions::latched`] channel are kept and
+//! sent to a client when it subscribes (static geometry and session information that are
+//! published once).
 //! Only `std` and `serde_json` (for the clients' requests).
 
 pub mod ws;
@@ -47,6 +51,10 @@ pub struct LiveOptions {
     pub max_clients: usize,
     /// Unsent bytes after which a client is dropped (it does not read).
     pub max_pending_bytes: usize,
+    /// How long a client may have unsent bytes without taking any before it is dropped.
+    pub stall: Duration,
+    /// Channels (indices) whose first and last messages a new subscriber gets at once.
+    pub latched: Vec<usize>,
     /// Capacity of the publish queue (messages).
     pub queue: usize,
     /// How long the thread waits for a message before it looks at the sockets.
@@ -58,7 +66,9 @@ impl Default for LiveOptions {
         Self {
             name: "ctbot".into(),
             max_clients: 8,
-            max_pending_bytes: 8 << 20,
+            max_pending_bytes: 256 << 20,
+            stall: Duration::from_secs(2),
+            latched: Vec::new(),
             queue: 8192,
             poll: Duration::from_millis(1),
         }
@@ -113,6 +123,7 @@ impl LiveServer {
         let thread = std::thread::Builder::new()
             .name("foxglove-live".into())
             .spawn(move || {
+                let latched = opts.latched.iter().map(|&i| (i, None, None)).collect();
                 Worker {
                     listener,
                     advertise: advertise(&channels),
@@ -131,6 +142,7 @@ impl LiveServer {
                     clients: Vec::new(),
                     scratch: Vec::new(),
                     rtmp: vec![0u8; 16 * 1024],
+                    latched,
                 }
                 .run()
             })?;
@@ -210,6 +222,8 @@ struct Client {
     /// (subscription id, channel index)
     subs: Vec<(u32, usize)>,
     gone: Option<String>,
+    /// Since when the client has had unsent bytes without taking any.
+    waiting_since: Option<std::time::Instant>,
 }
 
 struct Worker {
@@ -223,6 +237,20 @@ struct Worker {
     clients: Vec<Client>,
     scratch: Vec<u8>,
     rtmp: Vec<u8>,
+    /// First and last message of each latched channel.
+    latched: Vec<Latched>,
+}
+
+/// A latched channel: its index, its first and its last message (log time, JSON).
+type Latched = (usize, Option<(u64, Vec<u8>)>, Option<(u64, Vec<u8>)>);
+
+fn message_data(sub: u32, t: u64, data: &[u8], out: &mut Vec<u8>) {
+    let mut payload = Vec::with_capacity(13 + data.len());
+    payload.push(1u8);
+    payload.extend_from_slice(&sub.to_le_bytes());
+    payload.extend_from_slice(&t.to_le_bytes());
+    payload.extend_from_slice(data);
+    ws::frame(ws::op::BINARY, &payload, out);
 }
 
 impl Client {
@@ -285,12 +313,20 @@ impl Worker {
                 open: false,
                 subs: Vec::new(),
                 gone: None,
+                waiting_since: None,
             });
         }
     }
 
     fn publish(&mut self, (index, t, data): (usize, u64, Vec<u8>)) {
         let max = self.opts.max_pending_bytes;
+        if let Some(l) = self.latched.iter_mut().find(|l| l.0 == index) {
+            if l.1.is_none() {
+                l.1 = Some((t, data.clone()));
+            } else {
+                l.2 = Some((t, data.clone()));
+            }
+        }
         for c in &mut self.clients {
             for k in 0..c.subs.len() {
                 let (sub, ch) = c.subs[k];
@@ -298,12 +334,7 @@ impl Worker {
                     continue;
                 }
                 self.scratch.clear();
-                let mut payload = Vec::with_capacity(13 + data.len());
-                payload.push(1u8);
-                payload.extend_from_slice(&sub.to_le_bytes());
-                payload.extend_from_slice(&t.to_le_bytes());
-                payload.extend_from_slice(&data);
-                ws::frame(ws::op::BINARY, &payload, &mut self.scratch);
+                message_data(sub, t, &data, &mut self.scratch);
                 if c.queue(&self.scratch, max, &self.shared.stuck) {
                     self.shared.sent.fetch_add(1, Ordering::Relaxed);
                 }
@@ -312,6 +343,7 @@ impl Worker {
     }
 
     fn write(&mut self) {
+        let now = std::time::Instant::now();
         for c in &mut self.clients {
             let mut done = 0;
             while done < c.wbuf.len() && c.gone.is_none() {
@@ -324,6 +356,16 @@ impl Worker {
                 }
             }
             c.wbuf.drain(..done);
+            if done > 0 || c.wbuf.is_empty() {
+                c.waiting_since = None;
+            } else if let Some(since) = c.waiting_since {
+                if now - since > self.opts.stall && c.gone.is_none() {
+                    c.gone = Some(format!("not reading ({} bytes unsent)", c.wbuf.len()));
+                    self.shared.stuck.fetch_add(1, Ordering::Relaxed);
+                }
+            } else {
+                c.waiting_since = Some(now);
+            }
         }
     }
 
@@ -368,7 +410,23 @@ impl Worker {
                     Ok(Some((f, used))) => {
                         pos += used;
                         match f.opcode {
-                            ws::op::TEXT => request(c, &f.payload, self.channels),
+                            ws::op::TEXT => {
+                                let before = c.subs.len();
+                                request(c, &f.payload, self.channels);
+                                // New subscribers of latched channels get what was kept.
+                                for k in before..c.subs.len() {
+                                    let (sub, ch) = c.subs[k];
+                                    for (_, first, last) in
+                                        self.latched.iter().filter(|l| l.0 == ch)
+                                    {
+                                        for (t, data) in first.iter().chain(last.iter()) {
+                                            let mut b = Vec::new();
+                                            message_data(sub, *t, data, &mut b);
+                                            c.queue(&b, max, &self.shared.stuck);
+                                        }
+                                    }
+                                }
+                            }
                             ws::op::PING => {
                                 let mut b = Vec::new();
                                 ws::frame(ws::op::PONG, &f.payload, &mut b);

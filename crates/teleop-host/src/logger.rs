@@ -55,6 +55,8 @@ pub struct LoggerOptions {
     pub dt: f64,
     /// UNIX time (ns) of session time 0: recordings carry wall time.
     pub wall0_ns: u64,
+    /// A live Foxglove view that gets every recorded message.
+    pub live: Option<Arc<live::LiveServer>>,
 }
 
 /// The loop's end of the recorder thread.
@@ -71,7 +73,11 @@ impl Logger {
     /// Creates the recording (if any) and starts the thread.
     pub fn start(opts: LoggerOptions) -> Result<Self, RecordError> {
         let recorder = match &opts.record {
-            Some(p) => Some(Recorder::create(p, &opts.recorder)?),
+            Some(p) => {
+                let mut r = Recorder::create(p, &opts.recorder)?;
+                r.set_live(opts.live.clone());
+                Some(r)
+            }
             None => None,
         };
         let (ctx, crx) = sync_channel(CYCLE_QUEUE);

@@ -44,6 +44,10 @@ enum Command {
         /// Serve 3D Slicer over OpenIGTLink (default address 127.0.0.1:18944).
         #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::slicer::DEFAULT_ADDRESS)]
         igtl: Option<String>,
+        /// Stream the session live to Foxglove over its WebSocket protocol (default
+        /// address 127.0.0.1:8765).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::app::DEFAULT_LIVE_ADDRESS)]
+        live: Option<String>,
     },
     /// Teleoperate: the real board (robot), the real board mirrored by the simulation
     /// (mirror), or the board daemon with its mock FPGA (sim).
@@ -72,12 +76,20 @@ enum Command {
         /// Serve 3D Slicer over OpenIGTLink (default address 127.0.0.1:18944).
         #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::slicer::DEFAULT_ADDRESS)]
         igtl: Option<String>,
+        /// Stream the session live to Foxglove over its WebSocket protocol (default
+        /// address 127.0.0.1:8765).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::app::DEFAULT_LIVE_ADDRESS)]
+        live: Option<String>,
     },
     /// Replay a session recording through the teleoperation loop and check that it
     /// reproduces the recorded commanded joints.
     Replay {
         /// The session's MCAP file.
         file: PathBuf,
+        /// Then stream the recording to Foxglove at its recorded pace, once a client
+        /// connected (default address 127.0.0.1:8765).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::app::DEFAULT_LIVE_ADDRESS)]
+        live: Option<String>,
     },
     /// The collision-free workspace analysis (the paper's experiment 1); the flags are
     /// those of ctbot-workspace (see `ctbot workspace --help`).
@@ -196,11 +208,16 @@ fn main() -> Result<()> {
     }
     let cli = Cli::parse_from(&argv);
     match cli.command {
-        Command::Demo { out, quiet, igtl } => demo(
+        Command::Demo {
+            out,
+            quiet,
+            igtl,
+            live,
+        } => demo(
             &cli_config(&cli.config, &cli.set)?,
             out,
             quiet,
-            &teleop_host::app::Serve { igtl },
+            &teleop_host::app::Serve { igtl, live },
         ),
         Command::Teleop {
             mode,
@@ -211,6 +228,7 @@ fn main() -> Result<()> {
             out,
             no_record,
             igtl,
+            live,
         } => teleop(
             &cli_config(&cli.config, &cli.set)?,
             mode,
@@ -219,9 +237,9 @@ fn main() -> Result<()> {
             address,
             duration,
             if no_record { None } else { Some(out) },
-            &teleop_host::app::Serve { igtl },
+            &teleop_host::app::Serve { igtl, live },
         ),
-        Command::Replay { file } => {
+        Command::Replay { file, live } => {
             let cfg = cli_config(&cli.config, &cli.set)?;
             let r = teleop_host::app::replay(&cfg, &file)?;
             println!("replayed {} cycles of {}", r.cycles, file.display());
@@ -236,6 +254,13 @@ fn main() -> Result<()> {
                 );
             }
             println!("the replay reproduces the recorded commanded joints");
+            if let Some(addr) = live {
+                let server = teleop_host::app::start_live(&addr)?;
+                eprintln!("waiting up to 120 s for a Foxglove client ...");
+                let n =
+                    teleop_host::app::stream_recording(&file, &server, Duration::from_secs(120))?;
+                println!("streamed {n} messages of {}", file.display());
+            }
             Ok(())
         }
         // Dispatched before the parse (see `workspace_args`); reached through `ctbot help`

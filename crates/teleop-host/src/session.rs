@@ -52,6 +52,8 @@ pub struct SessionOptions {
     pub stop: Arc<AtomicBool>,
     /// Joint speed of [`Driver::joint_goal`] moves: per joint, m/s or rad/s.
     pub joint_speed: JointVector,
+    /// A live Foxglove view that gets every recorded message (needs `record`).
+    pub live: Option<Arc<live::LiveServer>>,
 }
 
 /// What a session measured.
@@ -151,6 +153,7 @@ pub fn run(
         mode: opts.mode,
         dt,
         wall0_ns,
+        live: opts.live.clone(),
     })?;
     let link = Link::start(opts.link.clone());
     let mut host = HostCycle::new(

@@ -191,6 +191,19 @@ pub fn input_event_json(ev: &InputEvent) -> Value {
     }
 }
 
+/// The channels of a live Foxglove view: [`CHANNELS`] in order, with the same topics,
+/// schema names and JSON Schemas as the recording.
+pub fn live_channels() -> Vec<live::Channel> {
+    CHANNELS
+        .iter()
+        .map(|c| live::Channel {
+            topic: c.topic.to_string(),
+            schema_name: c.schema_name.to_string(),
+            schema: (c.schema)().to_string(),
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

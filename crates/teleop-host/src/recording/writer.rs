@@ -16,6 +16,7 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Recorder options.
 #[derive(Clone, Debug, PartialEq)]
@@ -45,6 +46,7 @@ pub struct Recorder {
     flush_period_ns: u64,
     last_flush_ns: Option<u64>,
     counts: BTreeMap<&'static str, u64>,
+    live: Option<Arc<live::LiveServer>>,
 }
 
 impl std::fmt::Debug for Recorder {
@@ -110,7 +112,14 @@ impl Recorder {
             flush_period_ns: (opts.flush_period_s.clamp(1e-3, 1.0) * 1e9) as u64,
             last_flush_ns: None,
             counts: BTreeMap::new(),
+            live: None,
         })
+    }
+
+    /// Also streams every message written from now on to a live Foxglove view, whose
+    /// channels are [`CHANNELS`] in order ([`super::live_channels`]).
+    pub fn set_live(&mut self, server: Option<Arc<live::LiveServer>>) {
+        self.live = server;
     }
 
     /// The file being written.
@@ -156,6 +165,11 @@ impl Recorder {
             .write_to_known_channel(&header, &data)
             .map_err(|e| self.mcap_err(e))?;
         *self.counts.entry(name).or_insert(0) += 1;
+        if let Some(live) = &self.live
+            && let Some(i) = CHANNELS.iter().position(|c| c.topic == name)
+        {
+            live.publish(i, log_time_ns, &data);
+        }
         self.maybe_flush(log_time_ns)
     }
 
