@@ -4,10 +4,8 @@ the advertised channels are the recording's (topics, schema names, JSON Schemas)
 messages it streams are the recorded ones."""
 
 import json
-import socket
 import struct
 import subprocess
-import time
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -15,7 +13,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from test_sim_session import ctbot_binary
-from test_slicer_igtl import free_port
+from test_slicer_igtl import free_port, wait_listening
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -28,6 +26,32 @@ SCRIPT = """# ctbot input script v1
 3.4   keyup deadman
 5.0   end
 """
+
+
+def listen(port: int, subprotocol: str):
+    """Connects, subscribes to every advertised channel and collects the messages until
+    the server closes: (channels by id, topic -> [(log time, message)])."""
+    received = {}
+    with connect(f"ws://127.0.0.1:{port}", subprotocols=[subprotocol], open_timeout=10, max_size=None) as ws:
+        assert ws.subprotocol == subprotocol
+        info = json.loads(ws.recv(timeout=10))
+        assert info["op"] == "serverInfo"
+        adv = json.loads(ws.recv(timeout=10))
+        assert adv["op"] == "advertise"
+        channels = {c["id"]: c for c in adv["channels"]}
+        subs = [{"id": 100 + cid, "channelId": cid} for cid in channels]
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        try:
+            while True:
+                m = ws.recv(timeout=60)
+                if isinstance(m, bytes):
+                    assert m[0] == 1  # messageData
+                    sub, t = struct.unpack("<IQ", m[1:13])
+                    topic = channels[sub - 100]["topic"]
+                    received.setdefault(topic, []).append((t, json.loads(m[13:])))
+        except ConnectionClosed:
+            pass  # the session ended
+    return channels, received
 
 
 def test_a_live_session_streams_the_recorded_channels(tmp_path):
@@ -53,38 +77,8 @@ def test_a_live_session_streams_the_recorded_channels(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    until = time.time() + 120
-    while True:
-        assert proc.poll() is None, proc.communicate()[1][-3000:]
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
-            break
-        except OSError:
-            assert time.time() < until, "the live view never listened"
-            time.sleep(0.05)
-    received = {}
-    with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"], open_timeout=10, max_size=None) as ws:
-        assert ws.subprotocol == "foxglove.websocket.v1"
-        info = json.loads(ws.recv(timeout=10))
-        assert info["op"] == "serverInfo"
-        adv = json.loads(ws.recv(timeout=10))
-        assert adv["op"] == "advertise"
-        channels = {c["id"]: c for c in adv["channels"]}
-        ws.send(
-            json.dumps(
-                {"op": "subscribe", "subscriptions": [{"id": 100 + cid, "channelId": cid} for cid in channels]}
-            )
-        )
-        try:
-            while True:
-                m = ws.recv(timeout=60)
-                if isinstance(m, bytes):
-                    assert m[0] == 1  # messageData
-                    sub, t = struct.unpack("<IQ", m[1:13])
-                    topic = channels[sub - 100]["topic"]
-                    received.setdefault(topic, []).append((t, json.loads(m[13:])))
-        except ConnectionClosed:
-            pass  # the session ended
+    wait_listening(proc, port)
+    channels, received = listen(port, "foxglove.websocket.v1")
     out_, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err[-3000:]
     assert f"Foxglove live view on ws://127.0.0.1:{port}" in err
@@ -117,3 +111,20 @@ def test_a_live_session_streams_the_recorded_channels(tmp_path):
     tip = received["/robot/tip_pose"][-1][1]
     assert set(tip) == {"timestamp", "frame_id", "pose"}
     assert set(tip["pose"]["position"]) == {"x", "y", "z"}
+
+    # A replay streams the whole file at its recorded pace to a client that connects.
+    port = free_port()
+    proc = subprocess.Popen(
+        [str(ctbot_binary()), "replay", str(mcap_file), "--live", f"127.0.0.1:{port}"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wait_listening(proc, port)
+    _, replayed = listen(port, "foxglove.sdk.v1")
+    out_, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    for topic, by_time in recorded.items():
+        n = sum(len(v) for v in by_time.values())
+        assert len(replayed.get(topic, [])) == n, topic

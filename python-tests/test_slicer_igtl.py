@@ -37,6 +37,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_listening(proc: subprocess.Popen, port: int, timeout: float = 120.0) -> None:
+    """Waits until the host process accepts connections on `port` (it fails if it exits)."""
+    until = time.time() + timeout
+    while True:
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            return
+        except OSError:
+            assert time.time() < until, f"nothing listened on port {port}"
+            time.sleep(0.05)
+
+
 def frame(type_name: str, device: str, body: bytes, version: int = 1, crc=None) -> bytes:
     c = CRC64(body) if crc is None else crc
     return HEADER.pack(version, type_name.encode(), device.encode(), 0, 0, len(body), c) + body
@@ -151,16 +164,7 @@ def host(tmp_path_factory):
         stderr=subprocess.PIPE,
         text=True,
     )
-    # The server is up once it accepts a connection.
-    until = time.time() + 120
-    while True:
-        assert proc.poll() is None, proc.communicate()[1][-3000:]
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
-            break
-        except OSError:
-            assert time.time() < until, "the OpenIGTLink server never listened"
-            time.sleep(0.2)
+    wait_listening(proc, port)
     yield port, proc
     if proc.poll() is None:
         proc.terminate()

@@ -294,6 +294,20 @@ impl Worker {
             let open = self.clients.iter().filter(|c| c.open).count();
             self.shared.clients.store(open as u64, Ordering::Relaxed);
         }
+        // Stopping: what was published still goes out (for up to a second).
+        while let Ok(m) = self.rx.try_recv() {
+            self.publish(m);
+        }
+        let until = std::time::Instant::now() + Duration::from_secs(1);
+        while std::time::Instant::now() < until
+            && self
+                .clients
+                .iter()
+                .any(|c| c.gone.is_none() && !c.wbuf.is_empty())
+        {
+            self.write();
+            std::thread::sleep(Duration::from_millis(1));
+        }
     }
 
     fn accept(&mut self) {
