@@ -5,17 +5,12 @@ messages it streams are the recorded ones."""
 
 import json
 import struct
-import subprocess
-from pathlib import Path
 
 from mcap.reader import make_reader
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from test_sim_session import ctbot_binary
-from test_slicer_igtl import free_port, wait_listening
-
-REPO = Path(__file__).resolve().parent.parent
+from test_slicer_igtl import free_port, start_ctbot, wait_listening
 
 SCRIPT = """# ctbot input script v1
 0.0   key arm
@@ -59,23 +54,8 @@ def test_a_live_session_streams_the_recorded_channels(tmp_path):
     script.write_text(SCRIPT)
     out = tmp_path / "rec"
     port = free_port()
-    proc = subprocess.Popen(
-        [
-            str(ctbot_binary()),
-            "teleop",
-            "--mode",
-            "sim",
-            "--input",
-            f"script:{script}",
-            "--out",
-            str(out),
-            "--live",
-            f"127.0.0.1:{port}",
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    proc = start_ctbot(
+        "teleop", "--mode", "sim", "--input", f"script:{script}", "--out", str(out), "--live", f"127.0.0.1:{port}"
     )
     wait_listening(proc, port)
     channels, received = listen(port, "foxglove.websocket.v1")
@@ -114,13 +94,7 @@ def test_a_live_session_streams_the_recorded_channels(tmp_path):
 
     # A replay streams the whole file at its recorded pace to a client that connects.
     port = free_port()
-    proc = subprocess.Popen(
-        [str(ctbot_binary()), "replay", str(mcap_file), "--live", f"127.0.0.1:{port}"],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start_ctbot("replay", str(mcap_file), "--live", f"127.0.0.1:{port}")
     wait_listening(proc, port)
     _, replayed = listen(port, "foxglove.sdk.v1")
     out_, err = proc.communicate(timeout=120)

@@ -37,6 +37,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_ctbot(*args: str) -> subprocess.Popen:
+    """Starts the host binary with `args`; its output is kept for the checks."""
+    return subprocess.Popen(
+        [str(ctbot_binary()), *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
 def wait_listening(proc: subprocess.Popen, port: int, timeout: float = 120.0) -> None:
     """Waits until the host process accepts connections on `port` (it fails if it exits)."""
     until = time.time() + timeout
@@ -145,24 +152,17 @@ def host(tmp_path_factory):
     script = d / "idle.txt"
     script.write_text("# ctbot input script v1\n0.0 motion 0 0 0 0 0 0\n")
     port = free_port()
-    proc = subprocess.Popen(
-        [
-            str(ctbot_binary()),
-            "teleop",
-            "--mode",
-            "sim",
-            "--input",
-            f"script:{script}",
-            "--no-record",
-            "--duration",
-            "400",
-            "--igtl",
-            f"127.0.0.1:{port}",
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    proc = start_ctbot(
+        "teleop",
+        "--mode",
+        "sim",
+        "--input",
+        f"script:{script}",
+        "--no-record",
+        "--duration",
+        "400",
+        "--igtl",
+        f"127.0.0.1:{port}",
     )
     wait_listening(proc, port)
     yield port, proc

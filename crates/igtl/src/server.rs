@@ -11,12 +11,12 @@
 //! [`ServerOptions::max_pending_bytes`] does not read: it is dropped, never waited for.
 
 use crate::codec::{self, Body, DecodeError, DeviceName, Message, StatusCode, Timestamp};
-use std::io::{self, Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use nonblock::{Conn, Queued};
+use std::io::{self, Write};
+use std::net::{SocketAddr, TcpListener, ToSocketAddrs};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
-use std::thread::JoinHandle;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::time::Duration;
 
 /// A client's number (in connection order, from 1).
@@ -85,7 +85,6 @@ pub struct Stats {
 
 #[derive(Default)]
 struct Shared {
-    stop: AtomicBool,
     clients: AtomicU64,
     stuck: AtomicU64,
     dropped_out: AtomicU64,
@@ -99,41 +98,37 @@ pub struct Server {
     events: Receiver<Event>,
     out: SyncSender<(Target, Message)>,
     shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    _thread: nonblock::Thread,
 }
 
 impl Server {
     /// Binds `addr` and starts the thread.
     pub fn start(addr: impl ToSocketAddrs, opts: ServerOptions) -> io::Result<Self> {
-        let listener = TcpListener::bind(addr)?;
-        listener.set_nonblocking(true)?;
-        let addr = listener.local_addr()?;
+        let (listener, addr) = nonblock::listen(addr)?;
         let (ev_tx, events) = sync_channel(opts.queue);
         let (out, out_rx) = sync_channel(opts.queue);
         let shared = Arc::new(Shared::default());
         let sh = shared.clone();
-        let thread = std::thread::Builder::new()
-            .name("igtl-server".into())
-            .spawn(move || {
-                Worker {
-                    listener,
-                    opts,
-                    events: ev_tx,
-                    out: out_rx,
-                    shared: sh,
-                    clients: Vec::new(),
-                    next_id: 1,
-                    scratch: Vec::new(),
-                    rtmp: vec![0u8; 64 * 1024],
-                }
-                .run()
-            })?;
+        let thread = nonblock::Thread::spawn("igtl-server", move |stop| {
+            let poll = opts.poll;
+            let mut w = Worker {
+                listener,
+                opts,
+                events: ev_tx,
+                shared: sh,
+                clients: Vec::new(),
+                next_id: 1,
+                scratch: Vec::new(),
+                rtmp: vec![0u8; 64 * 1024],
+            };
+            nonblock::serve(&mut w, &out_rx, poll, stop);
+        })?;
         Ok(Self {
             addr,
             events,
             out,
             shared,
-            thread: Some(thread),
+            _thread: thread,
         })
     }
 
@@ -171,28 +166,15 @@ impl Server {
     }
 }
 
-impl Drop for Server {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
 struct Client {
     id: ClientId,
-    stream: TcpStream,
-    rbuf: Vec<u8>,
-    wbuf: Vec<u8>,
-    gone: Option<String>,
+    conn: Conn,
 }
 
 struct Worker {
     listener: TcpListener,
     opts: ServerOptions,
     events: SyncSender<Event>,
-    out: Receiver<(Target, Message)>,
     shared: Arc<Shared>,
     clients: Vec<Client>,
     next_id: ClientId,
@@ -215,25 +197,10 @@ impl Worker {
             self.shared.dropped_in.fetch_add(1, Ordering::Relaxed);
         }
     }
+}
 
-    fn run(mut self) {
-        while !self.shared.stop.load(Ordering::Relaxed) {
-            self.accept();
-            match self.out.recv_timeout(self.opts.poll) {
-                Ok(first) => {
-                    self.queue(first);
-                    while let Ok(m) = self.out.try_recv() {
-                        self.queue(m);
-                    }
-                }
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => break,
-            }
-            self.write();
-            self.read();
-            self.reap();
-        }
-    }
+impl nonblock::Rounds for Worker {
+    type Item = (Target, Message);
 
     fn accept(&mut self) {
         loop {
@@ -250,19 +217,12 @@ impl Worker {
                         let _ = s.set_nonblocking(true).and_then(|_| s.write(&b));
                         continue;
                     }
-                    if s.set_nonblocking(true).is_err() {
+                    let Ok(conn) = Conn::new(s) else {
                         continue;
-                    }
-                    let _ = s.set_nodelay(true);
+                    };
                     let id = self.next_id;
                     self.next_id += 1;
-                    self.clients.push(Client {
-                        id,
-                        stream: s,
-                        rbuf: Vec::new(),
-                        wbuf: Vec::new(),
-                        gone: None,
-                    });
+                    self.clients.push(Client { id, conn });
                     self.shared
                         .clients
                         .store(self.clients.len() as u64, Ordering::Relaxed);
@@ -273,23 +233,31 @@ impl Worker {
         }
     }
 
-    fn push(&mut self, idx: usize, bytes_from: usize) {
-        let n = self.scratch.len() - bytes_from;
-        let max = self.opts.max_pending_bytes;
-        let c = &mut self.clients[idx];
-        if c.gone.is_some() {
-            return;
+    fn item(&mut self, m: (Target, Message)) {
+        self.queue(m);
+    }
+
+    fn io(&mut self) {
+        self.write();
+        self.read();
+        self.reap();
+    }
+}
+
+impl Worker {
+    fn push(&mut self, idx: usize) {
+        match self.clients[idx]
+            .conn
+            .queue(&self.scratch, self.opts.max_pending_bytes)
+        {
+            Queued::Yes => {
+                self.shared.sent.fetch_add(1, Ordering::Relaxed);
+            }
+            Queued::Stuck => {
+                self.shared.stuck.fetch_add(1, Ordering::Relaxed);
+            }
+            Queued::Gone => {}
         }
-        if c.wbuf.len() + n > max {
-            c.gone = Some(format!(
-                "dropped: not reading ({} bytes unsent)",
-                c.wbuf.len() + n
-            ));
-            self.shared.stuck.fetch_add(1, Ordering::Relaxed);
-            return;
-        }
-        c.wbuf.extend_from_slice(&self.scratch[bytes_from..]);
-        self.shared.sent.fetch_add(1, Ordering::Relaxed);
     }
 
     fn queue(&mut self, (to, m): (Target, Message)) {
@@ -297,42 +265,21 @@ impl Worker {
         codec::encode(&m, &mut self.scratch);
         for i in 0..self.clients.len() {
             if to == Target::All || to == Target::Client(self.clients[i].id) {
-                self.push(i, 0);
+                self.push(i);
             }
         }
     }
 
     fn write(&mut self) {
+        let now = std::time::Instant::now();
         for c in &mut self.clients {
-            let mut done = 0;
-            while done < c.wbuf.len() && c.gone.is_none() {
-                match c.stream.write(&c.wbuf[done..]) {
-                    Ok(0) => c.gone = Some("closed".into()),
-                    Ok(n) => done += n,
-                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-                    Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-                    Err(e) => c.gone = Some(format!("write: {e}")),
-                }
-            }
-            c.wbuf.drain(..done);
+            c.conn.flush(now, None);
         }
     }
 
     fn read(&mut self) {
         for i in 0..self.clients.len() {
-            loop {
-                let c = &mut self.clients[i];
-                if c.gone.is_some() {
-                    break;
-                }
-                match c.stream.read(&mut self.rtmp) {
-                    Ok(0) => c.gone = Some("closed by the client".into()),
-                    Ok(n) => c.rbuf.extend_from_slice(&self.rtmp[..n]),
-                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-                    Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-                    Err(e) => c.gone = Some(format!("read: {e}")),
-                }
-            }
+            self.clients[i].conn.fill(&mut self.rtmp);
             self.parse(i);
         }
     }
@@ -341,7 +288,7 @@ impl Worker {
         let mut pos = 0;
         let id = self.clients[i].id;
         loop {
-            let r = codec::decode(&self.clients[i].rbuf[pos..]);
+            let r = codec::decode(&self.clients[i].conn.rbuf[pos..]);
             match r {
                 Ok(None) => break,
                 Ok(Some((m, used))) => {
@@ -351,13 +298,14 @@ impl Worker {
                 Err((e, used)) => {
                     self.scratch.clear();
                     codec::encode(&error_status(&e), &mut self.scratch);
-                    self.push(i, 0);
+                    self.push(i);
                     self.event(Event::Malformed(id, e.clone()));
                     if used == 0 {
-                        let c = &mut self.clients[i];
-                        // Flush the STATUS before closing: the stream cannot be resynchronised.
-                        let _ = c.stream.write(&c.wbuf);
-                        c.gone = Some(format!("dropped: {e}"));
+                        let c = &mut self.clients[i].conn;
+                        // The STATUS goes out before closing: the stream cannot be
+                        // resynchronised.
+                        c.finish(&[]);
+                        c.close(format!("dropped: {e}"));
                         pos = c.rbuf.len();
                         break;
                     }
@@ -365,16 +313,16 @@ impl Worker {
                 }
             }
         }
-        self.clients[i].rbuf.drain(..pos);
+        self.clients[i].conn.rbuf.drain(..pos);
     }
 
     fn reap(&mut self) {
         let mut gone = Vec::new();
         let mut k = 0;
         while k < self.clients.len() {
-            if let Some(why) = self.clients[k].gone.take() {
+            if let Some(why) = self.clients[k].conn.take_gone() {
                 let c = self.clients.swap_remove(k);
-                let _ = c.stream.shutdown(std::net::Shutdown::Both);
+                c.conn.shutdown();
                 gone.push((c.id, why));
             } else {
                 k += 1;

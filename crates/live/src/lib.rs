@@ -16,13 +16,13 @@
 
 pub mod ws;
 
+use nonblock::{Conn, Queued};
 use serde_json::{Value, json};
-use std::io::{self, Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::io::{self, Write};
+use std::net::{SocketAddr, TcpListener, ToSocketAddrs};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
-use std::thread::JoinHandle;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::time::Duration;
 
 /// The subprotocols the server speaks, preferred first.
@@ -90,7 +90,6 @@ pub struct LiveStats {
 
 #[derive(Default)]
 struct Shared {
-    stop: AtomicBool,
     clients: AtomicU64,
     stuck: AtomicU64,
     dropped: AtomicU64,
@@ -103,7 +102,7 @@ pub struct LiveServer {
     tx: SyncSender<(usize, u64, Vec<u8>)>,
     channels: usize,
     shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    _thread: nonblock::Thread,
 }
 
 impl LiveServer {
@@ -113,45 +112,40 @@ impl LiveServer {
         channels: Vec<Channel>,
         opts: LiveOptions,
     ) -> io::Result<Self> {
-        let listener = TcpListener::bind(addr)?;
-        listener.set_nonblocking(true)?;
-        let addr = listener.local_addr()?;
+        let (listener, addr) = nonblock::listen(addr)?;
         let (tx, rx) = sync_channel(opts.queue);
         let shared = Arc::new(Shared::default());
         let sh = shared.clone();
         let n = channels.len();
-        let thread = std::thread::Builder::new()
-            .name("foxglove-live".into())
-            .spawn(move || {
-                let latched = opts.latched.iter().map(|&i| (i, None, None)).collect();
-                Worker {
-                    listener,
-                    advertise: advertise(&channels),
-                    server_info: json!({
-                        "op": "serverInfo",
-                        "name": opts.name,
-                        "capabilities": [],
-                        "supportedEncodings": [],
-                        "metadata": {},
-                    })
-                    .to_string(),
-                    channels: n,
-                    opts,
-                    rx,
-                    shared: sh,
-                    clients: Vec::new(),
-                    scratch: Vec::new(),
-                    rtmp: vec![0u8; 16 * 1024],
-                    latched,
-                }
-                .run()
-            })?;
+        let thread = nonblock::Thread::spawn("foxglove-live", move |stop| {
+            let latched = opts.latched.iter().map(|&i| (i, None, None)).collect();
+            Worker {
+                listener,
+                advertise: advertise(&channels),
+                server_info: json!({
+                    "op": "serverInfo",
+                    "name": opts.name,
+                    "capabilities": [],
+                    "supportedEncodings": [],
+                    "metadata": {},
+                })
+                .to_string(),
+                channels: n,
+                opts,
+                shared: sh,
+                clients: Vec::new(),
+                scratch: Vec::new(),
+                rtmp: vec![0u8; 16 * 1024],
+                latched,
+            }
+            .run(rx, stop)
+        })?;
         Ok(Self {
             addr,
             tx,
             channels: n,
             shared,
-            thread: Some(thread),
+            _thread: thread,
         })
     }
 
@@ -187,15 +181,6 @@ impl LiveServer {
     }
 }
 
-impl Drop for LiveServer {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
 fn advertise(channels: &[Channel]) -> String {
     let list: Vec<Value> = channels
         .iter()
@@ -215,15 +200,10 @@ fn advertise(channels: &[Channel]) -> String {
 }
 
 struct Client {
-    stream: TcpStream,
-    rbuf: Vec<u8>,
-    wbuf: Vec<u8>,
+    conn: Conn,
     open: bool,
     /// (subscription id, channel index)
     subs: Vec<(u32, usize)>,
-    gone: Option<String>,
-    /// Since when the client has had unsent bytes without taking any.
-    waiting_since: Option<std::time::Instant>,
 }
 
 struct Worker {
@@ -232,7 +212,6 @@ struct Worker {
     server_info: String,
     channels: usize,
     opts: LiveOptions,
-    rx: Receiver<(usize, u64, Vec<u8>)>,
     shared: Arc<Shared>,
     clients: Vec<Client>,
     scratch: Vec<u8>,
@@ -255,16 +234,14 @@ fn message_data(sub: u32, t: u64, data: &[u8], out: &mut Vec<u8>) {
 
 impl Client {
     fn queue(&mut self, bytes: &[u8], max: usize, stuck: &AtomicU64) -> bool {
-        if self.gone.is_some() {
-            return false;
+        match self.conn.queue(bytes, max) {
+            Queued::Yes => true,
+            Queued::Stuck => {
+                stuck.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+            Queued::Gone => false,
         }
-        if self.wbuf.len() + bytes.len() > max {
-            self.gone = Some(format!("not reading ({} bytes unsent)", self.wbuf.len()));
-            stuck.fetch_add(1, Ordering::Relaxed);
-            return false;
-        }
-        self.wbuf.extend_from_slice(bytes);
-        true
     }
 
     fn text(&mut self, s: &str, max: usize, stuck: &AtomicU64) {
@@ -275,27 +252,11 @@ impl Client {
 }
 
 impl Worker {
-    fn run(mut self) {
-        while !self.shared.stop.load(Ordering::Relaxed) {
-            self.accept();
-            match self.rx.recv_timeout(self.opts.poll) {
-                Ok(first) => {
-                    self.publish(first);
-                    while let Ok(m) = self.rx.try_recv() {
-                        self.publish(m);
-                    }
-                }
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => break,
-            }
-            self.write();
-            self.read();
-            self.clients.retain(|c| c.gone.is_none());
-            let open = self.clients.iter().filter(|c| c.open).count();
-            self.shared.clients.store(open as u64, Ordering::Relaxed);
-        }
+    fn run(mut self, rx: Receiver<(usize, u64, Vec<u8>)>, stop: &AtomicBool) {
+        let poll = self.opts.poll;
+        nonblock::serve(&mut self, &rx, poll, stop);
         // Stopping: what was published still goes out (for up to a second).
-        while let Ok(m) = self.rx.try_recv() {
+        while let Ok(m) = rx.try_recv() {
             self.publish(m);
         }
         let until = std::time::Instant::now() + Duration::from_secs(1);
@@ -303,12 +264,16 @@ impl Worker {
             && self
                 .clients
                 .iter()
-                .any(|c| c.gone.is_none() && !c.wbuf.is_empty())
+                .any(|c| c.conn.gone().is_none() && c.conn.pending() > 0)
         {
             self.write();
             std::thread::sleep(Duration::from_millis(1));
         }
     }
+}
+
+impl nonblock::Rounds for Worker {
+    type Item = (usize, u64, Vec<u8>);
 
     fn accept(&mut self) {
         while let Ok((mut s, _)) = self.listener.accept() {
@@ -316,22 +281,30 @@ impl Worker {
                 let _ = s.write(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\n\r\n");
                 continue;
             }
-            if s.set_nonblocking(true).is_err() {
-                continue;
+            if let Ok(conn) = Conn::new(s) {
+                self.clients.push(Client {
+                    conn,
+                    open: false,
+                    subs: Vec::new(),
+                });
             }
-            let _ = s.set_nodelay(true);
-            self.clients.push(Client {
-                stream: s,
-                rbuf: Vec::new(),
-                wbuf: Vec::new(),
-                open: false,
-                subs: Vec::new(),
-                gone: None,
-                waiting_since: None,
-            });
         }
     }
 
+    fn item(&mut self, m: (usize, u64, Vec<u8>)) {
+        self.publish(m);
+    }
+
+    fn io(&mut self) {
+        self.write();
+        self.read();
+        self.clients.retain(|c| c.conn.gone().is_none());
+        let open = self.clients.iter().filter(|c| c.open).count();
+        self.shared.clients.store(open as u64, Ordering::Relaxed);
+    }
+}
+
+impl Worker {
     fn publish(&mut self, (index, t, data): (usize, u64, Vec<u8>)) {
         let max = self.opts.max_pending_bytes;
         if let Some(l) = self.latched.iter_mut().find(|l| l.0 == index) {
@@ -359,26 +332,8 @@ impl Worker {
     fn write(&mut self) {
         let now = std::time::Instant::now();
         for c in &mut self.clients {
-            let mut done = 0;
-            while done < c.wbuf.len() && c.gone.is_none() {
-                match c.stream.write(&c.wbuf[done..]) {
-                    Ok(0) => c.gone = Some("closed".into()),
-                    Ok(n) => done += n,
-                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-                    Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-                    Err(e) => c.gone = Some(format!("write: {e}")),
-                }
-            }
-            c.wbuf.drain(..done);
-            if done > 0 || c.wbuf.is_empty() {
-                c.waiting_since = None;
-            } else if let Some(since) = c.waiting_since {
-                if now - since > self.opts.stall && c.gone.is_none() {
-                    c.gone = Some(format!("not reading ({} bytes unsent)", c.wbuf.len()));
-                    self.shared.stuck.fetch_add(1, Ordering::Relaxed);
-                }
-            } else {
-                c.waiting_since = Some(now);
+            if c.conn.flush(now, Some(self.opts.stall)) {
+                self.shared.stuck.fetch_add(1, Ordering::Relaxed);
             }
         }
     }
@@ -386,24 +341,17 @@ impl Worker {
     fn read(&mut self) {
         let max = self.opts.max_pending_bytes;
         for c in &mut self.clients {
-            while c.gone.is_none() {
-                match c.stream.read(&mut self.rtmp) {
-                    Ok(0) => c.gone = Some("closed by the client".into()),
-                    Ok(n) => c.rbuf.extend_from_slice(&self.rtmp[..n]),
-                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-                    Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-                    Err(e) => c.gone = Some(format!("read: {e}")),
-                }
-            }
+            c.conn.fill(&mut self.rtmp);
             if !c.open {
-                let Some(end) = c.rbuf.windows(4).position(|w| w == b"\r\n\r\n") else {
-                    if c.rbuf.len() > MAX_HANDSHAKE {
-                        c.gone = Some("handshake too large".into());
+                let rbuf = &mut c.conn.rbuf;
+                let Some(end) = rbuf.windows(4).position(|w| w == b"\r\n\r\n") else {
+                    if rbuf.len() > MAX_HANDSHAKE {
+                        c.conn.close("handshake too large");
                     }
                     continue;
                 };
-                let req = String::from_utf8_lossy(&c.rbuf[..end]).into_owned();
-                c.rbuf.drain(..end + 4);
+                let req = String::from_utf8_lossy(&rbuf[..end]).into_owned();
+                rbuf.drain(..end + 4);
                 match ws::handshake(&req, &PROTOCOLS) {
                     Ok((resp, _)) => {
                         c.queue(resp.as_bytes(), max, &self.shared.stuck);
@@ -412,14 +360,14 @@ impl Worker {
                         c.text(&self.advertise, max, &self.shared.stuck);
                     }
                     Err(resp) => {
-                        let _ = c.stream.write(resp.as_bytes());
-                        c.gone = Some("not a Foxglove WebSocket client".into());
+                        c.conn.finish(resp.as_bytes());
+                        c.conn.close("not a Foxglove WebSocket client");
                     }
                 }
             }
             let mut pos = 0;
-            while c.gone.is_none() {
-                match ws::parse(&c.rbuf[pos..]) {
+            while c.conn.gone().is_none() {
+                match ws::parse(&c.conn.rbuf[pos..]) {
                     Ok(None) => break,
                     Ok(Some((f, used))) => {
                         pos += used;
@@ -449,16 +397,17 @@ impl Worker {
                             ws::op::CLOSE => {
                                 let mut b = Vec::new();
                                 ws::frame(ws::op::CLOSE, &[], &mut b);
-                                let _ = c.stream.write(&b);
-                                c.gone = Some("closed by the client".into());
+                                c.conn.finish(&b);
+                                c.conn.close("closed by the client");
                             }
                             _ => {}
                         }
                     }
-                    Err(why) => c.gone = Some(why.into()),
+                    Err(why) => c.conn.close(why),
                 }
             }
-            c.rbuf.drain(..pos.min(c.rbuf.len()));
+            let n = pos.min(c.conn.rbuf.len());
+            c.conn.rbuf.drain(..n);
         }
     }
 }

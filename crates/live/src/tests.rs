@@ -1,6 +1,8 @@
 //! Server tests with a hand-written client.
 
 use super::*;
+use std::io::Read;
+use std::net::TcpStream;
 use std::time::Instant;
 
 fn masked(opcode: u8, payload: &[u8]) -> Vec<u8> {
