@@ -8,7 +8,8 @@
 //! write buffer of every client it goes to, writes what the sockets take, reads and
 //! decodes what arrives, and answers a malformed message with a STATUS error itself (so
 //! the owner only ever sees well-formed messages). A client whose unsent bytes exceed
-//! [`ServerOptions::max_pending_bytes`] does not read: it is dropped, never waited for.
+//! [`ServerOptions::max_pending_bytes`], or that took none of them for
+//! [`ServerOptions::stall`], does not read: it is dropped, never waited for.
 
 use crate::codec::{self, Body, DecodeError, DeviceName, Message, StatusCode, Timestamp};
 use nonblock::{Conn, Queued};
@@ -29,6 +30,8 @@ pub struct ServerOptions {
     pub max_clients: usize,
     /// Unsent bytes after which a client is dropped (it does not read).
     pub max_pending_bytes: usize,
+    /// How long a client may have unsent bytes without taking any before it is dropped.
+    pub stall: Duration,
     /// Capacity of each of the two queues (messages).
     pub queue: usize,
     /// How long the thread waits for an outgoing message before it looks at the sockets.
@@ -40,6 +43,7 @@ impl Default for ServerOptions {
         Self {
             max_clients: 4,
             max_pending_bytes: 256 * 1024,
+            stall: Duration::from_secs(2),
             queue: 512,
             poll: Duration::from_micros(500),
         }
@@ -273,7 +277,9 @@ impl Worker {
     fn write(&mut self) {
         let now = std::time::Instant::now();
         for c in &mut self.clients {
-            c.conn.flush(now, None);
+            if c.conn.flush(now, Some(self.opts.stall)) {
+                self.shared.stuck.fetch_add(1, Ordering::Relaxed);
+            }
         }
     }
 
