@@ -171,6 +171,8 @@ def host(tmp_path_factory):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err[-3000:]
     assert f"OpenIGTLink server on 127.0.0.1:{port}" in err
+    # The client that never read was dropped, not waited for.
+    assert "OpenIGTLink: 1 client(s) dropped because they did not read" in err, err[-2000:]
 
 
 @pytest.fixture(scope="module")
@@ -195,6 +197,12 @@ def test_the_slicer_workflow_in_sim(host, scene_base):
     stuck = socket.socket()
     stuck.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     stuck.connect(("127.0.0.1", port))
+    # ... and floods the host with malformed messages, each answered with a STATUS error it
+    # never reads, so its unsent answers pile up and it is dropped.
+    try:
+        stuck.sendall(frame("STRING", "CMD_X", string_body("STOP"), crc=1) * 40000)
+    except OSError:
+        pass  # dropped while sending
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
     try:
         # Before any command: the robot state and the stream in the robot frame.
