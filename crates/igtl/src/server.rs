@@ -55,10 +55,9 @@ impl Default for ServerOptions {
 pub enum Event {
     /// A client connected.
     Connected(ClientId, SocketAddr),
-    /// A well-formed message from a client.
+    /// A well-formed message from a client (malformed ones are answered by the server
+    /// thread and counted in [`Stats::malformed`]).
     Message(ClientId, Message),
-    /// A malformed message from a client (it was answered with a STATUS error).
-    Malformed(ClientId, DecodeError),
     /// A client left or was dropped, and why.
     Dropped(ClientId, String),
 }
@@ -85,6 +84,8 @@ pub struct Stats {
     pub dropped_incoming: u64,
     /// Messages written to clients' buffers.
     pub sent: u64,
+    /// Malformed messages received (each answered with a STATUS error).
+    pub malformed: u64,
 }
 
 #[derive(Default)]
@@ -94,6 +95,7 @@ struct Shared {
     dropped_out: AtomicU64,
     dropped_in: AtomicU64,
     sent: AtomicU64,
+    malformed: AtomicU64,
 }
 
 /// A running server; dropping it stops the thread and closes every socket.
@@ -166,6 +168,7 @@ impl Server {
             dropped_outgoing: s.dropped_out.load(Ordering::Relaxed),
             dropped_incoming: s.dropped_in.load(Ordering::Relaxed),
             sent: s.sent.load(Ordering::Relaxed),
+            malformed: s.malformed.load(Ordering::Relaxed),
         }
     }
 }
@@ -305,7 +308,9 @@ impl Worker {
                     self.scratch.clear();
                     codec::encode(&error_status(&e), &mut self.scratch);
                     self.push(i);
-                    self.event(Event::Malformed(id, e.clone()));
+                    // Counted, not queued: a client flooding malformed messages must not
+                    // crowd the well-formed messages of the others out of the queue.
+                    self.shared.malformed.fetch_add(1, Ordering::Relaxed);
                     if used == 0 {
                         let c = &mut self.clients[i].conn;
                         // The STATUS goes out before closing: the stream cannot be

@@ -267,7 +267,7 @@ impl Driver for SlicerDriver<'_> {
                 }
                 // A new client gets the robot state at once.
                 Some(Event::Connected(..)) => self.last_state = None,
-                Some(Event::Malformed(..) | Event::Dropped(..)) => {}
+                Some(Event::Dropped(..)) => {}
                 None => break,
             }
         }
