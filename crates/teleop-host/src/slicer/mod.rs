@@ -322,3 +322,142 @@ impl Driver for SlicerDriver<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::teleop::MotionStatus;
+    use collision::PatientConfig;
+    use collision::scene::SceneConfig;
+    use std::io::{Read, Write};
+    use std::time::{Duration, Instant};
+
+    /// An operator who pushes the puck, inserts and has a joint goal every cycle.
+    struct Pushy;
+
+    impl Driver for Pushy {
+        fn poll(&mut self, v: &View, ev: &mut Vec<InputEvent>) -> Result<InputReading, InputError> {
+            ev.push(InputEvent::Motion {
+                axes: [0.5; 6],
+                period_ms: Some(3),
+            });
+            ev.push(InputEvent::KeyDown(KeyAction::Insert));
+            ev.push(InputEvent::KeyDown(KeyAction::Deadman));
+            Ok(InputReading {
+                axes: [0.5; 6],
+                buttons: 0,
+                t: v.t,
+                connected: true,
+            })
+        }
+        fn finished(&self, _: &View) -> bool {
+            false
+        }
+        fn name(&self) -> String {
+            "pushy".into()
+        }
+        fn joint_goal(&mut self, _: &View) -> Option<JointVector> {
+            Some(JointVector::repeat(0.01))
+        }
+    }
+
+    fn view(t: f64) -> View {
+        View {
+            t,
+            q_cmd: JointVector::zeros(),
+            q_meas: Some(JointVector::zeros()),
+            armed: true,
+            status: MotionStatus::Idle,
+            depth: None,
+            gamma: 0.5,
+            board: None,
+        }
+    }
+
+    #[test]
+    fn slicer_commands_become_loop_inputs_and_withhold_the_operators_motion() {
+        let cfg = SceneConfig {
+            patient: PatientConfig::None,
+            ..SceneConfig::default()
+        };
+        let scene = Arc::new(Scene::new(&cfg).expect("scene"));
+        let model = RobotModel::new(kinematics::ModelParams::default()).expect("model");
+        let mut inner = Pushy;
+        let mut d =
+            SlicerDriver::start(&mut inner, scene, model, SlicerOptions::new("127.0.0.1:0"))
+                .expect("server");
+        // Before any command the operator drives.
+        let mut ev = Vec::new();
+        let r = d.poll(&view(0.0), &mut ev).expect("poll");
+        assert_eq!(r.axes, [0.5; 6]);
+        assert!(ev.contains(&InputEvent::KeyDown(KeyAction::Insert)));
+        assert_eq!(d.joint_goal(&view(0.0)), Some(JointVector::repeat(0.01)));
+        // Slicer sends EMERGENCY.
+        let mut c = std::net::TcpStream::connect(d.local_addr()).expect("connect");
+        let mut b = Vec::new();
+        igtl::codec::encode(
+            &Message {
+                device: DeviceName::new("CMD_1"),
+                timestamp: Timestamp::default(),
+                body: Body::string("EMERGENCY"),
+            },
+            &mut b,
+        );
+        c.write_all(&b).expect("send");
+        let until = Instant::now() + Duration::from_secs(10);
+        let mut k = 1;
+        let mut injected = Vec::new();
+        while d.workflow().phase() != Phase::Emergency {
+            assert!(Instant::now() < until, "the command never arrived");
+            std::thread::sleep(Duration::from_millis(2));
+            injected.clear();
+            d.poll(&view(k as f64 * 0.0025), &mut injected)
+                .expect("poll");
+            k += 1;
+        }
+        // The stop key went to the guard in that cycle.
+        assert!(injected.contains(&InputEvent::KeyDown(KeyAction::Stop)));
+        // From now on the operator's motion, insertion and joint goal are withheld; the
+        // deadman and stop keys pass.
+        let mut ev = Vec::new();
+        let r = d.poll(&view(1.0), &mut ev).expect("poll");
+        assert_eq!(r.axes, [0.0; 6]);
+        assert!(
+            ev.iter()
+                .all(|e| !matches!(e, InputEvent::KeyDown(KeyAction::Insert)))
+        );
+        assert!(ev.contains(&InputEvent::Motion {
+            axes: [0.0; 6],
+            period_ms: Some(3)
+        }));
+        assert!(ev.contains(&InputEvent::KeyDown(KeyAction::Deadman)));
+        assert_eq!(d.joint_goal(&view(1.0)), None);
+        // Slicer got the acknowledgement, the STATUS and the stream.
+        c.set_read_timeout(Some(Duration::from_secs(10)))
+            .expect("timeout");
+        let mut got = Vec::new();
+        let mut buf = Vec::new();
+        let mut tmp = [0u8; 4096];
+        let until = Instant::now() + Duration::from_secs(10);
+        while !(got.contains(&"ACK_1".to_string())
+            && got.contains(&"EMERGENCY".to_string())
+            && got.contains(&"NeedleTip".to_string()))
+        {
+            assert!(Instant::now() < until, "got only {got:?}");
+            d.poll(&view(k as f64 * 0.0025), &mut Vec::new())
+                .expect("poll");
+            k += 1;
+            c.set_nonblocking(true).expect("nonblocking");
+            if let Ok(n) = c.read(&mut tmp) {
+                buf.extend_from_slice(&tmp[..n]);
+            }
+            let mut pos = 0;
+            while let Ok(Some((m, used))) = igtl::codec::decode(&buf[pos..]) {
+                pos += used;
+                got.push(m.device.as_str().into_owned());
+            }
+            buf.drain(..pos);
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}
