@@ -12,7 +12,8 @@
 //! - [`teleop`]: the loop law; [`gate`]: the collision scene as its gate; [`cycle`]: one
 //!   host cycle as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
 //!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay).
-//! - [`slicer`]: 3D Slicer over OpenIGTLink (`--igtl`): the workflow and the pose stream.
+//! - [`slicer`]: 3D Slicer over OpenIGTLink (`--igtl`): the workflow and the pose stream;
+//!   [`serve`]: the servers of a session (Slicer, the live Foxglove view).
 //!
 //! See `docs/TELEOP.md`.
 
@@ -28,6 +29,7 @@ pub mod link;
 pub mod logger;
 pub mod recording;
 pub mod scene_view;
+pub mod serve;
 pub mod session;
 pub mod settings;
 pub mod slicer;
