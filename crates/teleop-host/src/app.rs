@@ -8,7 +8,8 @@ use crate::gate::SceneGate;
 use crate::input::guard::{DeadmanSource, InputGuard};
 use crate::link::LinkOptions;
 use crate::recording::{JointState, RecordError, SessionInfo, TeleopCycle, read_recording, topic};
-use crate::session::{self, Mode, SessionOptions, SessionReport};
+pub use crate::serve::{DEFAULT_LIVE_ADDRESS, Serve, run_session, start_live, stream_recording};
+use crate::session::{Mode, SessionOptions, SessionReport};
 use crate::settings::Settings;
 use crate::teleop::{CycleInput, Teleop};
 use collision::scene::{Scene, SceneError};
@@ -53,6 +54,9 @@ pub enum AppError {
         /// What went wrong.
         message: String,
     },
+    /// A server of the session (OpenIGTLink, live view) did not start.
+    #[error("{0}")]
+    Serve(String),
 }
 
 /// The robot model of a configuration.
@@ -141,6 +145,7 @@ pub fn session_options(
         stop: run.stop,
         joint_speed: settings.joint_speed,
         ct_registration: None,
+        live: None,
     }
 }
 
@@ -174,6 +179,17 @@ pub fn run_demo(
     print_status: bool,
     stop: Arc<AtomicBool>,
 ) -> Result<DemoOutcome, AppError> {
+    run_demo_serving(cfg, record, print_status, stop, &Serve::default())
+}
+
+/// [`run_demo`] with the servers of `serve` (Slicer can watch, stop and take over).
+pub fn run_demo_serving(
+    cfg: &Config,
+    record: Option<PathBuf>,
+    print_status: bool,
+    stop: Arc<AtomicBool>,
+    serve: &Serve,
+) -> Result<DemoOutcome, AppError> {
     let t0 = std::time::Instant::now();
     let settings = settings(cfg)?;
     let scene = build_scene(cfg)?;
@@ -193,6 +209,7 @@ pub fn run_demo(
             print_status,
             stop,
             ct_registration: None,
+            serve: serve.clone(),
             t0,
         },
     )
@@ -208,6 +225,8 @@ pub struct DemoRun {
     pub stop: Arc<AtomicBool>,
     /// The CT scan's placement, recorded in CT sessions.
     pub ct_registration: Option<crate::recording::CtRegistration>,
+    /// The servers of the session (Slicer, the live view).
+    pub serve: Serve,
     /// When the set-up (scene, planning) started.
     pub t0: std::time::Instant,
 }
@@ -231,7 +250,7 @@ pub fn fly(
     let link = settings.link_options(board.local_addr().to_string(), key);
     let mut opts = session_options(
         settings,
-        scene,
+        scene.clone(),
         link,
         SessionRun {
             mode: Mode::Sim,
@@ -243,7 +262,7 @@ pub fn fly(
         },
     );
     opts.ct_registration = run.ct_registration;
-    let session = session::run(opts, &mut pilot, InputGuard::new(gcfg))?;
+    let session = run_session(opts, &mut pilot, InputGuard::new(gcfg), scene, &run.serve)?;
     drop(board);
     Ok(DemoOutcome {
         plan,

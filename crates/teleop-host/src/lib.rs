@@ -15,6 +15,8 @@
 //!   [`ct`]: a CT scan as the patient (scene, placement, the demo on its plan).
 //! - [`qp`]: the constrained QP step (clarabel) with collision dampers; [`command`]: the
 //!   command frames and the pivot.
+//! - [`slicer`]: 3D Slicer over OpenIGTLink (`--igtl`): the workflow and the pose stream;
+//!   [`serve`]: the servers of a session (Slicer, the live Foxglove view).
 //!
 //! See `docs/TELEOP.md`.
 
@@ -33,6 +35,8 @@ pub mod logger;
 pub mod qp;
 pub mod recording;
 pub mod scene_view;
+pub mod serve;
 pub mod session;
 pub mod settings;
+pub mod slicer;
 pub mod teleop;

@@ -57,6 +57,8 @@ pub struct LoggerOptions {
     pub wall0_ns: u64,
     /// The CT scan's placement, recorded with the static scene (CT sessions only).
     pub ct_registration: Option<crate::recording::CtRegistration>,
+    /// A live Foxglove view that gets every recorded message.
+    pub live: Option<Arc<live::LiveServer>>,
 }
 
 /// The loop's end of the recorder thread.
@@ -73,7 +75,11 @@ impl Logger {
     /// Creates the recording (if any) and starts the thread.
     pub fn start(opts: LoggerOptions) -> Result<Self, RecordError> {
         let recorder = match &opts.record {
-            Some(p) => Some(Recorder::create(p, &opts.recorder)?),
+            Some(p) => {
+                let mut r = Recorder::create(p, &opts.recorder)?;
+                r.set_live(opts.live.clone());
+                Some(r)
+            }
             None => None,
         };
         let (ctx, crx) = sync_channel(CYCLE_QUEUE);

@@ -41,6 +41,13 @@ enum Command {
         /// Do not print the live status line.
         #[arg(long)]
         quiet: bool,
+        /// Serve 3D Slicer over OpenIGTLink (default address 127.0.0.1:18944).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::slicer::DEFAULT_ADDRESS)]
+        igtl: Option<String>,
+        /// Stream the session live to Foxglove over its WebSocket protocol (default
+        /// address 127.0.0.1:8765).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::app::DEFAULT_LIVE_ADDRESS)]
+        live: Option<String>,
         /// A CT scan as the patient instead of the phantom.
         #[command(flatten)]
         ct: teleop_host::ct::CtDemoArgs,
@@ -81,12 +88,23 @@ enum Command {
         /// Do not record.
         #[arg(long)]
         no_record: bool,
+        /// Serve 3D Slicer over OpenIGTLink (default address 127.0.0.1:18944).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::slicer::DEFAULT_ADDRESS)]
+        igtl: Option<String>,
+        /// Stream the session live to Foxglove over its WebSocket protocol (default
+        /// address 127.0.0.1:8765).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::app::DEFAULT_LIVE_ADDRESS)]
+        live: Option<String>,
     },
     /// Replay a session recording through the teleoperation loop and check that it
     /// reproduces the recorded commanded joints.
     Replay {
         /// The session's MCAP file.
         file: PathBuf,
+        /// Then stream the recording to Foxglove at its recorded pace, once a client
+        /// connected (default address 127.0.0.1:8765).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = teleop_host::app::DEFAULT_LIVE_ADDRESS)]
+        live: Option<String>,
     },
     /// The collision-free workspace analysis (the paper's experiment 1); the flags are
     /// those of ctbot-workspace (see `ctbot workspace --help`).
@@ -205,9 +223,19 @@ fn main() -> Result<()> {
     }
     let cli = Cli::parse_from(&argv);
     match cli.command {
-        Command::Demo { out, quiet, ct } => {
-            demo(&cli_config(&cli.config, &cli.set)?, out, quiet, &ct)
-        }
+        Command::Demo {
+            out,
+            quiet,
+            ct,
+            igtl,
+            live,
+        } => demo(
+            &cli_config(&cli.config, &cli.set)?,
+            out,
+            quiet,
+            &ct,
+            teleop_host::app::Serve { igtl, live },
+        ),
         Command::Register { points, out } => register(&points, out),
         Command::Teleop {
             mode,
@@ -217,6 +245,8 @@ fn main() -> Result<()> {
             duration,
             out,
             no_record,
+            igtl,
+            live,
         } => teleop(
             &cli_config(&cli.config, &cli.set)?,
             mode,
@@ -225,8 +255,9 @@ fn main() -> Result<()> {
             address,
             duration,
             if no_record { None } else { Some(out) },
+            &teleop_host::app::Serve { igtl, live },
         ),
-        Command::Replay { file } => {
+        Command::Replay { file, live } => {
             let cfg = cli_config(&cli.config, &cli.set)?;
             let r = teleop_host::app::replay(&cfg, &file)?;
             println!("replayed {} cycles of {}", r.cycles, file.display());
@@ -241,6 +272,13 @@ fn main() -> Result<()> {
                 );
             }
             println!("the replay reproduces the recorded commanded joints");
+            if let Some(addr) = live {
+                let server = teleop_host::app::start_live(&addr)?;
+                eprintln!("waiting up to 120 s for a Foxglove client ...");
+                let n =
+                    teleop_host::app::stream_recording(&file, &server, Duration::from_secs(120))?;
+                println!("streamed {n} messages of {}", file.display());
+            }
             Ok(())
         }
         // Dispatched before the parse (see `workspace_args`); reached through `ctbot help`
@@ -476,6 +514,7 @@ fn demo(
     out: Option<PathBuf>,
     quiet: bool,
     ct: &teleop_host::ct::CtDemoArgs,
+    serve: teleop_host::app::Serve,
 ) -> Result<()> {
     use teleop_host::app;
     let dir = out.unwrap_or_else(|| cfg.recording.directory.clone());
@@ -489,6 +528,7 @@ fn demo(
             print_status: !quiet,
             stop: ctrl_c()?,
             ct_registration: None,
+            serve,
             t0: Instant::now(),
         };
         let sp = spinner(quiet);
@@ -504,7 +544,7 @@ fn demo(
     eprintln!(
         "ctbot demo: building the MIRD phantom scene and planning a right-upper-lobe biopsy ..."
     );
-    let o = app::run_demo(cfg, Some(path), !quiet, ctrl_c()?)?;
+    let o = app::run_demo_serving(cfg, Some(path), !quiet, ctrl_c()?, &serve)?;
     let p = &o.plan;
     let mm = |v: f64| v * 1e3;
     println!("plan");
@@ -602,6 +642,8 @@ fn demo_result(o: &teleop_host::app::DemoOutcome) -> Result<()> {
     Ok(())
 }
 
+// The flags of `ctbot teleop`, one argument each.
+#[allow(clippy::too_many_arguments)]
 fn teleop(
     cfg: &Config,
     mode: ModeArg,
@@ -610,6 +652,7 @@ fn teleop(
     address: Option<String>,
     duration: Option<f64>,
     out: Option<Option<PathBuf>>,
+    serve: &teleop_host::app::Serve,
 ) -> Result<()> {
     use teleop_host::app;
     use teleop_host::input::InputGuard;
@@ -676,7 +719,7 @@ fn teleop(
     let link = settings.link_options(addr, key);
     let mut opts = app::session_options(
         &settings,
-        scene,
+        scene.clone(),
         link,
         app::SessionRun {
             mode,
@@ -691,7 +734,7 @@ fn teleop(
     let mut driver = MultiDriver::new(sources, end);
     let guard = InputGuard::new(settings.guard.clone());
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
-    let r = teleop_host::session::run(opts, &mut driver, guard)?;
+    let r = app::run_session(opts, &mut driver, guard, scene, serve)?;
     drop(board);
     println!(
         "session {:.1} s, {} cycles ({} late), min clearance {}, link latency {}",

@@ -54,6 +54,8 @@ pub struct SessionOptions {
     pub joint_speed: JointVector,
     /// The CT scan's placement, recorded on `/ct/registration` (CT sessions only).
     pub ct_registration: Option<crate::recording::CtRegistration>,
+    /// A live Foxglove view that gets every recorded message (needs `record`).
+    pub live: Option<Arc<live::LiveServer>>,
 }
 
 /// What a session measured.
@@ -154,6 +156,7 @@ pub fn run(
         dt,
         wall0_ns,
         ct_registration: opts.ct_registration.clone(),
+        live: opts.live.clone(),
     })?;
     let link = Link::start(opts.link.clone());
     let mut host = HostCycle::new(

@@ -118,6 +118,7 @@ fn registered_ct_session_reaches_the_planned_target_and_records_the_registration
             print_status: false,
             stop: Arc::new(AtomicBool::new(false)),
             ct_registration: None,
+            serve: teleop_host::app::Serve::default(),
             t0: std::time::Instant::now(),
         },
         &indicatif::ProgressBar::hidden(),
