@@ -121,8 +121,16 @@ pub struct SimParts {
 
 /// A simulated board for the daemon: its plant advances one control period per cycle.
 pub fn sim_board(cfg: &Config) -> (SimBoard, SimParts) {
+    sim_board_with_plant(cfg, Box::new(crate::mock::LumpedLoad))
+}
+
+/// A simulated board whose motors drive `plant`.
+pub fn sim_board_with_plant(
+    cfg: &Config,
+    plant: Box<dyn crate::mock::Plant>,
+) -> (SimBoard, SimParts) {
     let clock = MockClock::new(0);
-    let board = MockBoard::new(clock.clone(), cfg.mock.clone(), cfg.limit_wiring);
+    let board = MockBoard::with_plant(clock.clone(), cfg.mock.clone(), cfg.limit_wiring, plant);
     let handle = board.handle();
     (board, SimParts { handle, clock })
 }

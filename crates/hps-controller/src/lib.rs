@@ -32,6 +32,8 @@ pub mod rt;
 pub mod server;
 pub mod shared;
 pub mod sim;
+#[cfg(feature = "rapier")]
+pub mod twin_plant;
 
 pub use protocol::{N_AUX, N_AXES};
 

@@ -35,6 +35,10 @@ struct Cli {
     /// Register backend: devmem, file:PATH or mock.
     #[arg(long, default_value = "devmem")]
     fpga: String,
+    /// What the mock FPGA's motors drive: lumped (an inertia per axis) or rapier (the
+    /// robot's dynamic twin; needs the `rapier` feature).
+    #[arg(long, default_value = "lumped")]
+    plant: String,
     /// Listen address (overrides server.bind).
     #[arg(long)]
     bind: Option<String>,
@@ -118,6 +122,22 @@ fn run<B: Board + Send + 'static>(
     Ok(())
 }
 
+#[cfg(feature = "rapier")]
+fn rapier_board(cfg: &Config) -> Result<(hps_controller::daemon::SimBoard, SimParts)> {
+    let plant = hps_controller::twin_plant::TwinPlant::new(&cfg.mock).context("the twin")?;
+    Ok(hps_controller::daemon::sim_board_with_plant(
+        cfg,
+        Box::new(plant),
+    ))
+}
+
+#[cfg(not(feature = "rapier"))]
+fn rapier_board(_cfg: &Config) -> Result<(hps_controller::daemon::SimBoard, SimParts)> {
+    bail!(
+        "--plant rapier: this hps-controller was built without the `rapier` feature (cargo build -p hps-controller --features rapier)"
+    )
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     if let Some(Cmd::PrintDefaultConfig) = cli.cmd {
@@ -146,7 +166,11 @@ fn main() -> Result<()> {
             run(&cfg, key, board, None, &cli)
         }
         "mock" => {
-            let (board, sim) = sim_board(&cfg);
+            let (board, sim) = match cli.plant.as_str() {
+                "lumped" => sim_board(&cfg),
+                "rapier" => rapier_board(&cfg)?,
+                other => bail!("--plant must be lumped or rapier (got {other:?})"),
+            };
             run(&cfg, key, board, Some(sim), &cli)
         }
         other => match other.strip_prefix("file:") {

@@ -20,6 +20,11 @@
 //!
 //! PWM low (disabled, watchdog) shorts the winding through the low-side switches
 //! (MAX14870 brake), so a coasting motor brakes on its back-EMF.
+//!
+//! What the gearbox drives is a [`Plant`]: the default [`LumpedLoad`] is the inertia
+//! `load_inertia` at each output with no external torque (the equations above); with the
+//! `rapier` feature, [`crate::twin_plant`] puts the robot's dynamic twin there (the load
+//! torque `tau_load` of its belts and cables enters as `J dw/dt = kt i - tau_load - ...`).
 
 use crate::clock::{Clock, Nanos};
 use crate::hal::{Board, BoardError, BoardErrorKind, Inputs, LimitWiring, MAX_DUTY, N_ADC};
@@ -181,6 +186,37 @@ pub struct Observation {
     pub current: [f64; N_AXES],
 }
 
+/// What the motors drive: the load behind each gearbox.
+pub trait Plant: Send {
+    /// Inertia at each gearbox output that moves rigidly with the rotor (kg m^2); it is
+    /// added to the rotor as `load / N^2`.
+    fn load_inertia(&self, motor: &MotorParams) -> f64;
+    /// Advances the load by `dt` s with the motors at `theta` (motor shaft rad, plant
+    /// frame) and writes the torque it pulls back with at each motor shaft (Nm).
+    fn load_torque(&mut self, dt: f64, theta: &[f64; N_AXES], out: &mut [f64; N_AXES]);
+}
+
+/// The default plant: `MotorParams::load_inertia` on every output, no external torque.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LumpedLoad;
+
+impl Plant for LumpedLoad {
+    fn load_inertia(&self, motor: &MotorParams) -> f64 {
+        motor.load_inertia
+    }
+
+    fn load_torque(&mut self, _dt: f64, _theta: &[f64; N_AXES], out: &mut [f64; N_AXES]) {
+        *out = [0.0; N_AXES];
+    }
+}
+
+/// The initial motor shaft angles of `cfg` (rad, plant frame): the middle of each axis'
+/// initial count. A plant with its own state starts from them.
+pub fn initial_angles(cfg: &MockConfig) -> [f64; N_AXES] {
+    let counts_per_rad = cfg.motor.counts_per_rev / (2.0 * PI);
+    core::array::from_fn(|i| (cfg.initial_counts[i] as f64 + 0.5) / counts_per_rad)
+}
+
 #[derive(Default)]
 struct Shared {
     pending: Vec<Injection>,
@@ -247,6 +283,8 @@ pub struct MockBoard<C: Clock> {
     rng: u64,
     leds: u8,
     handle: MockHandle,
+    plant: Box<dyn Plant>,
+    load: [f64; N_AXES],
     // Derived constants.
     counts_per_rad: f64,
     inertia: f64,
@@ -258,16 +296,28 @@ impl<C: Clock> MockBoard<C> {
     /// A board at the clock's current time, powered up (watchdog in reset until the
     /// first heartbeat).
     pub fn new(clock: C, cfg: MockConfig, wiring: LimitWiring) -> Self {
+        Self::with_plant(clock, cfg, wiring, Box::new(LumpedLoad))
+    }
+
+    /// A board whose motors drive `plant`.
+    pub fn with_plant(
+        clock: C,
+        cfg: MockConfig,
+        wiring: LimitWiring,
+        plant: Box<dyn Plant>,
+    ) -> Self {
         let m = cfg.motor;
         let counts_per_rad = m.counts_per_rev / (2.0 * PI);
         let mut axes = [AxisState::default(); N_AXES];
-        for (a, &c) in axes.iter_mut().zip(cfg.initial_counts.iter()) {
-            a.theta = (c as f64 + 0.5) / counts_per_rad;
+        for (a, theta) in axes.iter_mut().zip(initial_angles(&cfg)) {
+            a.theta = theta;
         }
         let t = clock.now_ns();
         let mut b = MockBoard {
             clock,
-            inertia: m.rotor_inertia + m.load_inertia / (m.gear_ratio * m.gear_ratio),
+            inertia: m.rotor_inertia + plant.load_inertia(&m) / (m.gear_ratio * m.gear_ratio),
+            plant,
+            load: [0.0; N_AXES],
             elec_decay: (-(SUBSTEP_NS as f64 * 1e-9) * m.resistance / m.inductance).exp(),
             counts_per_rad,
             wd_timeout_ns: (cfg.watchdog_timeout_ms * 1e6) as Nanos,
@@ -380,6 +430,8 @@ impl<C: Clock> MockBoard<C> {
         } else {
             (-dt * m.resistance / m.inductance).exp()
         };
+        let theta: [f64; N_AXES] = core::array::from_fn(|i| self.axes[i].theta);
+        self.plant.load_torque(dt, &theta, &mut self.load);
         for i in 0..N_AXES {
             let a = &mut self.axes[i];
             let u = if driven {
@@ -397,7 +449,7 @@ impl<C: Clock> MockBoard<C> {
                 a.omega = 0.0;
                 continue;
             }
-            let tau_m = m.kt * a.current;
+            let tau_m = m.kt * a.current - self.load[i];
             let tau_visc = m.viscous * a.omega;
             let w0 = a.omega;
             if w0 == 0.0 && tau_m.abs() <= m.coulomb {

@@ -32,8 +32,14 @@ impl Sim {
     /// A simulation of `cfg` at t = 1 s (current offsets calibrated, one cycle run, a
     /// commander connected).
     pub fn new(cfg: &Config) -> Self {
+        Self::with_plant(cfg, Box::new(crate::mock::LumpedLoad))
+    }
+
+    /// A simulation whose motors drive `plant`.
+    pub fn with_plant(cfg: &Config, plant: Box<dyn crate::mock::Plant>) -> Self {
         let clock = MockClock::new(1_000_000_000);
-        let mut board = MockBoard::new(clock.clone(), cfg.mock.clone(), cfg.limit_wiring);
+        let mut board =
+            MockBoard::with_plant(clock.clone(), cfg.mock.clone(), cfg.limit_wiring, plant);
         let mut ctl = Controller::new(cfg);
         // The mock never fails.
         let _ = ctl.calibrate_currents(&mut board);

@@ -1,0 +1,206 @@
+//! The simulated test bench: the twin with its error sources switched on or off, a
+//! position-servoed drive, and an OptiTrack-class tracker.
+//!
+//! The drives are modelled at the encoder: the board's PID holds a motor within its
+//! commanded count (the closed loop behind the mock FPGA is covered by
+//! `hps-controller --plant rapier`), so with quantisation on, a motor lands uniformly
+//! anywhere within the count it was sent to. The joints follow through the compliant
+//! transmission with friction and gravity; a rigid transmission (`compliance = 0`) puts
+//! the joints exactly at `M m`.
+
+use crate::{Twin, TwinError, TwinParams};
+use kinematics::{ActuatorVector, JointVector, Pose, Vector3, rng::SplitMix64};
+
+/// Which error sources are modelled.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ErrorSources {
+    /// Transmission compliance as a multiple of the default (0: rigid, 1: the twin's
+    /// numbers, > 1 softer).
+    pub compliance: f64,
+    /// Joint dry friction on.
+    pub friction: bool,
+    /// Encoder quantisation on.
+    pub quantisation: bool,
+    /// Tracker noise.
+    pub tracker: TrackerNoise,
+}
+
+impl ErrorSources {
+    /// Every source off: an ideal robot measured by an ideal tracker.
+    pub const NONE: ErrorSources = ErrorSources {
+        compliance: 0.0,
+        friction: false,
+        quantisation: false,
+        tracker: TrackerNoise::NONE,
+    };
+    /// Every source on with the default numbers.
+    pub const ALL: ErrorSources = ErrorSources {
+        compliance: 1.0,
+        friction: true,
+        quantisation: true,
+        tracker: TrackerNoise::OPTITRACK,
+    };
+}
+
+/// Gaussian noise of a marker-based tracker on a rigid body.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrackerNoise {
+    /// Position noise per axis, sd (m).
+    pub position_sd: f64,
+    /// Orientation noise per axis, sd (rad).
+    pub rotation_sd: f64,
+}
+
+impl TrackerNoise {
+    /// No noise.
+    pub const NONE: TrackerNoise = TrackerNoise {
+        position_sd: 0.0,
+        rotation_sd: 0.0,
+    };
+    /// OptiTrack class (Flex/Prime cameras on a small rigid body at ~1 m): 0.2 mm and
+    /// 0.1 deg per axis (estimate from the vendor's "sub-millimetre" figure).
+    pub const OPTITRACK: TrackerNoise = TrackerNoise {
+        position_sd: 0.2e-3,
+        rotation_sd: 0.1 * core::f64::consts::PI / 180.0,
+    };
+}
+
+/// Timing of one move.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MoveTiming {
+    /// Duration of the smooth motor ramp (s).
+    pub move_s: f64,
+    /// Settling time before the measurement (s).
+    pub settle_s: f64,
+}
+
+impl Default for MoveTiming {
+    fn default() -> Self {
+        MoveTiming {
+            move_s: 0.4,
+            settle_s: 0.4,
+        }
+    }
+}
+
+/// The twin on the bench.
+pub struct Bench {
+    twin: Twin,
+    sources: ErrorSources,
+    timing: MoveTiming,
+    rng: SplitMix64,
+    rigid_q: JointVector,
+}
+
+/// A standard normal sample (Box-Muller).
+pub fn normal(rng: &mut SplitMix64) -> f64 {
+    let u1 = rng.next_f64().max(1e-300);
+    let u2 = rng.next_f64();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
+}
+
+impl Bench {
+    /// A bench with `sources`, starting at `q0`.
+    pub fn new(
+        params: TwinParams,
+        sources: ErrorSources,
+        timing: MoveTiming,
+        q0: &JointVector,
+        seed: u64,
+    ) -> Result<Self, TwinError> {
+        if !(sources.compliance.is_finite() && sources.compliance >= 0.0) {
+            return Err(TwinError::Param(format!(
+                "compliance scale {} must be >= 0",
+                sources.compliance
+            )));
+        }
+        let mut p = if sources.compliance > 0.0 {
+            params.with_compliance_scale(sources.compliance)
+        } else {
+            params
+        };
+        if !sources.friction {
+            p = p.without_friction();
+        }
+        let mut twin = Twin::new(p)?;
+        twin.reset(q0);
+        let mut b = Bench {
+            twin,
+            sources,
+            timing,
+            rng: SplitMix64::new(seed),
+            rigid_q: *q0,
+        };
+        if sources.compliance > 0.0 {
+            b.twin.run_for(timing.settle_s);
+        }
+        Ok(b)
+    }
+
+    /// The twin.
+    pub fn twin(&self) -> &Twin {
+        &self.twin
+    }
+
+    /// The joints now.
+    pub fn joints(&self) -> JointVector {
+        if self.sources.compliance > 0.0 {
+            self.twin.joints()
+        } else {
+            self.rigid_q
+        }
+    }
+
+    /// The true tip pose now.
+    pub fn tip(&self) -> Pose {
+        kinematics::fk_tip(self.twin.model(), &self.joints())
+    }
+
+    /// Sends the drives to joint target `q` (through the mixing inverse and the encoder)
+    /// and waits until settled.
+    pub fn move_to(&mut self, q: &JointVector) {
+        let model = *self.twin.model();
+        let mut m = kinematics::mixing::actuators_from_joints(&model, q);
+        if self.sources.quantisation {
+            for i in 0..m.len() {
+                let per = model.params().drives[i].rad_per_count();
+                m[i] = ((m[i] / per).round() + self.rng.next_f64() - 0.5) * per;
+            }
+        }
+        if self.sources.compliance == 0.0 {
+            self.rigid_q = kinematics::mixing::joints_from_actuators(&model, &m);
+            return;
+        }
+        let m0: ActuatorVector = *self.twin.motors();
+        let dt = self.twin.params().dt;
+        let n = (self.timing.move_s / dt).ceil().max(1.0) as usize;
+        for k in 1..=n {
+            let s = k as f64 / n as f64;
+            let w = s * s * (3.0 - 2.0 * s);
+            self.twin.set_motors(&(m0 + (m - m0) * w));
+            self.twin.step();
+        }
+        self.twin.run_for(self.timing.settle_s);
+    }
+
+    /// What the tracker reports for the tip.
+    pub fn measure(&mut self) -> Pose {
+        let t = self.tip();
+        let n = self.sources.tracker;
+        if n.position_sd == 0.0 && n.rotation_sd == 0.0 {
+            return t;
+        }
+        let dp = Vector3::new(
+            normal(&mut self.rng),
+            normal(&mut self.rng),
+            normal(&mut self.rng),
+        ) * n.position_sd;
+        let dr = Vector3::new(
+            normal(&mut self.rng),
+            normal(&mut self.rng),
+            normal(&mut self.rng),
+        ) * n.rotation_sd;
+        let rot = nalgebra::Rotation3::new(dr) * t.rotation;
+        Pose::from_parts((t.translation.vector + dp).into(), rot)
+    }
+}

@@ -1,0 +1,312 @@
+//! The paper's experiments on the twin, each writing a report directory: `report.md`
+//! (our numbers beside the paper's), `result.json` and PNG plots.
+//!
+//! - `repeatability`: 64 poses x 5 visits ([`repeatability`]);
+//! - `accuracy`: 16 targets, the operator closing the loop on the tracker ([`accuracy`]);
+//! - `loads`: needle force to joint and actuator torques, margins and stiffness over the
+//!   workspace ([`loads`]).
+
+pub mod accuracy;
+pub mod bench;
+pub mod loads;
+pub mod plot;
+pub mod repeatability;
+
+use crate::TwinParams;
+use plot::{Series, chart, heat_map};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The experiments by name.
+pub const NAMES: [&str; 3] = ["repeatability", "accuracy", "loads"];
+
+/// Sizes and seeds of a run (`None`: the paper's protocol).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Options {
+    /// Poses (repeatability), grid side (accuracy) or sampled configurations (loads).
+    pub size: Option<usize>,
+    /// Repetitions (repeatability).
+    pub reps: Option<usize>,
+    /// Seed.
+    pub seed: Option<u64>,
+    /// Transmission compliance scale (1: the twin's numbers).
+    pub compliance: Option<f64>,
+}
+
+/// Why an experiment failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    /// Unknown name.
+    #[error("unknown experiment {0:?}; expected one of {NAMES:?}")]
+    Unknown(String),
+    /// The twin refused the set-up.
+    #[error(transparent)]
+    Twin(#[from] crate::TwinError),
+    /// Writing the report failed.
+    #[error("writing {path}: {msg}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        msg: String,
+    },
+}
+
+fn write(path: &Path, text: &str) -> Result<(), ExperimentError> {
+    std::fs::write(path, text).map_err(|e| ExperimentError::Write {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    })
+}
+
+fn png(path: PathBuf, r: Result<(), String>) -> Result<(), ExperimentError> {
+    r.map_err(|msg| ExperimentError::Write { path, msg })
+}
+
+/// Runs experiment `name`, writes its report into `out/<name>/` and returns the result
+/// as JSON (the content of `result.json`).
+pub fn run(name: &str, out: &Path, opts: &Options) -> Result<serde_json::Value, ExperimentError> {
+    let dir = out.join(name);
+    std::fs::create_dir_all(&dir).map_err(|e| ExperimentError::Write {
+        path: dir.clone(),
+        msg: e.to_string(),
+    })?;
+    let params = TwinParams::default();
+    let (json, md) = match name {
+        "repeatability" => run_repeatability(&params, &dir, opts)?,
+        "accuracy" => run_accuracy(&params, &dir, opts)?,
+        "loads" => run_loads(&params, &dir, opts)?,
+        other => return Err(ExperimentError::Unknown(other.into())),
+    };
+    let text = serde_json::to_string_pretty(&json).unwrap_or_default();
+    write(&dir.join("result.json"), &text)?;
+    write(&dir.join("report.md"), &md)?;
+    Ok(json)
+}
+
+fn sources(opts: &Options) -> bench::ErrorSources {
+    bench::ErrorSources {
+        compliance: opts.compliance.unwrap_or(1.0),
+        ..bench::ErrorSources::ALL
+    }
+}
+
+fn run_repeatability(
+    params: &TwinParams,
+    dir: &Path,
+    opts: &Options,
+) -> Result<(serde_json::Value, String), ExperimentError> {
+    let d = repeatability::RepeatabilityConfig::default();
+    let cfg = repeatability::RepeatabilityConfig {
+        points: opts.size.unwrap_or(d.points),
+        reps: opts.reps.unwrap_or(d.reps),
+        seed: opts.seed.unwrap_or(d.seed),
+        sources: sources(opts),
+        ..d
+    };
+    let r = repeatability::run(params, &cfg)?;
+    let pts: Vec<(f64, f64)> = r
+        .per_pose
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i as f64, p.sd_mm))
+        .collect();
+    let deg: Vec<(f64, f64)> = r
+        .per_pose
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i as f64, p.sd_deg))
+        .collect();
+    png(
+        dir.join("sd_position.png"),
+        chart(
+            &dir.join("sd_position.png"),
+            "repeatability: sd per pose",
+            "pose",
+            "mm",
+            &[Series {
+                points: &pts,
+                colour: [200, 40, 40],
+                line: false,
+            }],
+        ),
+    )?;
+    png(
+        dir.join("sd_orientation.png"),
+        chart(
+            &dir.join("sd_orientation.png"),
+            "repeatability: sd per pose",
+            "pose",
+            "deg",
+            &[Series {
+                points: &deg,
+                colour: [40, 40, 200],
+                line: false,
+            }],
+        ),
+    )?;
+    let mut md = String::new();
+    let _ = writeln!(md, "# Repeatability (twin)\n");
+    let _ = writeln!(
+        md,
+        "{} poses equally spaced in joint space x {} visits in shuffled order; error sources: compliance x{}, joint friction, encoder quantisation, tracker noise ({} mm, {} deg per axis).\n",
+        r.points,
+        r.reps,
+        cfg.sources.compliance,
+        cfg.sources.tracker.position_sd * 1e3,
+        cfg.sources.tracker.rotation_sd.to_degrees()
+    );
+    let _ = writeln!(md, "| quantity | paper | twin |\n|---|---|---|");
+    let _ = writeln!(
+        md,
+        "| sd position (mm) | {:.2} | {:.3} |",
+        r.paper_sd_mm, r.sd_mm
+    );
+    let _ = writeln!(
+        md,
+        "| sd orientation (deg) | {:.2} | {:.3} |",
+        r.paper_sd_deg, r.sd_deg
+    );
+    let _ = writeln!(
+        md,
+        "| mean static offset (mm) | - | {:.3} |\n",
+        r.mean_offset_mm
+    );
+    let _ = writeln!(
+        md,
+        "Plots: `sd_position.png`, `sd_orientation.png` (sd per pose). The static offset (gravity sag and load deflection) is the same on every visit and does not enter the repeatability."
+    );
+    Ok((serde_json::to_value(&r).unwrap_or_default(), md))
+}
+
+fn run_accuracy(
+    params: &TwinParams,
+    dir: &Path,
+    opts: &Options,
+) -> Result<(serde_json::Value, String), ExperimentError> {
+    let d = accuracy::AccuracyConfig::default();
+    let cfg = accuracy::AccuracyConfig {
+        side: opts.size.unwrap_or(d.side),
+        seed: opts.seed.unwrap_or(d.seed),
+        sources: sources(opts),
+        ..d
+    };
+    let r = accuracy::run(params, &cfg)?;
+    let fin: Vec<(f64, f64)> = r
+        .targets
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (i as f64, t.error_mm))
+        .collect();
+    let first: Vec<(f64, f64)> = r
+        .targets
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (i as f64, t.first_error_mm))
+        .collect();
+    png(
+        dir.join("errors.png"),
+        chart(
+            &dir.join("errors.png"),
+            "accuracy: error per target",
+            "target (red: closed loop, grey: first move)",
+            "mm",
+            &[
+                Series {
+                    points: &first,
+                    colour: [150, 150, 150],
+                    line: false,
+                },
+                Series {
+                    points: &fin,
+                    colour: [200, 40, 40],
+                    line: false,
+                },
+            ],
+        ),
+    )?;
+    let mut md = String::new();
+    let _ = writeln!(md, "# Teleoperated accuracy (twin)\n");
+    let _ = writeln!(
+        md,
+        "{0} x {0} targets, {1} mm pitch across the needle at the mid-range pose; the scripted operator reads the tracker and corrects until it shows < {2} mm (at most {3} corrections).\n",
+        cfg.side,
+        cfg.pitch * 1e3,
+        cfg.tolerance * 1e3,
+        cfg.max_corrections
+    );
+    let _ = writeln!(md, "| quantity | paper | twin |\n|---|---|---|");
+    let _ = writeln!(
+        md,
+        "| error mean +- sd (mm) | {:.2} +- {:.2} | {:.3} +- {:.3} |",
+        r.paper_mean_mm, r.paper_sd_mm, r.mean_mm, r.sd_mm
+    );
+    let _ = writeln!(
+        md,
+        "| first move, no correction (mm) | - | {:.3} |\n",
+        r.open_loop_mean_mm
+    );
+    let _ = writeln!(md, "Plot: `errors.png`.");
+    Ok((serde_json::to_value(&r).unwrap_or_default(), md))
+}
+
+fn run_loads(
+    params: &TwinParams,
+    dir: &Path,
+    opts: &Options,
+) -> Result<(serde_json::Value, String), ExperimentError> {
+    let p = match opts.compliance {
+        Some(c) if c > 0.0 => params.clone().with_compliance_scale(c),
+        _ => params.clone(),
+    };
+    let r = loads::run(&p, 8.0, opts.size.unwrap_or(20_000), 41)?;
+    let model = kinematics::RobotModel::new(p.model)
+        .map_err(|e| crate::TwinError::Model(format!("{e:?}")))?;
+    let (lo, hi) = (model.lower_limits(), model.upper_limits());
+    let cells: Vec<Option<f64>> = r.heat.iter().map(|m| Some(m.min(10.0))).collect();
+    png(
+        dir.join("margin_q4_q5.png"),
+        heat_map(
+            &dir.join("margin_q4_q5.png"),
+            "smallest margin at 8 N",
+            ("q4 (rad)", (lo[3], hi[3])),
+            ("q5 (rad)", (lo[4], hi[4])),
+            r.heat_side,
+            r.heat_side,
+            &cells,
+            (0.0, 10.0),
+        ),
+    )?;
+    let mut md = String::new();
+    let _ = writeln!(md, "# Loads and stiffness over the workspace\n");
+    let _ = writeln!(
+        md,
+        "An {} N force along the needle (resisting insertion) at the tip of {} configurations sampled within the joint limits: joint efforts `J^T F`, actuator torques `M^T tau`.\n",
+        r.force, r.samples
+    );
+    let _ = writeln!(
+        md,
+        "| load | max over the workspace | capacity | margin | paper's bound |\n|---|---|---|---|---|"
+    );
+    for row in &r.rows {
+        let paper = row
+            .paper
+            .map(|v| format!("{v:.2}"))
+            .unwrap_or_else(|| "-".into());
+        let _ = writeln!(
+            md,
+            "| {} | {:.3} | {:.2} | {:.2} | {} |",
+            row.what, row.max_load, row.capacity, row.margin, paper
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\nSmallest margin: {:.2}. Softest tip stiffness of the twin's transmission: {:.2} N/mm (paper: >= {:.2} N/mm).\n",
+        r.min_margin, r.min_stiffness, r.paper_stiffness
+    );
+    let _ = writeln!(
+        md,
+        "Heat map `margin_q4_q5.png`: the smallest margin over (q4, q5), the other joints at mid-range and q7 = 20 mm (clipped at 10)."
+    );
+    Ok((serde_json::to_value(&r).unwrap_or_default(), md))
+}
