@@ -13,7 +13,7 @@
 //! | link 5 | 5 | origin to the origin of frame 6 (a6 = 0.08 m), r = 0.025 | 50 mm envelope |
 //! | bracket | 6 | origin to the needle axis (a7 = 0.0557 m along x6), r = 0.015 | estimate |
 //! | needle driver | 6 | along y6 (the needle axis) at x6 = a7, y6 -0.03..0.06, r = 0.015 | estimate |
-//! | endoscope | 6 | parallel to the needle, 20 mm beside it along z6, y6 -0.02..0.07, r = 0.004 | estimate |
+//! | endoscope | 6 | parallel to the needle, 20 mm beside it along z6, y6 -0.02..0.07, r = 0.0008 | paper (1.6 mm video endoscope, Misumi MD-V1001L-120); placement estimate |
 //! | needle | 8 (tip) | z from -`needle_length` to 0, r = outer diameter / 2 (18G: 1.27 mm) | paper / PATIENT.md |
 //!
 //! Capsules circumscribe the parts, so the geometry is conservative: the 50 mm x 50 mm
@@ -184,7 +184,7 @@ pub struct RobotGeometry {
     /// (estimate).
     pub driver: CapsuleSpec,
     /// Endoscope in frame 6. Default y6 in [-0.02, 0.07] at x6 = 0.0557, z6 = 0.02,
-    /// r = 0.004 (estimate: an 8 mm camera beside the needle).
+    /// r = 0.0008 (the paper's 1.6 mm video endoscope; the placement is an estimate).
     pub endoscope: CapsuleSpec,
     /// Needle length (m), measured back from the tip. Default 0.15 m.
     pub needle_length: f64,
@@ -220,7 +220,7 @@ impl Default for RobotGeometry {
             endoscope: CapsuleSpec {
                 a: [0.0557, -0.02, 0.02],
                 b: [0.0557, 0.07, 0.02],
-                radius: 0.004,
+                radius: 0.0008,
             },
             needle_length: 0.15,
             needle_gauge: 18,

@@ -89,6 +89,14 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// The paper's experiments on the dynamic twin (repeatability, accuracy, loads); the
+    /// flags are those of the twin crate's command (see `ctbot experiments --help`).
+    #[command(disable_help_flag = true)]
+    Experiments {
+        /// The experiment's name and flags.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Write the robot as URDF (kinematic chain, joint limits, collision geometry).
     Urdf {
         /// Output file ("-" or omitted: standard output).
@@ -236,6 +244,9 @@ fn main() -> Result<()> {
         }
         Command::Plan { args } => imaging::cli::run(&imaging::cli::Args::try_parse_from(
             std::iter::once("ctbot plan".to_string()).chain(args),
+        )?),
+        Command::Experiments { args } => twin::cli::run(&twin::cli::Args::try_parse_from(
+            std::iter::once("ctbot experiments".to_string()).chain(args),
         )?),
         Command::Urdf { out } => {
             let cfg = cli_config(&cli.config, &cli.set)?;
