@@ -22,8 +22,17 @@ fn quick(sources: ErrorSources) -> RepeatabilityConfig {
 #[test]
 fn no_error_sources_give_zero_repeatability_error() {
     let r = run(&TwinParams::default(), &quick(ErrorSources::NONE)).expect("run");
-    assert!(r.sd_mm < 1e-9 && r.sd_deg < 1e-9, "{} mm {} deg", r.sd_mm, r.sd_deg);
-    assert!(r.mean_offset_mm < 1e-9, "rigid and exact: {}", r.mean_offset_mm);
+    assert!(
+        r.sd_mm < 1e-9 && r.sd_deg < 1e-9,
+        "{} mm {} deg",
+        r.sd_mm,
+        r.sd_deg
+    );
+    assert!(
+        r.mean_offset_mm < 1e-9,
+        "rigid and exact: {}",
+        r.mean_offset_mm
+    );
 }
 
 #[test]
@@ -39,7 +48,10 @@ fn more_compliance_gives_more_error() {
     };
     let stiff = with(1.0);
     let soft = with(4.0);
-    assert!(stiff > 0.0, "friction hysteresis through the compliance: {stiff}");
+    assert!(
+        stiff > 0.0,
+        "friction hysteresis through the compliance: {stiff}"
+    );
     assert!(soft > 1.5 * stiff, "{soft} vs {stiff}");
 }
 
@@ -80,8 +92,16 @@ fn the_operator_closes_the_loop_on_the_tracker() {
     };
     let r = accuracy::run(&TwinParams::default(), &cfg).expect("run");
     assert_eq!(r.targets.len(), 4);
-    assert!(r.open_loop_mean_mm > 0.3, "gravity sag before correcting: {}", r.open_loop_mean_mm);
-    assert!(r.mean_mm < cfg.tolerance * 1e3, "corrected: {} mm", r.mean_mm);
+    assert!(
+        r.open_loop_mean_mm > 0.3,
+        "gravity sag before correcting: {}",
+        r.open_loop_mean_mm
+    );
+    assert!(
+        r.mean_mm < cfg.tolerance * 1e3,
+        "corrected: {} mm",
+        r.mean_mm
+    );
 }
 
 #[test]
