@@ -174,7 +174,7 @@ fn run_repeatability(
     );
     let _ = writeln!(
         md,
-        "Plots: `sd_position.png`, `sd_orientation.png` (sd per pose). The static offset (gravity sag and load deflection) is the same on every visit and does not enter the repeatability."
+        "Plots: `sd_position.png` (x: pose index, y: sd in mm), `sd_orientation.png` (x: pose index, y: sd in deg). The static offset (gravity sag and load deflection) is the same on every visit and does not enter the repeatability."
     );
     Ok((serde_json::to_value(&r).unwrap_or_default(), md))
 }
@@ -246,7 +246,7 @@ fn run_accuracy(
         "| first move, no correction (mm) | - | {:.3} |\n",
         r.open_loop_mean_mm
     );
-    let _ = writeln!(md, "Plot: `errors.png`.");
+    let _ = writeln!(md, "Plot: `errors.png` (x: target index, y: error in mm; grey: after the first move, red: after the corrections).");
     Ok((serde_json::to_value(&r).unwrap_or_default(), md))
 }
 
@@ -293,10 +293,15 @@ fn run_loads(
             .paper
             .map(|v| format!("{v:.2}"))
             .unwrap_or_else(|| "-".into());
+        let margin = if row.margin > 1e6 {
+            "no load".to_string()
+        } else {
+            format!("{:.2}", row.margin)
+        };
         let _ = writeln!(
             md,
-            "| {} | {:.3} | {:.2} | {:.2} | {} |",
-            row.what, row.max_load, row.capacity, row.margin, paper
+            "| {} | {:.3} | {:.2} | {margin} | {} |",
+            row.what, row.max_load, row.capacity, paper
         );
     }
     let _ = writeln!(
@@ -306,7 +311,7 @@ fn run_loads(
     );
     let _ = writeln!(
         md,
-        "Heat map `margin_q4_q5.png`: the smallest margin over (q4, q5), the other joints at mid-range and q7 = 20 mm (clipped at 10)."
+        "Heat map `margin_q4_q5.png` (x: q4, y: q5, rad): the smallest margin, the other joints at mid-range and q7 = 20 mm (clipped at 10)."
     );
     Ok((serde_json::to_value(&r).unwrap_or_default(), md))
 }

@@ -1,5 +1,6 @@
 //! Plots for the reports, drawn on the collision crate's raster image with its bitmap
-//! font (PNG through the `png` crate: no system library).
+//! digits (PNG through the `png` crate: no system library). The font has no letters:
+//! titles and axis names are in the report's markdown, the plots carry the numbers.
 
 use collision::render::{Image, draw_text};
 use collision::report::heat_colour;
@@ -28,6 +29,21 @@ fn line(img: &mut Image, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: [u8; 3])
     let n = (x1 - x0).abs().max((y1 - y0).abs()).max(1);
     for k in 0..=n {
         img.put(x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n, c);
+    }
+}
+
+/// A number at (x, y): the collision crate's font has digits and '.', the minus sign is
+/// drawn here.
+fn number(img: &mut Image, x: i64, y: i64, v: f64) {
+    let text = fmt(v);
+    for (k, ch) in text.chars().enumerate() {
+        let cx = x + k as i64 * 8;
+        if ch == '-' {
+            line(img, (cx, y + 4), (cx + 5, y + 4), INK);
+            line(img, (cx, y + 5), (cx + 5, y + 5), INK);
+        } else {
+            draw_text(img, cx, y, &ch.to_string(), 2, INK);
+        }
     }
 }
 
@@ -73,9 +89,9 @@ pub fn chart(
     for k in 0..=4 {
         let y = y0 + (y1 - y0) * k as f64 / 4.0;
         line(&mut img, (L, py(y)), (L + pw, py(y)), GRID);
-        draw_text(&mut img, 4, py(y) - 5, &fmt(y), 2, INK);
+        number(&mut img, 4, py(y) - 5, y);
         let x = x0 + (x1 - x0) * k as f64 / 4.0;
-        draw_text(&mut img, px(x) - 10, T + ph + 8, &fmt(x), 2, INK);
+        number(&mut img, px(x) - 10, T + ph + 8, x);
     }
     line(&mut img, (L, T), (L, T + ph), INK);
     line(&mut img, (L, T + ph), (L + pw, T + ph), INK);
@@ -96,9 +112,7 @@ pub fn chart(
             prev = Some(p);
         }
     }
-    draw_text(&mut img, L, 10, title, 3, INK);
-    draw_text(&mut img, L + pw / 2 - 40, H as i64 - 20, xlabel, 2, INK);
-    draw_text(&mut img, 4, T - 16, ylabel, 2, INK);
+    let _ = (title, xlabel, ylabel);
     img.write_png(path)
 }
 
@@ -140,14 +154,12 @@ pub fn heat_map(
             img.put(L + pw + 12 + x, T + y, c);
         }
     }
-    draw_text(&mut img, L + pw + 30, T, &fmt(hi), 2, INK);
-    draw_text(&mut img, L + pw + 30, T + ph - 10, &fmt(lo), 2, INK);
-    draw_text(&mut img, L, T + ph + 8, &fmt(xr.0), 2, INK);
-    draw_text(&mut img, L + pw - 30, T + ph + 8, &fmt(xr.1), 2, INK);
-    draw_text(&mut img, 4, T + ph - 10, &fmt(yr.0), 2, INK);
-    draw_text(&mut img, 4, T, &fmt(yr.1), 2, INK);
-    draw_text(&mut img, L, 10, title, 3, INK);
-    draw_text(&mut img, L + pw / 2 - 40, H as i64 - 20, xlabel, 2, INK);
-    draw_text(&mut img, 4, T - 16, ylabel, 2, INK);
+    number(&mut img, L + pw + 30, T, hi);
+    number(&mut img, L + pw + 30, T + ph - 10, lo);
+    number(&mut img, L, T + ph + 8, xr.0);
+    number(&mut img, L + pw - 40, T + ph + 8, xr.1);
+    number(&mut img, 4, T + ph - 10, yr.0);
+    number(&mut img, 4, T, yr.1);
+    let _ = (title, xlabel, ylabel);
     img.write_png(path)
 }
