@@ -40,6 +40,7 @@ create_exception!(
 );
 
 mod controller;
+mod experiments;
 mod imaging;
 mod log;
 mod scene;
@@ -776,6 +777,7 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("CollisionError", m.py().get_type::<scene::CollisionError>())?;
     m.add_class::<workspace::WorkspaceResult>()?;
     m.add_function(wrap_pyfunction!(workspace::workspace, m)?)?;
+    m.add_function(wrap_pyfunction!(experiments::experiment, m)?)?;
     imaging::register(m)?;
     Ok(())
 }

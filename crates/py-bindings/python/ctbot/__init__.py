@@ -36,6 +36,7 @@ from ._ctbot import (
     segment,
     write_synthetic_ct,
     WorkspaceResult,
+    experiment,
     read_log,
     workspace,
 )
@@ -55,6 +56,7 @@ __all__ = [
     "ModelError",
     "Scene",
     "WorkspaceResult",
+    "experiment",
     "read_log",
     "workspace",
     "load_ct",

@@ -1,5 +1,5 @@
 import os
-from typing import Callable, Literal, Optional, Sequence, Union
+from typing import Any, Callable, Literal, Optional, Sequence, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -223,3 +223,16 @@ def segment(path: PathLike, series: Optional[str] = None) -> dict: ...
 def register_points(robot_m: npt.ArrayLike, image_lps_mm: npt.ArrayLike) -> dict: ...
 def plan(path: PathLike, target: Sequence[float], k: int = 5, series: Optional[str] = None) -> dict: ...
 def write_synthetic_ct(dir: PathLike, spacing_mm: float = 5.0) -> npt.NDArray[np.float64]: ...
+
+
+def experiment(
+    name: str,
+    out: str | os.PathLike[str],
+    size: int | None = None,
+    reps: int | None = None,
+    seed: int | None = None,
+    compliance: float | None = None,
+) -> dict[str, Any]:
+    """Runs "repeatability", "accuracy" or "loads" on the dynamic twin, writes the report
+    (report.md, result.json, PNGs) into ``out/<name>/`` and returns the result dict."""
+    ...
