@@ -23,7 +23,7 @@
 //!
 //! What the gearbox drives is a [`Plant`]: the default [`LumpedLoad`] is the inertia
 //! `load_inertia` at each output with no external torque (the equations above); with the
-//! `rapier` feature, [`crate::twin_plant`] puts the robot's dynamic twin there (the load
+//! `rapier` feature, `crate::twin_plant` puts the robot's dynamic twin there (the load
 //! torque `tau_load` of its belts and cables enters as `J dw/dt = kt i - tau_load - ...`).
 
 use crate::clock::{Clock, Nanos};

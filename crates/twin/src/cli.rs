@@ -11,7 +11,7 @@ use std::path::PathBuf;
 pub struct Args {
     /// repeatability, accuracy or loads.
     pub name: String,
-    /// Report root; the report goes to OUT/<name>/.
+    /// Report root; the report goes to `OUT/<name>/`.
     #[arg(long, short = 'o', default_value = "experiments")]
     pub out: PathBuf,
     /// Poses (repeatability, <= 64), grid side (accuracy) or samples (loads).

@@ -246,7 +246,10 @@ fn run_accuracy(
         "| first move, no correction (mm) | - | {:.3} |\n",
         r.open_loop_mean_mm
     );
-    let _ = writeln!(md, "Plot: `errors.png` (x: target index, y: error in mm; grey: after the first move, red: after the corrections).");
+    let _ = writeln!(
+        md,
+        "Plot: `errors.png` (x: target index, y: error in mm; grey: after the first move, red: after the corrections)."
+    );
     Ok((serde_json::to_value(&r).unwrap_or_default(), md))
 }
 
