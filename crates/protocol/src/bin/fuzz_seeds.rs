@@ -3,7 +3,7 @@
 //! libFuzzer starts behind the header, length and checksum checks instead of having to
 //! discover a valid frame by itself.
 //!
-//! `cargo run -p protocol --example fuzz_seeds -- DIR` writes `DIR/<target>/<seed>` for
+//! `cargo run -p protocol --bin fuzz_seeds -- DIR` writes `DIR/<target>/<seed>` for
 //! each target (`scripts/fuzz-smoke` passes `DIR/<target>` as a read-only corpus).
 //! Nothing here is committed: the seeds follow the code.
 
