@@ -86,22 +86,11 @@ pub fn jacobian_from_frames(
     frames: &[Pose; 8],
     point: JacobianPoint,
 ) -> Jacobian {
-    let (p, n) = match point {
-        JacobianPoint::Tip => (frames[7].translation.vector, N_JOINTS),
-        JacobianPoint::Frame6 => (frames[5].translation.vector, 6),
+    let frame = match point {
+        JacobianPoint::Tip => 7,
+        JacobianPoint::Frame6 => 5,
     };
-    let mut j = Jacobian::zeros();
-    for (i, f) in frames.iter().enumerate().take(n) {
-        let z: Vector3 = f.rotation.matrix().column(2).into_owned();
-        fill_column(
-            &mut j,
-            i,
-            model.joint(i).kind,
-            &z,
-            &(p - f.translation.vector),
-        );
-    }
-    j
+    jacobian_at_point(model, frames, frame, &frames[frame].translation.vector)
 }
 
 #[cfg(test)]
