@@ -14,7 +14,7 @@ use teleop_host::app;
 use teleop_host::config::Config;
 use teleop_host::demo::{PlanOptions, RUL_TARGET, plan_biopsy};
 use teleop_host::gate::SceneGate;
-use teleop_host::qp::Solver;
+use teleop_host::qp::{QpSolves, Solver};
 use teleop_host::teleop::{CycleInput, Teleop, TeleopParams};
 
 /// The system allocator, counting allocations.
@@ -93,15 +93,23 @@ fn bench(c: &mut Criterion) {
         let mut times = Vec::with_capacity(20_000);
         let before = ALLOCATIONS.load(Ordering::Relaxed);
         let mut dampers = 0usize;
+        let mut profile: Vec<(QpSolves, f64)> = Vec::with_capacity(20_000);
         for _ in 0..20_000 {
             k += 1;
             let inp = input(k);
             let t0 = Instant::now();
             black_box(t.cycle(&inp, &mut gate));
-            times.push(t0.elapsed().as_secs_f64() * 1e6);
+            let us = t0.elapsed().as_secs_f64() * 1e6;
+            times.push(us);
+            if let Some(qp) = t.qp() {
+                profile.push((qp.last, us));
+            }
             dampers += t.qp().map_or(0, |q| q.near().as_slice().len());
         }
         let allocs = ALLOCATIONS.load(Ordering::Relaxed) - before;
+        if !profile.is_empty() {
+            println!("{name}: {}", solve_profile(&profile));
+        }
         times.sort_by(f64::total_cmp);
         println!(
             "{name}: median {:.1} us, p99 {:.1} us, max {:.1} us over 20000 cycles; {:.3} allocations per cycle; {:.2} near pairs per cycle",
@@ -113,6 +121,35 @@ fn bench(c: &mut Criterion) {
         );
     }
     group.finish();
+}
+
+/// Cycles, their median and largest time (us) and the iterations per solve, for the cycles
+/// with one solve and those with two (the fallback level).
+fn solve_profile(profile: &[(QpSolves, f64)]) -> String {
+    let mut out = String::new();
+    for solves in 1..=2 {
+        let mut times: Vec<f64> = Vec::new();
+        let mut iters: Vec<u32> = Vec::new();
+        for (s, us) in profile.iter().filter(|(s, _)| s.solves == solves) {
+            times.push(*us);
+            iters.push(s.iterations);
+        }
+        if times.is_empty() {
+            continue;
+        }
+        times.sort_by(f64::total_cmp);
+        iters.sort_unstable();
+        let n = times.len();
+        let mean_it = iters.iter().map(|&i| f64::from(i)).sum::<f64>() / n as f64;
+        out += &format!(
+            "{n} cycles with {solves} solve(s): median {:.1} us, max {:.1} us, iterations mean {:.1} max {}; ",
+            times[n / 2],
+            times[n - 1],
+            mean_it,
+            iters[n - 1]
+        );
+    }
+    out
 }
 
 criterion_group!(benches, bench);

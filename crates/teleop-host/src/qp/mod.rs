@@ -175,6 +175,18 @@ pub struct QpStep {
     target: Option<Pose>,
     /// Cycles per level (Full, Relaxed, Held), for the benchmarks and the comparison.
     pub levels: [u64; 3],
+    /// What the last step's solves took, for the benchmarks.
+    pub last: QpSolves,
+}
+
+/// The solves of one step: how many (1, or 2 when the full problem found no solution) and
+/// the interior-point iterations they took in all.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct QpSolves {
+    /// Solves run (0 without a task, 1 or 2).
+    pub solves: u32,
+    /// Iterations over those solves.
+    pub iterations: u32,
 }
 
 impl Clone for QpStep {
@@ -233,6 +245,7 @@ impl QpStep {
             prev_qd: JointVector::zeros(),
             target: None,
             levels: [0; 3],
+            last: QpSolves::default(),
         }
     }
 
@@ -417,6 +430,7 @@ impl QpStep {
         // Levels: full, relaxed, held.
         let mut level = QpLevel::Full;
         let mut z = None;
+        self.last = QpSolves::default();
         for relaxed in [false, true] {
             self.bounds(model, q, req.u7, dt, !relaxed);
             if relaxed {
@@ -432,7 +446,10 @@ impl QpStep {
             } else {
                 &mut self.free
             };
-            if let Ok(sol) = pr.solve(&self.data) {
+            let res = pr.solve(&self.data);
+            self.last.solves += 1;
+            self.last.iterations += pr.iterations();
+            if let Ok(sol) = res {
                 z = Some(sol);
                 break;
             }

@@ -80,6 +80,7 @@ pub struct Problem {
     a_vals: Vec<f64>,
     q_vals: Vec<f64>,
     b_vals: Vec<f64>,
+    iterations: u32,
 }
 
 fn settings() -> DefaultSettings<f64> {
@@ -161,6 +162,7 @@ impl Problem {
             a_vals,
             q_vals,
             b_vals,
+            iterations: 0,
         }
     }
 
@@ -216,6 +218,11 @@ impl Problem {
         self.locked
     }
 
+    /// Interior-point iterations of the last solve.
+    pub fn iterations(&self) -> u32 {
+        self.iterations
+    }
+
     /// Overwrites the values with `d` and solves; the solution `z` on success.
     pub fn solve(&mut self, d: &ProblemData) -> Result<[f64; N_VARS], SolveError> {
         Self::values(
@@ -232,6 +239,7 @@ impl Problem {
         s.update_A(&self.a_vals).map_err(|_| SolveError::Update)?;
         s.update_b(&self.b_vals).map_err(|_| SolveError::Update)?;
         s.solve();
+        self.iterations = s.solution.iterations;
         match s.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {
                 let x = &s.solution.x;
