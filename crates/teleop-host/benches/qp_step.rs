@@ -91,6 +91,7 @@ fn bench(c: &mut Criterion) {
         });
         // Percentiles and allocations outside criterion.
         let mut times = Vec::with_capacity(20_000);
+        let switches = involuntary_switches();
         let before = ALLOCATIONS.load(Ordering::Relaxed);
         let mut dampers = 0usize;
         let mut profile: Vec<(QpSolves, f64)> = Vec::with_capacity(20_000);
@@ -107,6 +108,10 @@ fn bench(c: &mut Criterion) {
             dampers += t.qp().map_or(0, |q| q.near().as_slice().len());
         }
         let allocs = ALLOCATIONS.load(Ordering::Relaxed) - before;
+        println!(
+            "{name}: {} involuntary context switches over 20000 cycles",
+            involuntary_switches().saturating_sub(switches)
+        );
         if !profile.is_empty() {
             println!("{name}: {}", solve_profile(&profile));
         }
@@ -121,6 +126,19 @@ fn bench(c: &mut Criterion) {
         );
     }
     group.finish();
+}
+
+/// The thread's involuntary context switches so far (preemptions by other processes), 0
+/// where `/proc` has no count.
+fn involuntary_switches() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("nonvoluntary_ctxt_switches:"))
+                .and_then(|v| v.trim().parse().ok())
+        })
+        .unwrap_or(0)
 }
 
 /// Cycles, their median and largest time (us) and the iterations per solve, for the cycles

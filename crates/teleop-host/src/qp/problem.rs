@@ -89,13 +89,16 @@ fn settings() -> DefaultSettings<f64> {
         .presolve_enable(false)
         .input_sparse_dropzeros(false)
         .equilibrate_enable(false)
-        .max_iter(60)
         .build()
         .unwrap_or_default();
-    s.tol_gap_abs = 1e-10;
-    s.tol_gap_rel = 1e-10;
-    s.tol_feas = 1e-10;
-    s.max_iter = 100;
+    // A velocity step of 2.5 ms needs no more than 1e-7 (the cost is of order one, the
+    // velocities below 0.5): the dampers then hold to 1e-7 m/s, 2.5e-10 m per cycle.
+    s.tol_gap_abs = 1e-7;
+    s.tol_gap_rel = 1e-7;
+    s.tol_feas = 1e-7;
+    // About 10 iterations are typical; a solve that needs more falls back (a level down,
+    // then the command holds), so the step's time stays bounded.
+    s.max_iter = 30;
     s
 }
 
