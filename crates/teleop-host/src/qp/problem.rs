@@ -80,6 +80,7 @@ pub struct Problem {
     a_vals: Vec<f64>,
     q_vals: Vec<f64>,
     b_vals: Vec<f64>,
+    iterations: u32,
 }
 
 fn settings() -> DefaultSettings<f64> {
@@ -88,13 +89,16 @@ fn settings() -> DefaultSettings<f64> {
         .presolve_enable(false)
         .input_sparse_dropzeros(false)
         .equilibrate_enable(false)
-        .max_iter(60)
         .build()
         .unwrap_or_default();
-    s.tol_gap_abs = 1e-10;
-    s.tol_gap_rel = 1e-10;
-    s.tol_feas = 1e-10;
-    s.max_iter = 100;
+    // A velocity step of 2.5 ms needs no more than 1e-7 (the cost is of order one, the
+    // velocities below 0.5): the dampers then hold to 1e-7 m/s, 2.5e-10 m per cycle.
+    s.tol_gap_abs = 1e-7;
+    s.tol_gap_rel = 1e-7;
+    s.tol_feas = 1e-7;
+    // About 10 iterations are typical; a solve that needs more falls back (a level down,
+    // then the command holds), so the step's time stays bounded.
+    s.max_iter = 30;
     s
 }
 
@@ -161,6 +165,7 @@ impl Problem {
             a_vals,
             q_vals,
             b_vals,
+            iterations: 0,
         }
     }
 
@@ -216,6 +221,11 @@ impl Problem {
         self.locked
     }
 
+    /// Interior-point iterations of the last solve.
+    pub fn iterations(&self) -> u32 {
+        self.iterations
+    }
+
     /// Overwrites the values with `d` and solves; the solution `z` on success.
     pub fn solve(&mut self, d: &ProblemData) -> Result<[f64; N_VARS], SolveError> {
         Self::values(
@@ -232,6 +242,7 @@ impl Problem {
         s.update_A(&self.a_vals).map_err(|_| SolveError::Update)?;
         s.update_b(&self.b_vals).map_err(|_| SolveError::Update)?;
         s.solve();
+        self.iterations = s.solution.iterations;
         match s.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {
                 let x = &s.solution.x;
