@@ -701,11 +701,12 @@ mod tests {
         assert_eq!(o.q, before);
     }
 
-    #[test]
-    fn insertion_lock_allows_only_motion_along_the_needle() {
+    /// Drives 200 cycles of lateral and rotational input with insertion steps while the
+    /// tip is below the skin; returns the insertion done.
+    fn drive_locked(params: TeleopParams) -> f64 {
         let (m, q) = start();
         let tip0 = fk_tip(&m, &q);
-        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let mut t = Teleop::new(m, params, q);
         let mut gate = Wall {
             wall_x: 10.0,
             skin_z: tip0.translation.vector.z - 0.005,
@@ -716,15 +717,27 @@ mod tests {
             let mut inp = input([0.01, -0.01, 0.005, 0.2, 0.1, -0.1], 1.0);
             inp.insert_steps = if k.is_multiple_of(2) { 1 } else { 0 };
             let o = t.cycle(&inp, &mut gate);
-            assert_eq!(o.status, MotionStatus::InsertionLocked);
+            assert_eq!(
+                o.status,
+                MotionStatus::InsertionLocked,
+                "cycle {k} {:?} {}",
+                o.q,
+                o.scale
+            );
             let tip = fk_tip(&m, &o.q);
             let d = tip.translation.vector - tip0.translation.vector;
             let lateral = (d - axis * d.dot(&axis)).norm();
             assert!(lateral < 2e-6, "sideways motion {lateral} at cycle {k}");
             assert!(tip.rotation.matrix().column(2).into_owned().angle(&axis) < 1e-5);
         }
+        t.q()[6] - q[6]
+    }
+
+    #[test]
+    fn insertion_lock_allows_only_motion_along_the_needle() {
         // 100 insertion steps of 0.1 mm.
-        assert!((t.q()[6] - (q[6] + 100.0 * 1e-4)).abs() < 1e-12);
+        let inserted = drive_locked(TeleopParams::default());
+        assert!((inserted - 100.0 * 1e-4).abs() < 1e-12, "{inserted}");
     }
 
     fn qp_params() -> TeleopParams {
@@ -766,35 +779,9 @@ mod tests {
 
     #[test]
     fn the_qp_step_keeps_the_insertion_lock() {
-        let (m, q) = start();
-        let tip0 = fk_tip(&m, &q);
-        let mut t = Teleop::new(m, qp_params(), q);
-        let mut gate = Wall {
-            wall_x: 10.0,
-            skin_z: tip0.translation.vector.z - 0.005,
-            model: m,
-        };
-        let axis = tip0.rotation.matrix().column(2).into_owned();
-        for k in 0..200u32 {
-            let mut inp = input([0.01, -0.01, 0.005, 0.2, 0.1, -0.1], 1.0);
-            inp.insert_steps = if k.is_multiple_of(2) { 1 } else { 0 };
-            let o = t.cycle(&inp, &mut gate);
-            assert_eq!(
-                o.status,
-                MotionStatus::InsertionLocked,
-                "cycle {k} {:?} {}",
-                o.q,
-                o.scale
-            );
-            let tip = fk_tip(&m, &o.q);
-            let d = tip.translation.vector - tip0.translation.vector;
-            let lateral = (d - axis * d.dot(&axis)).norm();
-            assert!(lateral < 2e-6, "sideways motion {lateral} at cycle {k}");
-            assert!(tip.rotation.matrix().column(2).into_owned().angle(&axis) < 1e-5);
-        }
         // 100 insertion steps of 0.1 mm, scaled with the task only while the arm's
         // acceleration ramps up.
-        let inserted = t.q()[6] - q[6];
+        let inserted = drive_locked(qp_params());
         assert!(
             inserted <= 100.0 * 1e-4 + 1e-12 && inserted > 99.0 * 1e-4,
             "{inserted}"
