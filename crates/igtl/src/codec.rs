@@ -10,7 +10,7 @@
 //! | device name | char\[20\] | zero-padded |
 //! | timestamp | u64 | seconds (high 32 bits) and a fraction of a second (low 32 bits) |
 //! | body size | u64 | bytes after the header |
-//! | CRC | u64 | CRC-64 ECMA-182 of the body ([`crate::crc`]) |
+//! | CRC | u64 | CRC-64 ECMA-182 of the body ([`crc64`]) |
 //!
 //! [`encode`] writes header version 1 (the protocol-2 format every peer reads; a v3
 //! extended header is misread by older peers). [`decode`] reads versions 1 and 2: for
@@ -18,7 +18,14 @@
 //! metadata size, `u32` message id) and the metadata at the end of the body are skipped.
 //! Decoding never panics: every malformed input is a [`DecodeError`].
 
-use crate::crc::crc64;
+/// OpenIGTLink's CRC-64 (`igtl_util.c`): CRC-64/ECMA-182, MSB first, initial value 0, no
+/// reflection, no final XOR, computed by the `crc` crate.
+const CRC64: crc::Crc<u64> = crc::Crc::<u64>::new(&crc::CRC_64_ECMA_182);
+
+/// The CRC-64 of a body, as the header carries it.
+pub fn crc64(body: &[u8]) -> u64 {
+    CRC64.checksum(body)
+}
 
 /// Size of the header (bytes).
 pub const HEADER_SIZE: usize = 58;

@@ -1,7 +1,6 @@
 //! Codec and server tests.
 
-use crate::codec::{self, HEADER_SIZE, decode, encode};
-use crate::crc::crc64;
+use crate::codec::{self, HEADER_SIZE, crc64, decode, encode};
 use crate::*;
 use proptest::prelude::*;
 use std::io::{Read, Write};
@@ -23,6 +22,14 @@ fn roundtrip(m: &Message) -> Message {
     let (d, used) = decode(&b).expect("decodes").expect("whole");
     assert_eq!(used, b.len());
     d
+}
+
+#[test]
+fn the_crc_is_the_check_value_of_openigtlink_crc64() {
+    // OpenIGTLink's CRC-64 (igtl_util.c) is CRC-64/ECMA-182: init 0, no reflection, no
+    // xorout; its catalogue check value.
+    assert_eq!(crc64(b"123456789"), 0x6C40_DF5F_0B49_7347);
+    assert_eq!(crc64(b""), 0);
 }
 
 #[test]
