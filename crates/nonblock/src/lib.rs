@@ -4,6 +4,12 @@
 //! arrived ([`Conn::fill`]); nothing here waits. A client that does not read (its unsent
 //! bytes would exceed the bound, or it took nothing for the stall time) is marked gone,
 //! with the reason, and the server drops it.
+//!
+//! A [`Conn`] is also a [`Read`] and [`Write`] stream for a protocol library that frames
+//! the bytes itself (the live view's WebSocket): writing queues into the bounded buffer
+//! and never blocks, flushing writes what the socket takes (`WouldBlock` while bytes are
+//! left), reading takes [`Conn::rbuf`] first, then the socket (`WouldBlock` when nothing
+//! arrived).
 
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -100,12 +106,20 @@ pub struct Conn {
     pub rbuf: Vec<u8>,
     wbuf: Vec<u8>,
     gone: Option<String>,
+    not_reading: bool,
     waiting_since: Option<Instant>,
+    max_pending: usize,
 }
 
 impl Conn {
     /// Makes `stream` non-blocking (and without Nagle's delay).
     pub fn new(stream: TcpStream) -> io::Result<Self> {
+        Self::bounded(stream, usize::MAX)
+    }
+
+    /// Like [`Conn::new`], with the bound of the unsent bytes that writing through
+    /// [`Write`] keeps (beyond it the connection is gone as not reading).
+    pub fn bounded(stream: TcpStream, max_pending: usize) -> io::Result<Self> {
         stream.set_nonblocking(true)?;
         let _ = stream.set_nodelay(true);
         Ok(Self {
@@ -113,13 +127,21 @@ impl Conn {
             rbuf: Vec::new(),
             wbuf: Vec::new(),
             gone: None,
+            not_reading: false,
             waiting_since: None,
+            max_pending,
         })
     }
 
     /// Why the connection is gone, once it is.
     pub fn gone(&self) -> Option<&str> {
         self.gone.as_deref()
+    }
+
+    /// Whether the connection is gone because the peer did not read (the bound or the
+    /// stall time was exceeded).
+    pub fn not_reading(&self) -> bool {
+        self.not_reading
     }
 
     /// Marks the connection gone (the first reason stays).
@@ -149,6 +171,7 @@ impl Conn {
                 "dropped: not reading ({} bytes unsent)",
                 self.wbuf.len() + bytes.len()
             ));
+            self.not_reading = true;
             return Queued::Stuck;
         }
         self.wbuf.extend_from_slice(bytes);
@@ -159,6 +182,27 @@ impl Conn {
     /// for longer than it without taking any is marked gone; returns whether that
     /// happened now.
     pub fn flush(&mut self, now: Instant, stall: Option<Duration>) -> bool {
+        if self.send() > 0 || self.wbuf.is_empty() {
+            return false;
+        }
+        match (self.waiting_since, stall) {
+            (None, _) => self.waiting_since = Some(now),
+            (Some(since), Some(stall)) if now - since > stall && self.gone.is_none() => {
+                self.close(format!(
+                    "dropped: not reading ({} bytes unsent for {:.1} s)",
+                    self.wbuf.len(),
+                    stall.as_secs_f64()
+                ));
+                self.not_reading = true;
+                return true;
+            }
+            _ => {}
+        }
+        false
+    }
+
+    /// Writes what the socket takes; returns how many bytes it took.
+    fn send(&mut self) -> usize {
         let mut done = 0;
         while done < self.wbuf.len() && self.gone.is_none() {
             match self.stream.write(&self.wbuf[done..]) {
@@ -172,21 +216,15 @@ impl Conn {
         self.wbuf.drain(..done);
         if done > 0 || self.wbuf.is_empty() {
             self.waiting_since = None;
-            return false;
         }
-        match (self.waiting_since, stall) {
-            (None, _) => self.waiting_since = Some(now),
-            (Some(since), Some(stall)) if now - since > stall && self.gone.is_none() => {
-                self.close(format!(
-                    "dropped: not reading ({} bytes unsent for {:.1} s)",
-                    self.wbuf.len(),
-                    stall.as_secs_f64()
-                ));
-                return true;
-            }
-            _ => {}
-        }
-        false
+        done
+    }
+
+    fn gone_error(&self) -> io::Error {
+        io::Error::new(
+            io::ErrorKind::BrokenPipe,
+            self.gone.clone().unwrap_or_default(),
+        )
     }
 
     /// Reads what arrived into [`Conn::rbuf`], through `tmp`.
@@ -213,6 +251,44 @@ impl Conn {
     /// Shuts the connection down.
     pub fn shutdown(&self) {
         let _ = self.stream.shutdown(std::net::Shutdown::Both);
+    }
+}
+
+impl Read for Conn {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        if !self.rbuf.is_empty() {
+            let n = buf.len().min(self.rbuf.len());
+            buf[..n].copy_from_slice(&self.rbuf[..n]);
+            self.rbuf.drain(..n);
+            return Ok(n);
+        }
+        if self.gone.is_some() {
+            return Err(self.gone_error());
+        }
+        self.stream.read(buf)
+    }
+}
+
+impl Write for Conn {
+    /// Queues all of `buf` within the bound of [`Conn::bounded`]; an error once the
+    /// connection is gone (or now is, as not reading).
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        match self.queue(buf, self.max_pending) {
+            Queued::Yes => Ok(buf.len()),
+            Queued::Gone | Queued::Stuck => Err(self.gone_error()),
+        }
+    }
+
+    /// Writes what the socket takes: `WouldBlock` while queued bytes are left.
+    fn flush(&mut self) -> io::Result<()> {
+        self.send();
+        if self.gone.is_some() {
+            Err(self.gone_error())
+        } else if self.wbuf.is_empty() {
+            Ok(())
+        } else {
+            Err(io::ErrorKind::WouldBlock.into())
+        }
     }
 }
 
@@ -266,5 +342,37 @@ mod tests {
             std::thread::sleep(Duration::from_millis(5));
         }
         assert!(conn.gone().is_some_and(|g| g.contains("not reading")));
+        assert!(conn.not_reading());
+    }
+
+    #[test]
+    fn as_a_stream_it_queues_within_the_bound_and_never_waits() {
+        let l = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let mut peer = TcpStream::connect(l.local_addr().expect("addr")).expect("connect");
+        let (s, _) = l.accept().expect("accept");
+        let mut conn = Conn::bounded(s, 8).expect("nonblocking");
+        let mut b = [0u8; 16];
+        let e = conn.read(&mut b).expect_err("nothing arrived");
+        assert_eq!(e.kind(), io::ErrorKind::WouldBlock);
+        conn.write_all(b"hello").expect("within the bound");
+        assert_eq!(conn.pending(), 5);
+        let until = Instant::now() + Duration::from_secs(10);
+        while Write::flush(&mut conn).is_err() {
+            assert!(Instant::now() < until, "never written");
+        }
+        peer.read_exact(&mut b[..5]).expect("read");
+        assert_eq!(&b[..5], b"hello");
+        peer.write_all(b"abc").expect("write");
+        let n = loop {
+            assert!(Instant::now() < until, "nothing read");
+            match conn.read(&mut b) {
+                Ok(n) => break n,
+                Err(e) => assert_eq!(e.kind(), io::ErrorKind::WouldBlock),
+            }
+        };
+        assert_eq!(&b[..n], &b"abc"[..n]);
+        assert!(conn.write(&[0; 9]).is_err(), "beyond the bound");
+        assert!(conn.not_reading());
+        assert!(conn.write(b"x").is_err(), "gone");
     }
 }
