@@ -12,24 +12,31 @@
 //! The first and the last message of each [`LiveOptions::latched`] channel are kept and
 //! sent to a client when it subscribes (static geometry and session information that are
 //! published once).
-//! Only `std` and `serde_json` (for the clients' requests).
+//!
+//! The WebSocket layer (RFC 6455: the opening handshake, the frames, ping and close) is the
+//! `tungstenite` crate's, without TLS, over each client's bounded [`nonblock::Conn`]; the
+//! clients' requests are read with `serde_json`.
 
-pub mod ws;
-
-use nonblock::{Conn, Queued};
+use nonblock::Conn;
 use serde_json::{Value, json};
 use std::io::{self, Write};
-use std::net::{SocketAddr, TcpListener, ToSocketAddrs};
+use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::time::Duration;
+use tungstenite::handshake::MidHandshake;
+use tungstenite::handshake::server::{ErrorResponse, Request, Response};
+use tungstenite::http::StatusCode;
+use tungstenite::http::header::{CONTENT_LENGTH, HeaderValue, SEC_WEBSOCKET_PROTOCOL};
+use tungstenite::protocol::WebSocketConfig;
+use tungstenite::{HandshakeError, Message, ServerHandshake, WebSocket};
 
 /// The subprotocols the server speaks, preferred first.
 pub const PROTOCOLS: [&str; 2] = ["foxglove.sdk.v1", "foxglove.websocket.v1"];
 
-/// Largest opening handshake (bytes).
-const MAX_HANDSHAKE: usize = 16 * 1024;
+/// Largest message (and frame) a client may send (its requests are small text messages).
+pub const MAX_CLIENT_MESSAGE: usize = 1 << 20;
 
 /// One advertised channel (JSON messages with a JSON Schema).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -134,8 +141,6 @@ impl LiveServer {
                 opts,
                 shared: sh,
                 clients: Vec::new(),
-                scratch: Vec::new(),
-                rtmp: vec![0u8; 16 * 1024],
                 latched,
             }
             .run(rx, stop)
@@ -199,9 +204,23 @@ fn advertise(channels: &[Channel]) -> String {
     json!({"op": "advertise", "channels": list}).to_string()
 }
 
+/// The handshake callback: negotiates the subprotocol.
+type Negotiate = fn(&Request, Response) -> Result<Response, ErrorResponse>;
+
+/// A client's opening handshake in progress.
+type Shake = ServerHandshake<Conn, Negotiate>;
+
+/// A client's WebSocket, in its opening handshake or open.
+enum Link {
+    Handshake(Box<MidHandshake<Shake>>),
+    Open(Box<WebSocket<Conn>>),
+}
+
 struct Client {
-    conn: Conn,
-    open: bool,
+    /// `None` once the handshake failed (the client is then dropped).
+    link: Option<Link>,
+    /// The same socket, for the answer to a request that is not a WebSocket handshake.
+    peer: TcpStream,
     /// (subscription id, channel index)
     subs: Vec<(u32, usize)>,
 }
@@ -214,8 +233,6 @@ struct Worker {
     opts: LiveOptions,
     shared: Arc<Shared>,
     clients: Vec<Client>,
-    scratch: Vec<u8>,
-    rtmp: Vec<u8>,
     /// First and last message of each latched channel.
     latched: Vec<Latched>,
 }
@@ -223,31 +240,115 @@ struct Worker {
 /// A latched channel: its index, its first and its last message (log time, JSON).
 type Latched = (usize, Option<(u64, Vec<u8>)>, Option<(u64, Vec<u8>)>);
 
-fn message_data(sub: u32, t: u64, data: &[u8], out: &mut Vec<u8>) {
+/// A binary `messageData`: opcode 1, subscription id, log time, the JSON payload.
+fn message_data(sub: u32, t: u64, data: &[u8]) -> Message {
     let mut payload = Vec::with_capacity(13 + data.len());
     payload.push(1u8);
     payload.extend_from_slice(&sub.to_le_bytes());
     payload.extend_from_slice(&t.to_le_bytes());
     payload.extend_from_slice(data);
-    ws::frame(ws::op::BINARY, &payload, out);
+    Message::binary(payload)
+}
+
+/// The answer to a refused handshake: 400 with `why`.
+fn bad_request(why: String) -> ErrorResponse {
+    let mut r = ErrorResponse::new(Some(why.clone()));
+    *r.status_mut() = StatusCode::BAD_REQUEST;
+    r.headers_mut()
+        .insert(CONTENT_LENGTH, HeaderValue::from(why.len()));
+    r
+}
+
+/// Chooses the first of [`PROTOCOLS`] the client offers; refuses the handshake otherwise.
+fn negotiate(req: &Request, mut resp: Response) -> Result<Response, ErrorResponse> {
+    let offered: Vec<&str> = req
+        .headers()
+        .get_all(SEC_WEBSOCKET_PROTOCOL)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(',').map(str::trim))
+        .collect();
+    let Some(&proto) = PROTOCOLS.iter().find(|p| offered.contains(p)) else {
+        return Err(bad_request(format!(
+            "offer one of the subprotocols {PROTOCOLS:?}"
+        )));
+    };
+    resp.headers_mut()
+        .insert(SEC_WEBSOCKET_PROTOCOL, HeaderValue::from_static(proto));
+    Ok(resp)
+}
+
+/// The WebSocket settings: no write buffer of its own (every frame goes to the client's
+/// bounded buffer at once), small client messages only.
+fn config() -> WebSocketConfig {
+    let mut c = WebSocketConfig::default()
+        .read_buffer_size(16 * 1024)
+        .write_buffer_size(0)
+        .max_message_size(Some(MAX_CLIENT_MESSAGE))
+        .max_frame_size(Some(MAX_CLIENT_MESSAGE));
+    c.max_write_buffer_size = usize::MAX;
+    c
 }
 
 impl Client {
-    fn queue(&mut self, bytes: &[u8], max: usize, stuck: &AtomicU64) -> bool {
-        match self.conn.queue(bytes, max) {
-            Queued::Yes => true,
-            Queued::Stuck => {
-                stuck.fetch_add(1, Ordering::Relaxed);
-                false
-            }
-            Queued::Gone => false,
+    fn conn(&self) -> Option<&Conn> {
+        match self.link.as_ref()? {
+            Link::Handshake(m) => Some(m.get_ref().get_ref()),
+            Link::Open(ws) => Some(ws.get_ref()),
         }
     }
 
-    fn text(&mut self, s: &str, max: usize, stuck: &AtomicU64) {
-        let mut b = Vec::new();
-        ws::frame(ws::op::TEXT, s.as_bytes(), &mut b);
-        self.queue(&b, max, stuck);
+    fn conn_mut(&mut self) -> Option<&mut Conn> {
+        match self.link.as_mut()? {
+            Link::Handshake(m) => Some(m.get_mut().get_mut()),
+            Link::Open(ws) => Some(ws.get_mut()),
+        }
+    }
+
+    fn gone(&self) -> bool {
+        self.conn().is_none_or(|c| c.gone().is_some())
+    }
+
+    /// Queues `m` if the WebSocket is open; whether it was queued (a client that does not
+    /// read is marked gone by its connection).
+    fn send(&mut self, m: Message) -> bool {
+        let Some(Link::Open(ws)) = &mut self.link else {
+            return false;
+        };
+        match ws.write(m) {
+            Ok(()) => true,
+            Err(e) => {
+                ws.get_mut().close(format!("write: {e}"));
+                false
+            }
+        }
+    }
+
+    /// Goes on with the handshake: once done, greets the client with `hello`.
+    fn shake(&mut self, r: Result<WebSocket<Conn>, HandshakeError<Shake>>, hello: &[&str]) {
+        match r {
+            Ok(ws) => {
+                self.link = Some(Link::Open(Box::new(ws)));
+                for text in hello {
+                    self.send(Message::text(*text));
+                }
+            }
+            Err(HandshakeError::Interrupted(m)) => self.link = Some(Link::Handshake(Box::new(m))),
+            Err(HandshakeError::Failure(e)) => {
+                // A refused subprotocol was answered (400) by the handshake itself; the
+                // answer to a request that is no handshake at all is written here.
+                if !matches!(e, tungstenite::Error::Http(_) | tungstenite::Error::Io(_)) {
+                    let why = format!("not a WebSocket handshake: {e}");
+                    let _ = write!(
+                        self.peer,
+                        "HTTP/1.1 400 Bad Request\r\nContent-Length: {}\r\n\r\n{why}",
+                        why.len()
+                    );
+                }
+                let _ = self.peer.shutdown(std::net::Shutdown::Both);
+                self.link = None;
+            }
+        }
     }
 }
 
@@ -261,10 +362,10 @@ impl Worker {
         }
         let until = std::time::Instant::now() + Duration::from_secs(1);
         while std::time::Instant::now() < until
-            && self
-                .clients
-                .iter()
-                .any(|c| c.conn.gone().is_none() && c.conn.pending() > 0)
+            && self.clients.iter().any(|c| {
+                c.conn()
+                    .is_some_and(|c| c.gone().is_none() && c.pending() > 0)
+            })
         {
             self.write();
             std::thread::sleep(Duration::from_millis(1));
@@ -281,13 +382,19 @@ impl nonblock::Rounds for Worker {
                 let _ = s.write(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\n\r\n");
                 continue;
             }
-            if let Ok(conn) = Conn::new(s) {
-                self.clients.push(Client {
-                    conn,
-                    open: false,
-                    subs: Vec::new(),
-                });
-            }
+            let Ok(peer) = s.try_clone() else { continue };
+            let Ok(conn) = Conn::bounded(s, self.opts.max_pending_bytes) else {
+                continue;
+            };
+            let mut c = Client {
+                link: None,
+                peer,
+                subs: Vec::new(),
+            };
+            let r =
+                tungstenite::accept_hdr_with_config(conn, negotiate as Negotiate, Some(config()));
+            c.shake(r, &[&self.server_info, &self.advertise]);
+            self.clients.push(c);
         }
     }
 
@@ -298,15 +405,27 @@ impl nonblock::Rounds for Worker {
     fn io(&mut self) {
         self.write();
         self.read();
-        self.clients.retain(|c| c.conn.gone().is_none());
-        let open = self.clients.iter().filter(|c| c.open).count();
+        let stuck = &self.shared.stuck;
+        self.clients.retain(|c| {
+            if !c.gone() {
+                return true;
+            }
+            if c.conn().is_some_and(Conn::not_reading) {
+                stuck.fetch_add(1, Ordering::Relaxed);
+            }
+            false
+        });
+        let open = self
+            .clients
+            .iter()
+            .filter(|c| matches!(c.link, Some(Link::Open(_))))
+            .count();
         self.shared.clients.store(open as u64, Ordering::Relaxed);
     }
 }
 
 impl Worker {
     fn publish(&mut self, (index, t, data): (usize, u64, Vec<u8>)) {
-        let max = self.opts.max_pending_bytes;
         if let Some(l) = self.latched.iter_mut().find(|l| l.0 == index) {
             if l.1.is_none() {
                 l.1 = Some((t, data.clone()));
@@ -317,12 +436,7 @@ impl Worker {
         for c in &mut self.clients {
             for k in 0..c.subs.len() {
                 let (sub, ch) = c.subs[k];
-                if ch != index {
-                    continue;
-                }
-                self.scratch.clear();
-                message_data(sub, t, &data, &mut self.scratch);
-                if c.queue(&self.scratch, max, &self.shared.stuck) {
+                if ch == index && c.send(message_data(sub, t, &data)) {
                     self.shared.sent.fetch_add(1, Ordering::Relaxed);
                 }
             }
@@ -332,82 +446,52 @@ impl Worker {
     fn write(&mut self) {
         let now = std::time::Instant::now();
         for c in &mut self.clients {
-            if c.conn.flush(now, Some(self.opts.stall)) {
-                self.shared.stuck.fetch_add(1, Ordering::Relaxed);
+            if let Some(conn) = c.conn_mut() {
+                conn.flush(now, Some(self.opts.stall));
             }
         }
     }
 
     fn read(&mut self) {
-        let max = self.opts.max_pending_bytes;
+        let hello = [self.server_info.as_str(), self.advertise.as_str()];
         for c in &mut self.clients {
-            c.conn.fill(&mut self.rtmp);
-            if !c.open {
-                let rbuf = &mut c.conn.rbuf;
-                let Some(end) = rbuf.windows(4).position(|w| w == b"\r\n\r\n") else {
-                    if rbuf.len() > MAX_HANDSHAKE {
-                        c.conn.close("handshake too large");
-                    }
-                    continue;
+            if let Some(Link::Handshake(_)) = &c.link {
+                let Some(Link::Handshake(m)) = c.link.take() else {
+                    unreachable!("matched above")
                 };
-                let req = String::from_utf8_lossy(&rbuf[..end]).into_owned();
-                rbuf.drain(..end + 4);
-                match ws::handshake(&req, &PROTOCOLS) {
-                    Ok((resp, _)) => {
-                        c.queue(resp.as_bytes(), max, &self.shared.stuck);
-                        c.open = true;
-                        c.text(&self.server_info, max, &self.shared.stuck);
-                        c.text(&self.advertise, max, &self.shared.stuck);
-                    }
-                    Err(resp) => {
-                        c.conn.finish(resp.as_bytes());
-                        c.conn.close("not a Foxglove WebSocket client");
-                    }
-                }
+                c.shake(m.handshake(), &hello);
             }
-            let mut pos = 0;
-            while c.conn.gone().is_none() {
-                match ws::parse(&c.conn.rbuf[pos..]) {
-                    Ok(None) => break,
-                    Ok(Some((f, used))) => {
-                        pos += used;
-                        match f.opcode {
-                            ws::op::TEXT => {
-                                let before = c.subs.len();
-                                request(c, &f.payload, self.channels);
-                                // New subscribers of latched channels get what was kept.
-                                for k in before..c.subs.len() {
-                                    let (sub, ch) = c.subs[k];
-                                    for (_, first, last) in
-                                        self.latched.iter().filter(|l| l.0 == ch)
-                                    {
-                                        for (t, data) in first.iter().chain(last.iter()) {
-                                            let mut b = Vec::new();
-                                            message_data(sub, *t, data, &mut b);
-                                            c.queue(&b, max, &self.shared.stuck);
-                                        }
-                                    }
+            while !c.gone() {
+                let Some(Link::Open(ws)) = &mut c.link else {
+                    break;
+                };
+                match ws.read() {
+                    Ok(Message::Text(text)) => {
+                        let before = c.subs.len();
+                        request(c, text.as_bytes(), self.channels);
+                        // New subscribers of latched channels get what was kept.
+                        for k in before..c.subs.len() {
+                            let (sub, ch) = c.subs[k];
+                            for (_, first, last) in self.latched.iter().filter(|l| l.0 == ch) {
+                                for (t, data) in first.iter().chain(last.iter()) {
+                                    c.send(message_data(sub, *t, data));
                                 }
                             }
-                            ws::op::PING => {
-                                let mut b = Vec::new();
-                                ws::frame(ws::op::PONG, &f.payload, &mut b);
-                                c.queue(&b, max, &self.shared.stuck);
-                            }
-                            ws::op::CLOSE => {
-                                let mut b = Vec::new();
-                                ws::frame(ws::op::CLOSE, &[], &mut b);
-                                c.conn.finish(&b);
-                                c.conn.close("closed by the client");
-                            }
-                            _ => {}
                         }
                     }
-                    Err(why) => c.conn.close(why),
+                    // Pings are answered and a close is confirmed by the library.
+                    Ok(_) => {}
+                    Err(tungstenite::Error::Io(e)) if e.kind() == io::ErrorKind::WouldBlock => {
+                        break;
+                    }
+                    Err(tungstenite::Error::ConnectionClosed) => {
+                        let conn = ws.get_mut();
+                        conn.finish(&[]);
+                        conn.close("closed by the client");
+                    }
+                    Err(e) => ws.get_mut().close(format!("read: {e}")),
                 }
             }
-            let n = pos.min(c.conn.rbuf.len());
-            c.conn.rbuf.drain(..n);
         }
     }
 }

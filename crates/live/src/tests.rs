@@ -5,6 +5,13 @@ use std::io::Read;
 use std::net::TcpStream;
 use std::time::Instant;
 
+/// Frame opcodes (RFC 6455).
+const TEXT: u8 = 1;
+const BINARY: u8 = 2;
+const CLOSE: u8 = 8;
+const PING: u8 = 9;
+const PONG: u8 = 10;
+
 fn masked(opcode: u8, payload: &[u8]) -> Vec<u8> {
     let mask = [0x11u8, 0x22, 0x33, 0x44];
     let mut b = vec![0x80 | opcode];
@@ -60,6 +67,14 @@ fn connect(addr: SocketAddr, protocol: &str) -> (TcpStream, String) {
     (s, String::from_utf8_lossy(&resp).into_owned())
 }
 
+/// A response header's value (HTTP header names are case-insensitive).
+fn header<'a>(resp: &'a str, name: &str) -> Option<&'a str> {
+    resp.lines().skip(1).find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        k.trim().eq_ignore_ascii_case(name).then(|| v.trim())
+    })
+}
+
 fn channels() -> Vec<Channel> {
     ["/a", "/b"]
         .iter()
@@ -76,10 +91,16 @@ fn a_client_is_advertised_the_channels_and_gets_what_it_subscribed() {
     let srv = LiveServer::start("127.0.0.1:0", channels(), LiveOptions::default()).expect("bind");
     let (mut c, resp) = connect(srv.local_addr(), "foxglove.websocket.v1");
     assert!(resp.starts_with("HTTP/1.1 101"), "{resp}");
-    assert!(resp.contains("Sec-WebSocket-Accept: s3pPLMBiTxaQ9kYGzzhZRbK+xOo="));
-    assert!(resp.contains("Sec-WebSocket-Protocol: foxglove.websocket.v1"));
+    assert_eq!(
+        header(&resp, "Sec-WebSocket-Accept"),
+        Some("s3pPLMBiTxaQ9kYGzzhZRbK+xOo=")
+    );
+    assert_eq!(
+        header(&resp, "Sec-WebSocket-Protocol"),
+        Some("foxglove.websocket.v1")
+    );
     let (op, info) = server_frame(&mut c);
-    assert_eq!(op, ws::op::TEXT);
+    assert_eq!(op, TEXT);
     let info: Value = serde_json::from_slice(&info).expect("json");
     assert_eq!(info["op"], "serverInfo");
     let (_, adv) = server_frame(&mut c);
@@ -89,7 +110,7 @@ fn a_client_is_advertised_the_channels_and_gets_what_it_subscribed() {
     assert_eq!(adv["channels"][1]["id"], 2);
     assert_eq!(adv["channels"][1]["schemaEncoding"], "jsonschema");
     c.write_all(&masked(
-        ws::op::TEXT,
+        TEXT,
         br#"{"op":"subscribe","subscriptions":[{"id":7,"channelId":2}]}"#,
     ))
     .expect("subscribe");
@@ -108,7 +129,7 @@ fn a_client_is_advertised_the_channels_and_gets_what_it_subscribed() {
             break server_frame(&mut c);
         }
     };
-    assert_eq!(op, ws::op::BINARY);
+    assert_eq!(op, BINARY);
     assert_eq!(data[0], 1);
     assert_eq!(u32::from_le_bytes(data[1..5].try_into().expect("4")), 7);
     assert_eq!(u64::from_le_bytes(data[5..13].try_into().expect("8")), 42);
@@ -128,7 +149,7 @@ fn a_client_without_the_subprotocol_is_refused_and_a_stuck_one_dropped() {
     let (mut stuck, _) = connect(srv.local_addr(), "foxglove.sdk.v1");
     stuck
         .write_all(&masked(
-            ws::op::TEXT,
+            TEXT,
             br#"{"op":"subscribe","subscriptions":[{"id":1,"channelId":1}]}"#,
         ))
         .expect("subscribe");
@@ -144,4 +165,42 @@ fn a_client_without_the_subprotocol_is_refused_and_a_stuck_one_dropped() {
         assert!(Instant::now() < until, "still counted");
         std::thread::sleep(Duration::from_millis(5));
     }
+}
+
+#[test]
+fn a_plain_http_request_gets_a_400_and_a_ping_its_pong_and_a_close_its_answer() {
+    let srv = LiveServer::start("127.0.0.1:0", channels(), LiveOptions::default()).expect("bind");
+    let mut plain = TcpStream::connect(srv.local_addr()).expect("connect");
+    plain
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .expect("timeout");
+    plain
+        .write_all(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")
+        .expect("write");
+    let mut resp = String::new();
+    plain
+        .read_to_string(&mut resp)
+        .expect("an answer, then the end");
+    assert!(resp.starts_with("HTTP/1.1 400"), "{resp}");
+
+    let (mut c, resp) = connect(srv.local_addr(), "foxglove.sdk.v1");
+    assert_eq!(
+        header(&resp, "Sec-WebSocket-Protocol"),
+        Some("foxglove.sdk.v1")
+    );
+    assert_eq!(server_frame(&mut c).0, TEXT); // serverInfo
+    assert_eq!(server_frame(&mut c).0, TEXT); // advertise
+    c.write_all(&masked(PING, b"beat")).expect("ping");
+    assert_eq!(server_frame(&mut c), (PONG, b"beat".to_vec()));
+    c.write_all(&masked(CLOSE, &[])).expect("close");
+    assert_eq!(server_frame(&mut c).0, CLOSE);
+    let mut rest = Vec::new();
+    c.read_to_end(&mut rest).expect("the server closes");
+    assert!(rest.is_empty());
+    let until = Instant::now() + Duration::from_secs(10);
+    while srv.stats().clients != 0 {
+        assert!(Instant::now() < until, "still counted");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert_eq!(srv.stats().stuck_clients, 0);
 }
