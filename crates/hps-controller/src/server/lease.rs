@@ -13,10 +13,9 @@ impl ServerShared {
         if l.is_none() {
             *l = Some(Lease { id });
             drop(l);
+            self.reset_step_reference();
             let mut g = self.commands();
             let c = &mut *g;
-            c.last_target = None;
-            c.last_accept = None;
             c.snap.lease_active = true;
             c.snap.alive = c.snap.alive.wrapping_add(1);
             c.writer.publish(&c.snap);
@@ -31,10 +30,9 @@ impl ServerShared {
         if l.as_ref().map(|l| l.id) == Some(id) {
             *l = None;
             drop(l);
+            self.reset_step_reference();
             let mut g = self.commands();
             let c = &mut *g;
-            c.last_target = None;
-            c.last_accept = None;
             c.snap.lease_active = false;
             c.writer.publish(&c.snap);
             true

@@ -102,8 +102,8 @@ pub struct ServerShared {
 struct Commands {
     writer: TbWriter<CommandSnapshot>,
     snap: CommandSnapshot,
-    /// The commander's last accepted targets (reference of the step limit while the
-    /// loop is Active; otherwise the loop's own target is the reference).
+    /// The commander's last accepted targets since the loop last re-seeded its own
+    /// (reference of the step limit; without them the loop's own target is).
     last_target: Option<[i64; N_AXES]>,
     /// When they were accepted.
     last_accept: Option<Instant>,

@@ -135,16 +135,7 @@ impl Session<'_> {
                         return self.nack(seq, t, code).await;
                     }
                 };
-                let mut g = self.shared.commands();
-                let c = &mut *g;
-                c.last_target = Some(full);
-                c.last_accept = Some(Instant::now());
-                c.snap.targets = full;
-                c.snap.target_mask = sp.axis_mask;
-                c.snap.host_setpoint_seq = sp.seq;
-                c.snap.setpoint_seq = c.snap.setpoint_seq.wrapping_add(1);
-                c.snap.alive = c.snap.alive.wrapping_add(1);
-                c.writer.publish(&c.snap);
+                self.shared.accept_setpoint(&sp, full);
                 return true;
             }
             Message::Arm => Action::Arm,
@@ -155,7 +146,18 @@ impl Session<'_> {
             Message::SetParam(p) => Action::SetParam(p.param, p.value),
             _ => return self.nack(seq, t, NackCode::Unsupported).await,
         };
+        let before = self.shared.status().status.state;
         let (result, value, old) = self.action(action).await;
+        // The loop re-seeded its targets: the step limit starts again from them.
+        let reseeded = match action {
+            Action::Arm => before == State::Disabled,
+            Action::ResetFault => before == State::Fault,
+            Action::Disarm | Action::Home(_) => true,
+            _ => false,
+        };
+        if result == ActionResult::Ok && reseeded {
+            self.shared.reset_step_reference();
+        }
         match (result, msg) {
             (ActionResult::Ok, Message::GetParam(p)) => {
                 self.send(Message::ParamValue(ParamValue { param: p, value }))

@@ -6,6 +6,7 @@ use crate::N_AXES;
 use crate::shared::LoopStatus;
 use kinematics::{JointVector, N_JOINTS, RobotModel, mixing};
 use protocol::{NackCode, Setpoints, State, Units};
+use std::time::Instant;
 
 /// The board's joint-space limits, from its kinematic model and configuration.
 #[derive(Clone, Copy, Debug)]
@@ -81,13 +82,17 @@ impl ServerShared {
             return Err(NackCode::InvalidState);
         }
         let counts = self.convert(sp)?;
+        // The reference is the last setpoint accepted since the loop was enabled, even
+        // while the loop's status still reads Enabled: the loop takes a setpoint on its
+        // next cycle, so a second one that arrives before (a host catching up after a
+        // late cycle, or a link sending queued setpoints back to back) is one step from
+        // the first, not two from the loop's hold target.
         let (reference, since) = {
             let c = self.commands();
-            let r = match c.last_target {
-                Some(t) if st.status.state == State::Active => t,
-                _ => st.status.target,
-            };
-            (r, c.last_accept.map(|t| t.elapsed().as_secs_f64()))
+            (
+                c.last_target.unwrap_or(st.status.target),
+                c.last_accept.map(|t| t.elapsed().as_secs_f64()),
+            )
         };
         // A host that stalled may catch up, up to MAX_CATCH_UP periods' worth of motion.
         let period = self.limits.setpoint_period_s;
@@ -131,4 +136,31 @@ impl ServerShared {
         }
         Ok(full)
     }
+
+    /// Records an accepted setpoint (`full`, from [`Self::check_setpoint`]): the reference
+    /// of the next step and the targets the loop takes on its next cycle.
+    pub(super) fn accept_setpoint(&self, sp: &Setpoints, full: [i64; N_AXES]) {
+        let mut g = self.commands();
+        let c = &mut *g;
+        c.last_target = Some(full);
+        c.last_accept = Some(Instant::now());
+        c.snap.targets = full;
+        c.snap.target_mask = sp.axis_mask;
+        c.snap.host_setpoint_seq = sp.seq;
+        c.snap.setpoint_seq = c.snap.setpoint_seq.wrapping_add(1);
+        c.snap.alive = c.snap.alive.wrapping_add(1);
+        c.writer.publish(&c.snap);
+    }
+
+    /// Forgets the step limit's reference: the next setpoint is judged against the
+    /// loop's own target (after the loop re-seeded its targets: arm, disarm, fault reset,
+    /// homing, a new lease).
+    pub(super) fn reset_step_reference(&self) {
+        let mut c = self.commands();
+        c.last_target = None;
+        c.last_accept = None;
+    }
 }
+
+#[cfg(test)]
+mod tests;

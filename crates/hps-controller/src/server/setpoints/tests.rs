@@ -1,0 +1,105 @@
+use super::*;
+use crate::config::ServerConfig;
+use crate::server::ServerSetup;
+use crate::shared::{CommandSnapshot, TbWriter, triple_buffer};
+use std::sync::Arc;
+
+/// Setpoint period of the board, s.
+const PERIOD: f64 = 0.0025;
+/// Velocity limit of every axis, counts/s: with a step margin of 1, at most 10 counts a
+/// period.
+const VELOCITY: f64 = 4000.0;
+
+/// A board whose loop is Enabled and holds `target` (the joints' mid-range).
+fn board() -> (Arc<ServerShared>, TbWriter<LoopStatus>, LoopStatus) {
+    let model = RobotModel::paper();
+    let mid = (model.lower_limits() + model.upper_limits()) / 2.0;
+    let c = mixing::counts_from_joints(&model, &mid).expect("mid-range counts");
+    let mut st = LoopStatus {
+        running: true,
+        soft_min: [-1e12; N_AXES],
+        soft_max: [1e12; N_AXES],
+        velocity_limit: [VELOCITY; N_AXES],
+        ..LoopStatus::default()
+    };
+    st.status.state = State::Enabled;
+    st.status.target[..N_JOINTS].copy_from_slice(&c);
+    let (cmd_w, _cmd_r) = triple_buffer(CommandSnapshot::default());
+    let (mut st_w, st_r) = triple_buffer(st);
+    st_w.publish(&st);
+    let shared = ServerShared::new(
+        ServerSetup {
+            cfg: ServerConfig::default(),
+            key: vec![0; 32],
+            model,
+            enabled_mask: 0x7F,
+            require_homing: false,
+            comm_timeout: std::time::Duration::from_millis(100),
+            setpoint_period_s: PERIOD,
+            step_margin: 1.0,
+        },
+        cmd_w,
+        st_r,
+    );
+    (shared, st_w, st)
+}
+
+/// `target` with axis 0 moved by `d` counts.
+fn setpoint(target: &[i64; N_AXES], d: i64, seq: u32) -> Setpoints {
+    let mut values = target.map(|v| v as f64);
+    values[0] += d as f64;
+    Setpoints {
+        seq,
+        host_time_ns: 0,
+        units: Units::Counts,
+        axis_mask: 0x7F,
+        values,
+    }
+}
+
+/// Offers `sp` as the session does: checked against the loop's latest status, recorded
+/// when accepted.
+fn offer(b: &ServerShared, sp: &Setpoints) -> Result<(), NackCode> {
+    let full = b.check_setpoint(sp, &b.status())?;
+    b.accept_setpoint(sp, full);
+    Ok(())
+}
+
+/// After a late cycle the host sends its catch-up setpoints back to back, one period of
+/// motion each; the second arrives before the loop took the first (its status still
+/// reads Enabled, holding the arm position). It is one step from the first, not two
+/// from the hold target, and is accepted; a jump is still refused.
+#[test]
+fn back_to_back_setpoints_at_arming_are_judged_from_the_last_accepted_one() {
+    let (b, _st_w, st) = board();
+    let hold = st.status.target;
+    assert_eq!(offer(&b, &setpoint(&hold, 8, 1)), Ok(()));
+    assert_eq!(offer(&b, &setpoint(&hold, 16, 2)), Ok(()));
+    assert_eq!(offer(&b, &setpoint(&hold, 24, 3)), Ok(()));
+    assert_eq!(
+        offer(&b, &setpoint(&hold, 24 + 30, 4)),
+        Err(NackCode::StepLimit),
+        "three periods of motion at once"
+    );
+}
+
+/// When the loop re-seeds its targets (arm, disarm, fault reset, homing, a new lease),
+/// the reference is its new target again, not the setpoint accepted before.
+#[test]
+fn a_reset_reference_starts_again_from_the_loop_target() {
+    let (b, mut st_w, mut st) = board();
+    let hold = st.status.target;
+    assert_eq!(offer(&b, &setpoint(&hold, 8, 1)), Ok(()));
+    // Re-armed 1000 counts further on: the loop holds there.
+    st.status.target[0] += 1000;
+    st_w.publish(&st);
+    let moved = st.status.target;
+    assert_eq!(
+        offer(&b, &setpoint(&moved, 8, 2)),
+        Err(NackCode::StepLimit),
+        "judged from the stale setpoint"
+    );
+    b.reset_step_reference();
+    assert_eq!(offer(&b, &setpoint(&moved, 8, 3)), Ok(()));
+    assert_eq!(offer(&b, &setpoint(&moved, 16, 4)), Ok(()));
+}
