@@ -46,14 +46,6 @@ fn ct_config(scan: &Path, extra: &str) -> teleop_host::config::Config {
     .expect("CT config")
 }
 
-/// No fault of the board, the link or the loop. A setpoint the board refused by its
-/// step limit is no fault (nothing moved): on a loaded machine a late loop cycle is
-/// followed by a burst of catch-up cycles whose setpoints arrive closer together than
-/// the board's period.
-fn no_board_fault(faults: &[String]) -> bool {
-    faults.iter().all(|f| f == "setpoint refused: StepLimit")
-}
-
 fn pose(p: &teleop_host::recording::FoxPose) -> Pose {
     let o = &p.orientation;
     Pose::from_parts(
@@ -145,8 +137,8 @@ fn registered_ct_session_reaches_the_planned_target_and_records_the_registration
     );
     assert_eq!(o.demo.session.board_fault, Some(protocol::FaultCode::None));
     assert!(
-        no_board_fault(&o.demo.session.faults),
-        "{:?}",
+        o.demo.session.faults.is_empty(),
+        "no fault and no refused setpoint: {:?}",
         o.demo.session.faults
     );
     let (clearance, pair) = o.demo.session.min_clearance.clone().expect("commanded");
@@ -210,10 +202,7 @@ fn ctbot_demo_ct_runs_on_the_nominal_placement_and_names_a_bad_scan() {
         stdout.contains("board             Disabled, fault None"),
         "{stdout}"
     );
-    assert!(
-        seen == "none" || no_board_fault(&seen.split("; ").map(String::from).collect::<Vec<_>>()),
-        "{stdout}"
-    );
+    assert_eq!(seen, "none", "{stdout}");
 
     let missing = dir.join("no-such-scan.nrrd");
     let out = Command::new(env!("CARGO_BIN_EXE_ctbot"))
