@@ -59,10 +59,11 @@ pub struct Settings {
     pub joint_speed: JointVector,
 }
 
-/// Rotation robot base <- patient axes: the registration's (base <- LPS) when one is
+/// Rotation robot base <- patient axes: the `[registration]`'s (base <- LPS) when one is
 /// configured, otherwise base <- scene frame.
 fn patient_rotation(cfg: &Config) -> Result<kinematics::Rotation3, ConfigError> {
-    if let Some(r) = &cfg.motion.registration_rotation {
+    if let Some(reg) = &cfg.registration {
+        let r = &reg.rotation;
         let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
         return Ok(kinematics::Rotation3::from_matrix_unchecked(m));
     }
@@ -228,5 +229,21 @@ mod tests {
         assert_eq!(s.margin, 0.003);
         assert_eq!(s.divergence_threshold, 0.004);
         assert_eq!(s.joint_speed[6], 0.005);
+    }
+
+    /// With a `[registration]`, the patient frame is its rotation (base <- LPS).
+    #[test]
+    fn the_patient_frame_is_the_registration_rotation() {
+        let cfg = parse_config(
+            "[scene.patient]\nkind = \"ct\"\npath = \"chest.nrrd\"\n\
+             [registration]\nrotation = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]\n\
+             translation_m = [0.1, 0.0, 0.2]\nfre_mm = 0.3\npoints = 4\n",
+            &[],
+            "",
+        )
+        .expect("config");
+        let s = Settings::resolve(&cfg).expect("settings");
+        let want = nalgebra::Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+        assert!((s.teleop.patient_rotation.matrix() - want).abs().max() < 1e-12);
     }
 }

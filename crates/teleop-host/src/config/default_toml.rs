@@ -73,8 +73,8 @@ const COMMENTS: &[(&str, &str)] = &[
     (
         "motion.frame",
         "Frame of the device's twist: \"base\" (robot base, about frame 6), \"tool\" (needle tip\n\
-         axes, about the tip) or \"patient\" (the CT's axes through motion.registration_rotation =\n\
-         [[..], [..], [..]] (base <- LPS, rows) when set, else the scene frame).",
+         axes, about the tip) or \"patient\" (the CT's axes through the [registration] rotation\n\
+         (base <- LPS) when one is configured, else the scene frame).",
     ),
     (
         "motion.pivot",

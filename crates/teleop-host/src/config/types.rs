@@ -52,10 +52,6 @@ pub struct Motion {
     pub pivot: bool,
     /// The pivot is this far (m) ahead of the tip along the needle when the loop is armed.
     pub pivot_offset_m: f64,
-    /// Rotation robot base <- CT (LPS) of a registration (rows), for the `patient` frame;
-    /// without it the patient frame is the scene frame.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub registration_rotation: Option<[[f64; 3]; 3]>,
     /// The QP's weights, distances and limits.
     pub qp: crate::qp::QpParams,
 }
@@ -67,7 +63,6 @@ impl Default for Motion {
             frame: crate::command::CommandFrame::Base,
             pivot: false,
             pivot_offset_m: 0.0,
-            registration_rotation: None,
             qp: crate::qp::QpParams::default(),
         }
     }

@@ -281,19 +281,6 @@ impl super::types::Motion {
     /// Checks the `[motion]` section.
     fn validate(&self) -> Result<(), ConfigError> {
         finite("motion.pivot_offset_m", self.pivot_offset_m)?;
-        if let Some(r) = &self.registration_rotation {
-            let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
-            let orthonormal = (m * m.transpose() - nalgebra::Matrix3::identity())
-                .abs()
-                .max()
-                < 1e-6;
-            if !orthonormal || (m.determinant() - 1.0).abs() > 1e-6 {
-                return Err(invalid(
-                    "motion.registration_rotation",
-                    "must be a rotation (orthonormal rows, determinant 1)",
-                ));
-            }
-        }
         let q = &self.qp;
         positive("motion.qp.angular_length_m", q.angular_length_m)?;
         positive("motion.qp.insertion_weight", q.insertion_weight)?;
@@ -359,11 +346,6 @@ mod tests {
                 &["motion.qp.influence_distance_m=0.002"],
                 "motion.qp.influence_distance_m",
                 "must be > motion.qp.safety_distance_m (0.0025), got 0.002",
-            ),
-            (
-                &["motion.registration_rotation=[[1, 0, 0], [0, 1, 0], [0, 0, -1]]"],
-                "motion.registration_rotation",
-                "must be a rotation",
             ),
             (
                 &["motion.qp.joint_acceleration_max=[0.5, 0.5, 5, 0, 5, 5]"],
