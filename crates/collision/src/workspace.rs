@@ -44,6 +44,9 @@ pub struct WorkspaceConfig {
     pub cone_vertices: Vec<usize>,
     /// Length of the drawn approach cones (m). Default 0.04.
     pub cone_length: f64,
+    /// Sample a regular grid of `n^6` configurations (`n = floor(samples^(1/6))`,
+    /// cell centres over the joint limits) instead of the Halton sequence. Default false.
+    pub grid: bool,
 }
 
 impl Default for WorkspaceConfig {
@@ -56,6 +59,7 @@ impl Default for WorkspaceConfig {
             block: 8192,
             cone_vertices: Vec::new(),
             cone_length: 0.04,
+            grid: false,
         }
     }
 }
@@ -183,8 +187,55 @@ pub fn sample(scene: &Scene, i: u64) -> JointVector {
     q
 }
 
+/// Points per joint of the regular grid for a budget of `samples` (`floor(samples^(1/6))`,
+/// at least 1).
+pub fn grid_side(samples: u64) -> u64 {
+    let mut n = (samples as f64).powf(1.0 / 6.0).floor().max(1.0) as u64;
+    while (n + 1).pow(6) <= samples {
+        n += 1;
+    }
+    while n > 1 && n.pow(6) > samples {
+        n -= 1;
+    }
+    n
+}
+
+/// The `i`-th configuration of the regular grid with `side` points per joint (cell
+/// centres over the limits of joints 1..6, joint 1 fastest); q7 = 0.
+pub fn grid_sample(scene: &Scene, side: u64, i: u64) -> JointVector {
+    let m = &scene.robot().model;
+    let mut q = JointVector::zeros();
+    let mut r = i;
+    for j in 0..6 {
+        let u = ((r % side) as f64 + 0.5) / side as f64;
+        r /= side;
+        let jt = m.joint(j);
+        q[j] = jt.lower + u * (jt.upper - jt.lower);
+    }
+    q[6] = 0.0f64.clamp(m.joint(6).lower, m.joint(6).upper);
+    q
+}
+
+/// The `i`-th configuration of the run `cfg` (Halton or grid).
+fn config_sample(scene: &Scene, cfg: &WorkspaceConfig, i: u64) -> JointVector {
+    if cfg.grid {
+        grid_sample(scene, grid_side(cfg.samples), i)
+    } else {
+        sample(scene, i)
+    }
+}
+
+/// Configurations the run `cfg` evaluates (`samples`, or `n^6` on the grid).
+pub fn sample_count(cfg: &WorkspaceConfig) -> u64 {
+    if cfg.grid {
+        grid_side(cfg.samples).pow(6)
+    } else {
+        cfg.samples
+    }
+}
+
 /// Tangent basis (t1, t2) of a unit normal.
-pub(crate) fn tangents(n: &Vector3) -> (Vector3, Vector3) {
+pub fn tangents(n: &Vector3) -> (Vector3, Vector3) {
     let a = if n.x.abs() < 0.9 {
         Vector3::x()
     } else {
@@ -321,8 +372,9 @@ struct Bins<'a> {
 impl Bins<'_> {
     /// Evaluates sample `i` into `acc`.
     #[inline]
-    fn eval(&self, scene: &Scene, margin: f64, i: u64, acc: &mut Acc) {
-        let q = sample(scene, i);
+    fn eval(&self, scene: &Scene, cfg: &WorkspaceConfig, i: u64, acc: &mut Acc) {
+        let margin = cfg.margin;
+        let q = config_sample(scene, cfg, i);
         let (caps, tip) = scene.place(&q);
         if let Err(c) = scene.check_placed_fast(&caps, margin) {
             let k = match c.other {
@@ -390,7 +442,7 @@ pub fn run(
         .num_threads(threads)
         .build()
         .map_err(|e| WorkspaceError::Config(e.to_string()))?;
-    let total = cfg.samples;
+    let total = sample_count(cfg);
     let block = cfg.block.max(1);
     let next = AtomicU64::new(0);
     let done = AtomicU64::new(0);
@@ -414,7 +466,7 @@ pub fn run(
                     }
                     let e = (s + block).min(total);
                     for i in s..e {
-                        bins.eval(scene, cfg.margin, i, &mut acc);
+                        bins.eval(scene, cfg, i, &mut acc);
                     }
                     let d = done.fetch_add(e - s, Ordering::Relaxed) + (e - s);
                     progress(d, total);
@@ -498,8 +550,8 @@ pub fn brute_force_vertices(
         })
         .collect();
     let mut out = vec![(0u32, 0u128); vertices.len()];
-    for i in 0..cfg.samples {
-        let q = sample(scene, i);
+    for i in 0..sample_count(cfg) {
+        let q = config_sample(scene, cfg, i);
         if scene.check(&q, cfg.margin).is_err() {
             continue;
         }

@@ -4,12 +4,14 @@ use crate::invalid;
 use pyo3::prelude::*;
 use std::path::PathBuf;
 
-/// Runs experiment `name` ("repeatability", "accuracy" or "loads") on the twin, writes
+/// Runs experiment `name` ("repeatability", "accuracy", "loads", "workspace" or "cones")
+/// on the twin, writes
 /// its report (markdown, JSON, PNG) into `out/<name>/` and returns the result as a dict
 /// with the paper's numbers beside ours. `size`: poses (repeatability), grid side
-/// (accuracy) or samples (loads); `None` runs the paper's protocol.
+/// (accuracy) or samples (loads, workspace, cones); `vertices` and `bins` size the exact
+/// map (cones); `None` runs the paper's protocol.
 #[pyfunction]
-#[pyo3(signature = (name, out, size=None, reps=None, seed=None, compliance=None))]
+#[pyo3(signature = (name, out, size=None, reps=None, seed=None, compliance=None, vertices=None, bins=None))]
 pub fn experiment<'py>(
     py: Python<'py>,
     name: &str,
@@ -18,12 +20,16 @@ pub fn experiment<'py>(
     reps: Option<usize>,
     seed: Option<u64>,
     compliance: Option<f64>,
+    vertices: Option<usize>,
+    bins: Option<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let opts = twin::experiments::Options {
         size,
         reps,
         seed,
         compliance,
+        vertices,
+        bins,
     };
     let json = py
         .detach(|| twin::experiments::run(name, &out, &opts))

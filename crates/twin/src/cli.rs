@@ -9,12 +9,13 @@ use std::path::PathBuf;
 #[derive(Parser, Debug)]
 #[command(about = "The paper's experiments on the dynamic twin")]
 pub struct Args {
-    /// repeatability, accuracy or loads.
+    /// repeatability, accuracy, loads, workspace or cones.
     pub name: String,
     /// Report root; the report goes to `OUT/<name>/`.
     #[arg(long, short = 'o', default_value = "experiments")]
     pub out: PathBuf,
-    /// Poses (repeatability, <= 64), grid side (accuracy) or samples (loads).
+    /// Poses (repeatability, <= 64), grid side (accuracy) or samples (loads, workspace,
+    /// cones).
     #[arg(long)]
     pub size: Option<usize>,
     /// Repetitions (repeatability).
@@ -26,6 +27,12 @@ pub struct Args {
     /// Transmission compliance scale (1: the twin's numbers; 0: rigid).
     #[arg(long)]
     pub compliance: Option<f64>,
+    /// Skin vertices over the lungs of the exact map (cones; default all).
+    #[arg(long)]
+    pub vertices: Option<usize>,
+    /// Direction bins of the exact map (cones; default all 71).
+    #[arg(long)]
+    pub bins: Option<usize>,
 }
 
 /// Runs the command.
@@ -38,6 +45,8 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         reps: a.reps,
         seed: a.seed,
         compliance: a.compliance,
+        vertices: a.vertices,
+        bins: a.bins,
     };
     run_experiment(&a.name, &a.out, &opts)?;
     let dir = a.out.join(&a.name);

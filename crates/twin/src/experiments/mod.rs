@@ -4,13 +4,19 @@
 //! - `repeatability`: 64 poses x 5 visits ([`repeatability`]);
 //! - `accuracy`: 16 targets, the operator closing the loop on the tracker ([`accuracy`]);
 //! - `loads`: needle force to joint and actuator torques, margins and stiffness over the
-//!   workspace ([`loads`]).
+//!   workspace ([`loads`]);
+//! - `workspace`: the sampled workspace over the skin, Halton and grid, by side
+//!   ([`workspace`], [`lung`]);
+//! - `cones`: the exact approach map beside the sampled analysis ([`cones`], [`lung`]).
 
 pub mod accuracy;
 pub mod bench;
+pub mod cones;
 pub mod loads;
+pub mod lung;
 pub mod plot;
 pub mod repeatability;
+pub mod workspace;
 
 use crate::TwinParams;
 use plot::{Series, chart, heat_map};
@@ -18,12 +24,13 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// The experiments by name.
-pub const NAMES: [&str; 3] = ["repeatability", "accuracy", "loads"];
+pub const NAMES: [&str; 5] = ["repeatability", "accuracy", "loads", "workspace", "cones"];
 
 /// Sizes and seeds of a run (`None`: the paper's protocol).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Options {
-    /// Poses (repeatability), grid side (accuracy) or sampled configurations (loads).
+    /// Poses (repeatability), grid side (accuracy) or sampled configurations (loads,
+    /// workspace, cones).
     pub size: Option<usize>,
     /// Repetitions (repeatability).
     pub reps: Option<usize>,
@@ -31,6 +38,10 @@ pub struct Options {
     pub seed: Option<u64>,
     /// Transmission compliance scale (1: the twin's numbers).
     pub compliance: Option<f64>,
+    /// Skin vertices over the lungs of the exact map (cones; default all).
+    pub vertices: Option<usize>,
+    /// Direction bins of the exact map (cones; default all 71).
+    pub bins: Option<usize>,
 }
 
 /// Why an experiment failed.
@@ -76,6 +87,8 @@ pub fn run(name: &str, out: &Path, opts: &Options) -> Result<serde_json::Value, 
         "repeatability" => run_repeatability(&params, &dir, opts)?,
         "accuracy" => run_accuracy(&params, &dir, opts)?,
         "loads" => run_loads(&params, &dir, opts)?,
+        "workspace" => lung::run_workspace(&dir, opts)?,
+        "cones" => lung::run_cones(&dir, opts)?,
         other => return Err(ExperimentError::Unknown(other.into())),
     };
     let text = serde_json::to_string_pretty(&json).unwrap_or_default();

@@ -1,0 +1,146 @@
+//! The lung-access experiments: the side rule, the coverage split, the regular grid, and
+//! the exact approach map against the sampled analysis.
+
+use collision::math::Vector3;
+use twin::experiments::cones::{self, ExactConfig};
+use twin::experiments::workspace::{Side, classify, coverage, default_scene, run_protocol};
+
+#[test]
+fn sides_follow_the_outward_normal_in_the_transverse_plane() {
+    let side = |x: f64, y: f64, z: f64| classify(&Vector3::new(x, y, z).normalize());
+    assert_eq!(side(0.0, -1.0, 0.0), Side::Anterior);
+    assert_eq!(side(0.0, 1.0, 0.0), Side::Posterior);
+    assert_eq!(side(1.0, 0.0, 0.0), Side::Lateral);
+    assert_eq!(side(-1.0, 0.0, 0.0), Side::Lateral);
+    // 40 deg from anterior, tilted toward the head: still anterior.
+    let a = 40f64.to_radians();
+    assert_eq!(side(a.sin(), -a.cos(), 0.8), Side::Anterior);
+    // 50 deg from anterior: lateral; 50 deg from posterior: lateral; 40: posterior.
+    let b = 50f64.to_radians();
+    assert_eq!(side(-b.sin(), -b.cos(), 0.0), Side::Lateral);
+    assert_eq!(side(b.sin(), b.cos(), 0.0), Side::Lateral);
+    assert_eq!(side(a.sin(), a.cos(), 0.0), Side::Posterior);
+    // A cap facing the head.
+    assert_eq!(side(0.01, -0.05, 1.0), Side::Lateral);
+}
+
+#[test]
+fn coverage_splits_the_vertices_over_the_lungs_and_the_grid_runs() {
+    let scene = default_scene().expect("scene");
+    let (r, run) = run_protocol(&scene, 4096, true).expect("grid run");
+    assert_eq!(run.summary.samples, 4096, "4^6 grid configurations");
+    assert_eq!(run.protocol, "grid");
+    let rows = coverage(&r, &r.directions, None);
+    assert_eq!(rows.len(), 4);
+    let total = &rows[3];
+    assert_eq!(total.vertices, r.summary.vertices_over_lungs);
+    assert_eq!(
+        rows[..3].iter().map(|x| x.vertices).sum::<usize>(),
+        total.vertices
+    );
+    assert_eq!(
+        rows[..3].iter().map(|x| x.reached).sum::<usize>(),
+        total.reached
+    );
+    assert_eq!(total.reached, r.summary.vertices_over_lungs_reachable);
+    // The MIRD trunk has skin over the lungs on all three sides.
+    assert!(rows[..3].iter().all(|x| x.vertices > 0), "{rows:?}");
+    // A hand-made direction set: one bin on every anterior vertex.
+    let dirs: Vec<u128> = r
+        .normals
+        .iter()
+        .map(|n| u128::from(classify(n) == Side::Anterior))
+        .collect();
+    let rows = coverage(&r, &dirs, None);
+    assert_eq!(rows[0].reached, rows[0].vertices);
+    assert_eq!((rows[1].reached, rows[2].reached), (0, 0));
+    assert_eq!(rows[0].mean_directions, 1.0);
+}
+
+#[test]
+fn exact_map_contains_every_bin_the_sampled_analysis_reached() {
+    let scene = default_scene().expect("scene");
+    let (r, _) = run_protocol(&scene, 30_000, false).expect("sampled run");
+    let reached: Vec<usize> = (0..r.over_lung.len())
+        .filter(|&v| r.over_lung[v] && r.directions[v] != 0)
+        .collect();
+    assert!(!reached.is_empty(), "the sampled run reaches some vertex");
+    let pick: Vec<usize> = (0..4.min(reached.len()))
+        .map(|i| reached[i * reached.len() / 4.min(reached.len())])
+        .collect();
+    let cfg = ExactConfig::default();
+    let mut checked = 0;
+    for &v in &pick {
+        let bins: Vec<usize> = (0..128).filter(|k| r.directions[v] >> k & 1 == 1).collect();
+        let exact = cones::vertex_map(&scene, &r, v, Some(&bins), &cfg);
+        assert_eq!(
+            r.directions[v] & !exact,
+            0,
+            "vertex {v}: sampled bins {:#x}, exact {:#x}",
+            r.directions[v],
+            exact
+        );
+        checked += bins.len();
+    }
+    assert!(checked > 0);
+}
+
+#[test]
+fn exact_map_places_the_needle_on_the_vertex_along_the_bin() {
+    let scene = default_scene().expect("scene");
+    let (r, _) = run_protocol(&scene, 2000, false).expect("sampled run");
+    let v = (0..r.over_lung.len())
+        .find(|&v| r.over_lung[v] && classify(&r.normals[v]) == Side::Anterior)
+        .expect("an anterior vertex over the lungs");
+    let n_in = -r.normals[v];
+    let d = cones::candidates(0, &n_in)[0];
+    assert!(
+        (d - n_in).norm() < 1e-9,
+        "bin 0's centre is the inward normal"
+    );
+    if let Some(q) = cones::place_needle(&scene, &r.skin.vertices[v], &d, &ExactConfig::default()) {
+        let (_, tip) = scene.place(&q);
+        assert!((tip.translation.vector - r.skin.vertices[v]).norm() < 1e-5);
+        assert!(tip.rotation.matrix().column(2).dot(&d) > 1.0 - 1e-6);
+        assert!(scene.check(&q, 0.0).is_ok());
+    }
+    // Every candidate direction lies in its own bin.
+    for k in 0..collision::workspace::N_DIR_BINS {
+        assert!(!cones::candidates(k, &n_in).is_empty(), "bin {k}");
+    }
+}
+
+#[test]
+fn reports_are_written_with_the_coverage_by_side() {
+    let out = std::env::temp_dir().join(format!("ctbot-lung-{}", std::process::id()));
+    let opts = twin::experiments::Options {
+        size: Some(729),
+        vertices: Some(3),
+        bins: Some(4),
+        ..Default::default()
+    };
+    let w = twin::experiments::run("workspace", &out, &opts).expect("workspace");
+    assert_eq!(w["runs"].as_array().map(Vec::len), Some(2));
+    assert_eq!(w["runs"][1]["summary"]["samples"], 729, "3^6 grid");
+    for f in [
+        "report.md",
+        "result.json",
+        "halton/summary.json",
+        "grid/summary.json",
+    ] {
+        assert!(out.join("workspace").join(f).is_file(), "{f}");
+    }
+    let c = twin::experiments::run("cones", &out, &opts).expect("cones");
+    assert_eq!(
+        (c["vertices"].as_u64(), c["bins"].as_u64()),
+        (Some(3), Some(4))
+    );
+    assert_eq!(c["exact"].as_array().map(Vec::len), Some(4));
+    let md = std::fs::read_to_string(out.join("cones/report.md")).expect("report");
+    assert!(md.contains("| anterior |") && md.contains("| posterior |"));
+    for f in ["exact_map.png", "sampled_map.png"] {
+        let b = std::fs::read(out.join("cones").join(f)).expect("png");
+        assert_eq!(&b[..4], b"\x89PNG");
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
