@@ -207,6 +207,7 @@ pub fn workspace(
         block: block.max(1),
         cone_vertices: cone_vertices.unwrap_or_default(),
         cone_length,
+        grid: false,
     };
     enum Progress {
         Off,
