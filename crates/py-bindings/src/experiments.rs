@@ -10,6 +10,8 @@ use std::path::PathBuf;
 /// with the paper's numbers beside ours. `size`: poses (repeatability), grid side
 /// (accuracy) or samples (loads, workspace, cones); `vertices` and `bins` size the exact
 /// map (cones); `None` runs the paper's protocol.
+// One Python keyword argument each, as the other functions of the module.
+#[allow(clippy::too_many_arguments)]
 #[pyfunction]
 #[pyo3(signature = (name, out, size=None, reps=None, seed=None, compliance=None, vertices=None, bins=None))]
 pub fn experiment<'py>(
