@@ -1,5 +1,5 @@
 //! Fuzz the sealed frame path: arbitrary bytes are opened as they come (they must fail
-//! the tag), and then sealed with the sender's key (what a peer holding the key could
+//! the tag unless they are a frame sealed with the key), and then sealed with the sender's key (what a peer holding the key could
 //! send) so the header and payload decoders behind the tag are reached. Nothing panics;
 //! whatever opens re-seals to the same bytes; a replay of it is refused.
 #![no_main]
@@ -11,8 +11,14 @@ use protocol::{DecodeError, HEADER_LEN, MAX_FRAME, TAG_LEN};
 fuzz_target!(|data: &[u8]| {
     let key = [0x42u8; 32];
     let mut rx = Opener::with_key(&key);
-    if let Ok(_) = rx.open(data) {
-        panic!("an unsealed frame opened");
+    if let Ok((f, used)) = rx.open(data) {
+        // Only a frame sealed with the key opens (the seeds are such frames, first
+        // counter): it is exactly what a sealer with the key makes of its message.
+        let mut again = Sealer::with_key(&key);
+        let mut buf = [0u8; MAX_FRAME];
+        let (n, _) = again.seal(&f.message, &mut buf).expect("re-seal");
+        assert_eq!(&buf[..n], &data[..used], "a frame opened that the key did not seal");
+        return;
     }
     if data.len() < HEADER_LEN + TAG_LEN || data.len() > MAX_FRAME {
         return;
