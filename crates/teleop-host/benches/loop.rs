@@ -9,7 +9,6 @@ use protocol::{MAX_FRAME, Message, Setpoints, Units};
 use std::hint::black_box;
 use teleop_host::app;
 use teleop_host::config::Config;
-use teleop_host::demo::{PlanOptions, RUL_TARGET, plan_biopsy};
 use teleop_host::gate::SceneGate;
 use teleop_host::input::guard::{DeadmanSource, InputGuard};
 use teleop_host::input::{InputEvent, InputReading};
@@ -18,14 +17,7 @@ use teleop_host::teleop::{CycleInput, Teleop, TeleopParams};
 fn bench(c: &mut Criterion) {
     let cfg = Config::default();
     let model = RobotModel::paper();
-    let scene = app::build_scene(&cfg).expect("scene");
-    let plan = plan_biopsy(
-        &scene,
-        &model,
-        &kinematics::Vector3::from(RUL_TARGET),
-        &PlanOptions::default(),
-    )
-    .expect("plan");
+    let (scene, plan) = app::phantom_biopsy(&cfg, &model).expect("scene and plan");
     let mut gate = SceneGate::new(scene, 0.002);
     let mut gc = app::settings(&cfg).expect("settings").guard;
     gc.deadman = DeadmanSource::None;

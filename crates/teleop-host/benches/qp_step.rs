@@ -12,7 +12,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 use teleop_host::app;
 use teleop_host::config::Config;
-use teleop_host::demo::{PlanOptions, RUL_TARGET, plan_biopsy};
 use teleop_host::gate::SceneGate;
 use teleop_host::qp::{QpSolves, Solver};
 use teleop_host::teleop::{CycleInput, Teleop, TeleopParams};
@@ -64,14 +63,7 @@ fn input(k: u64) -> CycleInput {
 fn bench(c: &mut Criterion) {
     let cfg = Config::default();
     let model = RobotModel::paper();
-    let scene = app::build_scene(&cfg).expect("scene");
-    let plan = plan_biopsy(
-        &scene,
-        &model,
-        &kinematics::Vector3::from(RUL_TARGET),
-        &PlanOptions::default(),
-    )
-    .expect("plan");
+    let (scene, plan) = app::phantom_biopsy(&cfg, &model).expect("scene and plan");
     let q0: JointVector = plan.q_pre;
     let mut group = c.benchmark_group("step_mird");
     for solver in [Solver::Dls, Solver::Qp] {

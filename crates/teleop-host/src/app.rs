@@ -192,14 +192,7 @@ pub fn run_demo_serving(
 ) -> Result<DemoOutcome, AppError> {
     let t0 = std::time::Instant::now();
     let settings = settings(cfg)?;
-    let scene = build_scene(cfg)?;
-    let plan = plan_biopsy(
-        &scene,
-        &settings.model,
-        &Vector3::from(RUL_TARGET),
-        &PlanOptions::default(),
-    )
-    .map_err(AppError::Plan)?;
+    let (scene, plan) = phantom_biopsy(cfg, &settings.model)?;
     fly(
         &settings,
         scene,
@@ -213,6 +206,23 @@ pub fn run_demo_serving(
             t0,
         },
     )
+}
+
+/// The demo's scene (the configuration's, by default the MIRD phantom) and its plan to
+/// the right-upper-lobe target; also the benches' starting point.
+pub fn phantom_biopsy(
+    cfg: &Config,
+    model: &RobotModel,
+) -> Result<(Arc<Scene>, BiopsyPlan), AppError> {
+    let scene = build_scene(cfg)?;
+    let plan = plan_biopsy(
+        &scene,
+        model,
+        &Vector3::from(RUL_TARGET),
+        &PlanOptions::default(),
+    )
+    .map_err(AppError::Plan)?;
+    Ok((scene, plan))
 }
 
 /// How a planned demo session runs.
