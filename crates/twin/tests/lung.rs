@@ -2,6 +2,7 @@
 //! the exact approach map against the sampled analysis.
 
 use collision::math::Vector3;
+use collision::workspace::{N_DIR_BINS, direction_bin, tangents};
 use twin::experiments::cones::{self, ExactConfig};
 use twin::experiments::workspace::{Side, classify, coverage, default_scene, run_protocol};
 
@@ -59,30 +60,81 @@ fn coverage_splits_the_vertices_over_the_lungs_and_the_grid_runs() {
 
 #[test]
 fn exact_map_contains_every_bin_the_sampled_analysis_reached() {
+    // The paper's full protocol (1.77e6 samples): every (vertex, bin) pair over the lungs
+    // that a sample reached, among them the pairs reached only near a bin's edge or with
+    // the tip off the vertex, must be in the exact map.
     let scene = default_scene().expect("scene");
-    let (r, _) = run_protocol(&scene, 30_000, false).expect("sampled run");
+    let (r, _) = run_protocol(&scene, 1_770_000, false).expect("sampled run");
     let reached: Vec<usize> = (0..r.over_lung.len())
         .filter(|&v| r.over_lung[v] && r.directions[v] != 0)
         .collect();
-    assert!(!reached.is_empty(), "the sampled run reaches some vertex");
-    let pick: Vec<usize> = (0..4.min(reached.len()))
-        .map(|i| reached[i * reached.len() / 4.min(reached.len())])
-        .collect();
+    assert!(
+        reached.len() > 100,
+        "the sampled run reaches {}",
+        reached.len()
+    );
     let cfg = ExactConfig::default();
+    let mut missed = Vec::new();
     let mut checked = 0;
-    for &v in &pick {
+    for &v in &reached {
         let bins: Vec<usize> = (0..128).filter(|k| r.directions[v] >> k & 1 == 1).collect();
         let exact = cones::vertex_map(&scene, &r, v, Some(&bins), &cfg);
-        assert_eq!(
-            r.directions[v] & !exact,
-            0,
-            "vertex {v}: sampled bins {:#x}, exact {:#x}",
-            r.directions[v],
-            exact
-        );
+        for &k in &bins {
+            if exact >> k & 1 == 0 {
+                missed.push((v, k));
+            }
+        }
         checked += bins.len();
     }
-    assert!(checked > 0);
+    assert!(checked > reached.len());
+    assert!(
+        missed.is_empty(),
+        "sampled-only (vertex, bin) pairs: {missed:?}"
+    );
+}
+
+#[test]
+fn every_exact_bin_has_a_witness_the_sampled_analysis_would_count() {
+    let scene = default_scene().expect("scene");
+    let (r, _) = run_protocol(&scene, 2000, false).expect("sampled run");
+    let over: Vec<usize> = (0..r.over_lung.len()).filter(|&v| r.over_lung[v]).collect();
+    // An anterior and a lateral vertex over the lungs.
+    let cfg = ExactConfig::default();
+    let model = &scene.robot().model;
+    let mut reached = 0;
+    for side in [Side::Anterior, Side::Lateral] {
+        let v = *over
+            .iter()
+            .find(|&&v| classify(&r.normals[v]) == side)
+            .expect("a vertex on the side");
+        let n_in = -r.normals[v];
+        let t = tangents(&n_in);
+        let mut bits = 0u128;
+        for k in 0..N_DIR_BINS {
+            let Some(q) = cones::bin_witness(&scene, &cones::Approach::of(&r, v, k), &cfg) else {
+                continue;
+            };
+            bits |= 1 << k;
+            let (_, tip) = scene.place(&q);
+            let d = tip.rotation.matrix().column(2).into_owned();
+            assert!(
+                (tip.translation.vector - r.skin.vertices[v]).norm() <= 0.005,
+                "bin {k}"
+            );
+            assert_eq!(direction_bin(&d, &n_in, &t), Some(k));
+            assert!(scene.check(&q, 0.0).is_ok(), "bin {k}: {q:?}");
+            assert!(model.within_limits(&q) && q[6] == 0.0, "bin {k}: {q:?}");
+        }
+        reached += bits.count_ones();
+        // Each bin is decided on its own: asking for a subset gives the same answer.
+        let odd: Vec<usize> = (1..N_DIR_BINS).step_by(2).collect();
+        let mask = odd.iter().fold(0u128, |m, &k| m | 1 << k);
+        assert_eq!(
+            cones::vertex_map(&scene, &r, v, Some(&odd), &cfg),
+            bits & mask
+        );
+    }
+    assert!(reached > 0, "some bin of the two vertices is reached");
 }
 
 #[test]
@@ -105,8 +157,18 @@ fn exact_map_places_the_needle_on_the_vertex_along_the_bin() {
         assert!(scene.check(&q, 0.0).is_ok());
     }
     // Every candidate direction lies in its own bin.
-    for k in 0..collision::workspace::N_DIR_BINS {
-        assert!(!cones::candidates(k, &n_in).is_empty(), "bin {k}");
+    let t = tangents(&n_in);
+    for k in 0..N_DIR_BINS {
+        for ds in [
+            cones::candidates(k, &n_in),
+            cones::dense_candidates(k, &n_in),
+        ] {
+            assert!(!ds.is_empty(), "bin {k}");
+            assert!(
+                ds.iter().all(|d| direction_bin(d, &n_in, &t) == Some(k)),
+                "bin {k}"
+            );
+        }
     }
 }
 

@@ -180,10 +180,11 @@ pub fn run_cones(
     let mut md = String::from("# Exact approach map of the skin over the lungs\n\n");
     let _ = writeln!(
         md,
-        "For {} of the {} skin vertices over the lungs and {} of the {N_DIR_BINS} direction bins, the needle-task IK (q7 = 0) puts the tip on the vertex along the bin (its centre, else four directions halfway to its corners; {} IK seeds each) and the scene's collision check decides. Beside it, the sampled analysis ({} Halton samples) on the same vertices and bins. Paper: \"{PAPER_CLAIM}\". Run time of the exact map: {seconds:.1} s.\n",
+        "For {} of the {} skin vertices over the lungs and {} of the {N_DIR_BINS} direction bins, a deterministic search asks what the sampled analysis asks of a sample: a collision-free configuration (q7 = 0) with the tip within {} mm of the vertex and the needle in the bin. The needle-task IK aims at the bin's centre and four directions halfway to its corners ({} IK seeds each); when that comes near, at a 5 x 5 grid of directions over the bin, edges included, with the tip on the vertex, lifted off the skin or backed off along the needle. Every configuration found is tested against the criterion by FK and the scene's collision check. Beside it, the sampled analysis ({} Halton samples) on the same vertices and bins. Paper: \"{PAPER_CLAIM}\". Run time of the exact map: {seconds:.1} s.\n",
         vertices.len(),
         over.len(),
         bins.len(),
+        ExactConfig::default().tip_tolerance * 1e3,
         ExactConfig::default().attempts,
         samples
     );
