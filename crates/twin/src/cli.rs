@@ -1,7 +1,7 @@
 //! `ctbot experiments <name>`: runs one of the paper's experiments on the twin and
 //! writes its report.
 
-use crate::experiments::{NAMES, Options, run as run_experiment};
+use crate::experiments::{Options, run as run_experiment};
 use clap::Parser;
 use std::path::PathBuf;
 
@@ -37,9 +37,6 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: &Args) -> anyhow::Result<()> {
-    if !NAMES.contains(&a.name.as_str()) {
-        anyhow::bail!("unknown experiment {:?}; expected one of {NAMES:?}", a.name);
-    }
     let opts = Options {
         size: a.size,
         reps: a.reps,

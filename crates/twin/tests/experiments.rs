@@ -105,6 +105,40 @@ fn the_operator_closes_the_loop_on_the_tracker() {
 }
 
 #[test]
+fn accuracy_is_exact_without_error_sources_and_compliance_adds_error() {
+    let with = |sources: ErrorSources| {
+        let cfg = accuracy::AccuracyConfig {
+            side: 2,
+            timing: MoveTiming {
+                move_s: 0.15,
+                settle_s: 0.25,
+            },
+            sources,
+            ..accuracy::AccuracyConfig::default()
+        };
+        accuracy::run(&TwinParams::default(), &cfg).expect("run")
+    };
+    let none = with(ErrorSources::NONE);
+    assert_eq!(none.targets.len(), 4);
+    // Rigid, frictionless, exact encoders, an exact tracker: the first move lands, to the
+    // f32 resolution of the physics (0.1 um, four orders below the sag of the sources).
+    assert!(
+        none.open_loop_mean_mm < 1e-4 && none.mean_mm < 1e-4,
+        "{} / {} mm",
+        none.open_loop_mean_mm,
+        none.mean_mm
+    );
+    let compliant = |c: f64| ErrorSources {
+        compliance: c,
+        ..ErrorSources::NONE
+    };
+    let stiff = with(compliant(1.0)).open_loop_mean_mm;
+    let soft = with(compliant(4.0)).open_loop_mean_mm;
+    assert!(stiff > 1e-3, "the sag through the compliance: {stiff} mm");
+    assert!(soft > 2.0 * stiff, "{soft} vs {stiff} mm");
+}
+
+#[test]
 fn loads_follow_the_force_and_reports_are_written() {
     let p = TwinParams::default();
     let a = loads::run(&p, 4.0, 200, 3).expect("loads");

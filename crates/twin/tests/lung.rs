@@ -177,8 +177,6 @@ fn reports_are_written_with_the_coverage_by_side() {
     let out = std::env::temp_dir().join(format!("ctbot-lung-{}", std::process::id()));
     let opts = twin::experiments::Options {
         size: Some(729),
-        vertices: Some(3),
-        bins: Some(4),
         ..Default::default()
     };
     let w = twin::experiments::run("workspace", &out, &opts).expect("workspace");
@@ -192,6 +190,15 @@ fn reports_are_written_with_the_coverage_by_side() {
     ] {
         assert!(out.join("workspace").join(f).is_file(), "{f}");
     }
+    for f in ["halton_map.png", "grid_map.png"] {
+        let b = std::fs::read(out.join("workspace").join(f)).expect("png");
+        assert_eq!(&b[..4], b"\x89PNG");
+    }
+    let opts = twin::experiments::Options {
+        vertices: Some(3),
+        bins: Some(4),
+        ..opts
+    };
     let c = twin::experiments::run("cones", &out, &opts).expect("cones");
     assert_eq!(
         (c["vertices"].as_u64(), c["bins"].as_u64()),
@@ -205,4 +212,50 @@ fn reports_are_written_with_the_coverage_by_side() {
         assert_eq!(&b[..4], b"\x89PNG");
     }
     let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn bad_options_are_refused_before_anything_runs() {
+    use twin::experiments::{ExperimentError, Options, run};
+    let out = std::env::temp_dir().join(format!("ctbot-lung-bad-{}", std::process::id()));
+    let refused = |name: &str, opts: Options| match run(name, &out, &opts) {
+        Err(e @ ExperimentError::Options(_)) => {
+            assert!(e.is_bad_input());
+            e.to_string()
+        }
+        other => panic!("{name} {opts:?}: {other:?}"),
+    };
+    let bins = |b| Options {
+        bins: Some(b),
+        ..Default::default()
+    };
+    assert!(refused("cones", bins(0)).contains("bins must be at least 1"));
+    assert!(refused("cones", bins(72)).contains("bins must be at most 71, got 72"));
+    let vertices = Options {
+        vertices: Some(0),
+        ..Default::default()
+    };
+    assert!(refused("cones", vertices).contains("vertices must be at least 1"));
+    let size = Options {
+        size: Some(0),
+        ..Default::default()
+    };
+    assert!(refused("workspace", size).contains("size must be at least 1"));
+    // An option the experiment does not use is refused, not ignored.
+    let msg = refused("workspace", bins(4));
+    assert!(
+        msg.starts_with("workspace: option bins does not apply"),
+        "{msg}"
+    );
+    let compliance = Options {
+        compliance: Some(f64::NAN),
+        ..Default::default()
+    };
+    assert!(refused("loads", compliance).contains("compliance must be a finite scale"));
+    assert!(matches!(
+        run("nope", &out, &Options::default()),
+        Err(ExperimentError::Unknown(_))
+    ));
+    // Nothing was written.
+    assert!(!out.exists());
 }

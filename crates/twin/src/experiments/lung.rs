@@ -43,6 +43,14 @@ pub fn run_workspace(
             ..Default::default()
         };
         collision::report::write_outputs(&r, &cfg, &sub).map_err(|e| err(&sub, e))?;
+        let over: Vec<usize> = (0..r.over_lung.len()).filter(|&v| r.over_lung[v]).collect();
+        trunk_map(
+            &dir.join(format!("{}_map.png", run.protocol)),
+            &format!("{}: reached bins", run.protocol),
+            &r,
+            &r.directions,
+            &over,
+        )?;
         let _ = writeln!(
             md,
             "## {} ({} configurations, {:.1} % colliding, {} free within 5 mm of the skin)\n",
@@ -58,7 +66,7 @@ pub fn run_workspace(
         md.push_str(&coverage_markdown(&run.coverage));
         let _ = writeln!(
             md,
-            "\nHeat maps and cones in `{}/` (the collision crate's outputs).\n",
+            "\nHeat map `{0}_map.png`: x the angle of the outward normal around the body axis (deg; 0 anterior, +90 the patient's left, +-180 posterior), y the height z (m); colour the mean reached bins per vertex over the lungs (grey: no vertex). Heat maps and cones as PLY in `{0}/` (the collision crate's outputs).\n",
             run.protocol
         );
         runs.push(run);

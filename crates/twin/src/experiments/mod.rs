@@ -44,12 +44,72 @@ pub struct Options {
     pub bins: Option<usize>,
 }
 
+impl Options {
+    /// The options experiment `name` uses (the others must be `None`).
+    fn used_by(name: &str) -> &'static [&'static str] {
+        match name {
+            "repeatability" => &["size", "reps", "seed", "compliance"],
+            "accuracy" => &["size", "seed", "compliance"],
+            "loads" => &["size", "compliance"],
+            "workspace" => &["size"],
+            "cones" => &["size", "vertices", "bins"],
+            _ => &[],
+        }
+    }
+
+    /// Checks the options for experiment `name`: each must apply to it and lie in its
+    /// range (sizes and counts at least 1, at most [`N_DIR_BINS`] bins, a finite
+    /// compliance scale of at least 0). The experiments check their own limits too
+    /// (e.g. at most 64 repeatability poses).
+    ///
+    /// [`N_DIR_BINS`]: collision::workspace::N_DIR_BINS
+    pub fn check(&self, name: &str) -> Result<(), ExperimentError> {
+        if !NAMES.contains(&name) {
+            return Err(ExperimentError::Unknown(name.into()));
+        }
+        let bad = |msg: String| Err(ExperimentError::Options(format!("{name}: {msg}")));
+        let given = [
+            ("size", self.size.is_some()),
+            ("reps", self.reps.is_some()),
+            ("seed", self.seed.is_some()),
+            ("compliance", self.compliance.is_some()),
+            ("vertices", self.vertices.is_some()),
+            ("bins", self.bins.is_some()),
+        ];
+        let used = Self::used_by(name);
+        if let Some((o, _)) = given.iter().find(|(o, g)| *g && !used.contains(o)) {
+            return bad(format!("option {o} does not apply (options: {used:?})"));
+        }
+        for (o, v) in [
+            ("size", self.size),
+            ("reps", self.reps),
+            ("vertices", self.vertices),
+            ("bins", self.bins),
+        ] {
+            if v == Some(0) {
+                return bad(format!("{o} must be at least 1"));
+            }
+        }
+        let n_bins = collision::workspace::N_DIR_BINS;
+        if let Some(b) = self.bins.filter(|&b| b > n_bins) {
+            return bad(format!("bins must be at most {n_bins}, got {b}"));
+        }
+        if let Some(c) = self.compliance.filter(|c| !(c.is_finite() && *c >= 0.0)) {
+            return bad(format!("compliance must be a finite scale >= 0, got {c}"));
+        }
+        Ok(())
+    }
+}
+
 /// Why an experiment failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
     /// Unknown name.
     #[error("unknown experiment {0:?}; expected one of {NAMES:?}")]
     Unknown(String),
+    /// An option does not apply to the experiment or is out of range.
+    #[error("{0}")]
+    Options(String),
     /// The twin refused the set-up.
     #[error(transparent)]
     Twin(#[from] crate::TwinError),
@@ -61,6 +121,19 @@ pub enum ExperimentError {
         /// What failed.
         msg: String,
     },
+}
+
+impl ExperimentError {
+    /// Whether the caller's input was refused (the name or an option), as opposed to a
+    /// failure while running or writing the report.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(
+            self,
+            ExperimentError::Unknown(_)
+                | ExperimentError::Options(_)
+                | ExperimentError::Twin(crate::TwinError::Param(_))
+        )
+    }
 }
 
 fn write(path: &Path, text: &str) -> Result<(), ExperimentError> {
@@ -77,6 +150,7 @@ fn png(path: PathBuf, r: Result<(), String>) -> Result<(), ExperimentError> {
 /// Runs experiment `name`, writes its report into `out/<name>/` and returns the result
 /// as JSON (the content of `result.json`).
 pub fn run(name: &str, out: &Path, opts: &Options) -> Result<serde_json::Value, ExperimentError> {
+    opts.check(name)?;
     let dir = out.join(name);
     std::fs::create_dir_all(&dir).map_err(|e| ExperimentError::Write {
         path: dir.clone(),
