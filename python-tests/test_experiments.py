@@ -28,3 +28,99 @@ def test_rigid_ideal_robot_repeats_exactly(tmp_path):
 def test_unknown_experiment_is_refused(tmp_path):
     with pytest.raises(ctbot.CtbotError, match="unknown experiment"):
         ctbot.experiment("nope", tmp_path)
+
+
+PNG = b"\x89PNG\r\n\x1a\n"
+SIDES = ("anterior", "lateral", "posterior")
+
+
+def check_coverage(rows, vertices_over_lungs=None):
+    """A coverage table: one row per side and the total; the sides add up to it."""
+    assert [r["side"] for r in rows] == [*SIDES, "all"]
+    for r in rows:
+        assert 0 <= r["reached"] <= r["vertices"]
+        assert r["share"] == pytest.approx(r["reached"] / max(r["vertices"], 1))
+        # Mean bins over the reached vertices is at least the mean over all of them.
+        assert r["mean_directions"] >= r["mean_directions_all"] - 1e-12
+        assert r["mean_directions"] <= 71
+    total = rows[3]
+    assert sum(r["vertices"] for r in rows[:3]) == total["vertices"]
+    assert sum(r["reached"] for r in rows[:3]) == total["reached"]
+    pairs = sum(r["mean_directions_all"] * r["vertices"] for r in rows[:3])
+    assert pairs == pytest.approx(total["mean_directions_all"] * total["vertices"])
+    if vertices_over_lungs is not None:
+        assert total["vertices"] == vertices_over_lungs
+
+
+def pairs(row):
+    """The (vertex, bin) pairs a coverage row counts."""
+    return round(row["mean_directions_all"] * row["vertices"])
+
+
+def test_workspace_reports_both_protocols_by_side(tmp_path):
+    r = ctbot.experiment("workspace", tmp_path, size=729)
+    d = tmp_path / "workspace"
+    assert json.loads((d / "result.json").read_text()) == r
+    md = (d / "report.md").read_text()
+    assert "| anterior |" in md and "| posterior |" in md
+    for f in ("halton_map.png", "grid_map.png"):
+        assert (d / f).read_bytes()[:8] == PNG
+    assert r["paper_samples"] == 1_770_000
+    halton, grid = r["runs"]
+    assert (halton["protocol"], grid["protocol"]) == ("halton", "grid")
+    assert halton["summary"]["samples"] == 729
+    assert grid["summary"]["samples"] == 3**6
+    for run in r["runs"]:
+        s = run["summary"]
+        assert json.loads((d / run["protocol"] / "summary.json").read_text()) == s
+        check_coverage(run["coverage"], s["vertices_over_lungs"])
+        assert run["coverage"][3]["reached"] == s["vertices_over_lungs_reachable"]
+        assert s["colliding"] <= s["samples"]
+    # Both protocols bin on the same skin.
+    assert halton["coverage"][3]["vertices"] == grid["coverage"][3]["vertices"]
+
+
+def test_cones_exact_map_contains_the_sampled_pairs(tmp_path):
+    r = ctbot.experiment("cones", tmp_path, size=200_000, vertices=24)
+    d = tmp_path / "cones"
+    assert json.loads((d / "result.json").read_text()) == r
+    assert "## Disagreement" in (d / "report.md").read_text()
+    for f in ("exact_map.png", "sampled_map.png"):
+        assert (d / f).read_bytes()[:8] == PNG
+    assert (r["vertices"], r["bins"]) == (24, 71)
+    assert r["vertices"] <= r["vertices_over_lungs"]
+    exact, sampled = r["exact"], r["sampled"]
+    check_coverage(exact, 24)
+    check_coverage(sampled, 24)
+    # The sampled analysis reached something on these vertices, so the containment is
+    # not empty, and the exact map misses none of it.
+    assert pairs(sampled[3]) > 0
+    assert r["sampled_only"] == 0
+    assert [x["sampled_only"] for x in r["disagreement"]] == [0, 0, 0]
+    assert [x["side"] for x in r["disagreement"]] == list(SIDES)
+    assert sum(x["exact_only"] for x in r["disagreement"]) == r["exact_only"]
+    # Pairs: exact = sampled - sampled only + exact only, on every side.
+    for e, s, x in zip(exact, sampled, r["disagreement"]):
+        assert pairs(e) == pairs(s) - x["sampled_only"] + x["exact_only"]
+        assert e["reached"] >= s["reached"]
+    assert pairs(exact[3]) == pairs(sampled[3]) + r["exact_only"]
+
+
+@pytest.mark.parametrize(
+    ("name", "options", "message"),
+    [
+        ("cones", dict(bins=0), "bins must be at least 1"),
+        ("cones", dict(bins=72), "bins must be at most 71, got 72"),
+        ("cones", dict(vertices=0), "vertices must be at least 1"),
+        ("workspace", dict(size=0), "size must be at least 1"),
+        ("workspace", dict(bins=4), "option bins does not apply"),
+        ("loads", dict(compliance=float("nan")), "compliance must be a finite scale"),
+        ("repeatability", dict(size=65, reps=2), "1..=64 points"),
+        ("nope", dict(), "unknown experiment"),
+    ],
+)
+def test_bad_options_raise_a_clear_value_error(tmp_path, name, options, message):
+    with pytest.raises(ValueError, match=message) as e:
+        ctbot.experiment(name, tmp_path, **options)
+    assert isinstance(e.value, ctbot.OptionsError)
+    assert isinstance(e.value, ctbot.InvalidInputError)

@@ -778,6 +778,7 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<workspace::WorkspaceResult>()?;
     m.add_function(wrap_pyfunction!(workspace::workspace, m)?)?;
     m.add_function(wrap_pyfunction!(experiments::experiment, m)?)?;
+    m.add("OptionsError", experiments::options_error(m.py())?)?;
     imaging::register(m)?;
     Ok(())
 }

@@ -13,6 +13,7 @@ class LogError(CtbotError): ...
 class LinkError(CtbotError): ...
 class CollisionError(CtbotError): ...
 class ImagingError(CtbotError): ...
+class OptionsError(InvalidInputError, ValueError): ...
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -232,7 +233,11 @@ def experiment(
     reps: int | None = None,
     seed: int | None = None,
     compliance: float | None = None,
+    vertices: int | None = None,
+    bins: int | None = None,
 ) -> dict[str, Any]:
-    """Runs "repeatability", "accuracy" or "loads" on the dynamic twin, writes the report
-    (report.md, result.json, PNGs) into ``out/<name>/`` and returns the result dict."""
+    """Runs "repeatability", "accuracy", "loads", "workspace" or "cones" on the dynamic
+    twin, writes the report (report.md, result.json, PNGs) into ``out/<name>/`` and
+    returns the result dict. An unknown name, or an option the experiment does not use
+    or out of its range, raises :class:`OptionsError` (a ``ValueError``)."""
     ...
