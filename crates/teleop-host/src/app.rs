@@ -11,6 +11,7 @@ use crate::recording::{JointState, RecordError, SessionInfo, TeleopCycle, read_r
 pub use crate::serve::{DEFAULT_LIVE_ADDRESS, Serve, run_session, start_live, stream_recording};
 use crate::session::{Mode, SessionOptions, SessionReport};
 use crate::settings::Settings;
+use crate::slicer::Planner;
 use crate::teleop::{CycleInput, Teleop};
 use collision::scene::{Scene, SceneError};
 use hps_controller::daemon::{DaemonHandle, SimBoard, start_sim};
@@ -75,13 +76,40 @@ pub fn build_scene(cfg: &Config) -> Result<Arc<Scene>, AppError> {
 pub fn build_session_scene(
     cfg: &Config,
 ) -> Result<(Arc<Scene>, Option<crate::recording::CtRegistration>), AppError> {
+    let s = build_session(cfg)?;
+    Ok((s.scene, s.ct_registration))
+}
+
+/// A session's scene and what comes with it.
+pub struct SessionScene {
+    /// The collision scene.
+    pub scene: Arc<Scene>,
+    /// For a CT patient, its placement for `/ct/registration`.
+    pub ct_registration: Option<crate::recording::CtRegistration>,
+    /// The planner of Slicer's TARGETING: the imaging planner on a scan, else the
+    /// phantom planner on the scene.
+    pub planner: Planner,
+}
+
+/// Builds the scene of a configuration ([`build_scene`]) with its placement record and
+/// its planner.
+pub fn build_session(cfg: &Config) -> Result<SessionScene, AppError> {
     if cfg.scene.ct.is_some() {
         let ct = crate::ct::build(cfg, &indicatif::ProgressBar::hidden())?;
-        return Ok((ct.scene, Some(ct.registration)));
+        return Ok(SessionScene {
+            planner: ct.planner(),
+            scene: ct.scene,
+            ct_registration: Some(ct.registration),
+        });
     }
     let mut sc = cfg.scene.scene.clone();
     sc.robot.model = cfg.robot;
-    Ok((Arc::new(Scene::new(&sc)?), None))
+    let scene = Arc::new(Scene::new(&sc)?);
+    Ok(SessionScene {
+        planner: Planner::phantom(scene.clone()),
+        scene,
+        ct_registration: None,
+    })
 }
 
 /// The resolved settings of a configuration.
@@ -195,7 +223,7 @@ pub fn run_demo_serving(
     let (scene, plan) = phantom_biopsy(cfg, &settings.model)?;
     fly(
         &settings,
-        scene,
+        Planner::phantom(scene),
         plan,
         DemoRun {
             record,
@@ -241,14 +269,16 @@ pub struct DemoRun {
     pub t0: std::time::Instant,
 }
 
-/// Runs the scripted operator on `plan`: starts the real daemon with its mock FPGA,
-/// pre-positions, aligns, inserts, retracts and records.
+/// Runs the scripted operator on `plan` in the planner's scene: starts the real daemon
+/// with its mock FPGA, pre-positions, aligns, inserts, retracts and records (Slicer's
+/// TARGETING, if served, plans with `planner`).
 pub fn fly(
     settings: &Settings,
-    scene: Arc<Scene>,
+    planner: Planner,
     plan: BiopsyPlan,
     run: DemoRun,
 ) -> Result<DemoOutcome, AppError> {
+    let scene = planner.scene().clone();
     let model = settings.model;
     let mut gcfg = settings.guard.clone();
     gcfg.deadman = DeadmanSource::Key;
@@ -272,7 +302,7 @@ pub fn fly(
         },
     );
     opts.ct_registration = run.ct_registration;
-    let session = run_session(opts, &mut pilot, InputGuard::new(gcfg), scene, &run.serve)?;
+    let session = run_session(opts, &mut pilot, InputGuard::new(gcfg), planner, &run.serve)?;
     drop(board);
     Ok(DemoOutcome {
         plan,

@@ -7,9 +7,11 @@ use crate::app::{AppError, DemoOutcome, DemoRun, fly, settings};
 use crate::config::{Config, RegistrationSection};
 use crate::demo::BiopsyPlan;
 use crate::recording::{CtRegistration, FoxPose, Time};
+use crate::slicer::Planner;
+use crate::slicer::planner::{CtPlanning, ct_plan_options};
 use collision::scene::Scene;
 use imaging::patient::{CtPatient, Placement, scene_patient_from_ct};
-use imaging::plan::{Plan, PlanOptions, PlanResult, plan};
+use imaging::plan::{Plan, PlanResult, plan};
 use imaging::register::{RegisterOptions, Registration, register_points};
 use imaging::segment::label_mask;
 use indicatif::ProgressBar;
@@ -22,9 +24,26 @@ pub struct CtScene {
     /// The collision scene with the CT patient.
     pub scene: Arc<Scene>,
     /// The scan, its segmentation, placement and structures.
-    pub patient: CtPatient,
+    pub patient: Arc<CtPatient>,
     /// The placement as recorded on `/ct/registration` (timestamp 0).
     pub registration: CtRegistration,
+    /// HU below which a voxel is padding (`[scene.patient.segment]`).
+    pub padding_below_hu: f32,
+}
+
+impl CtScene {
+    /// The imaging planner on this scan ([`ct_plan_options`]), as Slicer's TARGETING
+    /// uses it.
+    pub fn planner(&self) -> Planner {
+        Planner::ct(
+            self.scene.clone(),
+            CtPlanning {
+                patient: self.patient.clone(),
+                padding_below_hu: self.padding_below_hu,
+                options: ct_plan_options(),
+            },
+        )
+    }
 }
 
 fn ct_error(path: &Path, e: impl std::fmt::Display) -> AppError {
@@ -55,8 +74,9 @@ pub fn build(cfg: &Config, progress: &ProgressBar) -> Result<CtScene, AppError> 
     );
     Ok(CtScene {
         scene,
-        patient,
+        patient: Arc::new(patient),
         registration,
+        padding_below_hu: ct.segment.padding_below_hu,
     })
 }
 
@@ -174,14 +194,10 @@ pub fn run_demo(
         path: ct.path.display().to_string(),
         message: "no target: give --target X,Y,Z or --target-label FILE".into(),
     })?;
-    let padding = ct.segment.padding_below_hu;
     let settings = settings(&cfg)?;
     let built = build(&cfg, progress)?;
     progress.set_message("planning");
-    let o = PlanOptions {
-        k: 3,
-        ..PlanOptions::default()
-    };
+    let o = ct_plan_options();
     let p = &built.patient;
     let plans = plan(
         &p.volume,
@@ -190,7 +206,7 @@ pub fn run_demo(
         &built.scene,
         &settings.model,
         &Vector3::from(target),
-        padding,
+        built.padding_below_hu,
         &o,
     )
     .map_err(|e| AppError::Plan(e.to_string()))?;
@@ -203,7 +219,7 @@ pub fn run_demo(
     let registration = built.registration.clone();
     let demo = fly(
         &settings,
-        built.scene,
+        built.planner(),
         plan,
         DemoRun {
             ct_registration: Some(registration.clone()),

@@ -696,7 +696,11 @@ fn teleop(
         )?));
     }
     eprintln!("ctbot teleop: building the collision scene ...");
-    let (scene, ct_registration) = app::build_session_scene(cfg)?;
+    let app::SessionScene {
+        scene,
+        ct_registration,
+        planner,
+    } = app::build_session(cfg)?;
     let (mode, board, addr, key) = match mode {
         ModeArg::Sim => {
             let key = app::random_key()?;
@@ -745,7 +749,7 @@ fn teleop(
     let mut driver = MultiDriver::new(sources, end);
     let guard = InputGuard::new(settings.guard.clone());
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
-    let r = app::run_session(opts, &mut driver, guard, scene, serve)?;
+    let r = app::run_session(opts, &mut driver, guard, planner, serve)?;
     drop(board);
     println!(
         "session {:.1} s, {} cycles ({} late), min clearance {}, link latency {}",

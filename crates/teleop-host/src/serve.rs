@@ -6,8 +6,7 @@ use crate::app::AppError;
 use crate::input::InputGuard;
 use crate::recording::read_recording;
 use crate::session::{self, SessionOptions, SessionReport};
-use crate::slicer::{SlicerDriver, SlicerOptions};
-use collision::scene::Scene;
+use crate::slicer::{Planner, SlicerDriver, SlicerOptions};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -52,12 +51,13 @@ pub fn start_live(addr: &str) -> Result<Arc<live::LiveServer>, AppError> {
 }
 
 /// Runs a session with `driver`; with [`Serve::igtl`], the driver is wrapped by the
-/// Slicer workflow ([`SlicerDriver`]) and the server's address is printed.
+/// Slicer workflow ([`SlicerDriver`]), whose TARGETING plans with `planner` (with the
+/// gate's margin), and the server's address is printed.
 pub fn run_session(
     opts: SessionOptions,
     driver: &mut dyn session::Driver,
     guard: InputGuard,
-    scene: Arc<Scene>,
+    planner: Planner,
     serve: &Serve,
 ) -> Result<SessionReport, AppError> {
     let mut opts = opts;
@@ -73,10 +73,10 @@ pub fn run_session(
     let Some(addr) = &serve.igtl else {
         return Ok(session::run(opts, driver, guard)?);
     };
-    let mut so = SlicerOptions::new(addr);
-    so.plan.margin = opts.gate.margin();
+    let mut planner = planner;
+    planner.set_margin(opts.gate.margin());
     let model = opts.model;
-    let mut d = SlicerDriver::start(driver, scene, model, so)
+    let mut d = SlicerDriver::start(driver, planner, model, SlicerOptions::new(addr))
         .map_err(|e| AppError::Serve(format!("OpenIGTLink server at {addr}: {e}")))?;
     eprintln!(
         "OpenIGTLink server on {} (3D Slicer: OpenIGTLinkIF, a client connector to this address)",

@@ -4,7 +4,8 @@
 //! The calibration is the CT-to-robot transform `T` (`p_robot = T p_ct`), as Slicer sends
 //! it (translation in mm). The robot's base pose `B` places the base in the scene, so a
 //! CT point is `B T p_ct` in the scene. Until a calibration arrives, poses are streamed
-//! in the robot base frame.
+//! in the robot base frame; on a CT session the scan's placement in the session (its
+//! `[registration]` or the nominal placement) is the calibration until Slicer sends one.
 
 use kinematics::{Matrix3, Pose, Rotation3, Vector3};
 use nalgebra::{Point3, Translation3};
@@ -17,6 +18,7 @@ pub const RIGID_TOLERANCE: f64 = 1e-3;
 pub struct Frames {
     base: Pose,
     robot_from_ct: Option<Pose>,
+    source: &'static str,
 }
 
 /// A pose (m) as an OpenIGTLink TRANSFORM (translation in mm).
@@ -58,12 +60,30 @@ impl Frames {
         Self {
             base,
             robot_from_ct: None,
+            source: "none",
         }
     }
 
-    /// Sets the CT-to-robot transform.
+    /// The frames of a CT session: the scan's placement in the session is the CT-to-robot
+    /// transform until a calibration arrives; `nominal` says whether the placement is.
+    pub fn placed(base: Pose, robot_from_ct: Pose, nominal: bool) -> Self {
+        Self {
+            base,
+            robot_from_ct: Some(robot_from_ct),
+            source: if nominal { "nominal" } else { "registration" },
+        }
+    }
+
+    /// Sets the CT-to-robot transform Slicer sent.
     pub fn set_calibration(&mut self, robot_from_ct: Pose) {
         self.robot_from_ct = Some(robot_from_ct);
+        self.source = "calibration";
+    }
+
+    /// Where the CT-to-robot transform comes from: `calibration` (Slicer's),
+    /// `registration` or `nominal` (the CT session's placement of the scan), or `none`.
+    pub fn calibration_source(&self) -> &'static str {
+        self.source
     }
 
     /// The CT-to-robot transform, once received.

@@ -19,18 +19,17 @@
 //! timestamps are the wall-clock instant the loop handed the message over.
 
 pub mod frames;
+pub mod planner;
 pub mod workflow;
 
 use crate::cycle::{Driver, View};
-use crate::demo::{BiopsyPlan, PlanOptions, plan_biopsy};
 use crate::input::{InputError, InputEvent, InputReading, KeyAction};
-use collision::scene::Scene;
 use igtl::{
     Body, DeviceName, Event, Message, Server, ServerOptions, StatusCode, Target, Timestamp,
 };
 use kinematics::{JointVector, RobotModel, fk_frame6, fk_tip};
+pub use planner::{Planned, Planner};
 use protocol::{FaultCode, State};
-use std::sync::Arc;
 use std::sync::mpsc::{Receiver, TryRecvError};
 pub use workflow::{Phase, Targeted, Workflow};
 
@@ -49,8 +48,6 @@ pub struct SlicerOptions {
     pub stream_period_s: f64,
     /// Period of the `ROBOT` status when nothing changes (s).
     pub status_period_s: f64,
-    /// Planner settings of TARGETING.
-    pub plan: PlanOptions,
     /// The server's queues and limits.
     pub server: ServerOptions,
 }
@@ -62,7 +59,6 @@ impl SlicerOptions {
             address: address.to_string(),
             stream_period_s: 0.02,
             status_period_s: 0.5,
-            plan: PlanOptions::default(),
             server: ServerOptions::default(),
         }
     }
@@ -83,9 +79,9 @@ pub struct SlicerDriver<'a> {
     server: Server,
     workflow: Workflow,
     model: RobotModel,
-    scene: Arc<Scene>,
+    planner: Planner,
     opts: SlicerOptions,
-    planner: Option<Receiver<Result<BiopsyPlan, String>>>,
+    planning: Option<Receiver<Result<Planned, String>>>,
     last_stream: f64,
     last_status: f64,
     last_state: Option<(Phase, bool, Option<State>, FaultCode)>,
@@ -102,22 +98,29 @@ fn now_stamp() -> Timestamp {
 }
 
 impl<'a> SlicerDriver<'a> {
-    /// Starts the server at `opts.address` around `inner`, planning on `scene`.
+    /// Starts the server at `opts.address` around `inner`; TARGETING plans with
+    /// `planner` (on a CT session its placement of the scan is the CT frame until
+    /// Slicer sends a calibration).
     pub fn start(
         inner: &'a mut dyn Driver,
-        scene: Arc<Scene>,
+        planner: Planner,
         model: RobotModel,
         opts: SlicerOptions,
     ) -> std::io::Result<Self> {
         let server = Server::start(opts.address.as_str(), opts.server.clone())?;
+        let base = *planner.scene().base_pose();
+        let frames = match planner.ct_placement() {
+            Some((robot_from_ct, nominal)) => frames::Frames::placed(base, robot_from_ct, nominal),
+            None => frames::Frames::new(base),
+        };
         Ok(Self {
             inner,
             server,
-            workflow: Workflow::new(*scene.base_pose()),
+            workflow: Workflow::with_frames(frames),
             model,
-            scene,
+            planner,
             opts,
-            planner: None,
+            planning: None,
             last_stream: f64::NEG_INFINITY,
             last_status: f64::NEG_INFINITY,
             last_state: None,
@@ -149,32 +152,34 @@ impl<'a> SlicerDriver<'a> {
     }
 
     fn plan(&mut self) {
-        if let Some(rx) = &self.planner {
+        let name = self.planner.name();
+        if let Some(rx) = &self.planning {
             match rx.try_recv() {
                 Ok(r) => {
-                    self.workflow.plan_done(r);
-                    self.planner = None;
+                    self.workflow.plan_done(name, r);
+                    self.planning = None;
                 }
                 Err(TryRecvError::Empty) => {}
                 Err(TryRecvError::Disconnected) => {
-                    self.workflow.plan_done(Err("the planner failed".into()));
-                    self.planner = None;
+                    self.workflow
+                        .plan_done(name, Err("the planner failed".into()));
+                    self.planning = None;
                 }
             }
         }
         if let Some(target) = self.workflow.plan_request.take() {
             let (tx, rx) = std::sync::mpsc::sync_channel(1);
-            let (scene, model, o) = (self.scene.clone(), self.model, self.opts.plan);
+            let (planner, model) = (self.planner.clone(), self.model);
             let spawned = std::thread::Builder::new()
                 .name("slicer-planner".into())
                 .spawn(move || {
-                    let _ = tx.send(plan_biopsy(&scene, &model, &target, &o));
+                    let _ = tx.send(planner.plan(&model, &target));
                 });
             match spawned {
-                Ok(_) => self.planner = Some(rx),
+                Ok(_) => self.planning = Some(rx),
                 Err(e) => self
                     .workflow
-                    .plan_done(Err(format!("could not start the planner: {e}"))),
+                    .plan_done(name, Err(format!("could not start the planner: {e}"))),
             }
         }
     }
@@ -201,13 +206,15 @@ impl<'a> SlicerDriver<'a> {
                 code,
                 phase.name(),
                 format!(
-                    "phase={}; armed={}; board={}; fault={fault:?}; frame={}; motion={:?}",
+                    "phase={}; armed={}; board={}; fault={fault:?}; frame={}; ct_from={}; planner={}; motion={:?}",
                     phase.name(),
                     v.armed,
                     board
                         .map(|b| format!("{b:?}"))
                         .unwrap_or_else(|| "unknown".into()),
                     self.workflow.frames().streamed_frame(),
+                    self.workflow.frames().calibration_source(),
+                    self.planner.name(),
                     v.status,
                 ),
             ),
@@ -328,8 +335,9 @@ mod tests {
     use super::*;
     use crate::teleop::MotionStatus;
     use collision::PatientConfig;
-    use collision::scene::SceneConfig;
+    use collision::scene::{Scene, SceneConfig};
     use std::io::{Read, Write};
+    use std::sync::Arc;
     use std::time::{Duration, Instant};
 
     /// An operator who pushes the puck, inserts and has a joint goal every cycle.
@@ -383,9 +391,13 @@ mod tests {
         let scene = Arc::new(Scene::new(&cfg).expect("scene"));
         let model = RobotModel::new(kinematics::ModelParams::default()).expect("model");
         let mut inner = Pushy;
-        let mut d =
-            SlicerDriver::start(&mut inner, scene, model, SlicerOptions::new("127.0.0.1:0"))
-                .expect("server");
+        let mut d = SlicerDriver::start(
+            &mut inner,
+            Planner::phantom(scene),
+            model,
+            SlicerOptions::new("127.0.0.1:0"),
+        )
+        .expect("server");
         // Before any command the operator drives.
         let mut ev = Vec::new();
         let r = d.poll(&view(0.0), &mut ev).expect("poll");

@@ -10,6 +10,7 @@
 //! collision-gated joint move, like the SpaceMouse and the scripted operator.
 
 use super::frames::{self, Frames};
+use super::planner::Planned;
 use crate::cycle::View;
 use crate::demo::BiopsyPlan;
 use crate::input::KeyAction;
@@ -119,9 +120,14 @@ fn status(device: &str, code: StatusCode, name: &str, text: impl Into<String>) -
 impl Workflow {
     /// A workflow in `Idle` with the robot's base pose in the scene (m).
     pub fn new(base: Pose) -> Self {
+        Self::with_frames(Frames::new(base))
+    }
+
+    /// A workflow in `Idle` with these frames (a CT session's are placed).
+    pub fn with_frames(frames: Frames) -> Self {
         Self {
             phase: Phase::Idle,
-            frames: Frames::new(base),
+            frames,
             target: None,
             startup_since: None,
             arrived: false,
@@ -244,7 +250,10 @@ impl Workflow {
                     name,
                     StatusCode::NotReady,
                     "WAITING",
-                    "send the target as TRANSFORM or POINT TGT_<id>",
+                    format!(
+                        "send the target as TRANSFORM or POINT TGT_<id> (CT frame from the {})",
+                        self.frames.calibration_source()
+                    ),
                 ));
             }
             Phase::MoveToTarget => {
@@ -363,26 +372,26 @@ impl Workflow {
         self.plan_request = Some(scene);
     }
 
-    /// The planner's answer for the requested target.
-    pub fn plan_done(&mut self, r: Result<BiopsyPlan, String>) {
+    /// The answer of the planner named `planner` for the requested target.
+    pub fn plan_done(&mut self, planner: &str, r: Result<Planned, String>) {
         let Some(Targeted::Planning(_)) = self.target else {
             return;
         };
         match r {
-            Ok(plan) => {
+            Ok(Planned { plan, numbers }) => {
                 let f = &self.frames;
                 let entry = f.ct_mm_from_scene(&plan.entry);
                 let target = f.ct_mm_from_scene(&plan.target);
                 let q: Vec<String> = plan.q_pre.iter().map(|x| format!("{x:.6}")).collect();
+                let own: Vec<String> = numbers.iter().map(|(k, v)| format!("{k}={v}")).collect();
                 let text = format!(
-                    "reachable; entry_mm=[{:.1}, {:.1}, {:.1}]; depth_mm={:.1}; tilt_deg={:.1}; bone_clearance_mm={:.1}; crosses={}; q_pre=[{}]",
+                    "reachable; planner={planner}; entry_mm=[{:.1}, {:.1}, {:.1}]; depth_mm={:.1}; tilt_deg={:.1}; {}; q_pre=[{}]",
                     entry[0],
                     entry[1],
                     entry[2],
                     plan.depth * 1e3,
                     plan.tilt.to_degrees(),
-                    plan.bone_clearance * 1e3,
-                    plan.crossed.join("+"),
+                    own.join("; "),
                     q.join(", ")
                 );
                 let point = |name: &str, xyz: [f32; 3], rgba| Point {
@@ -408,7 +417,7 @@ impl Workflow {
                     "TARGET",
                     StatusCode::NotFound,
                     "UNREACHABLE",
-                    why.clone(),
+                    format!("planner={planner}; {why}"),
                 ));
                 self.target = Some(Targeted::Unreachable(why));
             }
@@ -586,11 +595,20 @@ mod tests {
         assert!(statuses(&mut w).last().is_some_and(|s| s.1 == 13));
         assert_eq!(w.goal(), None);
         let q_pre = JointVector::from_column_slice(&[0.01, 0.0, 0.1, 0.0, 0.2, 0.0, 0.002]);
-        w.plan_done(Ok(plan(q_pre)));
+        let numbers = vec![("crosses", "skin+lung".to_string())];
+        w.plan_done(
+            "phantom",
+            Ok(Planned {
+                plan: plan(q_pre),
+                numbers,
+            }),
+        );
         let s = statuses(&mut w);
         assert_eq!(s[0].0, "TARGET");
         assert_eq!(s[0].1, 1);
         assert!(s[0].2.contains("depth_mm=50.0") && s[0].2.contains("q_pre=[0.010000"));
+        assert!(s[0].2.starts_with("reachable; planner=phantom; entry_mm="));
+        assert!(s[0].2.contains("; crosses=skin+lung; q_pre="), "{}", s[0].2);
         // Not armed, or the needle inside the patient: refused.
         w.handle(&cmd("7", "MOVE_TO_TARGET"), &view(0.0, false));
         assert!(
@@ -654,11 +672,11 @@ mod tests {
             &v,
         );
         assert!(w.plan_request.take().is_some());
-        w.plan_done(Err("no feasible needle path".into()));
+        w.plan_done("ct", Err("no feasible needle path".into()));
         let s = statuses(&mut w);
         assert_eq!(
             s.last().map(|s| (s.1, s.2.as_str())),
-            Some((4, "no feasible needle path"))
+            Some((4, "planner=ct; no feasible needle path"))
         );
         w.handle(&cmd("3", "MOVE_TO_TARGET"), &v);
         assert!(
@@ -667,6 +685,43 @@ mod tests {
                 .is_some_and(|s| s.2.contains("unreachable"))
         );
         assert_eq!(w.goal(), None);
+    }
+
+    #[test]
+    fn a_ct_session_targets_in_its_placement_until_slicer_calibrates() {
+        let placement = Pose::from_parts(
+            nalgebra::Translation3::new(0.1, 0.0, -0.2),
+            kinematics::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.2),
+        );
+        let mut w = Workflow::with_frames(Frames::placed(Pose::identity(), placement, true));
+        let v = view(0.0, true);
+        w.handle(&cmd("1", "TARGETING"), &v);
+        assert_eq!(w.phase(), Phase::Targeting, "no CALIBRATION needed");
+        assert!(statuses(&mut w)[0].2.contains("CT frame from the nominal"));
+        w.handle(
+            &message(
+                "TGT_1",
+                Body::Position {
+                    p: [10.0, 20.0, 30.0],
+                    q: [0.0, 0.0, 0.0, 1.0],
+                },
+            ),
+            &v,
+        );
+        let req = w.plan_request.take().expect("a planning request");
+        let expect = placement * nalgebra::Point3::new(0.01, 0.02, 0.03);
+        assert!((req - expect.coords).norm() < 1e-9);
+        // Slicer's calibration replaces the placement.
+        w.handle(&cmd("2", "CALIBRATION"), &v);
+        w.handle(
+            &message(
+                "CLB_2",
+                Body::Transform(frames::igtl_from_pose(&Pose::identity())),
+            ),
+            &v,
+        );
+        assert_eq!(w.frames().calibration_source(), "calibration");
+        assert!(w.target().is_none(), "a new calibration drops the target");
     }
 
     #[test]

@@ -6,4 +6,5 @@ mod ct;
 mod hid_reports;
 mod recording;
 mod script;
+mod slicer_ct;
 mod spacenav_server;
