@@ -102,3 +102,19 @@ def test_a_live_session_streams_the_recorded_channels(tmp_path):
     for topic, by_time in recorded.items():
         n = sum(len(v) for v in by_time.values())
         assert len(replayed.get(topic, [])) == n, topic
+
+    # A session that does not record streams the same channels, schemas and messages.
+    port = free_port()
+    proc = start_ctbot(
+        "teleop", "--mode", "sim", "--input", f"script:{script}", "--no-record", "--live", f"127.0.0.1:{port}"
+    )
+    wait_listening(proc, port)
+    unrecorded_channels, streamed = listen(port, "foxglove.websocket.v1")
+    out_, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    assert {c["topic"]: (c["schemaName"], json.loads(c["schema"])) for c in unrecorded_channels.values()} == live_channels
+    for topic in ["/joints/commanded", "/robot/tip_pose", "/tf", "/loop/timing", "/input/reading"]:
+        assert len(streamed.get(topic, [])) > 100, (topic, len(streamed.get(topic, [])))
+    assert {e["id"] for e in streamed["/scene"][0][1]["entities"]} == {"bore", "table", "patient"}
+    assert streamed["/session/info"][0][1].keys() == received["/session/info"][0][1].keys()
+    assert "recording" not in out_

@@ -208,7 +208,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .iter()
         .map(|(k, v)| (k.to_string(), *v))
         .collect();
-    let path = rec.finish()?;
+    let path = rec.finish()?.unwrap_or(out);
     println!("{}", serde_json::to_string(&counts)?);
     eprintln!("wrote {}", path.display());
     Ok(())

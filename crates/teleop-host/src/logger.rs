@@ -39,7 +39,7 @@ pub const NOTE_QUEUE: usize = 1024;
 /// What the recorder thread needs to know about the session.
 #[derive(Clone)]
 pub struct LoggerOptions {
-    /// Recording file (None: no recording, the thread only prints).
+    /// Recording file (None: no file; the thread streams to `live` if set, and prints).
     pub record: Option<PathBuf>,
     /// Recorder options.
     pub recorder: RecorderOptions,
@@ -57,7 +57,7 @@ pub struct LoggerOptions {
     pub wall0_ns: u64,
     /// The CT scan's placement, recorded with the static scene (CT sessions only).
     pub ct_registration: Option<crate::recording::CtRegistration>,
-    /// A live Foxglove view that gets every recorded message.
+    /// A live Foxglove view that gets every recorded message (with or without a file).
     pub live: Option<Arc<live::LiveServer>>,
 }
 
@@ -74,13 +74,15 @@ pub struct Logger {
 impl Logger {
     /// Creates the recording (if any) and starts the thread.
     pub fn start(opts: LoggerOptions) -> Result<Self, RecordError> {
-        let recorder = match &opts.record {
-            Some(p) => {
+        let recorder = match (&opts.record, &opts.live) {
+            (Some(p), live) => {
                 let mut r = Recorder::create(p, &opts.recorder)?;
-                r.set_live(opts.live.clone());
+                r.set_live(live.clone());
                 Some(r)
             }
-            None => None,
+            // Live without a file: the same messages, to the view only.
+            (None, Some(live)) => Some(Recorder::live_only(Some(live.clone()))),
+            (None, None) => None,
         };
         let (ctx, crx) = sync_channel(CYCLE_QUEUE);
         let (ntx, nrx) = sync_channel(NOTE_QUEUE);
@@ -222,7 +224,7 @@ impl Worker {
             eprintln!();
         }
         match self.rec.take() {
-            Some(r) => Ok(Some(r.finish()?)),
+            Some(r) => r.finish(),
             None => Ok(None),
         }
     }

@@ -15,7 +15,8 @@ use std::sync::Arc;
 pub struct Serve {
     /// 3D Slicer over OpenIGTLink at this address (`--igtl`).
     pub igtl: Option<String>,
-    /// A live Foxglove view at this address (`--live`): every recorded message.
+    /// A live Foxglove view at this address (`--live`): every message a recording has,
+    /// whether or not the session writes one.
     pub live: Option<String>,
 }
 
@@ -62,12 +63,6 @@ pub fn run_session(
 ) -> Result<SessionReport, AppError> {
     let mut opts = opts;
     if let Some(addr) = &serve.live {
-        if opts.record.is_none() {
-            return Err(AppError::Serve(
-                "--live streams what the session records: it cannot be used with --no-record"
-                    .into(),
-            ));
-        }
         opts.live = Some(start_live(addr)?);
     }
     let Some(addr) = &serve.igtl else {

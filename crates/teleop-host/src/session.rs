@@ -54,7 +54,8 @@ pub struct SessionOptions {
     pub joint_speed: JointVector,
     /// The CT scan's placement, recorded on `/ct/registration` (CT sessions only).
     pub ct_registration: Option<crate::recording::CtRegistration>,
-    /// A live Foxglove view that gets every recorded message (needs `record`).
+    /// A live Foxglove view that gets every message a recording would (with or without
+    /// `record`).
     pub live: Option<Arc<live::LiveServer>>,
 }
 

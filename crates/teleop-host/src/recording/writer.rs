@@ -36,12 +36,11 @@ impl Default for RecorderOptions {
     }
 }
 
-/// Writes a session recording. Not for the real-time thread itself: the loop hands
-/// snapshots to the thread that owns the recorder.
+/// Writes a session recording, to an MCAP file, to a live Foxglove view, or both. Not
+/// for the real-time thread itself: the loop hands snapshots to the thread that owns the
+/// recorder.
 pub struct Recorder {
-    writer: mcap::Writer<BufWriter<File>>,
-    path: PathBuf,
-    channels: BTreeMap<&'static str, u16>,
+    file: Option<McapFile>,
     sequence: u32,
     flush_period_ns: u64,
     last_flush_ns: Option<u64>,
@@ -49,12 +48,26 @@ pub struct Recorder {
     live: Option<Arc<live::LiveServer>>,
 }
 
+/// The MCAP file of a recorder.
+struct McapFile {
+    writer: mcap::Writer<BufWriter<File>>,
+    path: PathBuf,
+    channels: BTreeMap<&'static str, u16>,
+}
+
 impl std::fmt::Debug for Recorder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Recorder")
-            .field("path", &self.path)
+            .field("path", &self.path())
             .field("counts", &self.counts)
             .finish_non_exhaustive()
+    }
+}
+
+fn mcap_err(path: &Path, source: mcap::McapError) -> RecordError {
+    RecordError::Mcap {
+        path: path.display().to_string(),
+        source,
     }
 }
 
@@ -104,16 +117,28 @@ impl Recorder {
             channels.insert(spec.topic, id);
         }
         writer.flush().map_err(mcap_err)?;
-        Ok(Self {
+        let mut r = Self::live_only(None);
+        r.file = Some(McapFile {
             writer,
             path: path.to_path_buf(),
             channels,
+        });
+        r.flush_period_ns = (opts.flush_period_s.clamp(1e-3, 1.0) * 1e9) as u64;
+        Ok(r)
+    }
+
+    /// A recorder without a file: every message goes to the live Foxglove view `server`
+    /// (channels [`CHANNELS`] in order, [`super::live_channels`]), as a recording's
+    /// would; with `None`, only the counts are kept.
+    pub fn live_only(server: Option<Arc<live::LiveServer>>) -> Self {
+        Self {
+            file: None,
             sequence: 0,
-            flush_period_ns: (opts.flush_period_s.clamp(1e-3, 1.0) * 1e9) as u64,
+            flush_period_ns: (RecorderOptions::default().flush_period_s * 1e9) as u64,
             last_flush_ns: None,
             counts: BTreeMap::new(),
-            live: None,
-        })
+            live: server,
+        }
     }
 
     /// Also streams every message written from now on to a live Foxglove view, whose
@@ -122,21 +147,14 @@ impl Recorder {
         self.live = server;
     }
 
-    /// The file being written.
-    pub fn path(&self) -> &Path {
-        &self.path
+    /// The file being written, if any.
+    pub fn path(&self) -> Option<&Path> {
+        self.file.as_ref().map(|f| f.path.as_path())
     }
 
     /// Messages written per topic so far.
     pub fn counts(&self) -> &BTreeMap<&'static str, u64> {
         &self.counts
-    }
-
-    fn mcap_err(&self, source: mcap::McapError) -> RecordError {
-        RecordError::Mcap {
-            path: self.path.display().to_string(),
-            source,
-        }
     }
 
     /// Writes one JSON message on `topic`; flushes when the flush period has elapsed.
@@ -146,29 +164,31 @@ impl Recorder {
         log_time_ns: u64,
         value: &Value,
     ) -> Result<(), RecordError> {
-        let (&name, &id) = self
-            .channels
-            .get_key_value(topic)
+        let (index, name) = CHANNELS
+            .iter()
+            .enumerate()
+            .find(|(_, c)| c.topic == topic)
+            .map(|(i, c)| (i, c.topic))
             .ok_or_else(|| RecordError::UnknownTopic(topic.to_string()))?;
         let data = serde_json::to_vec(value).map_err(|e| RecordError::Encode {
             topic: topic.into(),
             message: e.to_string(),
         })?;
         self.sequence = self.sequence.wrapping_add(1);
-        let header = mcap::records::MessageHeader {
-            channel_id: id,
-            sequence: self.sequence,
-            log_time: log_time_ns,
-            publish_time: log_time_ns,
-        };
-        self.writer
-            .write_to_known_channel(&header, &data)
-            .map_err(|e| self.mcap_err(e))?;
+        if let Some(f) = &mut self.file {
+            let header = mcap::records::MessageHeader {
+                channel_id: f.channels[name],
+                sequence: self.sequence,
+                log_time: log_time_ns,
+                publish_time: log_time_ns,
+            };
+            f.writer
+                .write_to_known_channel(&header, &data)
+                .map_err(|e| mcap_err(&f.path, e))?;
+        }
         *self.counts.entry(name).or_insert(0) += 1;
-        if let Some(live) = &self.live
-            && let Some(i) = CHANNELS.iter().position(|c| c.topic == name)
-        {
-            live.publish(i, log_time_ns, &data);
+        if let Some(live) = &self.live {
+            live.publish(index, log_time_ns, &data);
         }
         self.maybe_flush(log_time_ns)
     }
@@ -202,9 +222,12 @@ impl Recorder {
         }
     }
 
-    /// Finishes the current chunk and flushes it to the file.
+    /// Finishes the current chunk and flushes it to the file (if any).
     pub fn flush(&mut self) -> Result<(), RecordError> {
-        self.writer.flush().map_err(|e| self.mcap_err(e))
+        match &mut self.file {
+            Some(f) => f.writer.flush().map_err(|e| mcap_err(&f.path, e)),
+            None => Ok(()),
+        }
     }
 
     /// Records a device reading.
@@ -388,11 +411,16 @@ impl Recorder {
         )
     }
 
-    /// Writes the summary and closes the file; returns its path.
-    pub fn finish(mut self) -> Result<PathBuf, RecordError> {
-        self.writer.finish().map_err(|e| self.mcap_err(e))?;
-        let path = self.path.clone();
-        let buf = self.writer.into_inner();
+    /// Writes the summary and closes the file; returns its path (`None` without a file).
+    pub fn finish(self) -> Result<Option<PathBuf>, RecordError> {
+        let Some(McapFile {
+            mut writer, path, ..
+        }) = self.file
+        else {
+            return Ok(None);
+        };
+        writer.finish().map_err(|e| mcap_err(&path, e))?;
+        let buf = writer.into_inner();
         let file = buf.into_inner().map_err(|e| RecordError::Io {
             path: path.display().to_string(),
             source: e.into_error(),
@@ -401,6 +429,6 @@ impl Recorder {
             path: path.display().to_string(),
             source,
         })?;
-        Ok(path)
+        Ok(Some(path))
     }
 }

@@ -244,3 +244,89 @@ fn unknown_topic_is_an_error() {
         .expect_err("unknown");
     assert!(e.to_string().contains("/nope"));
 }
+
+/// A recorder without a file (a live view of a session that does not record) streams
+/// each message on the recording's channel, as the recording would hold it.
+#[test]
+fn a_recorder_without_a_file_streams_every_message_live() {
+    use std::time::{Duration, Instant};
+    use tungstenite::Message as Ws;
+    use tungstenite::client::IntoClientRequest;
+    let server = std::sync::Arc::new(
+        live::LiveServer::start(
+            "127.0.0.1:0",
+            teleop_host::recording::live_channels(),
+            live::LiveOptions::default(),
+        )
+        .expect("live view"),
+    );
+    let mut rec = Recorder::live_only(Some(server.clone()));
+    assert!(rec.path().is_none());
+    let addr = server.local_addr();
+    let mut req = format!("ws://{addr}/")
+        .into_client_request()
+        .expect("request");
+    req.headers_mut().insert(
+        "Sec-WebSocket-Protocol",
+        "foxglove.websocket.v1".parse().expect("header"),
+    );
+    let stream = std::net::TcpStream::connect(addr).expect("connect");
+    let (mut ws, _) = tungstenite::client::client(req, stream).expect("handshake");
+    let mut advertised = None;
+    while advertised.is_none() {
+        if let Ws::Text(t) = ws.read().expect("read") {
+            let v: serde_json::Value = serde_json::from_str(t.as_str()).expect("json");
+            if v["op"] == "advertise" {
+                advertised = Some(v);
+            }
+        }
+    }
+    let advertised = advertised.expect("advertised");
+    let ids: Vec<u64> = advertised["channels"]
+        .as_array()
+        .expect("channels")
+        .iter()
+        .map(|c| c["id"].as_u64().expect("id"))
+        .collect();
+    assert_eq!(ids.len(), CHANNELS.len());
+    let subs: Vec<serde_json::Value> = ids
+        .iter()
+        .map(|id| serde_json::json!({"id": id, "channelId": id}))
+        .collect();
+    ws.send(Ws::text(
+        serde_json::json!({"op": "subscribe", "subscriptions": subs}).to_string(),
+    ))
+    .expect("subscribe");
+    ws.get_mut()
+        .set_read_timeout(Some(Duration::from_millis(50)))
+        .expect("timeout");
+    let mut q = JointVector::zeros();
+    q[2] = 0.125;
+    let until = Instant::now() + Duration::from_secs(20);
+    let (channel, log_time, json) = loop {
+        assert!(Instant::now() < until, "nothing streamed");
+        rec.record_joints(T0, Stream::Commanded, &q)
+            .expect("joints");
+        if let Ok(Ws::Binary(b)) = ws.read() {
+            assert_eq!(b[0], 1, "message data");
+            let sub = u32::from_le_bytes(b[1..5].try_into().expect("id"));
+            let t = u64::from_le_bytes(b[5..13].try_into().expect("time"));
+            let v: serde_json::Value = serde_json::from_slice(&b[13..]).expect("json");
+            break (sub as u64, t, v);
+        }
+    };
+    let index = CHANNELS
+        .iter()
+        .position(|c| c.topic == topic::JOINTS_COMMANDED)
+        .expect("channel");
+    assert_eq!(advertised["channels"][index]["id"].as_u64(), Some(channel));
+    assert_eq!(
+        advertised["channels"][index]["topic"],
+        topic::JOINTS_COMMANDED
+    );
+    assert_eq!(log_time, T0);
+    assert_eq!(json["q"][2], 0.125);
+    assert_eq!(json["timestamp"]["sec"], T0 / 1_000_000_000);
+    assert!(rec.counts()[topic::JOINTS_COMMANDED] >= 1);
+    assert_eq!(rec.finish().expect("finish"), None, "no file");
+}
