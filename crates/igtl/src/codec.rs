@@ -1,5 +1,5 @@
 //! The OpenIGTLink wire format: the 58-byte header and the bodies of TRANSFORM, POSITION,
-//! POINT, STRING and STATUS.
+//! POINT, STRING, STATUS, IMAGE ([`crate::image`]) and the `GET_IMAGE` query.
 //!
 //! All numbers are big-endian. The header is
 //!
@@ -17,6 +17,8 @@
 //! version 2 the extended header (`u16` its size, `u16` metadata header size, `u32`
 //! metadata size, `u32` message id) and the metadata at the end of the body are skipped.
 //! Decoding never panics: every malformed input is a [`DecodeError`].
+
+use crate::image::{Image, decode_image, encode_image};
 
 /// OpenIGTLink's CRC-64 (`igtl_util.c`): CRC-64/ECMA-182, MSB first, initial value 0, no
 /// reflection, no final XOR, computed by the `crc` crate.
@@ -203,6 +205,10 @@ pub struct Point {
 /// A message body.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Body {
+    /// IMAGE: a scalar `int16` volume and its geometry.
+    Image(Image),
+    /// GET_IMAGE: a query for the image named by the device name (an empty body).
+    GetImage,
     /// TRANSFORM: the upper 3x4 of a homogeneous matrix, `m[row][col]`.
     Transform([[f32; 4]; 3]),
     /// POSITION: a position and a quaternion `(x, y, z, w)`.
@@ -238,6 +244,8 @@ impl Body {
     /// The message type name of the header.
     pub fn type_name(&self) -> &'static str {
         match self {
+            Body::Image(_) => "IMAGE",
+            Body::GetImage => "GET_IMAGE",
             Body::Transform(_) => "TRANSFORM",
             Body::Position { .. } => "POSITION",
             Body::Point(_) => "POINT",
@@ -439,6 +447,8 @@ fn content_v2(body: &[u8]) -> Result<&[u8], DecodeError> {
 
 fn decode_body(type_name: &str, c: &[u8]) -> Result<Body, DecodeError> {
     match type_name {
+        "IMAGE" => decode_image(c).map(Body::Image),
+        "GET_IMAGE" => Ok(Body::GetImage),
         "TRANSFORM" => {
             if c.len() != 48 {
                 return Err(DecodeError::BadBody("TRANSFORM", "not 48 bytes"));
@@ -531,6 +541,8 @@ fn put_f32s(out: &mut Vec<u8>, v: &[f32]) {
 /// Appends the encoded content of `body` to `out`.
 fn encode_body(body: &Body, out: &mut Vec<u8>) {
     match body {
+        Body::Image(img) => encode_image(img, out),
+        Body::GetImage => {}
         Body::Transform(m) => {
             for ((a, b), c) in m[0].iter().zip(&m[1]).zip(&m[2]) {
                 put_f32s(out, &[*a, *b, *c]);

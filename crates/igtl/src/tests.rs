@@ -163,10 +163,10 @@ fn malformed_messages_are_typed_errors_with_their_size() {
     bad[1] = 9;
     assert_eq!(decode(&bad), Err((DecodeError::UnknownVersion(9), whole)));
     let mut bad = b.clone();
-    bad[2..14].copy_from_slice(Name::<12>::new("IMAGE").bytes());
+    bad[2..14].copy_from_slice(Name::<12>::new("NDARRAY").bytes());
     assert_eq!(
         decode(&bad),
-        Err((DecodeError::UnsupportedType("IMAGE".into()), whole))
+        Err((DecodeError::UnsupportedType("NDARRAY".into()), whole))
     );
     let mut bad = b.clone();
     bad[2..14].copy_from_slice(Name::<12>::new("TRANSFORM").bytes());
@@ -186,6 +186,90 @@ fn malformed_messages_are_typed_errors_with_their_size() {
         decode(&b),
         Err((DecodeError::BadBody("TRANSFORM", "not finite"), _))
     ));
+}
+
+fn image() -> Image {
+    // 3 x 2 x 2 voxels of 0.5 x 0.8 x 2.5 mm, the i axis turned 90 degrees about z.
+    Image {
+        size: [3, 2, 2],
+        lps: true,
+        ijk_to_world: [
+            [0.0, -0.8, 0.0, -100.0],
+            [0.5, 0.0, 0.0, 20.5],
+            [0.0, 0.0, 2.5, 480.0],
+        ],
+        voxels: (0..12).map(|v| v * 300 - 1024).collect(),
+    }
+}
+
+#[test]
+fn image_carries_the_centre_and_big_endian_voxels_and_round_trips() {
+    let img = image();
+    let m = msg("CT", Body::Image(img.clone()));
+    let mut b = Vec::new();
+    encode(&m, &mut b);
+    let c = &b[HEADER_SIZE..];
+    assert_eq!(&b[2..11], b"IMAGE\0\0\0\0");
+    assert_eq!(c.len(), 72 + 2 * 12);
+    assert_eq!(&c[..6], &[0, 1, 1, 4, 1, 2]);
+    assert_eq!(&c[6..12], &[0, 3, 0, 2, 0, 2]);
+    let f = |o: usize| f32::from_be_bytes([c[o], c[o + 1], c[o + 2], c[o + 3]]);
+    // t = the i column, s = j, n = k; then the centre: origin + M (size - 1) / 2.
+    assert_eq!([f(12), f(16), f(20)], [0.0, 0.5, 0.0]);
+    assert_eq!([f(24), f(28), f(32)], [-0.8, 0.0, 0.0]);
+    assert_eq!([f(36), f(40), f(44)], [0.0, 0.0, 2.5]);
+    for (o, want) in [(48, -100.4f32), (52, 21.0), (56, 481.25)] {
+        assert!((f(o) - want).abs() < 1e-4, "{} {want}", f(o));
+    }
+    assert_eq!(&c[60..72], &[0, 0, 0, 0, 0, 0, 0, 3, 0, 2, 0, 2]);
+    // -1024 and -724, big-endian.
+    assert_eq!(&c[72..76], &[0xFC, 0x00, 0xFD, 0x2C]);
+    let Body::Image(back) = roundtrip(&m).body else {
+        panic!("not an image");
+    };
+    assert_eq!(
+        (back.size, back.lps, &back.voxels),
+        (img.size, img.lps, &img.voxels)
+    );
+    for r in 0..3 {
+        for k in 0..4 {
+            assert!((back.ijk_to_world[r][k] - img.ijk_to_world[r][k]).abs() < 1e-4);
+        }
+    }
+    let q = msg("CT", Body::GetImage);
+    let mut b = Vec::new();
+    assert_eq!(encode(&q, &mut b), HEADER_SIZE, "an empty body");
+    assert_eq!(&b[2..11], b"GET_IMAGE");
+    assert_eq!(roundtrip(&q), q);
+}
+
+#[test]
+fn images_the_codec_does_not_read_are_typed_errors() {
+    let mut good = Vec::new();
+    crate::image::encode_image(&image(), &mut good);
+    let bad = |edit: &dyn Fn(&mut Vec<u8>)| {
+        let mut c = good.clone();
+        edit(&mut c);
+        let e = crate::image::decode_image(&c).expect_err("refused");
+        assert!(matches!(e, DecodeError::BadBody("IMAGE", _)), "{e:?}");
+        e.to_string()
+    };
+    assert!(bad(&|c| c[3] = 10).contains("int16"));
+    assert!(bad(&|c| c[2] = 3).contains("scalar"));
+    assert!(bad(&|c| c[71] = 1).contains("subvolume"));
+    assert!(bad(&|c| c.truncate(80)).contains("size"));
+    assert!(bad(&|c| c.truncate(40)).contains("header"));
+    assert!(bad(&|c| c[12..16].copy_from_slice(&f32::NAN.to_be_bytes())).contains("finite"));
+    // Little-endian voxels read too.
+    let mut le = good.clone();
+    le[4] = 2;
+    for v in le[72..].chunks_exact_mut(2) {
+        v.swap(0, 1);
+    }
+    assert_eq!(
+        crate::image::decode_image(&le).expect("little").voxels,
+        image().voxels
+    );
 }
 
 proptest! {

@@ -19,6 +19,7 @@
 //! timestamps are the wall-clock instant the loop handed the message over.
 
 pub mod frames;
+pub mod image;
 pub mod planner;
 pub mod workflow;
 
@@ -82,6 +83,7 @@ pub struct SlicerDriver<'a> {
     planner: Planner,
     opts: SlicerOptions,
     planning: Option<Receiver<Result<Planned, String>>>,
+    image: Result<Message, String>,
     last_stream: f64,
     last_status: f64,
     last_state: Option<(Phase, bool, Option<State>, FaultCode)>,
@@ -107,7 +109,16 @@ impl<'a> SlicerDriver<'a> {
         model: RobotModel,
         opts: SlicerOptions,
     ) -> std::io::Result<Self> {
-        let server = Server::start(opts.address.as_str(), opts.server.clone())?;
+        let image = match planner.scan() {
+            Some(p) => image::volume_message(&p.volume),
+            None => Err("the session's patient is not a scan".into()),
+        };
+        let mut so = opts.server.clone();
+        if let Ok(m) = &image {
+            // A client may hold the whole scan unsent besides its stream.
+            so.max_pending_bytes += image::wire_size(m);
+        }
+        let server = Server::start(opts.address.as_str(), so)?;
         let base = *planner.scene().base_pose();
         let frames = match planner.ct_placement() {
             Some((robot_from_ct, nominal)) => frames::Frames::placed(base, robot_from_ct, nominal),
@@ -121,6 +132,7 @@ impl<'a> SlicerDriver<'a> {
             planner,
             opts,
             planning: None,
+            image,
             last_stream: f64::NEG_INFINITY,
             last_status: f64::NEG_INFINITY,
             last_state: None,
@@ -149,6 +161,31 @@ impl<'a> SlicerDriver<'a> {
     fn send(&self, mut m: Message, stamp: Timestamp) {
         m.timestamp = stamp;
         self.server.send(Target::All, m);
+    }
+
+    /// Answers a GET_IMAGE for `device` (the scan's name or empty) to client `to`: the
+    /// scan (its voxels are shared, not copied), or a STATUS saying why not.
+    fn answer_image(&self, to: igtl::ClientId, device: &DeviceName) {
+        let name = device.as_str();
+        let mut m = match &self.image {
+            Ok(img) if name.is_empty() || name == image::IMAGE_DEVICE => img.clone(),
+            Ok(_) => Message {
+                device: DeviceName::new(&name),
+                timestamp: Timestamp::default(),
+                body: Body::status(
+                    StatusCode::NotFound,
+                    "NO_IMAGE",
+                    format!("no image {name:?}: the scan is {:?}", image::IMAGE_DEVICE),
+                ),
+            },
+            Err(why) => Message {
+                device: DeviceName::new(&name),
+                timestamp: Timestamp::default(),
+                body: Body::status(StatusCode::NotFound, "NO_IMAGE", why.clone()),
+            },
+        };
+        m.timestamp = now_stamp();
+        self.server.send(Target::Client(to), m);
     }
 
     fn plan(&mut self) {
@@ -268,9 +305,13 @@ impl Driver for SlicerDriver<'_> {
     ) -> Result<InputReading, InputError> {
         for _ in 0..MESSAGES_PER_CYCLE {
             match self.server.try_recv() {
-                Some(Event::Message(_, m)) => {
+                Some(Event::Message(id, m)) => {
                     self.received += 1;
-                    self.workflow.handle(&m, view);
+                    if m.body == Body::GetImage {
+                        self.answer_image(id, &m.device);
+                    } else {
+                        self.workflow.handle(&m, view);
+                    }
                 }
                 // A new client gets the robot state at once.
                 Some(Event::Connected(..)) => self.last_state = None,
@@ -308,6 +349,11 @@ impl Driver for SlicerDriver<'_> {
         let stamp = now_stamp();
         for m in std::mem::take(&mut self.workflow.replies) {
             self.send(m, stamp);
+        }
+        if std::mem::take(&mut self.workflow.send_image)
+            && let Ok(img) = &self.image
+        {
+            self.send(img.clone(), stamp);
         }
         self.stream(view, stamp);
         Ok(reading)
@@ -415,6 +461,15 @@ mod tests {
             },
             &mut b,
         );
+        // A phantom session has no scan to send.
+        igtl::codec::encode(
+            &Message {
+                device: DeviceName::new("CT"),
+                timestamp: Timestamp::default(),
+                body: Body::GetImage,
+            },
+            &mut b,
+        );
         c.write_all(&b).expect("send");
         let until = Instant::now() + Duration::from_secs(10);
         let mut k = 1;
@@ -453,7 +508,8 @@ mod tests {
         let until = Instant::now() + Duration::from_secs(10);
         while !(got.contains(&"ACK_1".to_string())
             && got.contains(&"EMERGENCY".to_string())
-            && got.contains(&"NeedleTip".to_string()))
+            && got.contains(&"NeedleTip".to_string())
+            && got.contains(&"CT".to_string()))
         {
             assert!(Instant::now() < until, "got only {got:?}");
             d.poll(&view(k as f64 * 0.0025), &mut Vec::new())
@@ -466,6 +522,12 @@ mod tests {
             let mut pos = 0;
             while let Ok(Some((m, used))) = igtl::codec::decode(&buf[pos..]) {
                 pos += used;
+                if m.device.as_str() == "CT" {
+                    assert!(
+                        matches!(&m.body, Body::Status { code: 4, message, .. } if message.contains("not a scan")),
+                        "{m:?}"
+                    );
+                }
                 got.push(m.device.as_str().into_owned());
             }
             buf.drain(..pos);

@@ -99,6 +99,14 @@ impl Planner {
         }
     }
 
+    /// The scan of a CT session.
+    pub fn scan(&self) -> Option<&Arc<CtPatient>> {
+        match &self.kind {
+            Kind::Ct(c) => Some(&c.patient),
+            Kind::Phantom(_) => None,
+        }
+    }
+
     /// Sets the robot's collision margin (m), the gate's.
     pub fn set_margin(&mut self, margin: f64) {
         match &mut self.kind {

@@ -103,6 +103,8 @@ pub struct Workflow {
     pub keys: Vec<KeyAction>,
     /// A target (scene frame, m) to plan on the worker thread (taken by the caller).
     pub plan_request: Option<Vector3>,
+    /// Whether to send the scan to every client (START_UP; reset by the caller).
+    pub send_image: bool,
 }
 
 fn message(device: &str, body: Body) -> Message {
@@ -134,6 +136,7 @@ impl Workflow {
             replies: Vec::new(),
             keys: Vec::new(),
             plan_request: None,
+            send_image: false,
         }
     }
 
@@ -219,6 +222,7 @@ impl Workflow {
         match p {
             Phase::StartUp => {
                 self.keys.push(KeyAction::Arm);
+                self.send_image = true;
                 self.startup_since = Some(v.t);
                 self.phase = p;
             }

@@ -132,9 +132,33 @@ impl Client {
             self.buf.extend_from_slice(&tmp[..n]);
         }
         let mut pos = 0;
-        while let Ok(Some((m, used))) = igtl::codec::decode(&self.buf[pos..]) {
-            pos += used;
-            self.got.push(m);
+        loop {
+            // The scan is larger than the codec reads (1 MiB): its body is decoded here.
+            if let Some(h) = igtl::codec::parse_header(&self.buf[pos..])
+                && h.type_name.as_str() == "IMAGE"
+            {
+                let end = pos + igtl::codec::HEADER_SIZE + h.body_size as usize;
+                if self.buf.len() < end {
+                    break;
+                }
+                let body = &self.buf[pos + igtl::codec::HEADER_SIZE..end];
+                assert_eq!(igtl::codec::crc64(body), h.crc, "IMAGE CRC-64");
+                let img = igtl::image::decode_image(body).expect("IMAGE body");
+                self.got.push(Message {
+                    device: h.device,
+                    timestamp: h.timestamp,
+                    body: Body::Image(img),
+                });
+                pos = end;
+                continue;
+            }
+            match igtl::codec::decode(&self.buf[pos..]) {
+                Ok(Some((m, used))) => {
+                    pos += used;
+                    self.got.push(m);
+                }
+                _ => break,
+            }
         }
         self.buf.drain(..pos);
     }
@@ -188,11 +212,12 @@ fn target_reply(
 
 /// Starts the Slicer driver on the CT session of `cfg`, sends TARGETING (no calibration:
 /// the CT frame is the session's placement of the scan) and the target; returns the
-/// TARGET reply, its time and the driver's targeted state.
+/// TARGET reply, its time and the driver's targeted state; then asks for the scan
+/// (GET_IMAGE) and returns it.
 fn targeting(
     cfg: &teleop_host::config::Config,
     target: [f32; 3],
-) -> ((u16, String, String), f64, Option<Targeted>) {
+) -> ((u16, String, String), f64, Option<Targeted>, igtl::Image) {
     let model = RobotModel::new(cfg.robot).expect("model");
     let session = teleop_host::app::build_session(cfg).expect("CT session scene");
     assert_eq!(session.planner.name(), "ct");
@@ -218,7 +243,23 @@ fn targeting(
         std::thread::sleep(Duration::from_millis(2));
     }
     let (reply, secs) = target_reply(&mut d, &mut c, &mut k, target);
-    (reply, secs, d.workflow().target().cloned())
+    c.send("CT", Body::GetImage);
+    let until = Instant::now() + Duration::from_secs(60);
+    let image = loop {
+        assert!(Instant::now() < until, "no IMAGE: {:?}", c.got.len());
+        k += 1;
+        d.poll(&view(k as f64 * 0.0025), &mut Vec::new())
+            .expect("poll");
+        c.read();
+        if let Some(img) = c.got.iter().find_map(|m| match &m.body {
+            Body::Image(img) if m.device.as_str() == "CT" => Some(img.clone()),
+            _ => None,
+        }) {
+            break img;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    (reply, secs, d.workflow().target().cloned(), image)
 }
 
 fn number(text: &str, key: &str) -> f64 {
@@ -232,10 +273,10 @@ fn number(text: &str, key: &str) -> f64 {
 #[test]
 fn targeting_on_a_ct_session_answers_with_the_imaging_planner() {
     let dir = temp_dir("slicer-ct");
-    let (scan, _) = write_ct(&dir);
+    let (scan, ct) = write_ct(&dir);
     let cfg = ct_config(&scan, None);
     let target = TARGET.map(|x| x as f32);
-    let ((code, name, text), secs, targeted) = targeting(&cfg, target);
+    let ((code, name, text), secs, targeted, image) = targeting(&cfg, target);
     eprintln!("TARGETING -> reply on the synthetic CT: {secs:.2} s: {text}");
     assert_eq!((code, name.as_str()), (1, "REACHABLE"), "{text}");
     assert!(text.starts_with("reachable; planner=ct; "), "{text}");
@@ -287,6 +328,23 @@ fn targeting_on_a_ct_session_answers_with_the_imaging_planner() {
     let want = teleop_host::ct::biopsy_plan(best, &p.placement, o.reach.standoff);
     assert!((plan.q_pre - want.q_pre).amax() < 1e-9);
     assert!((plan.entry - want.entry).norm() < 1e-9);
+    // GET_IMAGE: the scan as written, in LPS, its voxels in HU.
+    let g = &ct.grid;
+    assert_eq!(image.size.map(usize::from), g.dims);
+    assert!(image.lps);
+    let a = g.affine();
+    for r in 0..3 {
+        for c in 0..4 {
+            assert!((f64::from(image.ijk_to_world[r][c]) - a[(r, c)]).abs() < 1e-3);
+        }
+    }
+    for idx in (0..g.len()).step_by(997) {
+        assert_eq!(
+            f32::from(image.voxels[idx]),
+            ct.data[idx].round(),
+            "voxel {idx}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -296,7 +354,7 @@ fn an_organ_at_risk_in_the_way_makes_targeting_refuse() {
     let (scan, ct) = write_ct(&dir);
     let slab = write_slab(&dir, &ct);
     let cfg = ct_config(&scan, Some(&slab));
-    let ((code, name, text), secs, targeted) = targeting(&cfg, TARGET.map(|x| x as f32));
+    let ((code, name, text), secs, targeted, _) = targeting(&cfg, TARGET.map(|x| x as f32));
     eprintln!("TARGETING -> refusal on the synthetic CT: {secs:.2} s: {text}");
     assert_eq!((code, name.as_str()), (4, "UNREACHABLE"), "{text}");
     assert!(

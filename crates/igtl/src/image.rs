@@ -1,0 +1,156 @@
+//! The IMAGE body (OpenIGTLink image header version 1) for a scalar `int16` volume, and
+//! the `GET_IMAGE` query.
+//!
+//! The 72-byte image header, then the voxels:
+//!
+//! | field | type | |
+//! |---|---|---|
+//! | version | u16 | 1 |
+//! | components | u8 | 1 (scalar) |
+//! | scalar type | u8 | 4 (`int16`) |
+//! | endian | u8 | 1 big, 2 little (of the voxels; the header is big-endian) |
+//! | coordinate | u8 | 1 RAS, 2 LPS |
+//! | size | u16\[3\] | voxels along i, j, k |
+//! | t, s, n | f32\[3\] each | the i, j and k axes times their spacing (mm) |
+//! | p | f32\[3\] | the world position of the image's *centre* (mm) |
+//! | subvolume offset, size | u16\[3\] each | 0 and `size`: the whole volume |
+//!
+//! [`Image::ijk_to_world`] keeps the position of voxel (0, 0, 0) instead; the codec
+//! converts to and from the centre, `p = origin + M (size - 1) / 2`. The voxels are `i`
+//! fastest, then `j`, then `k`. Subvolumes and other scalar types are not read.
+
+use crate::codec::DecodeError;
+use std::sync::Arc;
+
+/// Size of the image header (bytes).
+pub const IMAGE_HEADER_SIZE: usize = 72;
+
+/// An IMAGE body: a scalar `int16` volume and its geometry.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    /// Voxels along i, j, k.
+    pub size: [u16; 3],
+    /// Whether the world frame is LPS (else RAS).
+    pub lps: bool,
+    /// IJK to world (mm), rows x, y, z: columns i, j, k (each axis times its spacing) and
+    /// the world position of voxel (0, 0, 0).
+    pub ijk_to_world: [[f32; 4]; 3],
+    /// The voxels, `i` fastest, then `j`, then `k` (shared: sending clones no voxel).
+    pub voxels: Arc<[i16]>,
+}
+
+impl Image {
+    /// The voxel count its size gives.
+    pub fn voxel_count(size: [u16; 3]) -> usize {
+        size.iter().map(|&n| n as usize).product()
+    }
+
+    /// The world position of the image's centre (what the wire carries).
+    fn centre(&self) -> [f32; 3] {
+        let m = &self.ijk_to_world;
+        let h = self.size.map(|n| (n as f32 - 1.0) / 2.0);
+        std::array::from_fn(|r| m[r][3] + m[r][0] * h[0] + m[r][1] * h[1] + m[r][2] * h[2])
+    }
+}
+
+fn be16(b: &[u8]) -> u16 {
+    u16::from_be_bytes([b[0], b[1]])
+}
+
+fn be_f32(b: &[u8]) -> f32 {
+    f32::from_be_bytes([b[0], b[1], b[2], b[3]])
+}
+
+/// Appends the IMAGE content of `img` to `out` (big-endian voxels).
+pub fn encode_image(img: &Image, out: &mut Vec<u8>) {
+    out.reserve(IMAGE_HEADER_SIZE + 2 * img.voxels.len());
+    out.extend_from_slice(&1u16.to_be_bytes());
+    out.extend_from_slice(&[1, 4, 1, if img.lps { 2 } else { 1 }]);
+    for n in img.size {
+        out.extend_from_slice(&n.to_be_bytes());
+    }
+    let m = &img.ijk_to_world;
+    for col in 0..3 {
+        for row in m {
+            out.extend_from_slice(&row[col].to_be_bytes());
+        }
+    }
+    for x in img.centre() {
+        out.extend_from_slice(&x.to_be_bytes());
+    }
+    out.extend_from_slice(&[0u8; 6]);
+    for n in img.size {
+        out.extend_from_slice(&n.to_be_bytes());
+    }
+    for v in img.voxels.iter() {
+        out.extend_from_slice(&v.to_be_bytes());
+    }
+}
+
+/// Decodes IMAGE content (a whole scalar `int16` volume).
+pub fn decode_image(c: &[u8]) -> Result<Image, DecodeError> {
+    let bad = |why| DecodeError::BadBody("IMAGE", why);
+    if c.len() < IMAGE_HEADER_SIZE {
+        return Err(bad("shorter than the 72-byte image header"));
+    }
+    if be16(c) != 1 {
+        return Err(bad("image header version is not 1"));
+    }
+    let (components, scalar, endian, coordinate) = (c[2], c[3], c[4], c[5]);
+    if components != 1 {
+        return Err(bad("only scalar images (one component) are read"));
+    }
+    if scalar != 4 {
+        return Err(bad("only int16 voxels (scalar type 4) are read"));
+    }
+    let big = match endian {
+        1 => true,
+        2 => false,
+        _ => return Err(bad("endian is neither 1 (big) nor 2 (little)")),
+    };
+    let lps = match coordinate {
+        1 => false,
+        2 => true,
+        _ => return Err(bad("coordinate is neither 1 (RAS) nor 2 (LPS)")),
+    };
+    let size = [be16(&c[6..]), be16(&c[8..]), be16(&c[10..])];
+    let f: [f32; 12] = std::array::from_fn(|i| be_f32(&c[12 + 4 * i..]));
+    if f.iter().any(|x| !x.is_finite()) {
+        return Err(bad("matrix not finite"));
+    }
+    let offset = [be16(&c[60..]), be16(&c[62..]), be16(&c[64..])];
+    let sub = [be16(&c[66..]), be16(&c[68..]), be16(&c[70..])];
+    if offset != [0; 3] || sub != size {
+        return Err(bad("subvolumes are not read"));
+    }
+    let data = &c[IMAGE_HEADER_SIZE..];
+    if data.len() != 2 * Image::voxel_count(size) {
+        return Err(bad("voxel data does not match the size"));
+    }
+    let voxels: Arc<[i16]> = data
+        .chunks_exact(2)
+        .map(|b| {
+            if big {
+                i16::from_be_bytes([b[0], b[1]])
+            } else {
+                i16::from_le_bytes([b[0], b[1]])
+            }
+        })
+        .collect();
+    let mut m = [[0f32; 4]; 3];
+    for (row, r) in m.iter_mut().enumerate() {
+        for col in 0..3 {
+            r[col] = f[3 * col + row];
+        }
+    }
+    let h = size.map(|n| (n as f32 - 1.0) / 2.0);
+    for (row, r) in m.iter_mut().enumerate() {
+        r[3] = f[9 + row] - (r[0] * h[0] + r[1] * h[1] + r[2] * h[2]);
+    }
+    Ok(Image {
+        size,
+        lps,
+        ijk_to_world: m,
+        voxels,
+    })
+}
