@@ -1,7 +1,8 @@
 """3D Slicer's side of the OpenIGTLink workflow, played by pyigtl against `ctbot teleop
 --mode sim --igtl` (the real board daemon with its mock FPGA): connect, start up, send the
 calibration and a target, move to it, receive the needle stream (rate, values against
-ctbot.Model's FK), malformed messages, emergency and stop.
+ctbot.Model's FK), malformed messages, emergency and stop; and a CT session (a synthetic
+chest CT) whose TARGETING the imaging planner answers and whose scan comes as IMAGE.
 
 A second, raw-socket reader (struct + pyigtl's CRC-64) records every message with its
 arrival time, including the STATUS messages pyigtl does not parse."""
@@ -314,3 +315,75 @@ def test_the_slicer_workflow_in_sim(host, scene_base):
         client.stop()
         reader.close()
         stuck.close()
+
+
+def test_a_ct_session_targets_with_the_imaging_planner_and_sends_its_scan(tmp_path):
+    """`ctbot teleop --mode sim --igtl` on a synthetic chest CT (no registration: the
+    nominal placement is the CT frame, LPS mm): TARGETING answers with the imaging
+    planner's numbers, START_UP and GET_IMAGE send the scan as IMAGE, which pyigtl reads
+    with the scan's geometry and voxels."""
+    affine = ctbot.write_synthetic_ct(tmp_path, spacing_mm=2.5)
+    hu, _ = ctbot.load_ct(tmp_path / "ct.nrrd")
+    cfg = tmp_path / "ct.toml"
+    cfg.write_text(
+        f'[scene.patient]\nkind = "ct"\npath = "{tmp_path / "ct.nrrd"}"\ntarget_lps_mm = [-85.0, -30.0, 570.0]\n'
+    )
+    script = tmp_path / "idle.txt"
+    script.write_text("# ctbot input script v1\n0.0 motion 0 0 0 0 0 0\n")
+    port = free_port()
+    proc = start_ctbot(
+        "teleop", "--mode", "sim", "-c", str(cfg), "--input", f"script:{script}", "--no-record",
+        "--duration", "120", "--igtl", f"127.0.0.1:{port}",
+    )
+    wait_listening(proc, port, timeout=180)
+    reader = RawReader(socket.create_connection(("127.0.0.1", port), timeout=10))
+    client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
+    try:
+        st = reader.status("ROBOT")[4][2]
+        assert "frame=CT" in st and "ct_from=nominal" in st and "planner=ct" in st, st
+
+        # START_UP sends the scan to every client: pyigtl reads it.
+        client.send_message(pyigtl.StringMessage("START_UP", device_name="CMD_0001"))
+        image = client.wait_for_message("CT", timeout=60)
+        assert image is not None and image.world_coordinate_system == "lps"
+        assert image.image.shape == hu.shape
+        np.testing.assert_allclose(image.ijk_to_world_matrix, affine, atol=1e-3)
+        # HU rounded half away from zero, as int16.
+        want = np.clip(np.trunc(hu + np.copysign(0.5, hu)), -32768, 32767).astype(np.int16)
+        np.testing.assert_array_equal(image.image, want)
+
+        # GET_IMAGE: the scan again, to the asking client only.
+        t0 = time.time()
+        reader.sock.sendall(frame("GET_IMAGE", "CT", b""))
+        got = reader.wait(lambda m: m[1] == "IMAGE" and m[2] == "CT" and m[0] >= t0, 60)
+        m = pyigtl.ImageMessage()
+        m.unpack({"header_version": 1, "message_type": "IMAGE", "device_name": "CT", "timestamp": got[3]}, got[4])
+        np.testing.assert_allclose(m.ijk_to_world_matrix, affine, atol=1e-3)
+        assert m.image.shape == hu.shape
+
+        # TARGETING without CALIBRATION: the target in LPS mm, planned on the scan.
+        client.send_message(pyigtl.StringMessage("TARGETING", device_name="CMD_0002"))
+        client.wait_for_message("ACK_0002", timeout=30)
+        t1 = time.time()
+        tgt = np.eye(4)
+        tgt[:3, 3] = [-85.0, -30.0, 570.0]
+        client.send_message(pyigtl.TransformMessage(tgt, device_name="TGT_0002"))
+        code, name, text = reader.status("TARGET", timeout=120, after=t1)[4]
+        reply_s = time.time() - t1
+        assert (code, name) == (1, "REACHABLE"), text
+        assert text.startswith("reachable; planner=ct; ") and "placement=nominal" in text, text
+        tried = int(re.search(r"directions_tried=(\d+)", text).group(1))
+        feasible = int(re.search(r"directions_feasible=(\d+)", text).group(1))
+        assert 0 < feasible <= tried
+        entry = np.array([float(x) for x in re.search(r"entry_lps_mm=\[([^\]]*)\]", text).group(1).split(",")])
+        depth = float(re.search(r"depth_mm=([-0-9.]+)", text).group(1))
+        assert abs(np.linalg.norm(entry - tgt[:3, 3]) - depth) < 0.2
+        plan = reader.wait(lambda m: m[1] == "POINT" and m[2] == "PLAN" and m[0] >= t1, 10)[4]
+        assert np.allclose(plan[1], tgt[:3, 3], atol=0.05)
+        print(f"TARGETING -> REACHABLE in {reply_s:.2f} s")
+    finally:
+        client.stop()
+        reader.close()
+        if proc.poll() is None:
+            proc.terminate()
+        proc.communicate(timeout=60)
