@@ -15,9 +15,11 @@
 //! | p | f32\[3\] | the world position of the image's *centre* (mm) |
 //! | subvolume offset, size | u16\[3\] each | 0 and `size`: the whole volume |
 //!
-//! [`Image::ijk_to_world`] keeps the position of voxel (0, 0, 0) instead; the codec
-//! converts to and from the centre, `p = origin + M (size - 1) / 2`. The voxels are `i`
-//! fastest, then `j`, then `k`. Subvolumes and other scalar types are not read.
+//! [`Image`] keeps the fields as the wire has them (so decoding and re-encoding is
+//! exact); [`Image::from_ijk_to_world`] and [`Image::ijk_to_world`] convert from and to
+//! the usual matrix with the position of voxel (0, 0, 0), `p = origin + M (size - 1) / 2`.
+//! The voxels are `i` fastest, then `j`, then `k`. Subvolumes and other scalar types are
+//! not read.
 
 use crate::codec::DecodeError;
 use std::sync::Arc;
@@ -32,9 +34,9 @@ pub struct Image {
     pub size: [u16; 3],
     /// Whether the world frame is LPS (else RAS).
     pub lps: bool,
-    /// IJK to world (mm), rows x, y, z: columns i, j, k (each axis times its spacing) and
-    /// the world position of voxel (0, 0, 0).
-    pub ijk_to_world: [[f32; 4]; 3],
+    /// Rows x, y, z (mm): columns i, j, k (each axis times its spacing, `t`, `s`, `n`)
+    /// and the world position of the image's centre (`p`).
+    pub axes_and_centre: [[f32; 4]; 3],
     /// The voxels, `i` fastest, then `j`, then `k` (shared: sending clones no voxel).
     pub voxels: Arc<[i16]>,
 }
@@ -45,12 +47,46 @@ impl Image {
         size.iter().map(|&n| n as usize).product()
     }
 
-    /// The world position of the image's centre (what the wire carries).
-    fn centre(&self) -> [f32; 3] {
-        let m = &self.ijk_to_world;
-        let h = self.size.map(|n| (n as f32 - 1.0) / 2.0);
-        std::array::from_fn(|r| m[r][3] + m[r][0] * h[0] + m[r][1] * h[1] + m[r][2] * h[2])
+    /// An image from its IJK-to-world matrix (rows x, y, z; the last column the world
+    /// position of voxel (0, 0, 0), mm).
+    pub fn from_ijk_to_world(
+        size: [u16; 3],
+        lps: bool,
+        m: &[[f64; 4]; 3],
+        voxels: Arc<[i16]>,
+    ) -> Self {
+        let h = half(size);
+        let axes_and_centre = std::array::from_fn(|r| {
+            let c = m[r][3] + m[r][0] * h[0] + m[r][1] * h[1] + m[r][2] * h[2];
+            [m[r][0] as f32, m[r][1] as f32, m[r][2] as f32, c as f32]
+        });
+        Self {
+            size,
+            lps,
+            axes_and_centre,
+            voxels,
+        }
     }
+
+    /// The IJK-to-world matrix (rows x, y, z; the last column the world position of
+    /// voxel (0, 0, 0), mm).
+    pub fn ijk_to_world(&self) -> [[f64; 4]; 3] {
+        let h = half(self.size);
+        std::array::from_fn(|r| {
+            let a = self.axes_and_centre[r].map(f64::from);
+            [
+                a[0],
+                a[1],
+                a[2],
+                a[3] - (a[0] * h[0] + a[1] * h[1] + a[2] * h[2]),
+            ]
+        })
+    }
+}
+
+/// The voxel coordinates of the centre, `(size - 1) / 2`.
+fn half(size: [u16; 3]) -> [f64; 3] {
+    size.map(|n| (f64::from(n) - 1.0) / 2.0)
 }
 
 fn be16(b: &[u8]) -> u16 {
@@ -69,14 +105,10 @@ pub fn encode_image(img: &Image, out: &mut Vec<u8>) {
     for n in img.size {
         out.extend_from_slice(&n.to_be_bytes());
     }
-    let m = &img.ijk_to_world;
-    for col in 0..3 {
-        for row in m {
+    for col in 0..4 {
+        for row in &img.axes_and_centre {
             out.extend_from_slice(&row[col].to_be_bytes());
         }
-    }
-    for x in img.centre() {
-        out.extend_from_slice(&x.to_be_bytes());
     }
     out.extend_from_slice(&[0u8; 6]);
     for n in img.size {
@@ -137,20 +169,11 @@ pub fn decode_image(c: &[u8]) -> Result<Image, DecodeError> {
             }
         })
         .collect();
-    let mut m = [[0f32; 4]; 3];
-    for (row, r) in m.iter_mut().enumerate() {
-        for col in 0..3 {
-            r[col] = f[3 * col + row];
-        }
-    }
-    let h = size.map(|n| (n as f32 - 1.0) / 2.0);
-    for (row, r) in m.iter_mut().enumerate() {
-        r[3] = f[9 + row] - (r[0] * h[0] + r[1] * h[1] + r[2] * h[2]);
-    }
+    let axes_and_centre = std::array::from_fn(|row| std::array::from_fn(|col| f[3 * col + row]));
     Ok(Image {
         size,
         lps,
-        ijk_to_world: m,
+        axes_and_centre,
         voxels,
     })
 }

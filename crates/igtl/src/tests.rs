@@ -190,16 +190,16 @@ fn malformed_messages_are_typed_errors_with_their_size() {
 
 fn image() -> Image {
     // 3 x 2 x 2 voxels of 0.5 x 0.8 x 2.5 mm, the i axis turned 90 degrees about z.
-    Image {
-        size: [3, 2, 2],
-        lps: true,
-        ijk_to_world: [
+    Image::from_ijk_to_world(
+        [3, 2, 2],
+        true,
+        &[
             [0.0, -0.8, 0.0, -100.0],
             [0.5, 0.0, 0.0, 20.5],
             [0.0, 0.0, 2.5, 480.0],
         ],
-        voxels: (0..12).map(|v| v * 300 - 1024).collect(),
-    }
+        (0..12).map(|v| v * 300 - 1024).collect(),
+    )
 }
 
 #[test]
@@ -224,17 +224,10 @@ fn image_carries_the_centre_and_big_endian_voxels_and_round_trips() {
     assert_eq!(&c[60..72], &[0, 0, 0, 0, 0, 0, 0, 3, 0, 2, 0, 2]);
     // -1024 and -724, big-endian.
     assert_eq!(&c[72..76], &[0xFC, 0x00, 0xFD, 0x2C]);
-    let Body::Image(back) = roundtrip(&m).body else {
-        panic!("not an image");
-    };
-    assert_eq!(
-        (back.size, back.lps, &back.voxels),
-        (img.size, img.lps, &img.voxels)
-    );
-    for r in 0..3 {
-        for k in 0..4 {
-            assert!((back.ijk_to_world[r][k] - img.ijk_to_world[r][k]).abs() < 1e-4);
-        }
+    assert_eq!(roundtrip(&m), m, "exact: the fields are the wire's");
+    let origin = img.ijk_to_world();
+    for (r, want) in [-100.0, 20.5, 480.0].into_iter().enumerate() {
+        assert!((origin[r][3] - want).abs() < 1e-4, "{origin:?}");
     }
     let q = msg("CT", Body::GetImage);
     let mut b = Vec::new();

@@ -18,7 +18,7 @@ pub fn volume_message(v: &Volume) -> Result<Message, String> {
         })?;
     }
     let a = v.grid.affine();
-    let ijk_to_world = std::array::from_fn(|r| std::array::from_fn(|c| a[(r, c)] as f32));
+    let ijk_to_world = std::array::from_fn(|r| std::array::from_fn(|c| a[(r, c)]));
     let voxels = v
         .data
         .iter()
@@ -27,12 +27,7 @@ pub fn volume_message(v: &Volume) -> Result<Message, String> {
     Ok(Message {
         device: DeviceName::new(IMAGE_DEVICE),
         timestamp: Timestamp::default(),
-        body: Body::Image(Image {
-            size,
-            lps: true,
-            ijk_to_world,
-            voxels,
-        }),
+        body: Body::Image(Image::from_ijk_to_world(size, true, &ijk_to_world, voxels)),
     })
 }
 
@@ -72,15 +67,12 @@ mod tests {
         assert_eq!(img.voxels[g.index(1, 0, 0)], -3024);
         assert_eq!(img.voxels[g.index(0, 1, 0)], i16::MAX);
         // Voxel (i, j, k) is where the grid has it.
-        let m = img.ijk_to_world;
-        for ijk in [[0.0f32, 0.0, 0.0], [3.0, 2.0, 1.0], [1.0, 2.0, 0.0]] {
-            let want = g.to_lps(&Vector3::from(ijk.map(f64::from)));
+        let m = img.ijk_to_world();
+        for ijk in [[0.0, 0.0, 0.0], [3.0, 2.0, 1.0], [1.0, 2.0, 0.0]] {
+            let want = g.to_lps(&Vector3::from(ijk));
             for r in 0..3 {
                 let got = m[r][3] + m[r][0] * ijk[0] + m[r][1] * ijk[1] + m[r][2] * ijk[2];
-                assert!(
-                    (got as f64 - want[r]).abs() < 1e-3,
-                    "{ijk:?}: {got} vs {want}"
-                );
+                assert!((got - want[r]).abs() < 1e-3, "{ijk:?}: {got} vs {want}");
             }
         }
     }

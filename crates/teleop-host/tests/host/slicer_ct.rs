@@ -332,10 +332,10 @@ fn targeting_on_a_ct_session_answers_with_the_imaging_planner() {
     let g = &ct.grid;
     assert_eq!(image.size.map(usize::from), g.dims);
     assert!(image.lps);
-    let a = g.affine();
-    for r in 0..3 {
-        for c in 0..4 {
-            assert!((f64::from(image.ijk_to_world[r][c]) - a[(r, c)]).abs() < 1e-3);
+    let (a, m) = (g.affine(), image.ijk_to_world());
+    for (r, row) in m.iter().enumerate() {
+        for (c, x) in row.iter().enumerate() {
+            assert!((x - a[(r, c)]).abs() < 1e-3, "{m:?}");
         }
     }
     for idx in (0..g.len()).step_by(997) {
