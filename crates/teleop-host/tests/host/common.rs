@@ -13,3 +13,19 @@ pub fn temp_dir(tag: &str) -> PathBuf {
     std::fs::create_dir_all(&d).expect("create temp dir");
     d
 }
+
+/// A synthetic chest CT of the MIRD phantom (2.5 mm voxels, 18 cm of the chest around
+/// the demo's lung target, no nodule) written as `dir/chest.nrrd`; the path and the
+/// volume.
+pub fn write_chest_ct(dir: &std::path::Path) -> (PathBuf, imaging::volume::Volume) {
+    use imaging::synth::{SynthCt, mird_ct};
+    let (v, _) = mird_ct(&SynthCt {
+        z_range_mm: [480.0, 660.0],
+        supersample: 1,
+        nodule: None,
+        ..SynthCt::default()
+    });
+    let p = dir.join("chest.nrrd");
+    imaging::io::nrrd::write_nrrd(&v, &p, false).expect("write NRRD");
+    (p, v)
+}

@@ -3,7 +3,6 @@
 //! registration from paired fiducials, and its record in the MCAP.
 
 use crate::common::temp_dir;
-use imaging::synth::{SynthCt, mird_ct};
 use kinematics::{Pose, Vector3};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -23,15 +22,7 @@ const TARGET: [f64; 3] = [-85.0, -30.0, 570.0];
 
 /// A synthetic chest CT (2.5 mm voxels, 18 cm of the chest around the target) as NRRD.
 fn write_ct(dir: &Path) -> PathBuf {
-    let (v, _) = mird_ct(&SynthCt {
-        z_range_mm: [480.0, 660.0],
-        supersample: 1,
-        nodule: None,
-        ..SynthCt::default()
-    });
-    let p = dir.join("chest.nrrd");
-    imaging::io::nrrd::write_nrrd(&v, &p, false).expect("write NRRD");
-    p
+    crate::common::write_chest_ct(dir).0
 }
 
 fn ct_config(scan: &Path, extra: &str) -> teleop_host::config::Config {

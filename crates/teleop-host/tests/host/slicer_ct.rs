@@ -4,9 +4,8 @@
 //! same as the planner's own), and an organ at risk in the way makes it refuse with that
 //! reason.
 
-use crate::common::temp_dir;
+use crate::common::{temp_dir, write_chest_ct as write_ct};
 use igtl::{Body, DeviceName, Message, Timestamp};
-use imaging::synth::{SynthCt, mird_ct};
 use imaging::volume::Volume;
 use kinematics::{JointVector, RobotModel, Vector3};
 use std::io::{Read, Write};
@@ -20,20 +19,6 @@ use teleop_host::teleop::MotionStatus;
 
 /// The lung target between ribs 8 and 9 (LPS mm, the phantom's frame).
 const TARGET: [f64; 3] = [-85.0, -30.0, 570.0];
-
-/// A synthetic chest CT (2.5 mm voxels, 18 cm of the chest around the target) as NRRD,
-/// and its volume.
-fn write_ct(dir: &Path) -> (std::path::PathBuf, Volume) {
-    let (v, _) = mird_ct(&SynthCt {
-        z_range_mm: [480.0, 660.0],
-        supersample: 1,
-        nodule: None,
-        ..SynthCt::default()
-    });
-    let p = dir.join("chest.nrrd");
-    imaging::io::nrrd::write_nrrd(&v, &p, false).expect("write NRRD");
-    (p, v)
-}
 
 /// An organ-at-risk label map on the CT's grid: a slab of the trunk 10 to 25 mm in front
 /// of the target (anterior, toward the robot), 20 cm wide, which every needle path to
