@@ -321,7 +321,7 @@ def test_a_ct_session_targets_with_the_imaging_planner_and_sends_its_scan(tmp_pa
     """`ctbot teleop --mode sim --igtl` on a synthetic chest CT (no registration: the
     nominal placement is the CT frame, LPS mm): TARGETING answers with the imaging
     planner's numbers, START_UP and GET_IMAGE send the scan as IMAGE, which pyigtl reads
-    with the scan's geometry and voxels."""
+    with the scan's geometry and voxels, and MOVE_TO_TARGET flies the imaging plan."""
     affine = ctbot.write_synthetic_ct(tmp_path, spacing_mm=2.5)
     hu, _ = ctbot.load_ct(tmp_path / "ct.nrrd")
     cfg = tmp_path / "ct.toml"
@@ -381,6 +381,18 @@ def test_a_ct_session_targets_with_the_imaging_planner_and_sends_its_scan(tmp_pa
         plan = reader.wait(lambda m: m[1] == "POINT" and m[2] == "PLAN" and m[0] >= t1, 10)[4]
         assert np.allclose(plan[1], tgt[:3, 3], atol=0.05)
         print(f"TARGETING -> REACHABLE in {reply_s:.2f} s")
+
+        # MOVE_TO_TARGET flies the imaging plan through the loop: the measured tip stops
+        # the standoff (10 mm) before the skin entry, on the line to the target.
+        assert reader.status("START_UP", timeout=60)[4][0] == 1
+        t2 = time.time()
+        client.send_message(pyigtl.StringMessage("MOVE_TO_TARGET", device_name="CMD_0003"))
+        st = reader.status("MOVE_TO_TARGET", timeout=120, after=t2)
+        assert st[4][0] == 1, st[4]
+        t3 = time.time()
+        tip = reader.wait(lambda m: m[2] == "NeedleTip" and m[0] > t3, 10)[4][:3, 3]
+        assert abs(np.linalg.norm(tip - entry) - 10.0) < 1.0, (tip, entry)
+        assert abs(np.linalg.norm(tip - tgt[:3, 3]) - (depth + 10.0)) < 1.0, (tip, depth)
     finally:
         client.stop()
         reader.close()
