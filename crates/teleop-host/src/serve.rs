@@ -6,8 +6,7 @@ use crate::app::AppError;
 use crate::input::InputGuard;
 use crate::recording::read_recording;
 use crate::session::{self, SessionOptions, SessionReport};
-use crate::slicer::{SlicerDriver, SlicerOptions};
-use collision::scene::Scene;
+use crate::slicer::{Planner, SlicerDriver, SlicerOptions};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -16,7 +15,8 @@ use std::sync::Arc;
 pub struct Serve {
     /// 3D Slicer over OpenIGTLink at this address (`--igtl`).
     pub igtl: Option<String>,
-    /// A live Foxglove view at this address (`--live`): every recorded message.
+    /// A live Foxglove view at this address (`--live`): every message a recording has,
+    /// whether or not the session writes one.
     pub live: Option<String>,
 }
 
@@ -52,31 +52,26 @@ pub fn start_live(addr: &str) -> Result<Arc<live::LiveServer>, AppError> {
 }
 
 /// Runs a session with `driver`; with [`Serve::igtl`], the driver is wrapped by the
-/// Slicer workflow ([`SlicerDriver`]) and the server's address is printed.
+/// Slicer workflow ([`SlicerDriver`]), whose TARGETING plans with `planner` (with the
+/// gate's margin), and the server's address is printed.
 pub fn run_session(
     opts: SessionOptions,
     driver: &mut dyn session::Driver,
     guard: InputGuard,
-    scene: Arc<Scene>,
+    planner: Planner,
     serve: &Serve,
 ) -> Result<SessionReport, AppError> {
     let mut opts = opts;
     if let Some(addr) = &serve.live {
-        if opts.record.is_none() {
-            return Err(AppError::Serve(
-                "--live streams what the session records: it cannot be used with --no-record"
-                    .into(),
-            ));
-        }
         opts.live = Some(start_live(addr)?);
     }
     let Some(addr) = &serve.igtl else {
         return Ok(session::run(opts, driver, guard)?);
     };
-    let mut so = SlicerOptions::new(addr);
-    so.plan.margin = opts.gate.margin();
+    let mut planner = planner;
+    planner.set_margin(opts.gate.margin());
     let model = opts.model;
-    let mut d = SlicerDriver::start(driver, scene, model, so)
+    let mut d = SlicerDriver::start(driver, planner, model, SlicerOptions::new(addr))
         .map_err(|e| AppError::Serve(format!("OpenIGTLink server at {addr}: {e}")))?;
     eprintln!(
         "OpenIGTLink server on {} (3D Slicer: OpenIGTLinkIF, a client connector to this address)",

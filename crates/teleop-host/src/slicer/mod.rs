@@ -19,18 +19,18 @@
 //! timestamps are the wall-clock instant the loop handed the message over.
 
 pub mod frames;
+pub mod image;
+pub mod planner;
 pub mod workflow;
 
 use crate::cycle::{Driver, View};
-use crate::demo::{BiopsyPlan, PlanOptions, plan_biopsy};
 use crate::input::{InputError, InputEvent, InputReading, KeyAction};
-use collision::scene::Scene;
 use igtl::{
     Body, DeviceName, Event, Message, Server, ServerOptions, StatusCode, Target, Timestamp,
 };
 use kinematics::{JointVector, RobotModel, fk_frame6, fk_tip};
+pub use planner::{Planned, Planner};
 use protocol::{FaultCode, State};
-use std::sync::Arc;
 use std::sync::mpsc::{Receiver, TryRecvError};
 pub use workflow::{Phase, Targeted, Workflow};
 
@@ -49,8 +49,6 @@ pub struct SlicerOptions {
     pub stream_period_s: f64,
     /// Period of the `ROBOT` status when nothing changes (s).
     pub status_period_s: f64,
-    /// Planner settings of TARGETING.
-    pub plan: PlanOptions,
     /// The server's queues and limits.
     pub server: ServerOptions,
 }
@@ -62,7 +60,6 @@ impl SlicerOptions {
             address: address.to_string(),
             stream_period_s: 0.02,
             status_period_s: 0.5,
-            plan: PlanOptions::default(),
             server: ServerOptions::default(),
         }
     }
@@ -83,9 +80,10 @@ pub struct SlicerDriver<'a> {
     server: Server,
     workflow: Workflow,
     model: RobotModel,
-    scene: Arc<Scene>,
+    planner: Planner,
     opts: SlicerOptions,
-    planner: Option<Receiver<Result<BiopsyPlan, String>>>,
+    planning: Option<Receiver<Result<Planned, String>>>,
+    image: Result<Message, String>,
     last_stream: f64,
     last_status: f64,
     last_state: Option<(Phase, bool, Option<State>, FaultCode)>,
@@ -102,22 +100,39 @@ fn now_stamp() -> Timestamp {
 }
 
 impl<'a> SlicerDriver<'a> {
-    /// Starts the server at `opts.address` around `inner`, planning on `scene`.
+    /// Starts the server at `opts.address` around `inner`; TARGETING plans with
+    /// `planner` (on a CT session its placement of the scan is the CT frame until
+    /// Slicer sends a calibration).
     pub fn start(
         inner: &'a mut dyn Driver,
-        scene: Arc<Scene>,
+        planner: Planner,
         model: RobotModel,
         opts: SlicerOptions,
     ) -> std::io::Result<Self> {
-        let server = Server::start(opts.address.as_str(), opts.server.clone())?;
+        let image = match planner.scan() {
+            Some(p) => image::volume_message(&p.volume),
+            None => Err("the session's patient is not a scan".into()),
+        };
+        let mut so = opts.server.clone();
+        if let Ok(m) = &image {
+            // A client may hold the whole scan unsent besides its stream.
+            so.max_pending_bytes += image::wire_size(m);
+        }
+        let server = Server::start(opts.address.as_str(), so)?;
+        let base = *planner.scene().base_pose();
+        let frames = match planner.ct_placement() {
+            Some((robot_from_ct, nominal)) => frames::Frames::placed(base, robot_from_ct, nominal),
+            None => frames::Frames::new(base),
+        };
         Ok(Self {
             inner,
             server,
-            workflow: Workflow::new(*scene.base_pose()),
+            workflow: Workflow::with_frames(frames),
             model,
-            scene,
+            planner,
             opts,
-            planner: None,
+            planning: None,
+            image,
             last_stream: f64::NEG_INFINITY,
             last_status: f64::NEG_INFINITY,
             last_state: None,
@@ -148,33 +163,60 @@ impl<'a> SlicerDriver<'a> {
         self.server.send(Target::All, m);
     }
 
+    /// Answers a GET_IMAGE for `device` (the scan's name or empty) to client `to`: the
+    /// scan (its voxels are shared, not copied), or a STATUS saying why not.
+    fn answer_image(&self, to: igtl::ClientId, device: &DeviceName) {
+        let name = device.as_str();
+        let mut m = match &self.image {
+            Ok(img) if name.is_empty() || name == image::IMAGE_DEVICE => img.clone(),
+            Ok(_) => Message {
+                device: DeviceName::new(&name),
+                timestamp: Timestamp::default(),
+                body: Body::status(
+                    StatusCode::NotFound,
+                    "NO_IMAGE",
+                    format!("no image {name:?}: the scan is {:?}", image::IMAGE_DEVICE),
+                ),
+            },
+            Err(why) => Message {
+                device: DeviceName::new(&name),
+                timestamp: Timestamp::default(),
+                body: Body::status(StatusCode::NotFound, "NO_IMAGE", why.clone()),
+            },
+        };
+        m.timestamp = now_stamp();
+        self.server.send(Target::Client(to), m);
+    }
+
     fn plan(&mut self) {
-        if let Some(rx) = &self.planner {
+        let name = self.planner.name();
+        if let Some(rx) = &self.planning {
             match rx.try_recv() {
                 Ok(r) => {
-                    self.workflow.plan_done(r);
-                    self.planner = None;
+                    self.workflow.plan_done(name, r);
+                    self.planning = None;
                 }
                 Err(TryRecvError::Empty) => {}
                 Err(TryRecvError::Disconnected) => {
-                    self.workflow.plan_done(Err("the planner failed".into()));
-                    self.planner = None;
+                    self.workflow
+                        .plan_done(name, Err("the planner failed".into()));
+                    self.planning = None;
                 }
             }
         }
         if let Some(target) = self.workflow.plan_request.take() {
             let (tx, rx) = std::sync::mpsc::sync_channel(1);
-            let (scene, model, o) = (self.scene.clone(), self.model, self.opts.plan);
+            let (planner, model) = (self.planner.clone(), self.model);
             let spawned = std::thread::Builder::new()
                 .name("slicer-planner".into())
                 .spawn(move || {
-                    let _ = tx.send(plan_biopsy(&scene, &model, &target, &o));
+                    let _ = tx.send(planner.plan(&model, &target));
                 });
             match spawned {
-                Ok(_) => self.planner = Some(rx),
+                Ok(_) => self.planning = Some(rx),
                 Err(e) => self
                     .workflow
-                    .plan_done(Err(format!("could not start the planner: {e}"))),
+                    .plan_done(name, Err(format!("could not start the planner: {e}"))),
             }
         }
     }
@@ -201,13 +243,15 @@ impl<'a> SlicerDriver<'a> {
                 code,
                 phase.name(),
                 format!(
-                    "phase={}; armed={}; board={}; fault={fault:?}; frame={}; motion={:?}",
+                    "phase={}; armed={}; board={}; fault={fault:?}; frame={}; ct_from={}; planner={}; motion={:?}",
                     phase.name(),
                     v.armed,
                     board
                         .map(|b| format!("{b:?}"))
                         .unwrap_or_else(|| "unknown".into()),
                     self.workflow.frames().streamed_frame(),
+                    self.workflow.frames().calibration_source(),
+                    self.planner.name(),
                     v.status,
                 ),
             ),
@@ -261,9 +305,13 @@ impl Driver for SlicerDriver<'_> {
     ) -> Result<InputReading, InputError> {
         for _ in 0..MESSAGES_PER_CYCLE {
             match self.server.try_recv() {
-                Some(Event::Message(_, m)) => {
+                Some(Event::Message(id, m)) => {
                     self.received += 1;
-                    self.workflow.handle(&m, view);
+                    if m.body == Body::GetImage {
+                        self.answer_image(id, &m.device);
+                    } else {
+                        self.workflow.handle(&m, view);
+                    }
                 }
                 // A new client gets the robot state at once.
                 Some(Event::Connected(..)) => self.last_state = None,
@@ -302,6 +350,11 @@ impl Driver for SlicerDriver<'_> {
         for m in std::mem::take(&mut self.workflow.replies) {
             self.send(m, stamp);
         }
+        if std::mem::take(&mut self.workflow.send_image)
+            && let Ok(img) = &self.image
+        {
+            self.send(img.clone(), stamp);
+        }
         self.stream(view, stamp);
         Ok(reading)
     }
@@ -328,8 +381,9 @@ mod tests {
     use super::*;
     use crate::teleop::MotionStatus;
     use collision::PatientConfig;
-    use collision::scene::SceneConfig;
+    use collision::scene::{Scene, SceneConfig};
     use std::io::{Read, Write};
+    use std::sync::Arc;
     use std::time::{Duration, Instant};
 
     /// An operator who pushes the puck, inserts and has a joint goal every cycle.
@@ -383,9 +437,13 @@ mod tests {
         let scene = Arc::new(Scene::new(&cfg).expect("scene"));
         let model = RobotModel::new(kinematics::ModelParams::default()).expect("model");
         let mut inner = Pushy;
-        let mut d =
-            SlicerDriver::start(&mut inner, scene, model, SlicerOptions::new("127.0.0.1:0"))
-                .expect("server");
+        let mut d = SlicerDriver::start(
+            &mut inner,
+            Planner::phantom(scene),
+            model,
+            SlicerOptions::new("127.0.0.1:0"),
+        )
+        .expect("server");
         // Before any command the operator drives.
         let mut ev = Vec::new();
         let r = d.poll(&view(0.0), &mut ev).expect("poll");
@@ -400,6 +458,15 @@ mod tests {
                 device: DeviceName::new("CMD_1"),
                 timestamp: Timestamp::default(),
                 body: Body::string("EMERGENCY"),
+            },
+            &mut b,
+        );
+        // A phantom session has no scan to send.
+        igtl::codec::encode(
+            &Message {
+                device: DeviceName::new("CT"),
+                timestamp: Timestamp::default(),
+                body: Body::GetImage,
             },
             &mut b,
         );
@@ -441,7 +508,8 @@ mod tests {
         let until = Instant::now() + Duration::from_secs(10);
         while !(got.contains(&"ACK_1".to_string())
             && got.contains(&"EMERGENCY".to_string())
-            && got.contains(&"NeedleTip".to_string()))
+            && got.contains(&"NeedleTip".to_string())
+            && got.contains(&"CT".to_string()))
         {
             assert!(Instant::now() < until, "got only {got:?}");
             d.poll(&view(k as f64 * 0.0025), &mut Vec::new())
@@ -454,6 +522,12 @@ mod tests {
             let mut pos = 0;
             while let Ok(Some((m, used))) = igtl::codec::decode(&buf[pos..]) {
                 pos += used;
+                if m.device.as_str() == "CT" {
+                    assert!(
+                        matches!(&m.body, Body::Status { code: 4, message, .. } if message.contains("not a scan")),
+                        "{m:?}"
+                    );
+                }
                 got.push(m.device.as_str().into_owned());
             }
             buf.drain(..pos);
