@@ -44,6 +44,7 @@ mod experiments;
 mod imaging;
 mod log;
 mod scene;
+mod teleop;
 mod workspace;
 
 fn invalid(msg: impl Into<String>) -> PyErr {
@@ -779,5 +780,6 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(workspace::workspace, m)?)?;
     m.add_function(wrap_pyfunction!(experiments::experiment, m)?)?;
     imaging::register(m)?;
+    teleop::register(m)?;
     Ok(())
 }

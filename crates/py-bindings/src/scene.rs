@@ -14,6 +14,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 create_exception!(
     ctbot,
@@ -125,7 +126,8 @@ fn other_kind(o: Other) -> &'static str {
 /// axis along z. Immutable; the batch queries run in parallel with the GIL released.
 #[pyclass(module = "ctbot", frozen)]
 pub struct Scene {
-    pub(crate) inner: collision::Scene,
+    /// Shared with the teleoperation steps built on it (`ctbot.TeleopStep`).
+    pub(crate) inner: Arc<collision::Scene>,
     margin: f64,
 }
 
@@ -373,7 +375,10 @@ impl Scene {
         let inner = py
             .detach(|| collision::Scene::new(&cfg))
             .map_err(collision_err)?;
-        Ok(Self { inner, margin })
+        Ok(Self {
+            inner: Arc::new(inner),
+            margin,
+        })
     }
 
     /// Builds a scene from a TOML file (the collision crate's SceneConfig sections, at

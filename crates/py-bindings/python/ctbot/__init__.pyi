@@ -13,6 +13,7 @@ class LogError(CtbotError): ...
 class LinkError(CtbotError): ...
 class CollisionError(CtbotError): ...
 class ImagingError(CtbotError): ...
+class OptionError(CtbotError, ValueError): ...
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -236,3 +237,55 @@ def experiment(
     """Runs "repeatability", "accuracy" or "loads" on the dynamic twin, writes the report
     (report.md, result.json, PNGs) into ``out/<name>/`` and returns the result dict."""
     ...
+
+class TeleopStepResult:
+    q: npt.NDArray[np.float64]
+    qdot: npt.NDArray[np.float64]
+    status: str
+    scale: float
+    clearance: float
+    condition: float
+    gate_refused: bool
+    level: Optional[Literal["idle", "full", "relaxed", "held"]]
+    solves: int
+    iterations: int
+    dampers: int
+
+class TeleopStep:
+    def __init__(
+        self,
+        scene: Scene,
+        q: Optional[npt.ArrayLike] = None,
+        *,
+        model: Optional[Model] = None,
+        dt: Optional[float] = None,
+        limits: Optional[dict[str, Any]] = None,
+        **motion: Any,
+    ) -> None: ...
+    def step(
+        self,
+        twist: npt.ArrayLike,
+        *,
+        q: Optional[npt.ArrayLike] = None,
+        gamma: float = 1.0,
+        insert_steps: int = 0,
+        enabled: bool = True,
+    ) -> TeleopStepResult: ...
+    def reset(self, q: npt.ArrayLike) -> None: ...
+    def options_toml(self) -> str: ...
+    @property
+    def q(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def solver(self) -> Literal["dls", "qp"]: ...
+    @property
+    def dt(self) -> float: ...
+    @property
+    def margin(self) -> float: ...
+    @property
+    def gate_refusals(self) -> int: ...
+    @property
+    def levels(self) -> dict[str, int]: ...
+    @property
+    def pivot(self) -> Optional[npt.NDArray[np.float64]]: ...
+    @property
+    def model(self) -> Model: ...

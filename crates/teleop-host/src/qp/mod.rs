@@ -179,14 +179,18 @@ pub struct QpStep {
     pub last: QpSolves,
 }
 
-/// The solves of one step: how many (1, or 2 when the full problem found no solution) and
-/// the interior-point iterations they took in all.
+/// The solves of one step: how many (1, or 2 when the full problem found no solution),
+/// the interior-point iterations they took in all, the level reached and the dampers.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct QpSolves {
     /// Solves run (0 without a task, 1 or 2).
     pub solves: u32,
     /// Iterations over those solves.
     pub iterations: u32,
+    /// How the step was solved.
+    pub level: QpLevel,
+    /// Near pairs that got a damper.
+    pub dampers: u32,
 }
 
 impl Clone for QpStep {
@@ -430,7 +434,10 @@ impl QpStep {
         // Levels: full, relaxed, held.
         let mut level = QpLevel::Full;
         let mut z = None;
-        self.last = QpSolves::default();
+        self.last = QpSolves {
+            dampers: dampers as u32,
+            ..QpSolves::default()
+        };
         for relaxed in [false, true] {
             self.bounds(model, q, req.u7, dt, !relaxed);
             if relaxed {
@@ -456,6 +463,7 @@ impl QpStep {
         }
         let Some(z) = z else {
             self.levels[2] += 1;
+            self.last.level = QpLevel::Held;
             self.forget();
             return QpOutcome {
                 q: *q,
@@ -470,6 +478,7 @@ impl QpStep {
             };
         };
         self.levels[if level == QpLevel::Full { 0 } else { 1 }] += 1;
+        self.last.level = level;
         let d = &self.data;
         let mut qd = JointVector::from_fn(|i, _| z[i].clamp(d.lo[i], d.hi[i]));
         qd[6] = qd[6].clamp(req.u7.min(0.0), req.u7.max(0.0));

@@ -1,0 +1,149 @@
+"""ctbot.TeleopStep: the host's teleoperation step (dls or the constrained QP) on a scene."""
+
+import numpy as np
+import pytest
+
+import ctbot
+
+SOLVERS = ["dls", "qp"]
+# The host's default [motion.qp] safety distance (m) and the gate's margin (m).
+SAFETY_DISTANCE = 0.0025
+MARGIN = 0.002
+
+
+def run(step: ctbot.TeleopStep, twist, cycles: int, **kw) -> list:
+    return [step.step(twist, **kw) for _ in range(cycles)]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_free_space_twist_is_tracked(model, scene, solver):
+    step = ctbot.TeleopStep(scene, solver=solver)
+    tip0 = model.fk(step.q)[:3, 3]
+    # 1 s at 10 mm/s along -x from q = 0: the tip stays farther than 20 mm from anything.
+    results = run(step, [-0.01, 0, 0, 0, 0, 0], 400)
+    d = model.fk(step.q)[:3, 3] - tip0
+    assert 0.0095 < -d[0] <= 0.01 + 1e-9
+    assert np.hypot(d[1], d[2]) < 1e-5
+    assert all(r.clearance > 0.02 for r in results)
+    assert all(r.dampers == 0 for r in results)
+    assert not any(r.gate_refused for r in results)
+    if solver == "qp":
+        assert all(r.level == "full" and r.solves == 1 and r.iterations > 0 for r in results)
+    else:
+        assert all(r.level is None and r.iterations == 0 for r in results)
+    # The velocities are the configuration's rate.
+    r = results[-1]
+    assert np.allclose(r.qdot * step.dt, r.q - results[-2].q, atol=1e-12)
+
+
+def test_the_qp_and_dls_steps_track_the_same_free_space_line(model, scene):
+    tips = {}
+    for solver in SOLVERS:
+        step = ctbot.TeleopStep(scene, solver=solver)
+        run(step, [-0.01, 0, 0, 0, 0, 0], 400)
+        tips[solver] = model.fk(step.q)[:3, 3]
+    assert np.linalg.norm(tips["qp"] - tips["dls"]) < 5e-4
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_push_into_the_bore_wall_slows_to_zero_and_keeps_its_distance(model, scene, solver):
+    step = ctbot.TeleopStep(scene, solver=solver)
+    results = run(step, [-0.01, 0, 0, 0, 0, 0], 3000)
+    clearances = np.array([r.clearance for r in results])
+    for r in results:
+        assert scene.check(r.q, margin=MARGIN) is None
+    if solver == "qp":
+        # The dampers hold the safety distance: the gate is never needed.
+        assert clearances.min() >= SAFETY_DISTANCE - 1e-4
+        assert step.gate_refusals == 0
+        assert results[-1].dampers > 0
+    else:
+        assert clearances.min() >= MARGIN
+    # It came close to the wall (from 30 mm) and stopped there.
+    assert clearances[-1] < 0.004
+    tip_speed = np.linalg.norm(
+        model.fk(results[-1].q)[:3, 3] - model.fk(results[-101].q)[:3, 3]
+    ) / (100 * step.dt)
+    assert tip_speed < 5e-4
+    assert results[-1].status in ("decelerate_for_collision", "halt_for_collision")
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_random_streams_stay_within_the_joint_limits_and_never_collide(model, scene, solver):
+    rng = np.random.default_rng(7)
+    lo, hi = model.lower, model.upper
+    step = ctbot.TeleopStep(scene, solver=solver)
+    for _ in range(6):
+        twist = rng.uniform(-1, 1, 6) * [0.01, 0.01, 0.01, 0.2, 0.2, 0.2]
+        steps = int(rng.integers(-3, 4))
+        for r in run(step, twist, 60, insert_steps=steps, gamma=float(rng.uniform(0.2, 1))):
+            assert np.all(r.q >= lo) and np.all(r.q <= hi)
+            assert scene.check(r.q, margin=MARGIN) is None
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_retraction_stops_at_the_insertion_limit(model, scene, solver):
+    step = ctbot.TeleopStep(scene, solver=solver)
+    lo = model.lower[6]
+    # 0.5 mm per cycle of retraction, longer than the travel to the limit.
+    results = run(step, np.zeros(6), 400, insert_steps=-5)
+    q7 = np.array([r.q[6] for r in results])
+    assert np.all(q7 >= lo)
+    assert q7[-1] == pytest.approx(lo, abs=1e-9)
+    assert np.all(np.diff(q7) <= 1e-12)
+
+
+def test_disabled_input_holds_the_command(scene):
+    step = ctbot.TeleopStep(scene)
+    q0 = step.q
+    r = step.step([0.01, 0, 0, 0, 0, 0], enabled=False)
+    assert r.status == "idle" and r.level == "idle" and r.solves == 0
+    assert np.array_equal(r.q, q0) and np.all(r.qdot == 0)
+
+
+def test_options_reach_the_step(scene):
+    step = ctbot.TeleopStep(
+        scene, pivot=True, pivot_offset_m=0.05, qp={"influence_distance_m": 0.03}, dt=0.005
+    )
+    assert step.solver == "qp" and step.dt == 0.005
+    assert "influence_distance_m = 0.03" in step.options_toml()
+    assert "pivot = true" in step.options_toml()
+    assert step.pivot is not None and step.pivot.shape == (3,)
+    assert ctbot.TeleopStep(scene, solver="dls").solver == "dls"
+    assert ctbot.TeleopStep(scene, limits={"collision": {"margin_m": 0.004}}).margin == 0.004
+
+
+@pytest.mark.parametrize(
+    "options, key",
+    [
+        (dict(solver="lbfgs"), "motion.solver"),
+        (dict(frame="world"), "motion.frame"),
+        (dict(pivt=True), "motion"),
+        (dict(qp={"dampin": 1e-6}), "motion.qp"),
+        (dict(qp={"damping": "small"}), "motion.qp.damping"),
+        (dict(qp={"damping": 0.0}), "motion.qp.damping"),
+        (dict(qp={"influence_distance_m": 0.001}), "motion.qp.influence_distance_m"),
+        (dict(qp={"joint_speed_max": [0.05, 0.05, -0.5, 0.5, 0.5, 0.5, 0.05]}), "motion.qp.joint_speed_max[2]"),
+        (dict(qp={"joint_acceleration_max": [0.5, 0.5]}), "motion.qp.joint_acceleration_max"),
+        (dict(qp={"task": object()}), "motion.qp.task"),
+        (dict(limits={"collision": {"margin_m": -1.0}}), "limits.collision.margin_m"),
+        (dict(dt=0.0), "dt"),
+    ],
+)
+def test_bad_options_are_refused_naming_the_key(scene, options, key):
+    with pytest.raises(ValueError, match=key.replace("[", r"\[").replace("]", r"\]")) as e:
+        ctbot.TeleopStep(scene, **options)
+    assert isinstance(e.value, ctbot.OptionError)
+    assert isinstance(e.value, ctbot.CtbotError)
+
+
+def test_bad_inputs_are_refused(scene):
+    step = ctbot.TeleopStep(scene)
+    with pytest.raises(ctbot.InvalidInputError, match="twist"):
+        step.step([0.0, 0.0, 0.0])
+    with pytest.raises(ctbot.InvalidInputError, match="twist"):
+        step.step([np.nan, 0, 0, 0, 0, 0])
+    with pytest.raises(ctbot.InvalidInputError, match="gamma"):
+        step.step(np.zeros(6), gamma=0.0)
+    with pytest.raises(ctbot.InvalidInputError, match="q"):
+        ctbot.TeleopStep(scene, q=np.zeros(6))
