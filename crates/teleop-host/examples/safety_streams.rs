@@ -8,8 +8,11 @@
 //! random: full deflection along one axis (into whatever is there), rapid reversals (the
 //! sign flips every cycle), random directions with gamma changes, deadman flicker (motion
 //! enabled every other cycle), a stuck axis (one axis held at full scale), insertion and
-//! retraction bursts. Prints the count, the failures and the time; exits 1 on a failure.
+//! retraction bursts, and full deflection into the nearest obstacle (the tip driven at full
+//! speed along the nearest pair's witness direction, re-aimed every cycle). Prints the
+//! count, the failures and the time; exits 1 on a failure.
 
+use collision::scene::NearPairs;
 use kinematics::rng::SplitMix64;
 use kinematics::{JointVector, RobotModel};
 use std::time::Instant;
@@ -24,9 +27,46 @@ fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.next_f64()
 }
 
-/// The input of one cycle of a segment of kind `kind` (0..6) at cycle `k` of it.
+/// How many kinds of segment there are.
+const KINDS: u64 = 7;
+
+/// Full-scale device twist (m/s, rad/s).
+const FULL: [f64; 6] = [0.01, 0.01, 0.01, 0.2, 0.2, 0.2];
+
+/// Full deflection toward the nearest obstacle within 0.1 m (the nearest pair's witness
+/// direction, part to obstacle), or along `dir` when nothing is that near.
+fn into_nearest(
+    scene: &collision::Scene,
+    q: &JointVector,
+    dir: &[f64; 6],
+    near: &mut NearPairs,
+) -> CycleInput {
+    scene.near_pairs(q, 0.1, near);
+    let mut d = [dir[0], dir[1], dir[2]];
+    if let Some(p) = near
+        .as_slice()
+        .iter()
+        .min_by(|a, b| a.distance.total_cmp(&b.distance))
+    {
+        d = std::array::from_fn(|i| p.on_other[i] - p.on_part[i]);
+    }
+    let norm = d.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    let mut twist = [0.0; 6];
+    for i in 0..3 {
+        twist[i] = FULL[i] * d[i] / norm;
+    }
+    CycleInput {
+        twist,
+        gamma: 1.0,
+        insert_steps: 0,
+        enabled: true,
+    }
+}
+
+/// The input of one cycle of a segment of kind `kind` (0..6, see [`into_nearest`] for the
+/// last kind) at cycle `k` of it.
 fn segment_input(kind: u64, k: usize, dir: &[f64; 6], gamma: f64, axis: usize) -> CycleInput {
-    let full = [0.01, 0.01, 0.01, 0.2, 0.2, 0.2];
+    let full = FULL;
     let mut twist = [0.0; 6];
     let mut enabled = true;
     let mut insert_steps = 0;
@@ -93,6 +133,7 @@ fn main() {
     for solver in [Solver::Dls, Solver::Qp] {
         let mut rng = SplitMix64::new(0x5afe);
         let mut gate = SceneGate::new(scene.clone(), 0.002);
+        let mut near = NearPairs::default();
         let params = TeleopParams {
             solver,
             ..TeleopParams::default()
@@ -110,13 +151,18 @@ fn main() {
             let mut t = Teleop::new(model, params, q0);
             let mut k = 0;
             while k < cycles {
-                let kind = rng.next_u64() % 6;
+                let kind = rng.next_u64() % KINDS;
                 let len = (5 + rng.next_u64() % 30) as usize;
                 let dir: [f64; 6] = std::array::from_fn(|_| uniform(&mut rng, -1.0, 1.0));
                 let gamma = uniform(&mut rng, 0.1, 1.0);
                 let axis = (rng.next_u64() % 6) as usize;
                 for j in 0..len.min(cycles - k) {
-                    let out = t.cycle(&segment_input(kind, j, &dir, gamma, axis), &mut gate);
+                    let input = if kind == KINDS - 1 {
+                        into_nearest(&scene, t.q(), &dir, &mut near)
+                    } else {
+                        segment_input(kind, j, &dir, gamma, axis)
+                    };
+                    let out = t.cycle(&input, &mut gate);
                     total_cycles += 1;
                     if !model.within_limits(&out.q) || gate.scene().check(&out.q, 0.002).is_err() {
                         failures += 1;
