@@ -2,15 +2,17 @@
 //! joint limits", over many random input streams for each step (`dls`, `qp`) on the MIRD
 //! scene.
 //!
-//! `cargo run --release -p teleop-host --example safety_streams -- N [CYCLES]` runs `N`
-//! streams per step of `CYCLES` cycles (default 60) each, from random collision-free
-//! starting configurations. Each stream is a sequence of segments of one kind, chosen at
-//! random: full deflection along one axis (into whatever is there), rapid reversals (the
-//! sign flips every cycle), random directions with gamma changes, deadman flicker (motion
-//! enabled every other cycle), a stuck axis (one axis held at full scale), insertion and
-//! retraction bursts, and full deflection into the nearest obstacle (the tip driven at full
-//! speed along the nearest pair's witness direction, re-aimed every cycle). Prints the
-//! count, the failures and the time; exits 1 on a failure.
+//! `cargo run --release -p teleop-host --example safety_streams -- N [CYCLES] [dls|qp]`
+//! runs `N` streams per step (both steps, or the one named) of `CYCLES` cycles (default
+//! 60) each, from random collision-free starting configurations. Each stream is a
+//! sequence of segments of one kind, chosen at random: full deflection along one axis
+//! (into whatever is there), rapid reversals (the sign flips every cycle), random
+//! directions with gamma changes, deadman flicker (motion enabled every other cycle), a
+//! stuck axis (one axis held at full scale), insertion and retraction bursts, and full
+//! deflection into the nearest obstacle (the tip driven at full speed along the nearest
+//! pair's witness direction, re-aimed every cycle). Prints the count, the failures, the
+//! gate's refusals (candidates it held back: safe, but the step should make them rare)
+//! and the time, with a progress line every 10 000 streams; exits 1 on a failure.
 
 use collision::scene::NearPairs;
 use kinematics::rng::SplitMix64;
@@ -120,6 +122,15 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let n: u64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1000);
     let cycles: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(60);
+    let solvers: &[Solver] = match args.get(3).map(String::as_str) {
+        None => &[Solver::Dls, Solver::Qp],
+        Some("dls") => &[Solver::Dls],
+        Some("qp") => &[Solver::Qp],
+        Some(other) => {
+            eprintln!("error: the step must be dls or qp, got {other}");
+            std::process::exit(2);
+        }
+    };
     let cfg = Config::default();
     let model = RobotModel::paper();
     let scene = match app::build_scene(&cfg) {
@@ -130,7 +141,7 @@ fn main() {
         }
     };
     let mut failed = false;
-    for solver in [Solver::Dls, Solver::Qp] {
+    for &solver in solvers {
         let mut rng = SplitMix64::new(0x5afe);
         let mut gate = SceneGate::new(scene.clone(), 0.002);
         let mut near = NearPairs::default();
@@ -139,7 +150,7 @@ fn main() {
             ..TeleopParams::default()
         };
         let started = Instant::now();
-        let (mut failures, mut total_cycles) = (0u64, 0u64);
+        let (mut failures, mut total_cycles, mut refusals) = (0u64, 0u64, 0u64);
         for stream in 0..n {
             // A random collision-free start.
             let q0: JointVector = loop {
@@ -176,10 +187,18 @@ fn main() {
                 }
                 k += len;
             }
+            refusals += t.gate_refusals();
+            if (stream + 1) % 10_000 == 0 && stream + 1 < n {
+                eprintln!(
+                    "{solver:?}: {} streams, {failures} failures, {refusals} gate refusals, {:.0} s",
+                    stream + 1,
+                    started.elapsed().as_secs_f64()
+                );
+            }
         }
         let s = started.elapsed().as_secs_f64();
         println!(
-            "{solver:?}: {n} streams, {total_cycles} cycles, {failures} failures, {s:.1} s ({:.1} us per cycle)",
+            "{solver:?}: {n} streams, {total_cycles} cycles, {failures} failures, {refusals} gate refusals, {s:.1} s ({:.1} us per cycle)",
             s * 1e6 / total_cycles.max(1) as f64
         );
         failed |= failures > 0;
