@@ -68,7 +68,9 @@ const COMMENTS: &[(&str, &str)] = &[
     (
         "motion.solver",
         "\"dls\": damped least squares toward the frame-6 target with singularity and collision\n\
-         scaling (the paper's loop); \"qp\": the constrained QP (clarabel) with collision dampers.",
+         scaling (the paper's loop); \"qp\": the constrained QP (clarabel) with collision dampers.\n\
+         The default is \"dls\": a QP cycle costs about 200 us and it does not end the demo's\n\
+         frame-6 alignment (docs/TELEOP.md).",
     ),
     (
         "motion.frame",
