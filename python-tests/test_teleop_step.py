@@ -147,3 +147,40 @@ def test_bad_inputs_are_refused(scene):
         step.step(np.zeros(6), gamma=0.0)
     with pytest.raises(ctbot.InvalidInputError, match="q"):
         ctbot.TeleopStep(scene, q=np.zeros(6))
+
+
+def test_a_task_blocked_by_a_joint_limit_reports_it(model, scene):
+    # The frame-6 task has no redundancy: a twist that only q6 makes stops at q6's limit.
+    q = np.zeros(7)
+    q[5] = model.upper[5] - 1e-3
+    step = ctbot.TeleopStep(scene, q, qp={"task": "frame6"})
+    twist = model.jacobian(q, point="frame6")[:, 5] * 0.1
+    results = run(step, twist, 200)
+    assert step.q[5] <= model.upper[5]
+    assert step.q[5] == pytest.approx(model.upper[5], abs=1e-6)
+    assert results[-1].scale < 1e-3
+    assert results[-1].status == "joint_bound"
+
+
+def rotation_vector(r: np.ndarray) -> np.ndarray:
+    angle = np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))
+    if angle < 1e-12:
+        return np.zeros(3)
+    return angle / (2 * np.sin(angle)) * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+
+
+def test_a_frame6_alignment_stalled_at_a_joint_limit_reports_it(model, scene):
+    # The demo's pre-insertion pose (q6 0.3 mrad below its upper limit) is the goal; the
+    # start is off by 5 mm on q1 and 20 / 30 mrad on q3 / q4. A proportional alignment
+    # drives q6 to its limit, where the frame-6 task (no redundancy) cannot go on.
+    goal_q = np.array([-0.116787, -0.081932, -0.081948, -0.137177, 0.740275, 0.871659, 0.002])
+    goal = model.fk_all(goal_q)[5]
+    q0 = goal_q + [0.005, 0, -0.02, 0.03, 0, 0, 0]
+    step = ctbot.TeleopStep(scene, q0, qp={"task": "frame6"})
+    for _ in range(60):
+        f6 = model.fk_all(step.q)[5]
+        err = np.r_[goal[:3, 3] - f6[:3, 3], rotation_vector(goal[:3, :3] @ f6[:3, :3].T)]
+        r = step.step(err * 3.0)
+    assert step.q[5] == pytest.approx(model.upper[5], abs=1e-9)
+    assert r.scale < 1e-3 and r.dampers == 0
+    assert r.status == "joint_bound"

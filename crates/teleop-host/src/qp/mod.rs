@@ -216,6 +216,10 @@ impl std::fmt::Debug for QpStep {
 /// Narrowest velocity box given to the solver (m/s or rad/s).
 const MIN_BOX: Real = 2e-4;
 
+/// A joint this close to a limit (m or rad) is at it, for the status: the interior-point
+/// solution stops a hair inside the velocity bound.
+const AT_LIMIT: Real = 1e-9;
+
 type Mat7 = SMatrix<Real, 7, 7>;
 type Vec7 = SVector<Real, 7>;
 
@@ -515,7 +519,7 @@ impl QpStep {
             }
         } else if (0..7).any(|i| {
             let j = model.joint(i);
-            q_new[i] <= j.lower || q_new[i] >= j.upper
+            q_new[i] <= j.lower + AT_LIMIT || q_new[i] >= j.upper - AT_LIMIT
         }) {
             MotionStatus::JointBound
         } else if req.inside {
