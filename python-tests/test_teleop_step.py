@@ -123,7 +123,10 @@ def test_options_reach_the_step(scene):
         (dict(qp={"damping": "small"}), "motion.qp.damping"),
         (dict(qp={"damping": 0.0}), "motion.qp.damping"),
         (dict(qp={"influence_distance_m": 0.001}), "motion.qp.influence_distance_m"),
-        (dict(qp={"joint_speed_max": [0.05, 0.05, -0.5, 0.5, 0.5, 0.5, 0.05]}), "motion.qp.joint_speed_max[2]"),
+        (
+            dict(qp={"joint_speed_max": [0.05, 0.05, -0.5, 0.5, 0.5, 0.5, 0.05]}),
+            "motion.qp.joint_speed_max[2]",
+        ),
         (dict(qp={"joint_acceleration_max": [0.5, 0.5]}), "motion.qp.joint_acceleration_max"),
         (dict(qp={"task": object()}), "motion.qp.task"),
         (dict(limits={"collision": {"margin_m": -1.0}}), "limits.collision.margin_m"),
@@ -166,7 +169,8 @@ def rotation_vector(r: np.ndarray) -> np.ndarray:
     angle = np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))
     if angle < 1e-12:
         return np.zeros(3)
-    return angle / (2 * np.sin(angle)) * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return angle / (2 * np.sin(angle)) * axis
 
 
 def test_a_frame6_alignment_stalled_at_a_joint_limit_reports_it(model, scene):
