@@ -122,5 +122,5 @@ def test_cones_exact_map_contains_the_sampled_pairs(tmp_path):
 def test_bad_options_raise_a_clear_value_error(tmp_path, name, options, message):
     with pytest.raises(ValueError, match=message) as e:
         ctbot.experiment(name, tmp_path, **options)
-    assert isinstance(e.value, ctbot.OptionsError)
+    assert isinstance(e.value, ctbot.OptionError)
     assert isinstance(e.value, ctbot.InvalidInputError)

@@ -44,10 +44,52 @@ mod experiments;
 mod imaging;
 mod log;
 mod scene;
+mod teleop;
 mod workspace;
 
 fn invalid(msg: impl Into<String>) -> PyErr {
     InvalidInputError::new_err(msg.into())
+}
+
+static OPTION_ERROR: pyo3::sync::PyOnceLock<Py<pyo3::types::PyType>> = pyo3::sync::PyOnceLock::new();
+
+/// `ctbot.OptionError`: a refused option (unknown, not applicable or out of range; the
+/// message names it, with its key path for the configuration's options); both an
+/// `InvalidInputError` and a `ValueError`.
+pub(crate) fn option_error_type(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyType>> {
+    OPTION_ERROR
+        .get_or_try_init(py, || -> PyResult<Py<pyo3::types::PyType>> {
+            let bases = pyo3::types::PyTuple::new(
+                py,
+                [
+                    py.get_type::<InvalidInputError>().into_any(),
+                    py.get_type::<pyo3::exceptions::PyValueError>().into_any(),
+                ],
+            )?;
+            let attrs = pyo3::types::PyDict::new(py);
+            attrs.set_item("__module__", "ctbot")?;
+            attrs.set_item(
+                "__doc__",
+                "An option was refused (unknown, not applicable or out of range); the \
+                 message names it (its key path for the configuration's options, e.g. \
+                 motion.qp.damping).",
+            )?;
+            let t = py
+                .import("builtins")?
+                .getattr("type")?
+                .call1(("OptionError", bases, attrs))?;
+            Ok(t.cast_into::<pyo3::types::PyType>()?.unbind())
+        })
+        .map(|t| t.bind(py).clone())
+}
+
+/// An `OptionError` with `msg` on one line.
+pub(crate) fn option_error(py: Python<'_>, msg: impl Into<String>) -> PyErr {
+    let msg: String = msg.into();
+    match option_error_type(py) {
+        Ok(t) => PyErr::from_type(t, msg.trim_end().replace('\n', " ")),
+        Err(e) => e,
+    }
 }
 
 /// Reads `obj` as a float64 array of `n` finite values (a numpy array or a sequence).
@@ -778,7 +820,8 @@ fn _ctbot(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<workspace::WorkspaceResult>()?;
     m.add_function(wrap_pyfunction!(workspace::workspace, m)?)?;
     m.add_function(wrap_pyfunction!(experiments::experiment, m)?)?;
-    m.add("OptionsError", experiments::options_error(m.py())?)?;
+    m.add("OptionError", option_error_type(m.py())?)?;
     imaging::register(m)?;
+    teleop::register(m)?;
     Ok(())
 }

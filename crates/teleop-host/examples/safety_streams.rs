@@ -2,14 +2,19 @@
 //! joint limits", over many random input streams for each step (`dls`, `qp`) on the MIRD
 //! scene.
 //!
-//! `cargo run --release -p teleop-host --example safety_streams -- N [CYCLES]` runs `N`
-//! streams per step of `CYCLES` cycles (default 60) each, from random collision-free
-//! starting configurations. Each stream is a sequence of segments of one kind, chosen at
-//! random: full deflection along one axis (into whatever is there), rapid reversals (the
-//! sign flips every cycle), random directions with gamma changes, deadman flicker (motion
-//! enabled every other cycle), a stuck axis (one axis held at full scale), insertion and
-//! retraction bursts. Prints the count, the failures and the time; exits 1 on a failure.
+//! `cargo run --release -p teleop-host --example safety_streams -- N [CYCLES] [dls|qp]`
+//! runs `N` streams per step (both steps, or the one named) of `CYCLES` cycles (default
+//! 60) each, from random collision-free starting configurations. Each stream is a
+//! sequence of segments of one kind, chosen at random: full deflection along one axis
+//! (into whatever is there), rapid reversals (the sign flips every cycle), random
+//! directions with gamma changes, deadman flicker (motion enabled every other cycle), a
+//! stuck axis (one axis held at full scale), insertion and retraction bursts, and full
+//! deflection into the nearest obstacle (the tip driven at full speed along the nearest
+//! pair's witness direction, re-aimed every cycle). Prints the count, the failures, the
+//! gate's refusals (candidates it held back: safe, but the step should make them rare)
+//! and the time, with a progress line every 10 000 streams; exits 1 on a failure.
 
+use collision::scene::NearPairs;
 use kinematics::rng::SplitMix64;
 use kinematics::{JointVector, RobotModel};
 use std::time::Instant;
@@ -24,9 +29,46 @@ fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.next_f64()
 }
 
-/// The input of one cycle of a segment of kind `kind` (0..6) at cycle `k` of it.
+/// How many kinds of segment there are.
+const KINDS: u64 = 7;
+
+/// Full-scale device twist (m/s, rad/s).
+const FULL: [f64; 6] = [0.01, 0.01, 0.01, 0.2, 0.2, 0.2];
+
+/// Full deflection toward the nearest obstacle within 0.1 m (the nearest pair's witness
+/// direction, part to obstacle), or along `dir` when nothing is that near.
+fn into_nearest(
+    scene: &collision::Scene,
+    q: &JointVector,
+    dir: &[f64; 6],
+    near: &mut NearPairs,
+) -> CycleInput {
+    scene.near_pairs(q, 0.1, near);
+    let mut d = [dir[0], dir[1], dir[2]];
+    if let Some(p) = near
+        .as_slice()
+        .iter()
+        .min_by(|a, b| a.distance.total_cmp(&b.distance))
+    {
+        d = std::array::from_fn(|i| p.on_other[i] - p.on_part[i]);
+    }
+    let norm = d.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    let mut twist = [0.0; 6];
+    for i in 0..3 {
+        twist[i] = FULL[i] * d[i] / norm;
+    }
+    CycleInput {
+        twist,
+        gamma: 1.0,
+        insert_steps: 0,
+        enabled: true,
+    }
+}
+
+/// The input of one cycle of a segment of kind `kind` (0..6, see [`into_nearest`] for the
+/// last kind) at cycle `k` of it.
 fn segment_input(kind: u64, k: usize, dir: &[f64; 6], gamma: f64, axis: usize) -> CycleInput {
-    let full = [0.01, 0.01, 0.01, 0.2, 0.2, 0.2];
+    let full = FULL;
     let mut twist = [0.0; 6];
     let mut enabled = true;
     let mut insert_steps = 0;
@@ -80,6 +122,15 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let n: u64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1000);
     let cycles: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(60);
+    let solvers: &[Solver] = match args.get(3).map(String::as_str) {
+        None => &[Solver::Dls, Solver::Qp],
+        Some("dls") => &[Solver::Dls],
+        Some("qp") => &[Solver::Qp],
+        Some(other) => {
+            eprintln!("error: the step must be dls or qp, got {other}");
+            std::process::exit(2);
+        }
+    };
     let cfg = Config::default();
     let model = RobotModel::paper();
     let scene = match app::build_scene(&cfg) {
@@ -90,15 +141,16 @@ fn main() {
         }
     };
     let mut failed = false;
-    for solver in [Solver::Dls, Solver::Qp] {
+    for &solver in solvers {
         let mut rng = SplitMix64::new(0x5afe);
         let mut gate = SceneGate::new(scene.clone(), 0.002);
+        let mut near = NearPairs::default();
         let params = TeleopParams {
             solver,
             ..TeleopParams::default()
         };
         let started = Instant::now();
-        let (mut failures, mut total_cycles) = (0u64, 0u64);
+        let (mut failures, mut total_cycles, mut refusals) = (0u64, 0u64, 0u64);
         for stream in 0..n {
             // A random collision-free start.
             let q0: JointVector = loop {
@@ -110,13 +162,18 @@ fn main() {
             let mut t = Teleop::new(model, params, q0);
             let mut k = 0;
             while k < cycles {
-                let kind = rng.next_u64() % 6;
+                let kind = rng.next_u64() % KINDS;
                 let len = (5 + rng.next_u64() % 30) as usize;
                 let dir: [f64; 6] = std::array::from_fn(|_| uniform(&mut rng, -1.0, 1.0));
                 let gamma = uniform(&mut rng, 0.1, 1.0);
                 let axis = (rng.next_u64() % 6) as usize;
                 for j in 0..len.min(cycles - k) {
-                    let out = t.cycle(&segment_input(kind, j, &dir, gamma, axis), &mut gate);
+                    let input = if kind == KINDS - 1 {
+                        into_nearest(&scene, t.q(), &dir, &mut near)
+                    } else {
+                        segment_input(kind, j, &dir, gamma, axis)
+                    };
+                    let out = t.cycle(&input, &mut gate);
                     total_cycles += 1;
                     if !model.within_limits(&out.q) || gate.scene().check(&out.q, 0.002).is_err() {
                         failures += 1;
@@ -130,10 +187,18 @@ fn main() {
                 }
                 k += len;
             }
+            refusals += t.gate_refusals();
+            if (stream + 1) % 10_000 == 0 && stream + 1 < n {
+                eprintln!(
+                    "{solver:?}: {} streams, {failures} failures, {refusals} gate refusals, {:.0} s",
+                    stream + 1,
+                    started.elapsed().as_secs_f64()
+                );
+            }
         }
         let s = started.elapsed().as_secs_f64();
         println!(
-            "{solver:?}: {n} streams, {total_cycles} cycles, {failures} failures, {s:.1} s ({:.1} us per cycle)",
+            "{solver:?}: {n} streams, {total_cycles} cycles, {failures} failures, {refusals} gate refusals, {s:.1} s ({:.1} us per cycle)",
             s * 1e6 / total_cycles.max(1) as f64
         );
         failed |= failures > 0;
