@@ -51,7 +51,8 @@ fn invalid(msg: impl Into<String>) -> PyErr {
     InvalidInputError::new_err(msg.into())
 }
 
-static OPTION_ERROR: pyo3::sync::PyOnceLock<Py<pyo3::types::PyType>> = pyo3::sync::PyOnceLock::new();
+static OPTION_ERROR: pyo3::sync::PyOnceLock<Py<pyo3::types::PyType>> =
+    pyo3::sync::PyOnceLock::new();
 
 /// `ctbot.OptionError`: a refused option (unknown, not applicable or out of range; the
 /// message names it, with its key path for the configuration's options); both an

@@ -283,7 +283,11 @@ pub fn fly(
     let mut gcfg = settings.guard.clone();
     gcfg.deadman = DeadmanSource::Key;
     let mut pilot = Pilot::new(model, &scene, plan.clone(), gcfg.scale, gcfg.deadzone)
-        .map_err(AppError::Plan)?;
+        .map_err(AppError::Plan)?
+        .roll_free(
+            settings.teleop.solver == crate::qp::Solver::Qp
+                && settings.teleop.qp.task == crate::qp::QpTask::Needle,
+        );
     let setup_s = run.t0.elapsed().as_secs_f64();
     let key = random_key()?;
     let board = start_sim_board(&key)?;

@@ -12,7 +12,8 @@
 //!
 //! The operator ([`Pilot`]) then does what a radiologist does with the SpaceMouse and the
 //! keyboard, through the whole input chain (guard, deadman, gamma buttons):
-//! pre-position in joint space near the plan, align frame 6 with proportional puck
+//! pre-position in joint space near the plan, align frame 6 (the needle line, when the
+//! loop leaves the roll about the needle free) with proportional puck
 //! deflections (gamma 1, then 0.3 for the last millimetres), insert with 0.1 mm key
 //! steps to depth, dwell while the board settles, retract, release.
 
@@ -220,6 +221,9 @@ pub struct Pilot {
     gamma_target: Real,
     cycle: u64,
     deadman: bool,
+    /// The loop's task leaves the roll about the needle free (the QP's needle task): align
+    /// the needle line (tip and axis), not the whole frame-6 pose.
+    roll_free: bool,
 }
 
 impl Pilot {
@@ -261,7 +265,43 @@ impl Pilot {
             gamma_target: 1.0,
             cycle: 0,
             deadman: false,
+            roll_free: false,
         })
+    }
+
+    /// Aligns the needle line (the tip on the plan's, the needle along its axis) instead
+    /// of the whole frame-6 pose, for a loop whose task leaves the roll about the needle
+    /// free (`motion.solver = "qp"` with `motion.qp.task = "needle"`): the roll it does
+    /// not control would never converge.
+    pub fn roll_free(mut self, free: bool) -> Self {
+        self.roll_free = free;
+        self
+    }
+
+    /// The alignment's errors at `q`: position to judge, linear velocity to command at
+    /// frame 6's origin (per unit gain) and rotation vector, all in the base frame.
+    fn align_error(&self, q: &JointVector) -> (Vector3, Vector3, Vector3) {
+        let f6 = fk_frame6(&self.model, q);
+        if !self.roll_free {
+            let ep = self.goal6.translation.vector - f6.translation.vector;
+            let er = rotation_vector((self.goal6.rotation * f6.rotation.inverse()).matrix());
+            return (ep, ep, er);
+        }
+        let tip = fk_tip(&self.model, q);
+        let goal = fk_tip(&self.model, &self.plan.q_pre);
+        let a: Vector3 = tip.rotation.matrix().column(2).into_owned();
+        let b: Vector3 = goal.rotation.matrix().column(2).into_owned();
+        let n = a.cross(&b);
+        // The shortest rotation taking the needle's axis onto the plan's.
+        let er = if n.norm() > 1e-15 {
+            n.normalize() * n.norm().atan2(a.dot(&b))
+        } else {
+            Vector3::zeros()
+        };
+        let ep = goal.translation.vector - tip.translation.vector;
+        // The twist that moves the tip by `ep` while turning by `er`, at frame 6's origin.
+        let v6 = ep - er.cross(&(tip.translation.vector - f6.translation.vector));
+        (ep, v6, er)
     }
 
     /// The plan.
@@ -337,9 +377,7 @@ impl Driver for Pilot {
             }
             Phase::Align => {
                 // Gamma: full speed far away, fine near the goal (side buttons).
-                let f6 = fk_frame6(&self.model, &view.q_cmd);
-                let ep = self.goal6.translation.vector - f6.translation.vector;
-                let er = rotation_vector((self.goal6.rotation * f6.rotation.inverse()).matrix());
+                let (ep, v6, er) = self.align_error(&view.q_cmd);
                 self.gamma_target = if ep.norm() > 0.003 || er.norm() > 0.03 {
                     1.0
                 } else {
@@ -358,7 +396,7 @@ impl Driver for Pilot {
                     self.enter(Phase::Insert, t);
                 } else {
                     let k = 3.0 / view.gamma.max(0.1);
-                    let v = [ep.x * k, ep.y * k, ep.z * k, er.x * k, er.y * k, er.z * k];
+                    let v = [v6.x * k, v6.y * k, v6.z * k, er.x * k, er.y * k, er.z * k];
                     axes = self.deflect(&v, t);
                     events.push(InputEvent::Motion {
                         axes,
