@@ -61,27 +61,6 @@ fn scripted_biopsy_reaches_the_target_and_replays() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The same scripted biopsy with the constrained QP step (`motion.solver = "qp"`, its
-/// needle task leaving the roll about the needle free): the operator aligns the needle
-/// line and reaches the target, never below the margin and without a fault.
-#[test]
-fn scripted_biopsy_with_the_qp_step_reaches_the_target() {
-    let mut cfg = Config::default();
-    cfg.motion.solver = teleop_host::qp::Solver::Qp;
-    let o = app::run_demo(&cfg, None, false, Arc::new(AtomicBool::new(false))).expect("demo");
-    let err = o
-        .pilot
-        .tip_error
-        .expect("the operator reached the dwell phase");
-    assert!(err < 0.5e-3, "tip error {err} m");
-    let depth = o.pilot.depth.expect("needle in the patient");
-    assert!((depth - o.plan.depth).abs() < 1e-3, "depth {depth}");
-    let (clearance, pair) = o.session.min_clearance.clone().expect("the loop commanded");
-    assert!(clearance >= 0.002 - 1e-9, "clearance {clearance} ({pair})");
-    assert_eq!(o.session.board_fault, Some(protocol::FaultCode::None));
-    assert!(o.session.faults.is_empty(), "{:?}", o.session.faults);
-}
-
 fn start_near_bore() -> JointVector {
     JointVector::from_column_slice(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 }

@@ -287,21 +287,7 @@ impl Pilot {
             let er = rotation_vector((self.goal6.rotation * f6.rotation.inverse()).matrix());
             return (ep, ep, er);
         }
-        let tip = fk_tip(&self.model, q);
-        let goal = fk_tip(&self.model, &self.plan.q_pre);
-        let a: Vector3 = tip.rotation.matrix().column(2).into_owned();
-        let b: Vector3 = goal.rotation.matrix().column(2).into_owned();
-        let n = a.cross(&b);
-        // The shortest rotation taking the needle's axis onto the plan's.
-        let er = if n.norm() > 1e-15 {
-            n.normalize() * n.norm().atan2(a.dot(&b))
-        } else {
-            Vector3::zeros()
-        };
-        let ep = goal.translation.vector - tip.translation.vector;
-        // The twist that moves the tip by `ep` while turning by `er`, at frame 6's origin.
-        let v6 = ep - er.cross(&(tip.translation.vector - f6.translation.vector));
-        (ep, v6, er)
+        needle_line_error(&self.model, q, &self.plan.q_pre)
     }
 
     /// The plan.
@@ -342,6 +328,31 @@ impl Pilot {
     fn tip_scene(&self, q: &JointVector) -> Vector3 {
         (self.base * fk_tip(&self.model, q)).translation.vector
     }
+}
+
+/// The needle line's alignment errors at `q` toward `goal` (base frame): the tip's
+/// position error, the linear velocity at frame 6's origin of the twist that moves the
+/// tip by that error while turning by the rotation (per unit gain), and the shortest
+/// rotation taking the needle's axis onto the goal's (no roll about the needle).
+pub fn needle_line_error(
+    model: &RobotModel,
+    q: &JointVector,
+    goal: &JointVector,
+) -> (Vector3, Vector3, Vector3) {
+    let f6 = fk_frame6(model, q);
+    let tip = fk_tip(model, q);
+    let goal = fk_tip(model, goal);
+    let a: Vector3 = tip.rotation.matrix().column(2).into_owned();
+    let b: Vector3 = goal.rotation.matrix().column(2).into_owned();
+    let n = a.cross(&b);
+    let er = if n.norm() > 1e-15 {
+        n.normalize() * n.norm().atan2(a.dot(&b))
+    } else {
+        Vector3::zeros()
+    };
+    let ep = goal.translation.vector - tip.translation.vector;
+    let v6 = ep - er.cross(&(tip.translation.vector - f6.translation.vector));
+    (ep, v6, er)
 }
 
 impl Driver for Pilot {
@@ -458,5 +469,75 @@ impl Driver for Pilot {
 
     fn joint_goal(&mut self, _view: &View) -> Option<JointVector> {
         (self.phase == Phase::Preposition).then_some(self.q_start)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kinematics::{JacobianPoint, jacobian};
+
+    /// The needle line's errors: zero at the goal; the rotation has no roll about the
+    /// needle; the commanded frame-6 twist moves the tip by the position error; and a
+    /// motion that only rolls about the needle (tip and axis kept) leaves no error.
+    #[test]
+    fn needle_line_error_ignores_the_roll_and_moves_the_tip() {
+        let model = RobotModel::default();
+        let goal = JointVector::from_column_slice(&[-0.11, -0.08, -0.08, -0.13, 0.74, 0.8, 0.0]);
+        let (ep, v6, er) = needle_line_error(&model, &goal, &goal);
+        assert!(ep.norm() < 1e-15 && v6.norm() < 1e-15 && er.norm() < 1e-15);
+        for k in 0..20 {
+            let d = JointVector::from_fn(|i, _| 0.05 * ((k * 7 + i * 3) as Real).sin());
+            let q = model.clamp(&(goal + d));
+            let (ep, v6, er) = needle_line_error(&model, &q, &goal);
+            let tip = fk_tip(&model, &q);
+            let f6 = fk_frame6(&model, &q);
+            let a: Vector3 = tip.rotation.matrix().column(2).into_owned();
+            assert!(er.dot(&a).abs() < 1e-12, "roll {}", er.dot(&a));
+            let moved = v6 + er.cross(&(tip.translation.vector - f6.translation.vector));
+            assert!((moved - ep).norm() < 1e-12);
+        }
+        // A small motion along the tip's roll direction (the Jacobian's null space of the
+        // tip position and the axis) changes the error only to second order.
+        let j = jacobian(&model, &goal, JacobianPoint::Tip);
+        let a: Vector3 = fk_tip(&model, &goal)
+            .rotation
+            .matrix()
+            .column(2)
+            .into_owned();
+        // Rows: tip velocity (3) and the angular velocity off the axis (3, rank 2).
+        let p = nalgebra::Matrix3::identity() - a * a.transpose();
+        let mut t = nalgebra::SMatrix::<Real, 6, 6>::zeros();
+        for c in 0..6 {
+            for r in 0..3 {
+                t[(r, c)] = j[(r, c)];
+            }
+            let w = p * j.fixed_view::<3, 1>(3, c);
+            for r in 0..3 {
+                t[(3 + r, c)] = w[r];
+            }
+        }
+        let svd = t.svd(false, true);
+        let v_t = svd.v_t.expect("v_t");
+        let (imin, _) =
+            svd.singular_values
+                .iter()
+                .enumerate()
+                .fold(
+                    (0, Real::MAX),
+                    |b, (i, &s)| if s < b.1 { (i, s) } else { b },
+                );
+        let null = v_t.row(imin).transpose();
+        let mut q = goal;
+        for i in 0..6 {
+            q[i] += 1e-4 * null[i];
+        }
+        let (ep, _, er) = needle_line_error(&model, &q, &goal);
+        assert!(
+            ep.norm() < 1e-7 && er.norm() < 1e-7,
+            "ep {} er {}",
+            ep.norm(),
+            er.norm()
+        );
     }
 }
