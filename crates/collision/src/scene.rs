@@ -18,8 +18,8 @@
 //! the capsule axis on a proven lower bound of the obstacle's signed distance
 //! (analytic for the bore and table, the conservative [`SdfGrid`] for the patient).
 //! Almost every test ends there ("clear"). Only when the bound cannot prove a clearance
-//! above the margin is the exact test run: parry's capsule/TriMesh closest points plus a
-//! pseudo-normal point-in-solid test (the mesh is built with
+//! above the margin is the exact test run: the segment/mesh closest points in `f64`
+//! (`exact`, over parry's hierarchy) plus parry's pseudo-normal point-in-solid test (the mesh is built with
 //! `TriMeshFlags::ORIENTED`). So [`Scene::check`] is exact for the meshes (up to f32);
 //! the analytic obstacles are resolved to 0.05 mm and counted as colliding within it.
 //!
@@ -31,6 +31,7 @@
 
 mod bound;
 pub mod config;
+mod exact;
 pub mod needle;
 pub mod placement;
 pub mod query;
@@ -49,7 +50,7 @@ use crate::phantom::{Structure, StructureKind, mird_structures};
 use crate::robot::{Capsule, GeometryError, N_PARTS, PartId, RobotShape};
 use crate::sdf::SdfGrid;
 use kinematics::JointVector;
-use parry3d::query::{ClosestPoints, PointQuery};
+use parry3d::query::PointQuery;
 
 /// Why a scene could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -162,6 +163,8 @@ impl Scene {
                 name: s.name.clone(),
                 message: format!("{e:?}"),
             })?;
+            // The exact queries read parry's triangles with the f64 vertices.
+            debug_assert!(m.indices() == s.mesh.triangles.as_slice());
             parry.push(m);
         }
         let has_skin = structures
@@ -313,8 +316,8 @@ impl Scene {
     }
 
     /// Exact clearance (m) between a capsule and structure `s`: negative when the
-    /// capsule's axis starts inside (minus the depth of that end), 0 when the surfaces
-    /// intersect, `f64::INFINITY` beyond `max_dist`. Also the witness points.
+    /// capsule's axis starts inside (minus the depth of that end), minus the radius when
+    /// the axis crosses the surface, `f64::INFINITY` beyond `max_dist`. Also the witness points.
     pub fn exact_capsule_structure(
         &self,
         c: &Capsule,
@@ -330,22 +333,24 @@ impl Scene {
             let depth = (from_parry(q.point) - c.a).norm();
             return (-depth - c.radius, c.a, from_parry(q.point));
         }
-        // Segment vs mesh, minus the radius: parry 0.31's capsule/TriMesh distance
-        // reports 0 (intersecting) for capsules clear of the mesh, the segment query is
-        // right (checked against the distance field and the analytic trunk).
-        let seg = parry3d::shape::Segment::new(pa, to_parry(&c.b));
-        match parry3d::query::closest_points(&id, &seg, &id, m, (max_dist + c.radius) as f32) {
-            Ok(ClosestPoints::WithinMargin(p1, p2)) => {
-                let (p1, p2) = (from_parry(p1), from_parry(p2));
-                let l = (p2 - p1).norm();
-                let dir = if l > 0.0 { (p2 - p1) / l } else { Vector3::x() };
-                (l - c.radius, p1 + dir * c.radius, p2)
+        // Segment vs mesh, minus the radius, exact in f64 (`exact`: parry 0.31's
+        // segment/TriMesh query reports clear segments as intersecting).
+        let verts = &self.structures[s].mesh.vertices;
+        match exact::segment_mesh(m, verts, &c.a, &c.b, max_dist + c.radius) {
+            // The axis crosses the surface: penetrating by about the radius.
+            Some(r) if r.distance == 0.0 => (-c.radius, r.on_segment, r.on_mesh),
+            Some(r) => {
+                let dir = (r.on_mesh - r.on_segment) / r.distance;
+                (
+                    r.distance - c.radius,
+                    r.on_segment + dir * c.radius,
+                    r.on_mesh,
+                )
             }
-            // The axis touches the surface: penetrating by about the radius.
-            Ok(ClosestPoints::Intersecting) => (-c.radius, c.a, c.a),
-            _ => (f64::INFINITY, c.a, c.a),
+            None => (f64::INFINITY, c.a, c.a),
         }
     }
+
     fn box_dist(&self, s: usize, p: &Vector3) -> f64 {
         let (lo, hi) = &self.boxes[s];
         crate::math::dist_to_box(p, lo, hi)

@@ -329,8 +329,9 @@ impl<S: Sink> Visitor for Hits<'_, S> {
                     })
                     .map(|p| exact(&p))
                     .fold(f64::INFINITY, f64::min);
-                // parry's segment/mesh query can report a short piece as intersecting
-                // when it is clear: a contact is confirmed on the whole axis.
+                // A contact is measured on the whole axis, so the clearance reported is
+                // the one `collisions` reports (a piece's end may lie inside where the
+                // axis's does not).
                 if d < self.margin { exact(c) } else { d }
             } else {
                 exact(c)

@@ -1,5 +1,6 @@
 //! Integration tests of the collision crate (one binary, one module per topic).
 
+mod agreement;
 mod cli;
 mod common;
 mod gate_query;
