@@ -135,7 +135,8 @@ impl Visitor for Near<'_, '_> {
 impl Scene {
     /// Every pair of the scene's rules with a clearance below `reach` (m) at `q`, with
     /// witness points (scene frame), written into `out` (cleared first). Distances are
-    /// [`Scene::min_distance`]'s (the distance field's estimate for the patient).
+    /// [`Scene::min_distance`]'s (exact near the patient, as [`Scene::collisions`]
+    /// measures them).
     pub fn near_pairs(&self, q: &JointVector, reach: f64, out: &mut NearPairs) {
         let (caps, _) = self.place(q);
         self.near_pairs_placed(&caps, reach, out);

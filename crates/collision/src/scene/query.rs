@@ -348,6 +348,10 @@ impl<S: Sink> Visitor for Hits<'_, S> {
     }
 }
 
+/// Below this estimated clearance (m) of a part to the patient, [`Scene::min_distance`]
+/// measures it exactly (the dampers' influence distance is 20 mm).
+const REFINE_BELOW: f64 = 0.03;
+
 /// [`Scene::min_distance`]: the nearest thing per part with witness points.
 struct Nearest<'s> {
     scene: &'s Scene,
@@ -377,24 +381,23 @@ impl Nearest<'_> {
             *slot = pd;
         }
     }
+}
 
-    /// A field minimum `v` at axis parameter `t` with outward unit normal `n` there.
-    fn consider_field(
-        &mut self,
-        part: PartId,
-        c: &Capsule,
-        other: Other,
-        v: f64,
-        p: Vector3,
-        n: Vector3,
-    ) {
-        self.consider(PartDistance {
-            part,
-            other,
-            distance: v - c.radius,
-            on_part: arr(&(p - n * c.radius)),
-            on_other: arr(&(p - n * v)),
-        });
+/// The pair at a field minimum `v` at axis point `p` with outward unit normal `n` there.
+fn field_pair(
+    part: PartId,
+    c: &Capsule,
+    other: Other,
+    v: f64,
+    p: Vector3,
+    n: Vector3,
+) -> PartDistance {
+    PartDistance {
+        part,
+        other,
+        distance: v - c.radius,
+        on_part: arr(&(p - n * c.radius)),
+        on_other: arr(&(p - n * v)),
     }
 }
 
@@ -433,7 +436,7 @@ impl Visitor for Nearest<'_> {
         if v - c.radius < self.best(part) {
             let p = c.at(t);
             let n = num_gradient(sdf, &p, 1e-5);
-            self.consider_field(part, c, Other::Obstacle(obstacle), v, p, n);
+            self.consider(field_pair(part, c, Other::Obstacle(obstacle), v, p, n));
         }
         ControlFlow::Continue(())
     }
@@ -441,44 +444,79 @@ impl Visitor for Nearest<'_> {
     fn patient(&mut self, part: PartId, c: &Capsule, g: &PatientGroup) -> ControlFlow<()> {
         if self.exact {
             for &s in &g.ids {
-                let (d, p1, p2) = self.scene.exact_capsule_structure(c, s, 1.0);
-                self.consider(PartDistance {
-                    part,
-                    other: structure(s),
-                    distance: d,
-                    on_part: arr(&p1),
-                    on_other: arr(&p2),
-                });
+                let pd = self.exact_pair(part, c, s, 1.0);
+                self.consider(pd);
             }
             return ControlFlow::Continue(());
         }
         let grid = &g.grid;
         let f = |p: &Vector3| grid.estimate(p);
+        // The estimate may be above the clearance by up to a quarter step (more at a
+        // thin structure's edge): search a step beyond the best so far.
+        let slack = grid.step();
         let (v, t) = seg_min(
             &f,
             3f64.sqrt(),
             c,
             0.25 * grid.step(),
-            self.best(part) + c.radius,
+            self.best(part) + c.radius + slack,
         );
-        if v - c.radius < self.best(part) {
-            let p = c.at(t);
-            // Which structure of the group: the one whose bounding box is nearest.
-            let s = if g.ids.len() == 1 {
-                g.ids[0]
-            } else {
-                *g.ids
+        let estimate = v - c.radius;
+        // Near the patient the clearance is measured exactly (as `collisions` measures
+        // it), when it is within a step of the estimate.
+        let exact = (estimate < REFINE_BELOW && estimate < self.best(part) + slack)
+            .then(|| {
+                g.ids
                     .iter()
-                    .min_by(|&&a, &&b| {
-                        self.scene
-                            .box_dist(a, &p)
-                            .total_cmp(&self.scene.box_dist(b, &p))
-                    })
-                    .unwrap_or(&g.ids[0])
-            };
-            self.consider_field(part, c, structure(s), v, p, grid.gradient(&p));
+                    .map(|&s| self.exact_pair(part, c, s, estimate + slack))
+                    .min_by(|a, b| a.distance.total_cmp(&b.distance))
+            })
+            .flatten()
+            .filter(|pd| pd.distance.is_finite());
+        if let Some(pd) = exact
+            && pd.distance >= 0.0
+        {
+            self.consider(pd);
+            return ControlFlow::Continue(());
         }
+        let p = c.at(t);
+        // Which structure of the group: the one whose bounding box is nearest.
+        let s = if g.ids.len() == 1 {
+            g.ids[0]
+        } else {
+            *g.ids
+                .iter()
+                .min_by(|&&a, &&b| {
+                    self.scene
+                        .box_dist(a, &p)
+                        .total_cmp(&self.scene.box_dist(b, &p))
+                })
+                .unwrap_or(&g.ids[0])
+        };
+        let n = grid.gradient(&p);
+        let mut pd = field_pair(part, c, structure(s), v, p, n);
+        if let Some(e) = exact {
+            // Penetrating: the field's witness direction, the smaller of the two depths.
+            pd.other = e.other;
+            pd.distance = pd.distance.min(e.distance);
+        }
+        self.consider(pd);
         ControlFlow::Continue(())
+    }
+}
+
+impl Nearest<'_> {
+    /// The exact clearance of `part` to structure `s` with witness points (infinite
+    /// beyond `max_dist`, m).
+    fn exact_pair(&self, part: PartId, c: &Capsule, s: usize, max_dist: f64) -> PartDistance {
+        let (d, p1, p2) = self.scene.exact_capsule_structure(c, s, max_dist);
+        PartDistance {
+            part,
+            other: structure(s),
+            distance: d,
+            on_part: arr(&p1),
+            on_other: arr(&p2),
+        }
     }
 }
 
@@ -634,9 +672,13 @@ impl Scene {
         v.sink
     }
 
-    /// Minimum distance per part with witness points (for velocity scaling), from the
-    /// distance fields (patient: within about the grid's trilinear error, see
-    /// [`crate::SdfGrid::estimate`]; bore, table and self: exact to 0.1 mm).
+    /// Minimum distance per part with witness points (for velocity scaling): the patient
+    /// from its distance field, measured exactly ([`Scene::exact_capsule_structure`],
+    /// what [`Scene::collisions`] measures) where the field puts a part within 30 mm
+    /// and the exact clearance is within a grid step of it (a penetrating part keeps
+    /// the field's witness direction with the deeper of the two values); farther, the
+    /// grid's estimate ([`crate::SdfGrid::estimate`]). Bore, table and self: exact to
+    /// 0.1 mm.
     pub fn min_distance(&self, q: &JointVector) -> MinDistances {
         self.nearest(q, false)
     }

@@ -19,9 +19,9 @@ fn default_scene() -> &'static Scene {
 /// same vertices; the inside test is parry's, in f32).
 const EXACT_TOL: f64 = 1e-6;
 
-/// Tolerance (m) of the near pairs' distances (the distance field's trilinear estimate)
-/// against the exact clearance, for a clear capsule within 30 mm: a quarter of the
-/// default 5 mm step (docs/COLLISION.md).
+/// Tolerance (m) of the distance field's trilinear estimate (what `min_distance` gives
+/// beyond 30 mm of the patient) against the exact clearance: a quarter of the default
+/// 5 mm step.
 const FIELD_TOL: f64 = 1.25e-3;
 
 /// Distance between a segment and a triangle by every feature pair (no hierarchy).
@@ -83,8 +83,8 @@ fn oracle(s: &Scene, c: &Capsule, k: usize, reach: f64) -> Option<f64> {
 
 /// Asserts at `q` that the exact clearances are the exhaustive ones, that `collisions`
 /// at `margin` lists a (part, structure) pair exactly when its clearance is below the
-/// margin, and that the near pairs' distances to the patient are the exact ones within
-/// [`FIELD_TOL`]. Returns how many clear (part, structure) pairs within 30 mm it compared.
+/// margin, and that the near pairs' distances to the patient are the exact ones (within
+/// the distance field's exact band; below them beyond it). Returns how many clear (part, structure) pairs within 30 mm it compared.
 fn assert_agree(s: &Scene, q: &JointVector, margin: f64) -> usize {
     let reach = 0.03;
     let (caps, _) = s.place(q);
@@ -105,6 +105,7 @@ fn assert_agree(s: &Scene, q: &JointVector, margin: f64) -> usize {
                         listed,
                         "{part:?} starts inside {k} at {q:?} but is not listed"
                     );
+                    nearest = f64::NEG_INFINITY;
                 }
                 continue;
             };
@@ -123,21 +124,32 @@ fn assert_agree(s: &Scene, q: &JointVector, margin: f64) -> usize {
                 );
             }
             nearest = nearest.min(truth);
+            if truth < 0.0 {
+                nearest = f64::NEG_INFINITY;
+            }
         }
         // The near pair of this part and its patient group (the field's estimate).
         let pair = near
             .as_slice()
             .iter()
             .find(|p| p.part == part && matches!(p.other, Other::Obstacle(Obstacle::Structure(_))));
-        if nearest >= 0.0 && nearest < reach - FIELD_TOL {
+        if nearest < 0.0 {
+            // Penetrating: the near pair says so too.
+            let pair = pair.unwrap_or_else(|| panic!("{part:?} penetrates, no near pair at {q:?}"));
+            assert!(
+                pair.distance < 0.0,
+                "{part:?} penetrates, near pair {pair:?} at {q:?}"
+            );
+        } else if nearest < reach - FIELD_TOL {
             compared += 1;
             let pair = pair.unwrap_or_else(|| {
                 panic!("{part:?} is {nearest} m from the patient, no near pair at {q:?}")
             });
-            // Within the field's exact band (nodes exact out to `sdf.exact_band` from
-            // the body, half of it but at most 20 mm for the needle's structures, less
-            // two steps for the interpolation) the estimate is the exact clearance;
-            // beyond it the nodes hold lower bounds and so does it.
+            // Within 30 mm the near pair is the exact clearance, unless the field's
+            // estimate is more than a step below it: beyond its exact band (nodes exact
+            // out to `sdf.exact_band` from the body, half of it but at most 20 mm for
+            // the needle's structures, less two steps for the interpolation) the nodes
+            // hold lower bounds, and so may the near pair.
             let sdf = &s.config().sdf;
             let band = if part.may_enter_skin() {
                 (0.5 * sdf.exact_band).min(0.02)
@@ -146,13 +158,13 @@ fn assert_agree(s: &Scene, q: &JointVector, margin: f64) -> usize {
             };
             if nearest + c.radius < band - 2.0 * sdf.step {
                 assert!(
-                    (pair.distance - nearest).abs() < FIELD_TOL,
+                    (pair.distance - nearest).abs() < EXACT_TOL,
                     "{part:?}: near pair {} m, exact {nearest} m at {q:?}",
                     pair.distance
                 );
             } else {
                 assert!(
-                    pair.distance < nearest + FIELD_TOL,
+                    pair.distance < nearest + EXACT_TOL,
                     "{part:?}: near pair {} m beyond exact {nearest} m at {q:?}",
                     pair.distance
                 );
@@ -185,7 +197,7 @@ fn the_endoscope_along_the_skin_is_clear_for_the_margin_check_too() {
     assert!(!listed(0.0025) && !listed(0.004));
     assert!(listed(0.0042));
     let md = s.min_distance(&q).parts[PartId::Endoscope.index()];
-    assert!((md.distance - truth).abs() < FIELD_TOL, "{md:?}");
+    assert!((md.distance - truth).abs() < EXACT_TOL, "{md:?}");
     assert!(assert_agree(s, &q, 0.0025) > 0);
 }
 
