@@ -324,6 +324,14 @@ impl Scene {
         s: usize,
         max_dist: f64,
     ) -> (f64, Vector3, Vector3) {
+        // The axis's box farther than the reach from the structure's box: the axis is
+        // outside it and farther than `max_dist` from it.
+        let (lo, hi) = &self.boxes[s];
+        let reach = max_dist + c.radius;
+        if (0..3).any(|k| c.a[k].min(c.b[k]) - reach > hi[k] || c.a[k].max(c.b[k]) + reach < lo[k])
+        {
+            return (f64::INFINITY, c.a, c.a);
+        }
         let m = &self.parry[s];
         let id = parry3d::math::Pose::IDENTITY;
         let pa = to_parry(&c.a);

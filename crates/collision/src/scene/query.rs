@@ -349,8 +349,8 @@ impl<S: Sink> Visitor for Hits<'_, S> {
 }
 
 /// Below this estimated clearance (m) of a part to the patient, [`Scene::min_distance`]
-/// measures it exactly (the dampers' influence distance is 20 mm).
-const REFINE_BELOW: f64 = 0.03;
+/// measures it exactly (the margins and safety distances are a few millimetres).
+const REFINE_BELOW: f64 = 0.01;
 
 /// [`Scene::min_distance`]: the nearest thing per part with witness points.
 struct Nearest<'s> {
@@ -674,7 +674,7 @@ impl Scene {
 
     /// Minimum distance per part with witness points (for velocity scaling): the patient
     /// from its distance field, measured exactly ([`Scene::exact_capsule_structure`],
-    /// what [`Scene::collisions`] measures) where the field puts a part within 30 mm
+    /// what [`Scene::collisions`] measures) where the field puts a part within 10 mm
     /// and the exact clearance is within a grid step of it (a penetrating part keeps
     /// the field's witness direction with the deeper of the two values); farther, the
     /// grid's estimate ([`crate::SdfGrid::estimate`]). Bore, table and self: exact to

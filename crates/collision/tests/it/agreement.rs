@@ -19,8 +19,12 @@ fn default_scene() -> &'static Scene {
 /// same vertices; the inside test is parry's, in f32).
 const EXACT_TOL: f64 = 1e-6;
 
+/// Below this clearance (m) to the patient `min_distance` (so the near pairs) measures
+/// exactly.
+const EXACT_BELOW: f64 = 0.01;
+
 /// Tolerance (m) of the distance field's trilinear estimate (what `min_distance` gives
-/// beyond 30 mm of the patient) against the exact clearance: a quarter of the default
+/// beyond 10 mm of the patient) against the exact clearance: a quarter of the default
 /// 5 mm step.
 const FIELD_TOL: f64 = 1.25e-3;
 
@@ -84,7 +88,7 @@ fn oracle(s: &Scene, c: &Capsule, k: usize, reach: f64) -> Option<f64> {
 /// Asserts at `q` that the exact clearances are the exhaustive ones, that `collisions`
 /// at `margin` lists a (part, structure) pair exactly when its clearance is below the
 /// margin, and that the near pairs' distances to the patient are the exact ones (within
-/// the distance field's exact band; below them beyond it). Returns how many clear (part, structure) pairs within 30 mm it compared.
+/// 10 mm; farther within the field's tolerance, or below them beyond its exact band). Returns how many clear parts within 30 mm of the patient it compared.
 fn assert_agree(s: &Scene, q: &JointVector, margin: f64) -> usize {
     let reach = 0.03;
     let (caps, _) = s.place(q);
@@ -145,26 +149,32 @@ fn assert_agree(s: &Scene, q: &JointVector, margin: f64) -> usize {
             let pair = pair.unwrap_or_else(|| {
                 panic!("{part:?} is {nearest} m from the patient, no near pair at {q:?}")
             });
-            // Within 30 mm the near pair is the exact clearance, unless the field's
-            // estimate is more than a step below it: beyond its exact band (nodes exact
-            // out to `sdf.exact_band` from the body, half of it but at most 20 mm for
-            // the needle's structures, less two steps for the interpolation) the nodes
-            // hold lower bounds, and so may the near pair.
+            // Within 10 mm the near pair is the exact clearance; farther, the field's
+            // estimate, within a quarter step inside its exact band (nodes exact out to
+            // `sdf.exact_band` from the body, half of it but at most 20 mm for the
+            // needle's structures, less two steps for the interpolation), and below the
+            // clearance beyond it (the nodes hold lower bounds there).
             let sdf = &s.config().sdf;
             let band = if part.may_enter_skin() {
                 (0.5 * sdf.exact_band).min(0.02)
             } else {
                 sdf.exact_band
             };
-            if nearest + c.radius < band - 2.0 * sdf.step {
+            if nearest < EXACT_BELOW - FIELD_TOL {
                 assert!(
                     (pair.distance - nearest).abs() < EXACT_TOL,
                     "{part:?}: near pair {} m, exact {nearest} m at {q:?}",
                     pair.distance
                 );
+            } else if nearest + c.radius < band - 2.0 * sdf.step {
+                assert!(
+                    (pair.distance - nearest).abs() < FIELD_TOL,
+                    "{part:?}: near pair {} m, exact {nearest} m at {q:?}",
+                    pair.distance
+                );
             } else {
                 assert!(
-                    pair.distance < nearest + EXACT_TOL,
+                    pair.distance < nearest + FIELD_TOL,
                     "{part:?}: near pair {} m beyond exact {nearest} m at {q:?}",
                     pair.distance
                 );
