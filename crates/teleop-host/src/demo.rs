@@ -211,6 +211,8 @@ pub struct Pilot {
     plan: BiopsyPlan,
     q_start: JointVector,
     goal6: Pose,
+    /// The plan's pre-insertion tip pose (the needle line's goal).
+    goal_tip: Pose,
     scale: [Real; 6],
     deadzone: Real,
     phase: Phase,
@@ -252,6 +254,7 @@ impl Pilot {
         }
         Ok(Self {
             goal6: fk_frame6(&model, &plan.q_pre),
+            goal_tip: fk_tip(&model, &plan.q_pre),
             model,
             base: *scene.base_pose(),
             plan,
@@ -287,7 +290,7 @@ impl Pilot {
             let er = rotation_vector((self.goal6.rotation * f6.rotation.inverse()).matrix());
             return (ep, ep, er);
         }
-        needle_line_error(&self.model, q, &self.plan.q_pre)
+        needle_line_error(&self.model, q, &self.goal_tip)
     }
 
     /// The plan.
@@ -330,18 +333,17 @@ impl Pilot {
     }
 }
 
-/// The needle line's alignment errors at `q` toward `goal` (base frame): the tip's
+/// The needle line's alignment errors at `q` toward the tip pose `goal` (base frame): the tip's
 /// position error, the linear velocity at frame 6's origin of the twist that moves the
 /// tip by that error while turning by the rotation (per unit gain), and the shortest
 /// rotation taking the needle's axis onto the goal's (no roll about the needle).
 pub fn needle_line_error(
     model: &RobotModel,
     q: &JointVector,
-    goal: &JointVector,
+    goal: &Pose,
 ) -> (Vector3, Vector3, Vector3) {
     let f6 = fk_frame6(model, q);
     let tip = fk_tip(model, q);
-    let goal = fk_tip(model, goal);
     let a: Vector3 = tip.rotation.matrix().column(2).into_owned();
     let b: Vector3 = goal.rotation.matrix().column(2).into_owned();
     let n = a.cross(&b);
@@ -484,12 +486,13 @@ mod tests {
     fn needle_line_error_ignores_the_roll_and_moves_the_tip() {
         let model = RobotModel::default();
         let goal = JointVector::from_column_slice(&[-0.11, -0.08, -0.08, -0.13, 0.74, 0.8, 0.0]);
-        let (ep, v6, er) = needle_line_error(&model, &goal, &goal);
+        let goal_tip = fk_tip(&model, &goal);
+        let (ep, v6, er) = needle_line_error(&model, &goal, &goal_tip);
         assert!(ep.norm() < 1e-15 && v6.norm() < 1e-15 && er.norm() < 1e-15);
         for k in 0..20 {
             let d = JointVector::from_fn(|i, _| 0.05 * ((k * 7 + i * 3) as Real).sin());
             let q = model.clamp(&(goal + d));
-            let (ep, v6, er) = needle_line_error(&model, &q, &goal);
+            let (ep, v6, er) = needle_line_error(&model, &q, &goal_tip);
             let tip = fk_tip(&model, &q);
             let f6 = fk_frame6(&model, &q);
             let a: Vector3 = tip.rotation.matrix().column(2).into_owned();
@@ -532,7 +535,7 @@ mod tests {
         for i in 0..6 {
             q[i] += 1e-4 * null[i];
         }
-        let (ep, _, er) = needle_line_error(&model, &q, &goal);
+        let (ep, _, er) = needle_line_error(&model, &q, &goal_tip);
         assert!(
             ep.norm() < 1e-7 && er.norm() < 1e-7,
             "ep {} er {}",
