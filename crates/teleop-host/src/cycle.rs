@@ -365,6 +365,11 @@ impl HostCycle {
         self.last_status
     }
 
+    /// Candidates the collision gate refused in the loop's steps so far.
+    pub fn gate_refusals(&self) -> u64 {
+        self.teleop.gate_refusals()
+    }
+
     /// What the cycles measured so far.
     pub fn summary(&self) -> &CycleSummary {
         &self.summary

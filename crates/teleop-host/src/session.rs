@@ -93,6 +93,8 @@ pub struct SessionReport {
     pub board_fault: Option<FaultCode>,
     /// Cycle records and notes the recorder thread did not get (its queue was full).
     pub dropped_records: u64,
+    /// Steps of the loop whose configuration the collision gate refused.
+    pub gate_refusals: u64,
 }
 
 fn percentile(v: &[f64], p: f64) -> Option<f64> {
@@ -233,6 +235,7 @@ pub fn run(
     report.faults = summary.faults.clone();
     report.latencies = summary.latencies.clone();
     report.max_divergence = summary.max_divergence;
+    report.gate_refusals = host.gate_refusals();
     report.q_cmd = host.q_cmd();
     report.q_meas = host.q_meas();
     report.board_state = host.last_status().map(|s| s.state);

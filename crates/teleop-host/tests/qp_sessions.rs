@@ -230,6 +230,11 @@ fn the_qp_is_no_worse_on_safety_and_better_on_progress_than_dls() {
         );
         assert!(q.refusals <= d.refusals, "{}: {q:?} vs {d:?}", s.name);
         assert!(q.min_clearance >= 0.002, "{}: {q:?}", s.name);
+        if s.twist == [0.0; 6] {
+            // A pure insertion moves q7 alone: the tip stays on the needle's line even
+            // where a damper slows it.
+            assert!(q.tracking_error < 1e-9, "{}: {q:?}", s.name);
+        }
         dls_progress += d.progress;
         qp_progress += q.progress;
     }

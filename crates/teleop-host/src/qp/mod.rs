@@ -306,6 +306,12 @@ impl QpStep {
         if p.task == QpTask::Needle {
             u_lin += axis * req.u7;
         }
+        // A pure insertion (insertion keys, no twist) moves q7 alone, as the paper's
+        // keyboard does: the arm holds, so the needle line stays where the operator
+        // aligned it. Left to the cost, a damper that slows the insertion (the needle near
+        // a rib) is traded against a small motion of the arm off the line for more scale,
+        // which no later cycle corrects (the target is re-seeded between key presses).
+        let arm_held = req.u7 != 0.0 && req.v == Vector3::zeros() && req.w == Vector3::zeros();
         let target = *self.target.get_or_insert(task_pose);
         let c_lin = (target.translation.vector - pt) / dt;
         let c_ang = rotation_vector(&(target.rotation * task_pose.rotation.inverse())) / dt;
@@ -443,7 +449,7 @@ impl QpStep {
             ..QpSolves::default()
         };
         for relaxed in [false, true] {
-            self.bounds(model, q, req.u7, dt, !relaxed);
+            self.bounds(model, q, req.u7, dt, !relaxed, arm_held);
             if relaxed {
                 for (k, e) in escape.iter().enumerate() {
                     if *e {
@@ -484,7 +490,13 @@ impl QpStep {
         self.levels[if level == QpLevel::Full { 0 } else { 1 }] += 1;
         self.last.level = level;
         let d = &self.data;
-        let mut qd = JointVector::from_fn(|i, _| z[i].clamp(d.lo[i], d.hi[i]));
+        let mut qd = JointVector::from_fn(|i, _| {
+            if arm_held && i < 6 {
+                0.0
+            } else {
+                z[i].clamp(d.lo[i], d.hi[i])
+            }
+        });
         qd[6] = qd[6].clamp(req.u7.min(0.0), req.u7.max(0.0));
         let s = z[7].clamp(0.0, 1.0);
         let q_new = model.clamp(&(q + qd * dt));
@@ -538,8 +550,16 @@ impl QpStep {
 
     /// Writes the variable bounds: joint limits as velocity bounds, speed limits and (when
     /// `accel`) the acceleration limits around the previous velocity; q7 between 0 and
-    /// the requested insertion speed; the scale in [0, 1].
-    fn bounds(&mut self, model: &RobotModel, q: &JointVector, u7: Real, dt: Real, accel: bool) {
+    /// the requested insertion speed; q1..q6 at zero when `arm_held`; the scale in [0, 1].
+    fn bounds(
+        &mut self,
+        model: &RobotModel,
+        q: &JointVector,
+        u7: Real,
+        dt: Real,
+        accel: bool,
+        arm_held: bool,
+    ) {
         let p = &self.params;
         let d = &mut self.data;
         for i in 0..7 {
@@ -563,6 +583,9 @@ impl QpStep {
                     lo = lo.max(alo);
                     hi = hi.min(ahi);
                 }
+            }
+            if arm_held && i < 6 {
+                (lo, hi) = (0.0, 0.0);
             }
             // An interior-point method needs an interior: a box narrower than
             // `MIN_BOX` (a joint at a limit, q7 without a key step) is widened to it; the
