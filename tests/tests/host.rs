@@ -8,8 +8,9 @@ use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, OnceLock};
 use teleop_host::app;
 use teleop_host::config::Config;
-use teleop_host::demo::{PlanOptions, RUL_TARGET, plan_biopsy};
+use teleop_host::demo::{Phase, PlanOptions, RUL_TARGET, plan_biopsy};
 use teleop_host::gate::SceneGate;
+use teleop_host::qp::Solver;
 use teleop_host::teleop::{CycleInput, Gate, MotionStatus, Teleop, TeleopParams};
 
 fn scene() -> Arc<Scene> {
@@ -59,6 +60,40 @@ fn scripted_biopsy_reaches_the_target_and_replays() {
         r.max_difference
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The scripted biopsy with the QP step (`motion.solver = "qp"`, the needle task): the
+/// operator aligns the needle line, inserts with the keys and finishes; the tip ends within
+/// 0.5 mm of the target at the planned depth (the arm holds while only q7 moves), no
+/// commanded configuration comes below the margin, the gate refuses no step, and the
+/// board ends disarmed without a fault.
+#[test]
+fn scripted_biopsy_with_the_qp_step_reaches_the_target() {
+    let mut cfg = Config::default();
+    cfg.motion.solver = Solver::Qp;
+    let o = app::run_demo(&cfg, None, false, Arc::new(AtomicBool::new(false))).expect("demo");
+    assert!(
+        o.pilot.phases.iter().any(|(p, _)| *p == Phase::Done),
+        "{:?}",
+        o.pilot.phases
+    );
+    let err = o
+        .pilot
+        .tip_error
+        .expect("the operator reached the dwell phase");
+    assert!(err < 0.5e-3, "tip error {err} m");
+    let depth = o.pilot.depth.expect("needle in the patient");
+    assert!(
+        (depth - o.plan.depth).abs() < 0.5e-3,
+        "depth {depth} vs planned {}",
+        o.plan.depth
+    );
+    let (clearance, pair) = o.session.min_clearance.clone().expect("the loop commanded");
+    assert!(clearance >= 0.002 - 1e-9, "clearance {clearance} ({pair})");
+    assert_eq!(o.session.gate_refusals, 0);
+    assert_eq!(o.session.board_state, Some(protocol::State::Disabled));
+    assert_eq!(o.session.board_fault, Some(protocol::FaultCode::None));
+    assert!(o.session.faults.is_empty(), "{:?}", o.session.faults);
 }
 
 fn start_near_bore() -> JointVector {
