@@ -19,22 +19,15 @@ fn scene() -> Arc<Scene> {
         .clone()
 }
 
-/// The scripted biopsy through the real daemon reaches the target within 0.5 mm
-/// (measured encoders), never comes closer than the margin, ends disarmed without a
-/// fault, and its recording replays to the same commanded joints.
-#[test]
-fn scripted_biopsy_reaches_the_target_and_replays() {
-    let dir = std::env::temp_dir().join(format!("ctbot-host-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
-    let path = dir.join("demo.mcap");
-    let cfg = Config::default();
-    let o = app::run_demo(
-        &cfg,
-        Some(path.clone()),
-        false,
-        Arc::new(AtomicBool::new(false)),
-    )
-    .expect("demo");
+/// The demo's operator finished, the tip (measured encoders) ends within 0.5 mm of the
+/// target at the planned depth, no commanded configuration came below the 2 mm margin, and
+/// the board ends disarmed without a fault.
+fn assert_reached(o: &app::DemoOutcome) {
+    assert!(
+        o.pilot.phases.iter().any(|(p, _)| *p == Phase::Done),
+        "{:?}",
+        o.pilot.phases
+    );
     let err = o
         .pilot
         .tip_error
@@ -51,6 +44,25 @@ fn scripted_biopsy_reaches_the_target_and_replays() {
     assert_eq!(o.session.board_state, Some(protocol::State::Disabled));
     assert_eq!(o.session.board_fault, Some(protocol::FaultCode::None));
     assert!(o.session.faults.is_empty(), "{:?}", o.session.faults);
+}
+
+/// The scripted biopsy through the real daemon reaches the target within 0.5 mm
+/// (measured encoders), never comes closer than the margin, ends disarmed without a
+/// fault, and its recording replays to the same commanded joints.
+#[test]
+fn scripted_biopsy_reaches_the_target_and_replays() {
+    let dir = std::env::temp_dir().join(format!("ctbot-host-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("demo.mcap");
+    let cfg = Config::default();
+    let o = app::run_demo(
+        &cfg,
+        Some(path.clone()),
+        false,
+        Arc::new(AtomicBool::new(false)),
+    )
+    .expect("demo");
+    assert_reached(&o);
     assert!(!o.session.latencies.is_empty());
     let r = app::replay(&cfg, &path).expect("replay");
     assert!(r.cycles > 1000);
@@ -72,28 +84,8 @@ fn scripted_biopsy_with_the_qp_step_reaches_the_target() {
     let mut cfg = Config::default();
     cfg.motion.solver = Solver::Qp;
     let o = app::run_demo(&cfg, None, false, Arc::new(AtomicBool::new(false))).expect("demo");
-    assert!(
-        o.pilot.phases.iter().any(|(p, _)| *p == Phase::Done),
-        "{:?}",
-        o.pilot.phases
-    );
-    let err = o
-        .pilot
-        .tip_error
-        .expect("the operator reached the dwell phase");
-    assert!(err < 0.5e-3, "tip error {err} m");
-    let depth = o.pilot.depth.expect("needle in the patient");
-    assert!(
-        (depth - o.plan.depth).abs() < 0.5e-3,
-        "depth {depth} vs planned {}",
-        o.plan.depth
-    );
-    let (clearance, pair) = o.session.min_clearance.clone().expect("the loop commanded");
-    assert!(clearance >= 0.002 - 1e-9, "clearance {clearance} ({pair})");
+    assert_reached(&o);
     assert_eq!(o.session.gate_refusals, 0);
-    assert_eq!(o.session.board_state, Some(protocol::State::Disabled));
-    assert_eq!(o.session.board_fault, Some(protocol::FaultCode::None));
-    assert!(o.session.faults.is_empty(), "{:?}", o.session.faults);
 }
 
 fn start_near_bore() -> JointVector {
