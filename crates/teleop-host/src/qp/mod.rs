@@ -7,6 +7,7 @@
 //!             0 <= s <= 1                 (the task is scaled down, never reversed)
 //!             n_k' J_k qdot >= -xi (d_k - d_s) / (d_i - d_s)   for every pair with d_k < d_i
 //!             lateral tip velocity = 0, angular velocity = 0    while the tip is inside
+//!             qdot_1 .. qdot_6 = 0                              in a pure insertion
 //! ```
 //!
 //! - `T` is the task Jacobian: frame 6 (6-D, the paper's task) or the needle (tip position
