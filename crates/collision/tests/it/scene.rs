@@ -325,7 +325,7 @@ proptest! {
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(32))]
     /// The three queries of the one walk over the obstacles agree: the first hit is the
-    /// first of all hits, every hit lies below the margin and no nearer than its part's
+    /// first of all hits, every hit lies at or below the margin and no nearer than its part's
     /// nearest thing, and the exact minimum distance is below the margin exactly when
     /// something is hit (outside the searches' tolerance around the margin).
     #[test]
@@ -342,7 +342,9 @@ proptest! {
         prop_assert_eq!(first.is_err(), !all.is_empty());
         prop_assert_eq!(first.err().map(|c| c.pair()), all.first().map(|c| c.pair()));
         for c in &all {
-            prop_assert!(c.distance < margin, "{:?}", c);
+            // A span the search could not decide at its finest length counts as touching
+            // at the margin (reported at the margin itself).
+            prop_assert!(c.distance <= margin, "{:?}", c);
             let near = md.parts[c.part.index()].distance;
             prop_assert!(near <= c.distance + 1e-3 + 0.02 * c.distance.abs(), "{:?} vs {}", c, near);
         }
