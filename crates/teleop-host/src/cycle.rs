@@ -61,6 +61,24 @@ pub struct View {
     pub board: Option<Status>,
 }
 
+impl View {
+    /// The view of a loop at rest at `q` (commanded and measured there, idle, not in the
+    /// tissue, no board status yet): what a driver sees before anything moved, e.g. to
+    /// try a driver outside a session.
+    pub fn at_rest(t: f64, q: JointVector, armed: bool, gamma: f64) -> Self {
+        View {
+            t,
+            q_cmd: q,
+            q_meas: Some(q),
+            armed,
+            status: MotionStatus::Idle,
+            depth: None,
+            gamma,
+            board: None,
+        }
+    }
+}
+
 /// Something that produces input for the loop: a device or a scripted operator.
 pub trait Driver {
     /// The reading of this cycle, pushing any events.

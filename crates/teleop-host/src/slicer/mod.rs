@@ -379,7 +379,6 @@ impl Driver for SlicerDriver<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::teleop::MotionStatus;
     use collision::PatientConfig;
     use collision::scene::{Scene, SceneConfig};
     use std::io::{Read, Write};
@@ -416,16 +415,7 @@ mod tests {
     }
 
     fn view(t: f64) -> View {
-        View {
-            t,
-            q_cmd: JointVector::zeros(),
-            q_meas: Some(JointVector::zeros()),
-            armed: true,
-            status: MotionStatus::Idle,
-            depth: None,
-            gamma: 0.5,
-            board: None,
-        }
+        View::at_rest(t, JointVector::zeros(), true, 0.5)
     }
 
     #[test]

@@ -472,19 +472,9 @@ impl Workflow {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::teleop::MotionStatus;
 
     fn view(t: f64, armed: bool) -> View {
-        View {
-            t,
-            q_cmd: JointVector::zeros(),
-            q_meas: Some(JointVector::zeros()),
-            armed,
-            status: MotionStatus::Idle,
-            depth: None,
-            gamma: 0.5,
-            board: None,
-        }
+        View::at_rest(t, JointVector::zeros(), armed, 0.5)
     }
 
     fn cmd(id: &str, text: &str) -> Message {

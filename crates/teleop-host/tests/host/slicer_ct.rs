@@ -15,7 +15,6 @@ use std::time::{Duration, Instant};
 use teleop_host::config::parse_config;
 use teleop_host::cycle::{Driver, MultiDriver, View};
 use teleop_host::slicer::{Phase, SlicerDriver, SlicerOptions, Targeted};
-use teleop_host::teleop::MotionStatus;
 
 /// The lung target between ribs 8 and 9 (LPS mm, the phantom's frame).
 const TARGET: [f64; 3] = [-85.0, -30.0, 570.0];
@@ -63,16 +62,7 @@ fn ct_config(scan: &Path, organ: Option<&Path>) -> teleop_host::config::Config {
 }
 
 fn view(t: f64) -> View {
-    View {
-        t,
-        q_cmd: JointVector::zeros(),
-        q_meas: Some(JointVector::zeros()),
-        armed: true,
-        status: MotionStatus::Idle,
-        depth: None,
-        gamma: 0.5,
-        board: None,
-    }
+    View::at_rest(t, JointVector::zeros(), true, 0.5)
 }
 
 /// Slicer's side: sends messages and collects what comes back.
