@@ -8,6 +8,7 @@
 //! - [`phantom`]: the MIRD-5 adult phantom generated as closed meshes.
 //! - [`mesh`]: loading and validating PLY/STL/OBJ meshes with repair reports.
 //! - [`sdf`]: the conservative signed distance fields that make the checks fast.
+//! - [`side`]: voxel side labels that answer most inside tests without a mesh search.
 //! - [`workspace`]: the collision-free workspace analysis (experiment 1 of the paper);
 //!   [`report`] presents it (colours, cones, output files) with the images drawn by
 //!   [`render`].
@@ -23,6 +24,7 @@ pub mod report;
 pub mod robot;
 pub mod scene;
 pub mod sdf;
+pub mod side;
 pub mod workspace;
 
 pub use mesh::{MeshError, MeshLoadOptions, MeshUnits, RepairReport, TriMesh, load_mesh};

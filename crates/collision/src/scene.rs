@@ -49,6 +49,7 @@ use crate::mesh::{MeshError, RepairReport, load_mesh};
 use crate::phantom::{Structure, StructureKind, mird_structures};
 use crate::robot::{Capsule, GeometryError, N_PARTS, PartId, RobotShape};
 use crate::sdf::SdfGrid;
+use crate::side::{Side, SideGrid};
 use kinematics::JointVector;
 use parry3d::query::PointQuery;
 
@@ -81,6 +82,8 @@ pub struct Scene {
     base: Pose,
     structures: Vec<Structure>,
     parry: Vec<parry3d::shape::TriMesh>,
+    /// Per structure: the voxel sides behind [`Scene::contains`].
+    sides: Vec<SideGrid>,
     body: Option<PatientGroup>,
     needle: Option<PatientGroup>,
     pairs: Vec<(PartId, PartId)>,
@@ -167,6 +170,18 @@ impl Scene {
             debug_assert!(m.indices() == s.mesh.triangles.as_slice());
             parry.push(m);
         }
+        let sides: Vec<SideGrid> = {
+            use rayon::prelude::*;
+            structures
+                .par_iter()
+                .zip(&parry)
+                .map(|(s, m)| {
+                    SideGrid::build(&s.mesh, |p| {
+                        m.contains_point(&parry3d::math::Pose::IDENTITY, to_parry(p))
+                    })
+                })
+                .collect()
+        };
         let has_skin = structures
             .iter()
             .any(|s| matches!(s.kind, StructureKind::Skin));
@@ -204,6 +219,7 @@ impl Scene {
             robot,
             base,
             parry,
+            sides,
             body,
             needle,
             pairs: PartId::self_collision_pairs(),
@@ -334,10 +350,8 @@ impl Scene {
         }
         let m = &self.parry[s];
         let id = parry3d::math::Pose::IDENTITY;
-        let pa = to_parry(&c.a);
-        let proj = m.project_point(&id, pa, true);
-        if proj.is_inside {
-            let q = m.project_point(&id, pa, false);
+        if self.contains(s, &c.a) {
+            let q = m.project_point(&id, to_parry(&c.a), false);
             let depth = (from_parry(q.point) - c.a).norm();
             return (-depth - c.radius, c.a, from_parry(q.point));
         }
@@ -364,8 +378,19 @@ impl Scene {
         crate::math::dist_to_box(p, lo, hi)
     }
 
-    /// Whether the point is inside structure `s` (exact, pseudo-normals).
+    /// Whether the point is inside structure `s`: exact, from the voxel sides where the
+    /// surface is far, else parry's projection with pseudo-normals.
     pub fn contains(&self, s: usize, p: &Vector3) -> bool {
+        match self.sides[s].side(p) {
+            Side::Inside => true,
+            Side::Outside => false,
+            Side::Near => self.contains_exact(s, p),
+        }
+    }
+
+    /// Whether the point is inside structure `s` by parry's projection alone (the
+    /// reference [`Scene::contains`] is tested against).
+    pub fn contains_exact(&self, s: usize, p: &Vector3) -> bool {
         self.parry[s].contains_point(&parry3d::math::Pose::IDENTITY, to_parry(p))
     }
 }

@@ -79,7 +79,7 @@ fn oracle(s: &Scene, c: &Capsule, k: usize, reach: f64) -> Option<f64> {
     if box_gap(&c.a).min(box_gap(&c.b)) - (c.b - c.a).norm() > reach + c.radius {
         return None;
     }
-    if s.contains(k, &c.a) {
+    if s.contains_exact(k, &c.a) {
         return None;
     }
     Some(exhaustive_clearance(c, m))
@@ -104,7 +104,7 @@ fn assert_agree(s: &Scene, q: &JointVector, margin: f64) -> usize {
             let other = Other::Obstacle(Obstacle::Structure(k));
             let listed = hits.iter().any(|h| h.part == part && h.other == other);
             let Some(truth) = oracle(s, c, k, reach.max(margin)) else {
-                if s.contains(k, &c.a) {
+                if s.contains_exact(k, &c.a) {
                     assert!(
                         listed,
                         "{part:?} starts inside {k} at {q:?} but is not listed"

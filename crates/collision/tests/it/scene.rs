@@ -358,3 +358,49 @@ proptest! {
         prop_assert_eq!(md.nearest.pair().is_some(), md.nearest.distance.is_finite());
     }
 }
+
+/// The voxel sides answer the inside test exactly: every structure, points in and
+/// around its box (a grid of 20^3 and points within 1 mm of its vertices), the same as
+/// parry's projection; and most points far from the surface never reach it.
+#[test]
+fn the_voxel_sides_agree_with_the_exact_inside_test() {
+    use collision::side::{Side, SideGrid};
+    let s = scene();
+    for (k, st) in s.structures().iter().enumerate() {
+        let grid = SideGrid::build(&st.mesh, |p| s.contains_exact(k, p));
+        let (lo, hi) = st.mesh.bbox();
+        let pad = Vector3::repeat(0.01);
+        let (lo, span) = (lo - pad, hi - lo + pad * 2.0);
+        let mut points: Vec<Vector3> = Vec::new();
+        for i in 0..20 {
+            for j in 0..20 {
+                for l in 0..20 {
+                    let f = Vector3::new(i as f64 + 0.37, j as f64 + 0.61, l as f64 + 0.13) / 20.0;
+                    points.push(lo + span.component_mul(&f));
+                }
+            }
+        }
+        for (n, v) in st.mesh.vertices.iter().enumerate().step_by(7) {
+            let d = Vector3::new((n % 3) as f64 - 1.0, (n % 5) as f64 - 2.0, 1.0) * 0.0003;
+            points.push(v + d);
+        }
+        let mut decided = 0;
+        for p in &points {
+            let exact = s.contains_exact(k, p);
+            assert_eq!(s.contains(k, p), exact, "{} at {p:?}", st.name);
+            match grid.side(p) {
+                Side::Inside => assert!(exact, "{} at {p:?}", st.name),
+                Side::Outside => assert!(!exact, "{} at {p:?}", st.name),
+                Side::Near => continue,
+            }
+            decided += 1;
+        }
+        // The 8 000 box points are mostly away from the surface.
+        assert!(
+            decided > 4000,
+            "{}: {decided} of {} decided",
+            st.name,
+            points.len()
+        );
+    }
+}
