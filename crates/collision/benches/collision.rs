@@ -3,6 +3,7 @@
 //!
 //! `cargo bench -p collision -- --warm-up-time 1 --measurement-time 3`
 
+use collision::math::Vector3;
 use collision::phantom::trunk_mesh;
 use collision::workspace::{self, WorkspaceConfig};
 use collision::{Scene, SceneConfig, Structure, StructureKind};
@@ -101,8 +102,50 @@ fn bench_scene(c: &mut Criterion, name: &str, scene: &Scene) {
     }
 }
 
+/// The inside test: the voxel sides against parry's projection alone, on a grid of
+/// points over each structure's box (most far from its surface: in the ribs' box, the
+/// lungs).
+fn bench_contains(c: &mut Criterion, scene: &Scene) {
+    let n = scene.structures().len();
+    let points: Vec<(usize, Vector3)> = (0..n)
+        .flat_map(|s| {
+            let (lo, hi) = scene.structures()[s].mesh.bbox();
+            (0..512).map(move |k| {
+                let f = |m: u32| ((k * m) % 1000) as f64 / 1000.0;
+                let t = Vector3::new(f(7919), f(104_729), f(1_299_709));
+                (s, lo + (hi - lo).component_mul(&t))
+            })
+        })
+        .collect();
+    let mut i = 0;
+    c.bench_function(
+        "mird/contains (voxel sides), points in every structure's box",
+        |b| {
+            b.iter(|| {
+                i = (i + 1) % points.len();
+                let (s, p) = &points[i];
+                black_box(scene.contains(*s, p))
+            })
+        },
+    );
+    let mut i = 0;
+    c.bench_function(
+        "mird/contains_exact (parry), points in every structure's box",
+        |b| {
+            b.iter(|| {
+                i = (i + 1) % points.len();
+                let (s, p) = &points[i];
+                black_box(scene.contains_exact(*s, p))
+            })
+        },
+    );
+}
+
 fn benches(c: &mut Criterion) {
+    let t0 = std::time::Instant::now();
     let mird = Scene::new(&SceneConfig::default()).expect("MIRD scene");
+    eprintln!("mird: scene built in {:.2} s", t0.elapsed().as_secs_f64());
+    bench_contains(c, &mird);
     bench_scene(c, "mird", &mird);
     c.bench_function("mird/needle_path_distances q=0 (+10 cm)", |b| {
         b.iter(|| black_box(mird.needle_path_distances(&JointVector::zeros(), 0.1)))
