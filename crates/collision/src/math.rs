@@ -179,6 +179,33 @@ pub fn segment_triangle(
     Some((t, d.dot(&n) < 0.0))
 }
 
+/// Calls `f` with each face neighbour (up to six) of voxel `(i, j, k)` in a grid of `n`
+/// voxels per axis: the step of the grids' flood fills.
+pub fn face_neighbours(
+    n: [usize; 3],
+    [i, j, k]: [usize; 3],
+    mut f: impl FnMut(usize, usize, usize),
+) {
+    if i > 0 {
+        f(i - 1, j, k);
+    }
+    if i + 1 < n[0] {
+        f(i + 1, j, k);
+    }
+    if j > 0 {
+        f(i, j - 1, k);
+    }
+    if j + 1 < n[1] {
+        f(i, j + 1, k);
+    }
+    if k > 0 {
+        f(i, j, k - 1);
+    }
+    if k + 1 < n[2] {
+        f(i, j, k + 1);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,7 +19,9 @@
 //! plain trilinear value (for velocity scaling; error about `h^2` curvature terms near
 //! the surface, an underestimate far away).
 
-use crate::math::{TriFeature, Vector3, bbox_of, closest_on_triangle, dist_to_box};
+use crate::math::{
+    TriFeature, Vector3, bbox_of, closest_on_triangle, dist_to_box, face_neighbours,
+};
 use crate::mesh::TriMesh;
 use parry3d::query::PointQuery;
 use std::collections::{HashMap, VecDeque};
@@ -276,31 +278,13 @@ fn mesh_field(
         }
     }
     while let Some((i, j, k)) = queue.pop_front() {
-        let mut visit = |i: usize, j: usize, k: usize, q: &mut VecDeque<_>| {
+        face_neighbours(n, [i, j, k], |i, j, k| {
             let id = idx(i, j, k);
             if !outside[id] && band[id].is_infinite() {
                 outside[id] = true;
-                q.push_back((i, j, k));
+                queue.push_back((i, j, k));
             }
-        };
-        if i > 0 {
-            visit(i - 1, j, k, &mut queue);
-        }
-        if i + 1 < n[0] {
-            visit(i + 1, j, k, &mut queue);
-        }
-        if j > 0 {
-            visit(i, j - 1, k, &mut queue);
-        }
-        if j + 1 < n[1] {
-            visit(i, j + 1, k, &mut queue);
-        }
-        if k > 0 {
-            visit(i, j, k - 1, &mut queue);
-        }
-        if k + 1 < n[2] {
-            visit(i, j, k + 1, &mut queue);
-        }
+        });
     }
     // Exact EDT (squared, node units) to the band nodes, separable (Felzenszwalb).
     let mut d2: Vec<f64> = band

@@ -20,7 +20,7 @@
 //! A query reads one byte: inside and outside are exact answers; near leaves the
 //! question to the exact test, which is cheap there (the nearest triangle is close).
 
-use crate::math::{Vector3, bbox_of};
+use crate::math::{Vector3, bbox_of, face_neighbours};
 use crate::mesh::TriMesh;
 
 /// How many voxels the grid has along the mesh's longest side, at most.
@@ -108,31 +108,13 @@ impl SideGrid {
             label[start] = side;
             stack.push((si, sj, sk));
             while let Some((i, j, k)) = stack.pop() {
-                let mut visit = |i: usize, j: usize, k: usize| {
+                face_neighbours(n, [i, j, k], |i, j, k| {
                     let id = idx(i, j, k);
                     if label[id] == UNSET {
                         label[id] = side;
                         stack.push((i, j, k));
                     }
-                };
-                if i > 0 {
-                    visit(i - 1, j, k);
-                }
-                if i + 1 < n[0] {
-                    visit(i + 1, j, k);
-                }
-                if j > 0 {
-                    visit(i, j - 1, k);
-                }
-                if j + 1 < n[1] {
-                    visit(i, j + 1, k);
-                }
-                if k > 0 {
-                    visit(i, j, k - 1);
-                }
-                if k + 1 < n[2] {
-                    visit(i, j, k + 1);
-                }
+                });
             }
         }
         SideGrid { lo, h, n, label }
