@@ -19,8 +19,18 @@ use system_tests::daemon::{
 /// The legitimate host: connects as commander, resets a fault if needed, arms, moves a
 /// little, and disarms.
 fn legit_moves(addr: &str) {
-    let mut c = connect(addr, Role::Commander);
-    assert_eq!(c.role(), Role::Commander, "the lease is free");
+    // The daemon frees the lease when it reads the previous commander's close; on a busy
+    // machine this connect can come first and get the observer role: retry, bounded.
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let mut c = loop {
+        let c = connect(addr, Role::Commander);
+        if c.role() == Role::Commander || Instant::now() > deadline {
+            break c;
+        }
+        drop(c);
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(c.role(), Role::Commander, "the lease is free within 3 s");
     let s = c.recv_status().expect("status");
     if s.state == State::Fault {
         c.reset_fault().expect("reset fault");
