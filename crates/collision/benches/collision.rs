@@ -117,28 +117,24 @@ fn bench_contains(c: &mut Criterion, scene: &Scene) {
             })
         })
         .collect();
-    let mut i = 0;
-    c.bench_function(
-        "mird/contains (voxel sides), points in every structure's box",
-        |b| {
-            b.iter(|| {
-                i = (i + 1) % points.len();
-                let (s, p) = &points[i];
-                black_box(scene.contains(*s, p))
-            })
-        },
-    );
-    let mut i = 0;
-    c.bench_function(
-        "mird/contains_exact (parry), points in every structure's box",
-        |b| {
-            b.iter(|| {
-                i = (i + 1) % points.len();
-                let (s, p) = &points[i];
-                black_box(scene.contains_exact(*s, p))
-            })
-        },
-    );
+    type InsideTest = fn(&Scene, usize, &Vector3) -> bool;
+    let tests: [(&str, InsideTest); 2] = [
+        ("contains (voxel sides)", Scene::contains),
+        ("contains_exact (parry)", Scene::contains_exact),
+    ];
+    for (name, test) in tests {
+        let mut i = 0;
+        c.bench_function(
+            &format!("mird/{name}, points in every structure's box"),
+            |b| {
+                b.iter(|| {
+                    i = (i + 1) % points.len();
+                    let (s, p) = &points[i];
+                    black_box(test(scene, *s, p))
+                })
+            },
+        );
+    }
 }
 
 fn benches(c: &mut Criterion) {

@@ -37,7 +37,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .ok_or("usage: gate_timing trajectory.csv [evict_mb]")?;
     let evict_mb: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(16);
     let mut qs = Vec::new();
-    for (i, line) in std::fs::read_to_string(&path)?.lines().enumerate() {
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("{path}: {e}"))?;
+    for (i, line) in text.lines().enumerate() {
         let v: Vec<f64> = line
             .split(',')
             .map(|x| x.trim().parse())
@@ -65,16 +66,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         f();
         t0.elapsed().as_secs_f64() * 1e6
     };
-    let gate = |q: &JointVector| black_box(scene.gate_query(q, 0.002)).hit.is_some();
+    let gate = |q: &JointVector| {
+        black_box(scene.gate_query(q, 0.002));
+    };
     let (mut cold, mut warm) = (Vec::new(), Vec::new());
     for q in &qs {
         evict();
-        cold.push(time(&|| {
-            gate(q);
-        }));
-        warm.push(time(&|| {
-            gate(q);
-        }));
+        cold.push(time(&|| gate(q)));
+        warm.push(time(&|| gate(q)));
     }
     let mut slowest: Vec<(f64, usize)> = cold.iter().copied().zip(0..).collect();
     slowest.sort_by(|a, b| b.0.total_cmp(&a.0));
@@ -84,9 +83,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut again: Vec<f64> = (0..7)
             .map(|_| {
                 evict();
-                time(&|| {
-                    gate(&qs[i]);
-                })
+                time(&|| gate(&qs[i]))
             })
             .collect();
         again.sort_by(f64::total_cmp);

@@ -141,11 +141,6 @@ impl SideGrid {
         }
     }
 
-    /// Voxel size (m).
-    pub fn step(&self) -> f64 {
-        self.h
-    }
-
     /// How many voxels are inside, outside and near the surface.
     pub fn counts(&self) -> [usize; 3] {
         let mut c = [0; 3];
