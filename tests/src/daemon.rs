@@ -190,6 +190,26 @@ pub fn connect(addr: &str, role: Role) -> Client {
     try_connect(addr, role).expect("connect and authenticate")
 }
 
+/// Connects as commander once the lease is free, retrying for up to 3 s. The daemon
+/// frees the lease when it reads the previous commander's close; on a busy machine a
+/// connect right after that close can come first and get the observer role. Panics if
+/// the lease is still held after 3 s.
+pub fn connect_commander(addr: &str) -> Client {
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        let c = connect(addr, Role::Commander);
+        if c.role() == Role::Commander {
+            return c;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the commander lease is still held after 3 s"
+        );
+        drop(c);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Waits (bounded) for a status satisfying `pred`; a commander keeps the communication
 /// watchdog alive meanwhile.
 pub fn wait_status(c: &mut Client, secs: u64, mut pred: impl FnMut(&Status) -> bool) -> Status {

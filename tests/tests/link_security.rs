@@ -12,25 +12,14 @@ use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::time::{Duration, Instant};
 use system_tests::daemon::{
-    Daemon, connect, counts_of, key, opts, ramp_joints, scratch, try_connect, wait_status,
-    write_key,
+    Daemon, connect, connect_commander, counts_of, key, opts, ramp_joints, scratch, try_connect,
+    wait_status, write_key,
 };
 
 /// The legitimate host: connects as commander, resets a fault if needed, arms, moves a
 /// little, and disarms.
 fn legit_moves(addr: &str) {
-    // The daemon frees the lease when it reads the previous commander's close; on a busy
-    // machine this connect can come first and get the observer role: retry, bounded.
-    let deadline = Instant::now() + Duration::from_secs(3);
-    let mut c = loop {
-        let c = connect(addr, Role::Commander);
-        if c.role() == Role::Commander || Instant::now() > deadline {
-            break c;
-        }
-        drop(c);
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    assert_eq!(c.role(), Role::Commander, "the lease is free within 3 s");
+    let mut c = connect_commander(addr);
     let s = c.recv_status().expect("status");
     if s.state == State::Fault {
         c.reset_fault().expect("reset fault");
@@ -92,7 +81,7 @@ fn injected_replayed_and_tampered_frames_end_the_session_without_motion() {
     };
     let (captured, sp) = old;
     for attack in ["replay", "relay injection", "tampered"] {
-        let mut c = connect(&d.addr, Role::Commander);
+        let mut c = connect_commander(&d.addr);
         c.arm().expect("arm");
         let start = wait_status(&mut c, 3, |s| s.state == State::Enabled);
         let frame = match attack {
