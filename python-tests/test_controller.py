@@ -95,8 +95,11 @@ def test_second_client_only_observes(daemon):
         assert second.role == "observer"
         with pytest.raises(ctbot.LinkError):
             second.arm()
-        s = second.status()
-        assert s["lease_held"]
+        # The statuses queued since the observer's handshake may predate the loop's
+        # first cycle with the lease on a busy machine: read them for up to 2 s.
+        deadline = time.time() + 2.0
+        while not second.status()["lease_held"]:
+            assert time.time() < deadline, "the observer never saw the commander's lease"
 
 
 def test_bad_arguments(daemon):
