@@ -53,6 +53,14 @@ def replay(path: Path):
     return subprocess.run([str(ctbot_binary()), "replay", str(path)], cwd=REPO, capture_output=True, text=True, timeout=600)
 
 
+def session_log(path: Path) -> str:
+    """The operator messages the session recorded (`/log`): refusals, drops, link events."""
+    log = ctbot.read_log(path)
+    if "/log" not in log:
+        return "(no /log messages)"
+    return "\n".join(m.get("message", str(m)) for m in log["/log"].messages())
+
+
 def test_sigkill_leaves_a_readable_truncated_recording(tmp_path):
     proc, path = run_until_recorded(tmp_path, 2.0)
     os.kill(proc.pid, signal.SIGKILL)
@@ -69,7 +77,7 @@ def test_sigkill_leaves_a_readable_truncated_recording(tmp_path):
     assert (its[1:] > its[:-1]).all()
     assert {"/joints/commanded", "/session/info", "/scene", "/tf"} <= set(log.topics)
     r = replay(path)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr + session_log(path)
     assert "reproduces the recorded commanded joints" in r.stdout
 
 
@@ -83,4 +91,4 @@ def test_sigterm_flushes_and_closes_the_recording(tmp_path):
     assert len(log["/teleop/cycle"]) >= 400
     assert "recording" in out
     r = replay(path)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr + session_log(path) + err[-3000:]

@@ -161,6 +161,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 branch: "teleop".into(),
                 status: "FOLLOWING".into(),
                 scale: 1.0,
+                reseed_q: None,
             },
         )?;
         rec.record_loop_timing(

@@ -323,6 +323,15 @@ pub struct ReplayOutcome {
     pub cycles: usize,
     /// Largest difference between replayed and recorded commanded joints (m or rad).
     pub max_difference: f64,
+    /// The cycle (`/teleop/cycle` index) where the largest difference was first seen;
+    /// `None` when every cycle matched exactly.
+    pub worst_cycle: Option<u64>,
+    /// Cycles of the law that re-started from the measured configuration first, as the
+    /// session did (`reseed_q`: an arm acknowledged, a setpoint refused).
+    pub reseeds: usize,
+    /// Cycles missing from the recording (the recorder dropped them, queue full); the
+    /// replay re-starts at the recorded command after each gap.
+    pub missing: u64,
     /// The replayed commanded configurations.
     pub q: Vec<JointVector>,
 }
@@ -330,7 +339,8 @@ pub struct ReplayOutcome {
 /// Replays a recording: the recorded loop inputs (`/teleop/cycle`) drive the loop from
 /// the recorded start configuration (`/session/info`) on the configured scene, and the
 /// commanded joints are compared with the recorded ones (`/joints/commanded`).
-/// Each cycle runs the branch it ran in the session (`branch`): the law for `teleop`;
+/// Each cycle runs the branch it ran in the session (`branch`): the law for `teleop`
+/// (re-started first at `reseed_q` where the session re-started it from a measurement);
 /// `follow` and `joint_move` cycles take the recorded command as they were.
 pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
     let data = read_recording(path)?;
@@ -359,8 +369,19 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
     let mut teleop = Teleop::new(model, settings.teleop, start);
     let mut out = Vec::new();
     let mut max_diff: f64 = 0.0;
+    let mut worst_cycle = None;
+    let mut reseeds = 0;
+    let mut missing = 0;
+    let mut previous: Option<u64> = None;
     for (t, c) in data.decode::<TeleopCycle>(topic::TELEOP_CYCLE)? {
         let rec_q = recorded.get(&t).copied();
+        // Cycles the recorder dropped (queue full) leave a gap: the law cannot run across
+        // it, so the replay re-starts at the recorded command after it.
+        let gap = previous.is_some_and(|p| c.cycle > p + 1);
+        if let Some(p) = previous.filter(|_| gap) {
+            missing += c.cycle - p - 1;
+        }
+        previous = Some(c.cycle);
         let input = CycleInput {
             twist: c.twist,
             gamma: c.gamma,
@@ -371,7 +392,17 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
             AppError::Replay(format!("cycle {}: unknown branch {:?}", c.cycle, c.branch))
         })?;
         let q = match branch {
-            Branch::Teleop => teleop.cycle(&input, &mut gate).q,
+            Branch::Teleop if let Some(r) = rec_q.filter(|_| gap) => {
+                teleop.reseed(&r);
+                r
+            }
+            Branch::Teleop => {
+                if let Some(r) = &c.reseed_q {
+                    teleop.reseed(&JointVector::from_column_slice(r));
+                    reseeds += 1;
+                }
+                teleop.cycle(&input, &mut gate).q
+            }
             // Not the law: the command followed the measurement or a joint-space move;
             // take it from the recording as the session did.
             Branch::Follow | Branch::JointMove => {
@@ -382,7 +413,11 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
             }
         };
         if let Some(r) = rec_q {
-            max_diff = max_diff.max((r - q).amax());
+            let d = (r - q).amax();
+            if d > max_diff {
+                max_diff = d;
+                worst_cycle = Some(c.cycle);
+            }
         }
         out.push(q);
     }
@@ -395,6 +430,9 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
     Ok(ReplayOutcome {
         cycles: out.len(),
         max_difference: max_diff,
+        worst_cycle,
+        reseeds,
+        missing,
         q: out,
     })
 }

@@ -148,7 +148,8 @@ impl Driver for MultiDriver {
 pub enum Arming {
     /// Not commanding; the command follows the measured configuration.
     Disarmed,
-    /// An arm request is on its way to the board.
+    /// An arm request is on its way to the board, or the board acknowledged it and the
+    /// loop waits for the first status to start the command at the measurement.
     Requested,
     /// The board acknowledged the arm at `since`; the loop commands.
     Armed {
@@ -224,6 +225,10 @@ pub struct CycleRecord {
     pub input: CycleInput,
     /// The law's output (the commanded configuration, status, clearance, target).
     pub out: CycleOutput,
+    /// Where the board side re-started the command before the law ran, while armed (an
+    /// arm acknowledged, a setpoint refused: the command continues from the measured
+    /// configuration). A replay re-seeds there too; the measurement is not in the inputs.
+    pub reseed: Option<JointVector>,
     /// A board status that arrived since the previous cycle.
     pub board: Option<BoardSample>,
     /// The last known board state.
@@ -315,6 +320,8 @@ pub struct HostCycle {
     statuses_seen: u64,
     events: Vec<InputEvent>,
     summary: CycleSummary,
+    reseeded: Option<JointVector>,
+    arm_acked: Option<Instant>,
 }
 
 fn measured_joints(model: &RobotModel, s: &Status) -> JointVector {
@@ -355,6 +362,8 @@ impl HostCycle {
             statuses_seen: 0,
             events: Vec::new(),
             summary: CycleSummary::default(),
+            reseeded: None,
+            arm_acked: None,
         }
     }
 
@@ -415,11 +424,20 @@ impl HostCycle {
 
     fn disarm(&mut self) {
         self.arming = Arming::Disarmed;
+        self.arm_acked = None;
+    }
+
+    /// Re-starts the command at the measured `q` on an event of the board (recorded in the
+    /// cycle's [`CycleRecord::reseed`]).
+    fn restart_from(&mut self, q: &JointVector) {
+        self.teleop.reseed(q);
+        self.reseeded = Some(*self.teleop.q());
     }
 
     /// The board side: link events, the arming state machine, the board status.
     fn board(&mut self, now: Instant, link: &LinkState, out: &mut Outbox) -> Option<BoardSample> {
         let model = self.settings.model;
+        self.reseeded = None;
         for ev in &link.events {
             match ev {
                 LinkEvent::Connected(role) => {
@@ -440,10 +458,9 @@ impl HostCycle {
                     out.notes.push(Note::Log(format!("link: {why}")));
                 }
                 LinkEvent::Done(LinkCommand::Arm) => {
-                    if let Some(s) = &link.status {
-                        self.teleop.reseed(&measured_joints(&model, s));
-                    }
-                    self.arming = Arming::Armed { since: now };
+                    // Completed below, at the measurement (the first status if none
+                    // arrived yet: a queued arm is acknowledged before any status).
+                    self.arm_acked = Some(now);
                     out.notes.push(Note::Log("board armed".into()));
                 }
                 LinkEvent::Done(LinkCommand::Disarm) => {
@@ -472,10 +489,17 @@ impl HostCycle {
                             .map(|s| measured_joints(&model, s))
                             .or(self.q_meas)
                     {
-                        self.teleop.reseed(&qm);
+                        self.restart_from(&qm);
                     }
                 }
             }
+        }
+        // The command starts where the board measures the robot, never at a configuration
+        // no status confirmed: until one arrives the loop stays disarmed.
+        if let (Some(since), Some(s)) = (self.arm_acked, &link.status) {
+            self.restart_from(&measured_joints(&model, s));
+            self.arming = Arming::Armed { since };
+            self.arm_acked = None;
         }
         self.summary.latencies.extend_from_slice(&link.latencies);
         let mut sample = None;
@@ -645,6 +669,7 @@ impl HostCycle {
             reading,
             input,
             out: cyc,
+            reseed: if armed { self.reseeded } else { None },
             board,
             board_state: self.last_status.map(|s| s.state),
             latency: link.latencies.last().copied(),

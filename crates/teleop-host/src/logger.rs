@@ -345,6 +345,7 @@ impl Worker {
                     branch: c.branch.name().into(),
                     status: c.out.status.label().into(),
                     scale: c.out.scale,
+                    reseed_q: c.reseed.map(|q| q.into()),
                 },
             )?;
         }

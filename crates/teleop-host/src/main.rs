@@ -269,9 +269,23 @@ fn main() -> Result<()> {
             let cfg = cli_config(&cli.config, &cli.set)?;
             let r = teleop_host::app::replay(&cfg, &file)?;
             println!("replayed {} cycles of {}", r.cycles, file.display());
+            if r.missing > 0 {
+                println!(
+                    "{} cycle(s) missing (the recorder dropped them): the replay re-started at the recorded command after each gap",
+                    r.missing
+                );
+            }
+            if r.reseeds > 0 {
+                println!(
+                    "the command re-started from the measured configuration in {} cycle(s), as recorded",
+                    r.reseeds
+                );
+            }
             println!(
-                "largest difference to the recorded commanded joints: {:.3e}",
-                r.max_difference
+                "largest difference to the recorded commanded joints: {:.3e}{}",
+                r.max_difference,
+                r.worst_cycle
+                    .map_or(String::new(), |k| format!(" (first at cycle {k})"))
             );
             if r.max_difference > 1e-9 {
                 bail!(

@@ -426,6 +426,8 @@ schema_struct! {
         pub status: String,
         /// Speed scale applied (0..1).
         pub scale: f64,
+        /// The configuration the command re-started from before this cycle's law ran (the board acknowledged an arm or refused a setpoint: the command continues from the measurement); null when it did not.
+        pub reseed_q: Option<[f64; 7]>,
     }
 }
 
