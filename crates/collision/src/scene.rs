@@ -175,11 +175,7 @@ impl Scene {
             structures
                 .par_iter()
                 .zip(&parry)
-                .map(|(s, m)| {
-                    SideGrid::build(&s.mesh, |p| {
-                        m.contains_point(&parry3d::math::Pose::IDENTITY, to_parry(p))
-                    })
-                })
+                .map(|(s, m)| SideGrid::build(&s.mesh, |p| parry_contains(m, p)))
                 .collect()
         };
         let has_skin = structures
@@ -391,8 +387,13 @@ impl Scene {
     /// Whether the point is inside structure `s` by parry's projection alone (the
     /// reference [`Scene::contains`] is tested against).
     pub fn contains_exact(&self, s: usize, p: &Vector3) -> bool {
-        self.parry[s].contains_point(&parry3d::math::Pose::IDENTITY, to_parry(p))
+        parry_contains(&self.parry[s], p)
     }
+}
+
+/// Parry's inside test of a closed mesh (projection with pseudo-normals).
+fn parry_contains(m: &parry3d::shape::TriMesh, p: &Vector3) -> bool {
+    m.contains_point(&parry3d::math::Pose::IDENTITY, to_parry(p))
 }
 
 #[cfg(test)]

@@ -155,40 +155,10 @@ impl SideGrid {
 mod tests {
     use super::*;
 
-    /// An axis-aligned box mesh, outward (or inward when `flip`).
-    fn cube(lo: Vector3, hi: Vector3, flip: bool) -> TriMesh {
-        let v: Vec<Vector3> = (0..8)
-            .map(|k| {
-                Vector3::new(
-                    if k & 1 == 0 { lo.x } else { hi.x },
-                    if k & 2 == 0 { lo.y } else { hi.y },
-                    if k & 4 == 0 { lo.z } else { hi.z },
-                )
-            })
-            .collect();
-        let mut t: Vec<[u32; 3]> = vec![
-            [0, 2, 1],
-            [1, 2, 3],
-            [4, 5, 6],
-            [5, 7, 6],
-            [0, 1, 4],
-            [1, 5, 4],
-            [2, 6, 3],
-            [3, 6, 7],
-            [0, 4, 2],
-            [2, 4, 6],
-            [1, 3, 5],
-            [3, 7, 5],
-        ];
-        if flip {
-            for tri in &mut t {
-                tri.swap(1, 2);
-            }
-        }
-        TriMesh {
-            vertices: v,
-            triangles: t,
-        }
+    /// The closed, outward box `[lo, lo] - [hi, hi]`.
+    fn cube(lo: f64, hi: f64) -> TriMesh {
+        let raw = crate::mesh::RawMesh::cuboid([lo; 3], [hi; 3]);
+        TriMesh::from_raw(&raw, &Default::default()).expect("box").0
     }
 
     fn in_box(p: &Vector3, lo: f64, hi: f64) -> bool {
@@ -198,12 +168,10 @@ mod tests {
     #[test]
     fn a_hollow_box_has_its_cavity_outside() {
         // A 0.2 m box with a 0.1 m cavity (inner faces inward).
-        let mut m = cube(Vector3::repeat(-0.1), Vector3::repeat(0.1), false);
-        let inner = cube(Vector3::repeat(-0.05), Vector3::repeat(0.05), true);
-        let off = m.vertices.len() as u32;
-        m.vertices.extend(inner.vertices);
-        m.triangles
-            .extend(inner.triangles.iter().map(|t| t.map(|v| v + off)));
+        let mut m = cube(-0.1, 0.1);
+        let mut inner = cube(-0.05, 0.05);
+        inner.flip();
+        m.append(&inner);
         let truth = |p: &Vector3| in_box(p, -0.1, 0.1) && !in_box(p, -0.05, 0.05);
         let calls = std::cell::Cell::new(0);
         let g = SideGrid::build(&m, |p| {

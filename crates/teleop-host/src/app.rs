@@ -377,10 +377,9 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
         let rec_q = recorded.get(&t).copied();
         // Cycles the recorder dropped (queue full) leave a gap: the law cannot run across
         // it, so the replay re-starts at the recorded command after it.
-        let gap = previous.is_some_and(|p| c.cycle > p + 1);
-        if let Some(p) = previous.filter(|_| gap) {
-            missing += c.cycle - p - 1;
-        }
+        let skipped = previous.map_or(0, |p| c.cycle.saturating_sub(p + 1));
+        missing += skipped;
+        let gap = skipped > 0;
         previous = Some(c.cycle);
         let input = CycleInput {
             twist: c.twist,
