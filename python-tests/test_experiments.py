@@ -12,17 +12,33 @@ def test_loads_report_matches_the_returned_dict(tmp_path):
     d = tmp_path / "loads"
     assert {p.name for p in d.iterdir()} >= {"report.md", "result.json", "margin_q4_q5.png"}
     assert json.loads((d / "result.json").read_text()) == r
-    assert r["paper_stiffness"] == 1.55
-    assert r["min_margin"] > 0
+    # Each limit's margin is its capacity over the largest load the samples put on it, and
+    # the smallest margin of any sample is the smallest of the limits' margins.
+    for row in r["rows"]:
+        assert row["max_load"] > 0
+        assert row["margin"] == pytest.approx(row["capacity"] / row["max_load"], rel=1e-12)
+    assert r["min_margin"] == pytest.approx(min(row["margin"] for row in r["rows"]), rel=1e-12)
+    assert r["min_margin"] > 0 and r["min_stiffness"] > 0
+    assert len(r["heat"]) == r["heat_side"] ** 2
     assert (d / "margin_q4_q5.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_rigid_ideal_robot_repeats_exactly(tmp_path):
-    rigid = ctbot.experiment("repeatability", tmp_path, size=4, reps=2, compliance=0.0)
-    assert rigid["paper_sd_mm"] == 2.43
-    # Rigid: no compliance, friction has nothing to act on; the tracker still adds noise.
-    assert rigid["sd_mm"] > 0
-    assert len(rigid["per_pose"]) == 4
+def test_rigid_robot_repeats_to_the_tracker_noise(tmp_path):
+    rigid = ctbot.experiment("repeatability", tmp_path / "a", size=4, reps=2, compliance=0.0)
+    assert len(rigid["per_pose"]) == 4 and rigid["reps"] == 2
+    # Pooled over poses of equal visits: the pooled variance is the mean of the poses'.
+    for key in ("sd_mm", "sd_deg"):
+        pooled = sum(p[key] ** 2 for p in rigid["per_pose"]) / 4
+        assert rigid[key] ** 2 == pytest.approx(pooled, rel=1e-9)
+    # Rigid: no compliance, friction has nothing to act on; what is left is the tracker's
+    # noise, 0.2 mm and 0.1 deg per axis, so an expected sd of sqrt(3) x that. With 4 x 3
+    # degrees of freedom the 99.9 % band of the sd is 0.51 .. 1.66 of it.
+    for key, per_axis in (("sd_mm", 0.2), ("sd_deg", 0.1)):
+        floor = 3**0.5 * per_axis
+        assert 0.51 * floor < rigid[key] < 1.66 * floor, (key, rigid[key])
+    # Seeded: the same run gives the same numbers.
+    again = ctbot.experiment("repeatability", tmp_path / "b", size=4, reps=2, compliance=0.0)
+    assert again["sd_mm"] == rigid["sd_mm"] and again["per_pose"] == rigid["per_pose"]
 
 
 def test_unknown_experiment_is_refused(tmp_path):

@@ -33,7 +33,7 @@ def ctbot_binary() -> Path:
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
+def session_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("sim")
     script = d / "input.txt"
     script.write_text(SCRIPT)
@@ -46,9 +46,26 @@ def session(tmp_path_factory):
         timeout=600,
     )
     assert res.returncode == 0, res.stderr[-3000:]
+    return out, res
+
+
+@pytest.fixture(scope="module")
+def session(session_run):
+    out, res = session_run
     files = sorted(out.glob("*.mcap"))
     assert len(files) == 1, res.stdout
     return files[0]
+
+
+def test_piped_status_is_plain_lines(session_run):
+    """Standard error is a pipe here, not a terminal: the status line comes as plain lines
+    (about one a second), with no cursor or erase escape codes."""
+    _, res = session_run
+    assert "\x1b[" not in res.stderr and "\r" not in res.stderr, repr(res.stderr[-500:])
+    status = [line for line in res.stderr.splitlines() if " | gamma " in line]
+    # A 3.2 s script: the lines at t = 0, 1, 2 and 3 s.
+    assert 3 <= len(status) <= 5, res.stderr
+    assert all(line.startswith("sim | ") for line in status), status
 
 
 def test_python_mcap_reads_the_sim_session(session):

@@ -1,11 +1,10 @@
-//! The workspace-analysis command line, shared by the `ctbot-workspace` binary and the
-//! host's `ctbot workspace` subcommand (the binary edge: errors are anyhow here).
-//!
+//! The flags and the run of `ctbot workspace`, the workspace analysis (the binary edge:
+//! errors are anyhow here). The host's command line flattens [`Args`] in.
 //!
 //! ```text
-//! ctbot-workspace --out out/ws                 # default N = 1.77e6, MIRD phantom
-//! ctbot-workspace -n 100000 --mesh body.stl --units millimetres --bore-radius 0.35
-//! ctbot-workspace --print-config > scene.toml  # then --config scene.toml
+//! ctbot workspace --out out/ws                 # default N = 1.77e6, MIRD phantom
+//! ctbot workspace -n 100000 --mesh body.stl --units millimetres --bore-radius 0.35
+//! ctbot workspace --print-config > scene.toml  # then --scene scene.toml
 //! ```
 
 use crate::{
@@ -15,11 +14,10 @@ use anyhow::Context;
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 
-/// Flags of the workspace analysis (`ctbot-workspace` and `ctbot workspace`).
+/// Flags of the workspace analysis (`ctbot workspace`).
 #[derive(Parser, Debug)]
 #[command(
-    name = "ctbot-workspace",
-    version,
+    name = "ctbot workspace",
     about = "Collision-free workspace analysis (the paper's experiment 1)"
 )]
 pub struct Args {
@@ -54,9 +52,10 @@ pub struct Args {
     /// Worker threads (0 = all cores).
     #[arg(short = 'j', long, default_value_t = 0)]
     threads: usize,
-    /// Scene + workspace config (TOML with `[scene]` and `[workspace]` tables).
+    /// Scene + workspace file (TOML with `[scene]` and `[workspace]` tables; the
+    /// command's own file, not ctbot's `--config`).
     #[arg(long)]
-    config: Option<std::path::PathBuf>,
+    scene: Option<std::path::PathBuf>,
     /// Print the default configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -151,52 +150,6 @@ fn matrix_rows(text: &str) -> String {
     out
 }
 
-/// What the command line asks for.
-#[derive(Debug)]
-pub enum Invocation {
-    /// Run the analysis with these flags.
-    Run(Box<Args>),
-    /// Print this text (`--help`, `--version`) to stdout and exit successfully.
-    Print(String),
-}
-
-/// Parses the command line (`argv[0]` first, e.g. `"ctbot workspace"`): the flags to
-/// run with, the help or version text to print (exit 0), or the usage error (exit 2;
-/// `clap::Error::exit` prints it as clap does).
-pub fn parse_args<I, T>(argv: I) -> Result<Invocation, clap::Error>
-where
-    I: IntoIterator<Item = T>,
-    T: Into<std::ffi::OsString> + Clone,
-{
-    use clap::error::ErrorKind;
-    match Args::try_parse_from(argv) {
-        Ok(a) => Ok(Invocation::Run(Box::new(a))),
-        Err(e) if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) => {
-            Ok(Invocation::Print(e.render().to_string()))
-        }
-        Err(e) => Err(e),
-    }
-}
-
-/// The whole command: parses `argv`, prints help or version (exit 0) or runs the
-/// analysis; a usage error exits 2, a failed run prints `error: ...` and exits 1.
-pub fn main_with(argv: impl IntoIterator<Item = std::ffi::OsString>) -> std::process::ExitCode {
-    match parse_args(argv) {
-        Ok(Invocation::Print(text)) => {
-            print!("{text}");
-            std::process::ExitCode::SUCCESS
-        }
-        Ok(Invocation::Run(args)) => match run(&args) {
-            Ok(()) => std::process::ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("error: {e:#}");
-                std::process::ExitCode::FAILURE
-            }
-        },
-        Err(e) => e.exit(),
-    }
-}
-
 /// Runs the analysis with already-parsed flags: builds the scene, warns about an
 /// implausible patient placement, shows a progress bar, writes the outputs and prints
 /// the summary.
@@ -205,11 +158,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         print!("{}", FileConfig::default().to_toml()?);
         return Ok(());
     }
-    let mut fc = match &args.config {
+    let mut fc = match &args.scene {
         Some(p) => FileConfig::parse(
             &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
         )
-        .with_context(|| format!("config {}", p.display()))?,
+        .with_context(|| format!("scene file {}", p.display()))?,
         None => FileConfig::default(),
     };
     fc.workspace.samples = args.samples;
@@ -259,7 +212,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         t.elapsed().as_secs_f64()
     );
     if let Some(r) = scene.patient_repair_report() {
-        eprintln!("mesh repairs: {r:?}");
+        eprintln!("mesh repairs: {r}");
     }
     for issue in scene.placement_warnings() {
         eprintln!("warning: {issue}");

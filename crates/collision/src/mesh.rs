@@ -149,6 +149,64 @@ impl RepairReport {
     }
 }
 
+impl std::fmt::Display for MeshUnits {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Metres => "metres",
+            Self::Centimetres => "centimetres",
+            Self::Millimetres => "millimetres",
+            Self::Auto => "auto",
+        })
+    }
+}
+
+/// One line for people: what was repaired, the units and the shells, e.g. `34 vertices
+/// merged, 2 triangles reoriented; units millimetres (guessed), scale 0.001; 1 shell`.
+impl std::fmt::Display for RepairReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let counts = [
+            (self.polygons_triangulated, "polygons triangulated"),
+            (self.vertices_merged, "vertices merged"),
+            (
+                self.unreferenced_vertices_removed,
+                "unused vertices removed",
+            ),
+            (
+                self.degenerate_triangles_removed,
+                "degenerate triangles removed",
+            ),
+            (
+                self.duplicate_triangles_removed,
+                "duplicate triangles removed",
+            ),
+            (self.triangles_reoriented, "triangles reoriented"),
+        ];
+        let mut parts: Vec<String> = counts
+            .iter()
+            .filter(|(n, _)| *n > 0)
+            .map(|(n, what)| format!("{n} {what}"))
+            .collect();
+        if self.flipped_inside_out {
+            parts.push("flipped (was inside out)".into());
+        }
+        if parts.is_empty() {
+            parts.push("no repairs".into());
+        }
+        write!(f, "{}", parts.join(", "))?;
+        match self.units_guessed {
+            Some(u) => write!(f, "; units {u} (guessed)")?,
+            None => write!(f, "; units as given")?,
+        }
+        write!(
+            f,
+            ", scale {}; {} shell{}",
+            self.scale_applied,
+            self.components,
+            if self.components == 1 { "" } else { "s" }
+        )
+    }
+}
+
 /// Options for loading a user's mesh.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

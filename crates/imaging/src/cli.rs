@@ -118,6 +118,15 @@ fn spinner(quiet: bool, msg: &'static str) -> ProgressBar {
 
 /// Runs `ctbot plan`.
 pub fn run(a: &Args) -> anyhow::Result<()> {
+    // The output folders first: a missing one is found before minutes of work, and the
+    // error names it.
+    let json_dir = a.json.as_deref().and_then(std::path::Path::parent);
+    for (flag, dir) in [("--json", json_dir), ("--report", a.report.as_deref())] {
+        if let Some(d) = dir.filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(d)
+                .with_context(|| format!("{flag}: cannot create the folder {}", d.display()))?;
+        }
+    }
     let bar = if a.quiet {
         ProgressBar::hidden()
     } else {
@@ -242,7 +251,7 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
     }
     if let Some(j) = &a.json {
         std::fs::write(j, serde_json::to_string_pretty(&result)?)
-            .with_context(|| j.display().to_string())?;
+            .with_context(|| format!("writing the plans to {}", j.display()))?;
     }
     if let Some(d) = &a.report {
         let files = crate::report::write_report(&patient, &scene, &result.plans[0], d)

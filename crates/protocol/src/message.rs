@@ -23,8 +23,23 @@ macro_rules! wire_enum {
             }
             /// The wire byte.
             pub fn as_u8(self) -> u8 { self as u8 }
+            /// The variant's name, as people read it (`Active`, `CommTimeout`).
+            pub fn name(self) -> &'static str {
+                match self { $($name::$v => stringify!($v)),+ }
+            }
         }
     };
+}
+
+/// Display as the variant's name, for the enums whose name is what people read.
+macro_rules! display_name {
+    ($($name:ident),+) => {$(
+        impl core::fmt::Display for $name {
+            fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    )+};
 }
 
 wire_enum!(
@@ -585,3 +600,5 @@ impl Message {
         }
     }
 }
+
+display_name!(MsgType, State, FaultCode);

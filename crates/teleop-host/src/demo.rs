@@ -191,6 +191,20 @@ pub enum Phase {
     Done,
 }
 
+impl std::fmt::Display for Phase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::WaitArm => "wait-arm",
+            Self::Preposition => "preposition",
+            Self::Align => "align",
+            Self::Insert => "insert",
+            Self::Dwell => "dwell",
+            Self::Retract => "retract",
+            Self::Done => "done",
+        })
+    }
+}
+
 /// What the operator measured.
 #[derive(Clone, Debug, Default)]
 pub struct PilotReport {

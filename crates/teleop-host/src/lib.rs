@@ -23,6 +23,7 @@
 #[macro_use]
 pub mod schema;
 pub mod app;
+pub mod cli;
 pub mod command;
 pub mod config;
 pub mod ct;

@@ -176,6 +176,48 @@ struct Worker {
     last_print: f64,
     last_dropped: u64,
     t: f64,
+    /// How the status line is drawn (decided once, from whether stderr is a terminal).
+    style: StatusStyle,
+}
+
+/// How the status line reaches the operator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StatusStyle {
+    /// A terminal: one line redrawn in place (`\r` and an erase-line escape) every 0.25 s.
+    Terminal,
+    /// A file, a pipe or a log: a plain line appended every second, no escape codes.
+    Plain,
+}
+
+impl StatusStyle {
+    /// The style for standard error as it is now: [`StatusStyle::Terminal`] only when it
+    /// is a terminal.
+    pub fn for_stderr() -> Self {
+        use std::io::IsTerminal;
+        if std::io::stderr().is_terminal() {
+            Self::Terminal
+        } else {
+            Self::Plain
+        }
+    }
+
+    /// Seconds of session time between two status lines.
+    pub fn period(self) -> f64 {
+        match self {
+            Self::Terminal => 0.25,
+            Self::Plain => 1.0,
+        }
+    }
+
+    /// The text to write for one status line (or one message, which on a terminal first
+    /// erases the status line it replaces).
+    pub fn frame(self, line: &str, message: bool) -> String {
+        match (self, message) {
+            (Self::Terminal, false) => format!("\r\x1b[2K{line}"),
+            (Self::Terminal, true) => format!("\r\x1b[2K{line}\n"),
+            (Self::Plain, _) => format!("{line}\n"),
+        }
+    }
 }
 
 impl Worker {
@@ -187,6 +229,7 @@ impl Worker {
             last_print: -1.0,
             last_dropped: 0,
             t: 0.0,
+            style: StatusStyle::for_stderr(),
         }
     }
 
@@ -220,7 +263,7 @@ impl Worker {
         while let Ok(n) = notes.try_recv() {
             self.note(n)?;
         }
-        if self.opts.print_status {
+        if self.opts.print_status && self.style == StatusStyle::Terminal {
             eprintln!();
         }
         match self.rec.take() {
@@ -234,7 +277,10 @@ impl Worker {
         match n {
             Note::Log(m) => {
                 if self.opts.print_status {
-                    eprintln!("\r\x1b[2K[{:7.2} s] {m}", self.t);
+                    eprint!(
+                        "{}",
+                        self.style.frame(&format!("[{:7.2} s] {m}", self.t), true)
+                    );
                 }
                 if let Some(r) = self.rec.as_mut() {
                     r.record_log(tn, LogLevel::Info, "ctbot", &m)?;
@@ -273,9 +319,9 @@ impl Worker {
         if self.rec.is_some() {
             self.record(c)?;
         }
-        if self.opts.print_status && c.t - self.last_print >= 0.25 {
+        if self.opts.print_status && c.t - self.last_print >= self.style.period() {
             self.last_print = c.t;
-            eprint!("\r\x1b[2K{}", status_line(&self.opts, c));
+            eprint!("{}", self.style.frame(&status_line(&self.opts, c), false));
             let _ = std::io::stderr().flush();
         }
         Ok(())

@@ -1,38 +1,25 @@
 //! The command line: help, the config file's unknown keys, readable output.
 
-use collision::cli::{FileConfig, Invocation, parse_args};
+use collision::cli::{Args, FileConfig};
 use collision::report::{human_number, summary_text};
 use collision::workspace::WorkspaceSummary;
 
 #[test]
-fn help_and_version_print_and_exit_zero() {
-    for (flag, expected) in [
-        ("--help", "Usage: ctbot workspace [OPTIONS]"),
-        ("--version", env!("CARGO_PKG_VERSION")),
-    ] {
-        match parse_args(["ctbot workspace", flag]).expect("parses") {
-            Invocation::Print(text) => assert!(text.contains(expected), "{text}"),
-            Invocation::Run(_) => panic!("{flag} runs the analysis"),
-        }
-    }
-    assert!(parse_args(["ctbot workspace", "--bogus"]).is_err());
-    assert!(matches!(
-        parse_args(["ctbot workspace", "-n", "10"]),
-        Ok(Invocation::Run(_))
-    ));
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ctbot-workspace"))
-        .arg("--help")
-        .output()
-        .expect("run ctbot-workspace");
-    assert_eq!(out.status.code(), Some(0));
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("Usage: ctbot-workspace") && !stdout.contains("Error"));
-    assert!(out.stderr.is_empty());
-    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_ctbot-workspace"))
-        .arg("--bogus")
-        .output()
-        .expect("run ctbot-workspace");
-    assert_eq!(bad.status.code(), Some(2));
+fn flags_parse_and_bad_ones_are_refused() {
+    use clap::Parser;
+    use clap::error::ErrorKind;
+    let help = Args::try_parse_from(["ctbot workspace", "--help"]).expect_err("help");
+    assert_eq!(help.kind(), ErrorKind::DisplayHelp);
+    let text = help.render().to_string();
+    assert!(text.contains("Usage: ctbot workspace [OPTIONS]"), "{text}");
+    assert!(text.contains("--scene <SCENE>"), "{text}");
+    assert_eq!(
+        Args::try_parse_from(["ctbot workspace", "--bogus"])
+            .expect_err("bogus")
+            .kind(),
+        ErrorKind::UnknownArgument
+    );
+    assert!(Args::try_parse_from(["ctbot workspace", "-n", "10"]).is_ok());
 }
 
 #[test]

@@ -251,6 +251,15 @@ fn repairs_are_reported() {
     assert!(r.duplicate_triangles_removed >= 1, "{r:?}");
     assert_eq!(r.triangles_reoriented, 2, "{r:?}");
     assert!((m.signed_volume() - 0.008).abs() < 1e-6);
+    // For people: one line, no Debug struct.
+    let text = r.to_string();
+    assert!(text.contains("2 degenerate triangles removed"), "{text}");
+    assert!(text.contains("2 triangles reoriented"), "{text}");
+    assert!(text.ends_with("units as given, scale 1; 1 shell"), "{text}");
+    assert!(
+        !text.contains('{') && !text.contains("RepairReport"),
+        "{text}"
+    );
     // Inside-out mesh: flipped.
     let (v2, mut f2) = cube(0.2);
     for p in &mut f2 {
@@ -265,6 +274,11 @@ fn repairs_are_reported() {
     write_stl(&d.join("mm.stl"), &vmm, &fmm, false);
     let (m, r) = load_mesh(&d.join("mm.stl"), &MeshLoadOptions::default()).expect("auto units");
     assert_eq!(r.units_guessed, Some(MeshUnits::Millimetres));
+    assert!(
+        r.to_string()
+            .contains("units millimetres (guessed), scale 0.001"),
+        "{r}"
+    );
     assert!((m.signed_volume() - 0.008).abs() < 1e-6);
     // Explicit millimetres with a translation.
     let opts = MeshLoadOptions {

@@ -1,6 +1,6 @@
 //! The patient mesh's placement: warnings for a body that cannot be where a patient lies.
 
-use crate::common::{scene, temp_dir};
+use crate::common::scene;
 use collision::mesh::{MeshLoadOptions, MeshUnits, RawMesh, TriMesh};
 use collision::{
     BoreConfig, PlacementIssue, Scene, SceneConfig, Structure, StructureKind, TableConfig,
@@ -129,44 +129,4 @@ fn without_gantry_and_table_only_the_orientation_is_checked() {
         issues_in(&cfg, [-0.2, -1.0, 0.2], [0.2, 0.7, 0.5])[..],
         [PlacementIssue::NotAlongBore { .. }]
     ));
-}
-
-#[test]
-fn the_workspace_command_warns_about_a_body_wider_than_the_bore() {
-    let dir = temp_dir("wide-body");
-    let body = RawMesh::cuboid([-0.5, -0.1, 0.0], [0.5, 0.1, 1.2]);
-    let mut obj = String::new();
-    for p in &body.vertices {
-        obj.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
-    }
-    for q in &body.polygons {
-        let idx: Vec<String> = q.iter().map(|i| (i + 1).to_string()).collect();
-        obj.push_str(&format!("f {}\n", idx.join(" ")));
-    }
-    let mesh = dir.join("wide.obj");
-    std::fs::write(&mesh, obj).expect("write obj");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ctbot-workspace"))
-        .args(["-n", "0", "--units", "metres", "--mesh"])
-        .arg(&mesh)
-        .arg("--out")
-        .arg(dir.join("out"))
-        .output()
-        .expect("run ctbot-workspace");
-    let (stdout, stderr) = (
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr),
-    );
-    assert!(out.status.success(), "{stderr}");
-    assert!(
-        stderr.contains("warning: the patient mesh is 1.000 m wide (x)"),
-        "{stderr}"
-    );
-    // Nothing was sampled: the summary says so in words.
-    for bad in ["inf", "NaN", "-0.0"] {
-        assert!(!stdout.contains(bad), "{bad} in {stdout}");
-    }
-    assert!(
-        stdout.contains("colliding          none (no samples)"),
-        "{stdout}"
-    );
 }

@@ -15,8 +15,9 @@ fn plan_command_writes_json_and_report() {
     write_series(vol, &series, &WriteOptions::default()).expect("write");
     let lab = dir.join("nodule.nrrd");
     write_nrrd(labels, &lab, true).expect("labels");
-    let json = dir.join("plans.json");
-    let report = dir.join("report");
+    // Neither output folder exists yet, and the JSON goes into the report's folder.
+    let report = dir.join("out");
+    let json = report.join("plans.json");
     let a = Args::try_parse_from([
         "ctbot plan",
         "--ct",
@@ -86,6 +87,26 @@ fn plan_command_writes_json_and_report() {
     .expect("args");
     let e = run(&outside).expect_err("outside the body");
     assert!(e.to_string().contains("outside the body"), "{e}");
+    // An output folder that cannot be made is named before any work.
+    let blocked = Args::try_parse_from([
+        "ctbot plan",
+        "--ct",
+        "/nonexistent/scan",
+        "--target",
+        "-85,-30,570",
+        "--json",
+        json.join("x.json").to_str().expect("utf8"),
+        "--quiet",
+    ])
+    .expect("args");
+    let e = format!(
+        "{:#}",
+        run(&blocked).expect_err("a file where the folder goes")
+    );
+    assert!(
+        e.contains("--json: cannot create the folder") && e.contains("plans.json"),
+        "{e}"
+    );
     // Organs at risk: FILE or FILE:LABEL; a missing map is an error naming it.
     let with_organ = |organ: &str| {
         Args::try_parse_from([

@@ -126,30 +126,94 @@ fn record_input_from_a_spacenavd_session() {
 }
 
 #[test]
-fn workspace_help_and_version_exit_zero() {
-    for flag in ["--help", "--version"] {
-        let out = ctbot().args(["workspace", flag]).output().expect("run");
+fn every_subcommand_prints_its_help_and_exits_zero() {
+    use clap::CommandFactory;
+    let cli = teleop_host::cli::Cli::command();
+    let mut names: Vec<Vec<String>> = Vec::new();
+    for sub in cli.get_subcommands() {
+        names.push(vec![sub.get_name().to_string()]);
+        for inner in sub.get_subcommands() {
+            names.push(vec![
+                sub.get_name().to_string(),
+                inner.get_name().to_string(),
+            ]);
+        }
+    }
+    assert!(names.len() >= 11, "{names:?}");
+    for name in &names {
+        // Without the Python module too: `sweep --help` is answered here.
+        let out = ctbot()
+            .args(name)
+            .arg("--help")
+            .env("CTBOT_PYTHON", "/nonexistent/python3")
+            .output()
+            .expect("run");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert_eq!(out.status.code(), Some(0), "{name:?}: {stdout}");
         assert!(
-            out.status.success(),
-            "{flag}: {}",
+            stdout.contains(&format!("Usage: ctbot {}", name.join(" "))),
+            "{name:?}: {stdout}"
+        );
+        assert!(
+            out.stderr.is_empty(),
+            "{name:?}: {}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let text = String::from_utf8_lossy(&out.stdout);
-        assert!(text.contains("ctbot"), "{flag}: {text}");
-        assert!(!String::from_utf8_lossy(&out.stderr).contains("Error"));
     }
-    let out = ctbot().args(["workspace", "--help"]).output().expect("run");
-    assert!(String::from_utf8_lossy(&out.stdout).contains("--config"));
-    // A bad flag is still an error.
+    // A bad flag is still an error, with clap's usage exit code.
     let out = ctbot()
         .args(["workspace", "--bogus"])
         .output()
         .expect("run");
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2));
+    let out = ctbot().args(["plan", "--bogus"]).output().expect("run");
+    assert_eq!(out.status.code(), Some(2));
 }
 
 #[test]
-fn workspace_honours_its_own_config_file() {
+fn sweep_flags_reach_the_python_module_as_its_parser_reads_them() {
+    use clap::Parser;
+    use teleop_host::cli::{Cli, Command};
+    let argv = |args: &[&str]| match Cli::try_parse_from(
+        std::iter::once("ctbot").chain(args.iter().copied()),
+    )
+    .expect("parses")
+    .command
+    {
+        Command::Sweep(a) => a
+            .python_argv()
+            .iter()
+            .map(|s| s.to_string_lossy().into_owned())
+            .collect::<Vec<_>>(),
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(
+        argv(&[
+            "sweep",
+            "s.toml",
+            "--workers",
+            "0",
+            "--dry-run",
+            "--ray",
+            "auto"
+        ]),
+        ["s.toml", "--ray", "auto", "--workers", "0", "--dry-run"]
+    );
+    assert_eq!(
+        argv(&["sweep", "bench", "--points", "2"]),
+        [
+            "bench", "--points", "2", "--n", "20000", "--noop", "200", "--ray", "local"
+        ]
+    );
+    assert!(
+        Cli::try_parse_from(["ctbot", "sweep"]).is_err(),
+        "a spec is required"
+    );
+    assert!(Cli::try_parse_from(["ctbot", "sweep", "s.toml", "--ray", "x", "--local"]).is_err());
+}
+
+#[test]
+fn workspace_honours_its_own_scene_file() {
     let dir = temp_dir("ws");
     let scene = dir.join("scene.toml");
     let mesh = dir.join("no-such-body.stl");
@@ -162,7 +226,7 @@ fn workspace_honours_its_own_config_file() {
     )
     .expect("write");
     let out = ctbot()
-        .args(["workspace", "-n", "10", "--config"])
+        .args(["workspace", "-n", "10", "--scene"])
         .arg(&scene)
         .arg("--out")
         .arg(dir.join("out"))
@@ -172,18 +236,51 @@ fn workspace_honours_its_own_config_file() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no-such-body.stl"), "{err}");
-    // ctbot's own flags before the subcommand are refused, not silently applied.
+}
+
+#[test]
+fn the_workspace_command_warns_about_a_body_wider_than_the_bore() {
+    let dir = temp_dir("wide-body");
+    let body = collision::mesh::RawMesh::cuboid([-0.5, -0.1, 0.0], [0.5, 0.1, 1.2]);
+    let mut obj = String::new();
+    for p in &body.vertices {
+        obj.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
+    }
+    for q in &body.polygons {
+        let idx: Vec<String> = q.iter().map(|i| (i + 1).to_string()).collect();
+        obj.push_str(&format!("f {}\n", idx.join(" ")));
+    }
+    let mesh = dir.join("wide.obj");
+    std::fs::write(&mesh, obj).expect("write obj");
     let out = ctbot()
-        .arg("--config")
-        .arg(&scene)
-        .args(["workspace", "-n", "10"])
+        .args(["workspace", "-n", "0", "--units", "metres", "--mesh"])
+        .arg(&mesh)
+        .arg("--out")
+        .arg(dir.join("out"))
         .output()
-        .expect("run");
-    assert!(!out.status.success());
+        .expect("run ctbot workspace");
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stderr}");
     assert!(
-        String::from_utf8_lossy(&out.stderr).contains("after `workspace`"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        stderr.contains("warning: the patient mesh is 1.000 m wide (x)"),
+        "{stderr}"
+    );
+    // The mesh repairs in words, not as a Debug struct.
+    assert!(stderr.contains("mesh repairs: "), "{stderr}");
+    assert!(
+        !stderr.contains("RepairReport") && !stderr.contains(" { "),
+        "{stderr}"
+    );
+    // Nothing was sampled: the summary says so in words.
+    for bad in ["inf", "NaN", "-0.0"] {
+        assert!(!stdout.contains(bad), "{bad} in {stdout}");
+    }
+    assert!(
+        stdout.contains("colliding          none (no samples)"),
+        "{stdout}"
     );
 }
 
