@@ -6,12 +6,12 @@ use kinematics::{JointVector, RobotModel, Vector3, fk_tip};
 use proptest::prelude::*;
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, OnceLock};
+use teleop_core::gate::SceneGate;
+use teleop_core::qp::Solver;
+use teleop_core::teleop::{CycleInput, Gate, MotionStatus, Teleop, TeleopParams};
 use teleop_host::app;
 use teleop_host::config::Config;
 use teleop_host::demo::{Phase, PlanOptions, RUL_TARGET, plan_biopsy};
-use teleop_host::gate::SceneGate;
-use teleop_host::qp::Solver;
-use teleop_host::teleop::{CycleInput, Gate, MotionStatus, Teleop, TeleopParams};
 
 fn scene() -> Arc<Scene> {
     static S: OnceLock<Arc<Scene>> = OnceLock::new();

@@ -447,7 +447,9 @@ fn content_v2(body: &[u8]) -> Result<&[u8], DecodeError> {
 
 fn decode_body(type_name: &str, c: &[u8]) -> Result<Body, DecodeError> {
     match type_name {
-        "IMAGE" => decode_image(c).map(Body::Image),
+        "IMAGE" => decode_image(c)
+            .map(Body::Image)
+            .map_err(|why| DecodeError::BadBody("IMAGE", why)),
         "GET_IMAGE" => Ok(Body::GetImage),
         "TRANSFORM" => {
             if c.len() != 48 {

@@ -21,7 +21,6 @@
 //! The voxels are `i` fastest, then `j`, then `k`. Subvolumes and other scalar types are
 //! not read.
 
-use crate::codec::DecodeError;
 use std::sync::Arc;
 
 /// Size of the image header (bytes).
@@ -119,45 +118,45 @@ pub fn encode_image(img: &Image, out: &mut Vec<u8>) {
     }
 }
 
-/// Decodes IMAGE content (a whole scalar `int16` volume).
-pub fn decode_image(c: &[u8]) -> Result<Image, DecodeError> {
-    let bad = |why| DecodeError::BadBody("IMAGE", why);
+/// Decodes IMAGE content (a whole scalar `int16` volume), or says why it is refused (the
+/// codec reports it as a malformed IMAGE body).
+pub fn decode_image(c: &[u8]) -> Result<Image, &'static str> {
     if c.len() < IMAGE_HEADER_SIZE {
-        return Err(bad("shorter than the 72-byte image header"));
+        return Err("shorter than the 72-byte image header");
     }
     if be16(c) != 1 {
-        return Err(bad("image header version is not 1"));
+        return Err("image header version is not 1");
     }
     let (components, scalar, endian, coordinate) = (c[2], c[3], c[4], c[5]);
     if components != 1 {
-        return Err(bad("only scalar images (one component) are read"));
+        return Err("only scalar images (one component) are read");
     }
     if scalar != 4 {
-        return Err(bad("only int16 voxels (scalar type 4) are read"));
+        return Err("only int16 voxels (scalar type 4) are read");
     }
     let big = match endian {
         1 => true,
         2 => false,
-        _ => return Err(bad("endian is neither 1 (big) nor 2 (little)")),
+        _ => return Err("endian is neither 1 (big) nor 2 (little)"),
     };
     let lps = match coordinate {
         1 => false,
         2 => true,
-        _ => return Err(bad("coordinate is neither 1 (RAS) nor 2 (LPS)")),
+        _ => return Err("coordinate is neither 1 (RAS) nor 2 (LPS)"),
     };
     let size = [be16(&c[6..]), be16(&c[8..]), be16(&c[10..])];
     let f: [f32; 12] = std::array::from_fn(|i| be_f32(&c[12 + 4 * i..]));
     if f.iter().any(|x| !x.is_finite()) {
-        return Err(bad("matrix not finite"));
+        return Err("matrix not finite");
     }
     let offset = [be16(&c[60..]), be16(&c[62..]), be16(&c[64..])];
     let sub = [be16(&c[66..]), be16(&c[68..]), be16(&c[70..])];
     if offset != [0; 3] || sub != size {
-        return Err(bad("subvolumes are not read"));
+        return Err("subvolumes are not read");
     }
     let data = &c[IMAGE_HEADER_SIZE..];
     if data.len() != 2 * Image::voxel_count(size) {
-        return Err(bad("voxel data does not match the size"));
+        return Err("voxel data does not match the size");
     }
     let voxels: Arc<[i16]> = data
         .chunks_exact(2)

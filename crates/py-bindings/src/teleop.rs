@@ -12,11 +12,11 @@ use kinematics::{JointVector, RobotModel};
 use numpy::PyArray1;
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
+use teleop_core::gate::SceneGate;
+use teleop_core::qp::QpLevel;
+use teleop_core::teleop::{CycleInput, Teleop, TeleopParams};
 use teleop_host::config::parse_config;
-use teleop_host::gate::SceneGate;
-use teleop_host::qp::QpLevel;
 use teleop_host::settings::Settings;
-use teleop_host::teleop::{CycleInput, Teleop, TeleopParams};
 
 /// A Python option value as a TOML value (`key` names it in errors).
 fn toml_value(py: Python<'_>, obj: &Bound<'_, PyAny>, key: &str) -> PyResult<toml::Value> {

@@ -7,12 +7,12 @@ use kinematics::{JointVector, RobotModel, mixing};
 use protocol::session::Sealer;
 use protocol::{MAX_FRAME, Message, Setpoints, Units};
 use std::hint::black_box;
+use teleop_core::gate::SceneGate;
+use teleop_core::teleop::{CycleInput, Teleop, TeleopParams};
 use teleop_host::app;
 use teleop_host::config::Config;
-use teleop_host::gate::SceneGate;
 use teleop_host::input::guard::{DeadmanSource, InputGuard};
 use teleop_host::input::{InputEvent, InputReading};
-use teleop_host::teleop::{CycleInput, Teleop, TeleopParams};
 
 fn bench(c: &mut Criterion) {
     let cfg = Config::default();

@@ -10,11 +10,11 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::hint::black_box;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
+use teleop_core::gate::SceneGate;
+use teleop_core::qp::{QpSolves, Solver};
+use teleop_core::teleop::{CycleInput, Teleop, TeleopParams};
 use teleop_host::app;
 use teleop_host::config::Config;
-use teleop_host::gate::SceneGate;
-use teleop_host::qp::{QpSolves, Solver};
-use teleop_host::teleop::{CycleInput, Teleop, TeleopParams};
 
 /// The system allocator, counting allocations.
 struct Counting;

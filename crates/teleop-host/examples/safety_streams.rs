@@ -18,11 +18,11 @@ use collision::scene::NearPairs;
 use kinematics::rng::SplitMix64;
 use kinematics::{JointVector, RobotModel};
 use std::time::Instant;
+use teleop_core::gate::SceneGate;
+use teleop_core::qp::Solver;
+use teleop_core::teleop::{CycleInput, Gate, Teleop, TeleopParams};
 use teleop_host::app;
 use teleop_host::config::Config;
-use teleop_host::gate::SceneGate;
-use teleop_host::qp::Solver;
-use teleop_host::teleop::{CycleInput, Gate, Teleop, TeleopParams};
 
 /// A random number in `[lo, hi)`.
 fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {

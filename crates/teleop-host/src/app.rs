@@ -4,136 +4,25 @@
 use crate::config::Config;
 use crate::cycle::Branch;
 use crate::demo::{BiopsyPlan, Pilot, PilotReport, PlanOptions, RUL_TARGET, plan_biopsy};
-use crate::gate::SceneGate;
+pub use crate::error::AppError;
 use crate::input::guard::{DeadmanSource, InputGuard};
 use crate::link::LinkOptions;
-use crate::recording::{JointState, RecordError, SessionInfo, TeleopCycle, read_recording, topic};
+use crate::recording::{JointState, SessionInfo, TeleopCycle, read_recording, topic};
 pub use crate::serve::{DEFAULT_LIVE_ADDRESS, Serve, run_session, start_live, stream_recording};
 use crate::session::{Mode, SessionOptions, SessionReport};
 use crate::settings::Settings;
+pub use crate::setup::{
+    SessionScene, build_scene, build_session, build_session_scene, link_key, model, random_key,
+    settings, start_sim_board,
+};
 use crate::slicer::Planner;
-use crate::teleop::{CycleInput, Teleop};
 use collision::scene::{Scene, SceneError};
-use hps_controller::daemon::{DaemonHandle, SimBoard, start_sim};
 use kinematics::{JointVector, RobotModel, Vector3};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-
-/// Why a job failed.
-#[derive(Debug, thiserror::Error)]
-pub enum AppError {
-    /// The robot model in the configuration was refused.
-    #[error("robot model: {0}")]
-    Model(kinematics::ModelError),
-    /// The scene could not be built.
-    #[error("scene: {0}")]
-    Scene(#[from] SceneError),
-    /// The simulated board did not start.
-    #[error("simulated board: {0}")]
-    Board(String),
-    /// No feasible plan.
-    #[error("planning: {0}")]
-    Plan(String),
-    /// Recording or reading a recording failed.
-    #[error(transparent)]
-    Record(#[from] RecordError),
-    /// The link key is missing or malformed.
-    #[error("{0}")]
-    Key(String),
-    /// The configuration does not resolve.
-    #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
-    /// A replay input is inconsistent.
-    #[error("replay: {0}")]
-    Replay(String),
-    /// The CT patient could not be built (the message names the file).
-    #[error("CT patient {path}: {message}")]
-    Ct {
-        /// The scan or label map.
-        path: String,
-        /// What went wrong.
-        message: String,
-    },
-    /// A server of the session (OpenIGTLink, live view) did not start.
-    #[error("{0}")]
-    Serve(String),
-}
-
-/// The robot model of a configuration.
-pub fn model(cfg: &Config) -> Result<RobotModel, AppError> {
-    RobotModel::new(cfg.robot).map_err(AppError::Model)
-}
-
-/// Builds the collision scene of a configuration (1-2 s for the MIRD phantom; a CT
-/// patient is loaded, segmented and placed by [`crate::ct::build`]).
-pub fn build_scene(cfg: &Config) -> Result<Arc<Scene>, AppError> {
-    Ok(build_session_scene(cfg)?.0)
-}
-
-/// [`build_scene`] with, for a CT patient, its placement for `/ct/registration`
-/// (`SessionOptions::ct_registration`).
-pub fn build_session_scene(
-    cfg: &Config,
-) -> Result<(Arc<Scene>, Option<crate::recording::CtRegistration>), AppError> {
-    let s = build_session(cfg)?;
-    Ok((s.scene, s.ct_registration))
-}
-
-/// A session's scene and what comes with it.
-pub struct SessionScene {
-    /// The collision scene.
-    pub scene: Arc<Scene>,
-    /// For a CT patient, its placement for `/ct/registration`.
-    pub ct_registration: Option<crate::recording::CtRegistration>,
-    /// The planner of Slicer's TARGETING: the imaging planner on a scan, else the
-    /// phantom planner on the scene.
-    pub planner: Planner,
-}
-
-/// Builds the scene of a configuration ([`build_scene`]) with its placement record and
-/// its planner.
-pub fn build_session(cfg: &Config) -> Result<SessionScene, AppError> {
-    if cfg.scene.ct.is_some() {
-        let ct = crate::ct::build(cfg, &indicatif::ProgressBar::hidden())?;
-        return Ok(SessionScene {
-            planner: ct.planner(),
-            scene: ct.scene,
-            ct_registration: Some(ct.registration),
-        });
-    }
-    let mut sc = cfg.scene.scene.clone();
-    sc.robot.model = cfg.robot;
-    let scene = Arc::new(Scene::new(&sc)?);
-    Ok(SessionScene {
-        planner: Planner::phantom(scene.clone()),
-        scene,
-        ct_registration: None,
-    })
-}
-
-/// The resolved settings of a configuration.
-pub fn settings(cfg: &Config) -> Result<Settings, AppError> {
-    Ok(Settings::resolve(cfg)?)
-}
-
-/// A random pre-shared key for a simulated board (the OS CSPRNG; an error, never a
-/// predictable key, when it fails).
-pub fn random_key() -> Result<Vec<u8>, AppError> {
-    protocol::random::bytes::<32>()
-        .map(|k| k.to_vec())
-        .map_err(|e| AppError::Key(e.to_string()))
-}
-
-/// Starts the real board daemon with its mock FPGA plant on a loopback port.
-pub fn start_sim_board(key: &[u8]) -> Result<DaemonHandle<SimBoard>, AppError> {
-    start_sim(
-        &hps_controller::config::Config::simulation(),
-        key,
-        "127.0.0.1:0",
-    )
-    .map_err(|e| AppError::Board(e.to_string()))
-}
+use teleop_core::gate::SceneGate;
+use teleop_core::teleop::{CycleInput, Teleop};
 
 /// What one session asks for besides the configuration.
 pub struct SessionRun {
@@ -285,8 +174,8 @@ pub fn fly(
     let mut pilot = Pilot::new(model, &scene, plan.clone(), gcfg.scale, gcfg.deadzone)
         .map_err(AppError::Plan)?
         .roll_free(
-            settings.teleop.solver == crate::qp::Solver::Qp
-                && settings.teleop.qp.task == crate::qp::QpTask::Needle,
+            settings.teleop.solver == teleop_core::qp::Solver::Qp
+                && settings.teleop.qp.task == teleop_core::qp::QpTask::Needle,
         );
     let setup_s = run.t0.elapsed().as_secs_f64();
     let key = random_key()?;
@@ -436,21 +325,6 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
     })
 }
 
-/// The pre-shared key of the link: `link.key` (hex) or the hex file `link.key_file`.
-pub fn link_key(cfg: &Config) -> Result<Vec<u8>, AppError> {
-    use protocol::auth::{key_from_hex, load_key_file};
-    let key = if !cfg.link.key.is_empty() {
-        key_from_hex(&cfg.link.key, "link.key")
-    } else if !cfg.link.key_file.is_empty() {
-        load_key_file(Path::new(&cfg.link.key_file))
-    } else {
-        return Err(AppError::Key(
-            "set link.key or link.key_file (hex) to talk to a board".into(),
-        ));
-    };
-    key.map_err(|e| AppError::Key(e.to_string()))
-}
-
 /// The robot of a configuration as URDF: the kinematic chain with its limits and the
 /// collision geometry of the scene's robot parts.
 pub fn urdf(cfg: &Config) -> Result<String, AppError> {
@@ -459,30 +333,4 @@ pub fn urdf(cfg: &Config) -> Result<String, AppError> {
     g.model = cfg.robot;
     collision::robot::robot_urdf(&g, "ctbot", true)
         .map_err(|e| AppError::Scene(SceneError::from(e)))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use std::os::unix::fs::PermissionsExt;
-
-    #[test]
-    fn the_link_key_file_must_be_private_and_the_key_long_enough() {
-        let dir = std::env::temp_dir().join(format!("ctbot-linkkey-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let p = dir.join("link.hex");
-        std::fs::write(&p, "5a".repeat(32)).expect("write");
-        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o644)).expect("chmod");
-        let mut cfg = Config::default();
-        cfg.link.key_file = p.display().to_string();
-        let e = link_key(&cfg).expect_err("a 0644 key file is refused");
-        assert!(e.to_string().contains("chmod 600"), "{e}");
-        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).expect("chmod");
-        assert_eq!(link_key(&cfg).expect("a private key file"), vec![0x5a; 32]);
-        cfg.link.key_file.clear();
-        cfg.link.key = "5a".repeat(16);
-        let e = link_key(&cfg).expect_err("16 bytes are too short");
-        assert!(e.to_string().contains("too short"), "{e}");
-        std::fs::remove_dir_all(&dir).ok();
-    }
 }

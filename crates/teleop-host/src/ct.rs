@@ -1,21 +1,19 @@
 //! A CT scan as the session's patient: the scene from `[scene.patient] kind = "ct"`,
 //! its placement (the `[registration]` or the nominal placement) as recorded on
-//! `/ct/registration`, the demo to the imaging planner's best plan, and the
-//! registration from a CSV of paired fiducials (`ctbot register`).
+//! `/ct/registration`, the target, and the registration from a CSV of paired fiducials
+//! (`ctbot register`). The demo on a scan is `ct_demo`.
 
-use crate::app::{AppError, DemoOutcome, DemoRun, fly, settings};
 use crate::config::{Config, RegistrationSection};
-use crate::demo::BiopsyPlan;
+use crate::error::AppError;
 use crate::recording::{CtRegistration, FoxPose, Time};
 use crate::slicer::Planner;
 use crate::slicer::planner::{CtPlanning, ct_plan_options};
 use collision::scene::Scene;
 use imaging::patient::{CtPatient, Placement, scene_patient_from_ct};
-use imaging::plan::{Plan, PlanResult, plan};
 use imaging::register::{RegisterOptions, Registration, register_points};
 use imaging::segment::label_mask;
 use indicatif::ProgressBar;
-use kinematics::{JointVector, Pose, Vector3};
+use kinematics::{Pose, Vector3};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -46,7 +44,7 @@ impl CtScene {
     }
 }
 
-fn ct_error(path: &Path, e: impl std::fmt::Display) -> AppError {
+pub(crate) fn ct_error(path: &Path, e: impl std::fmt::Display) -> AppError {
     AppError::Ct {
         path: path.display().to_string(),
         message: e.to_string(),
@@ -139,100 +137,6 @@ impl CtTarget {
     }
 }
 
-/// The imaging planner's plan as the demo's needle placement (scene frame).
-pub fn biopsy_plan(p: &Plan, placement: &Placement, standoff: f64) -> BiopsyPlan {
-    let v = |a: &[f64; 3]| Vector3::from(*a);
-    let direction = placement.dir_to_scene(&v(&p.direction));
-    let mut crossed = vec!["skin".to_string()];
-    if p.lung_mm > 0.0 {
-        crossed.push("lungs".into());
-    }
-    BiopsyPlan {
-        target: placement.to_scene(&v(&p.target_lps_mm)),
-        entry: placement.to_scene(&v(&p.entry_lps_mm)),
-        direction,
-        depth: p.depth_mm * 1e-3,
-        standoff,
-        q_pre: JointVector::from_column_slice(&p.q_pre),
-        q7_target: p.q[6],
-        bone_clearance: p.bone_clearance_mm * 1e-3,
-        crossed,
-        tilt: direction.angle(&Vector3::y()),
-    }
-}
-
-/// What the CT demo planned and did.
-#[derive(Debug)]
-pub struct CtDemoOutcome {
-    /// The session.
-    pub demo: DemoOutcome,
-    /// The plans of the imaging planner (the session took the first, the best).
-    pub plans: PlanResult,
-    /// The placement as recorded.
-    pub registration: CtRegistration,
-}
-
-/// `ctbot demo --ct`: the scan of `[scene.patient] kind = "ct"` as the scene, the
-/// imaging planner's best plan to `target` (default the scan's `target_lps_mm`), then
-/// the scripted session to it ([`fly`]). `progress` shows the set-up and is cleared
-/// before the session.
-pub fn run_demo(
-    cfg: &Config,
-    target: Option<&CtTarget>,
-    run: DemoRun,
-    progress: &ProgressBar,
-) -> Result<CtDemoOutcome, AppError> {
-    let mut cfg = cfg.clone();
-    let ct = cfg.scene.ct.as_mut().ok_or_else(|| AppError::Ct {
-        path: String::new(),
-        message: "no scan: give --ct PATH or [scene.patient] kind = \"ct\"".into(),
-    })?;
-    if let Some(t) = target {
-        ct.target_lps_mm = Some(t.point()?);
-    }
-    let target = ct.target_lps_mm.ok_or_else(|| AppError::Ct {
-        path: ct.path.display().to_string(),
-        message: "no target: give --target X,Y,Z or --target-label FILE".into(),
-    })?;
-    let settings = settings(&cfg)?;
-    let built = build(&cfg, progress)?;
-    progress.set_message("planning");
-    let o = ct_plan_options();
-    let p = &built.patient;
-    let plans = plan(
-        &p.volume,
-        &p.segmentation,
-        &p.placement,
-        &built.scene,
-        &settings.model,
-        &Vector3::from(target),
-        built.padding_below_hu,
-        &o,
-    )
-    .map_err(|e| AppError::Plan(e.to_string()))?;
-    progress.finish_and_clear();
-    let best = plans
-        .plans
-        .first()
-        .ok_or_else(|| AppError::Plan("the planner returned no plan".into()))?;
-    let plan = biopsy_plan(best, &p.placement, o.reach.standoff);
-    let registration = built.registration.clone();
-    let demo = fly(
-        &settings,
-        built.planner(),
-        plan,
-        DemoRun {
-            ct_registration: Some(registration.clone()),
-            ..run
-        },
-    )?;
-    Ok(CtDemoOutcome {
-        demo,
-        plans,
-        registration,
-    })
-}
-
 /// Reads paired fiducials from CSV: one pair a line, `robot_x, robot_y, robot_z`
 /// (needle tip from FK, robot base frame, m) then `image_x, image_y, image_z` (LPS mm);
 /// blank lines, `#` comments and a header line without numbers are skipped.
@@ -288,102 +192,4 @@ pub fn register_csv(path: &Path) -> Result<(Registration, RegistrationSection), 
     }
     let section = RegistrationSection::from_registration(&r);
     Ok((r, section))
-}
-
-/// The CT flags of `ctbot demo`.
-#[derive(clap::Args, Debug, Clone, Default)]
-pub struct CtDemoArgs {
-    /// A CT scan as the patient (DICOM folder, .nrrd/.nhdr or .nii/.nii.gz): sets
-    /// `[scene.patient] kind = "ct"` with this path; the demo goes to the best plan of the
-    /// imaging planner.
-    #[arg(long)]
-    pub ct: Option<PathBuf>,
-    /// The target in LPS mm: X,Y,Z.
-    #[arg(long, value_parser = imaging::cli::parse_point, conflicts_with = "target_label", allow_hyphen_values = true)]
-    pub target: Option<[f64; 3]>,
-    /// A label map (.nrrd/.nii); the target is the centroid of label --label.
-    #[arg(long)]
-    pub target_label: Option<PathBuf>,
-    /// The label id of the target in --target-label.
-    #[arg(long, default_value_t = 1)]
-    pub label: u32,
-}
-
-impl CtDemoArgs {
-    /// Whether the demo runs on a scan (the flag or the configuration).
-    pub fn is_ct(&self, cfg: &Config) -> bool {
-        self.ct.is_some() || cfg.scene.ct.is_some()
-    }
-
-    /// The configuration with the scan of `--ct` as the patient, and the target.
-    pub fn apply(&self, cfg: &Config) -> (Config, Option<CtTarget>) {
-        let mut cfg = cfg.clone();
-        if let Some(p) = &self.ct {
-            let mut ct = cfg.scene.ct.take().unwrap_or_default();
-            ct.path = p.clone();
-            cfg.scene.scene.patient = collision::scene::PatientConfig::None;
-            cfg.scene.ct = Some(ct);
-        }
-        let target = match (&self.target, &self.target_label) {
-            (Some(t), _) => Some(CtTarget::Point(*t)),
-            (None, Some(f)) => Some(CtTarget::Label {
-                path: f.clone(),
-                label: self.label,
-            }),
-            (None, None) => None,
-        };
-        (cfg, target)
-    }
-}
-
-impl CtDemoOutcome {
-    /// The plan and placement lines `ctbot demo --ct` prints.
-    pub fn summary(&self) -> Vec<String> {
-        let r = &self.plans;
-        let p = &r.plans[0];
-        let one = |v: &[f64; 3]| v.map(|x| (x * 10.0).round() / 10.0);
-        let mut out = vec![format!("  scan              {}", self.registration.scan)];
-        if self.registration.nominal {
-            out.push(format!(
-                "  placement         NOMINAL (no [registration]): supine, centred in the bore, target at scene z = {} m; not a position for the real robot",
-                imaging::patient::NOMINAL_TARGET_Z_M
-            ));
-        } else {
-            out.push(format!(
-                "  placement         registered: FRE {:.2} mm, leave-one-out TRE {}, {} fiducials",
-                self.registration.fre_mm.unwrap_or(f64::NAN),
-                self.registration
-                    .tre_loo_mm
-                    .map(|t| format!("{t:.2} mm"))
-                    .unwrap_or("n/a".into()),
-                self.registration.points
-            ));
-        }
-        out.push(format!(
-            "  plan taken        #0 of {} (the best: lowest cost {:.1}); {} directions tried, feasible cone {:.1} deg ({} directions)",
-            r.plans.len(),
-            p.cost,
-            r.candidates,
-            r.cone.half_angle_deg,
-            r.cone.directions
-        ));
-        out.push(format!(
-            "  target            {:?} mm LPS",
-            one(&p.target_lps_mm)
-        ));
-        out.push(format!(
-            "  skin entry        {:?} mm LPS",
-            one(&p.entry_lps_mm)
-        ));
-        out.push(format!(
-            "  depth             {:.1} mm, lung crossed {:.1} mm, pleural crossings {}",
-            p.depth_mm, p.lung_mm, p.pleural_crossings
-        ));
-        out.push(format!(
-            "  clearances        bone {:.1} mm, robot {:.1} mm; tilt {:.1} deg, incidence {:.1} deg",
-            p.bone_clearance_mm, p.robot_clearance_mm, p.tilt_deg, p.incidence_deg
-        ));
-        out.push(format!("  rejected          {}", r.rejected));
-        out
-    }
 }

@@ -9,13 +9,15 @@
 //! from cycle to cycle. `session::run` keeps only the deadlines, the overrun count and the
 //! hand-off to the link and the recorder thread.
 
-use crate::gate::SceneGate;
 use crate::input::{InputEvent, InputGuard, InputReading, InputSource, KeyAction};
 use crate::link::{LinkCommand, LinkEvent, LinkState};
-use crate::teleop::{ContactPair, CycleInput, CycleOutput, MotionStatus, Teleop, TeleopParams};
 use kinematics::{JointVector, RobotModel, fk_tip, mixing};
 use protocol::{FaultCode, State, Status};
 use std::time::Instant;
+use teleop_core::gate::SceneGate;
+use teleop_core::teleop::{
+    ContactPair, CycleInput, CycleOutput, MotionStatus, Teleop, TeleopParams,
+};
 
 /// Where the board is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

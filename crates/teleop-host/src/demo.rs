@@ -172,6 +172,32 @@ pub fn plan_biopsy(
     ))
 }
 
+/// The imaging planner's plan as the demo's needle placement (scene frame).
+pub fn biopsy_plan(
+    p: &imaging::plan::Plan,
+    placement: &imaging::patient::Placement,
+    standoff: f64,
+) -> BiopsyPlan {
+    let v = |a: &[f64; 3]| Vector3::from(*a);
+    let direction = placement.dir_to_scene(&v(&p.direction));
+    let mut crossed = vec!["skin".to_string()];
+    if p.lung_mm > 0.0 {
+        crossed.push("lungs".into());
+    }
+    BiopsyPlan {
+        target: placement.to_scene(&v(&p.target_lps_mm)),
+        entry: placement.to_scene(&v(&p.entry_lps_mm)),
+        direction,
+        depth: p.depth_mm * 1e-3,
+        standoff,
+        q_pre: JointVector::from_column_slice(&p.q_pre),
+        q7_target: p.q[6],
+        bone_clearance: p.bone_clearance_mm * 1e-3,
+        crossed,
+        tilt: direction.angle(&Vector3::y()),
+    }
+}
+
 /// Phases of the scripted operator.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Phase {

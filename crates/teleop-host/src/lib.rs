@@ -9,12 +9,10 @@
 //!   [`settings`]: the runtime settings resolved from it, in one place.
 //! - [`recording`]: the MCAP session recorder (Foxglove well-known schemas, JSON
 //!   encoding; one type per message, its schema derived by [`schema`]) and a typed reader.
-//! - [`teleop`]: the loop law; [`gate`]: the collision scene as its gate; [`cycle`]: one
-//!   host cycle as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
+//! - the loop law is the `teleop-core` crate (DLS or QP step, gate, frames); [`cycle`]:
+//!   one host cycle around it as a pure step; [`logger`]: the recorder thread; [`session`]: the 400 Hz
 //!   runner; [`link`]: the board link thread; [`app`]: the jobs (demo, replay);
 //!   [`ct`]: a CT scan as the patient (scene, placement, the demo on its plan).
-//! - [`qp`]: the constrained QP step (clarabel) with collision dampers; [`command`]: the
-//!   command frames and the pivot.
 //! - [`slicer`]: 3D Slicer over OpenIGTLink (`--igtl`): the workflow and the pose stream;
 //!   [`serve`]: the servers of a session (Slicer, the live Foxglove view).
 //!
@@ -24,20 +22,19 @@
 pub mod schema;
 pub mod app;
 pub mod cli;
-pub mod command;
 pub mod config;
 pub mod ct;
+pub mod ct_demo;
 pub mod cycle;
 pub mod demo;
-pub mod gate;
+pub mod error;
 pub mod input;
 pub mod link;
 pub mod logger;
-pub mod qp;
 pub mod recording;
 pub mod scene_view;
 pub mod serve;
 pub mod session;
 pub mod settings;
+pub mod setup;
 pub mod slicer;
-pub mod teleop;

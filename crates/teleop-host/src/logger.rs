@@ -15,7 +15,6 @@
 //! armed cycle, with its commanded configuration as the start of a replay.
 
 use crate::cycle::{Branch, CycleRecord, Mode, Note};
-use crate::gate::SceneGate;
 use crate::recording::{
     CollisionDistances, DistancePair, Fault, FoxPose, LogLevel, LoopTiming, RecordError, Recorder,
     RecorderOptions, SessionInfo, Stream, TeleopCycle, Time, topic,
@@ -30,6 +29,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
 use std::thread::JoinHandle;
 use std::time::Duration;
+use teleop_core::gate::SceneGate;
 
 /// Capacity of the cycle queue: two seconds of the 400 Hz loop.
 pub const CYCLE_QUEUE: usize = 800;

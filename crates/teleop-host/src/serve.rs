@@ -2,7 +2,7 @@
 //! (`--igtl`, [`crate::slicer`]) and the live Foxglove view (`--live`, the `live` crate),
 //! and the streaming of a recording to the live view (`ctbot replay --live`).
 
-use crate::app::AppError;
+use crate::error::AppError;
 use crate::input::InputGuard;
 use crate::recording::read_recording;
 use crate::session::{self, SessionOptions, SessionReport};

@@ -11,18 +11,18 @@
 
 use crate::cycle::{CycleSettings, HostCycle, Outbox};
 pub use crate::cycle::{Driver, Mode, MultiDriver, View, describe_fault};
-use crate::gate::SceneGate;
 use crate::input::InputGuard;
 use crate::link::{Link, LinkCommand, LinkOptions};
 use crate::logger::{Logger, LoggerOptions};
 use crate::recording::RecorderOptions;
-use crate::teleop::TeleopParams;
 use kinematics::{JointVector, RobotModel};
 use protocol::{FaultCode, State};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
+use teleop_core::gate::SceneGate;
+use teleop_core::teleop::TeleopParams;
 
 /// Settings of a session.
 pub struct SessionOptions {

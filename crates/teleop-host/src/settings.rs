@@ -13,9 +13,9 @@ use crate::input::keyboard::KeyMap;
 use crate::input::spacenav::SpacenavOptions;
 use crate::link::LinkOptions;
 use crate::recording::RecorderOptions;
-use crate::teleop::TeleopParams;
 use kinematics::{JointVector, RobotModel};
 use std::time::Duration;
+use teleop_core::teleop::TeleopParams;
 
 /// The link's timing (address and key come from the command line or the key file).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -6,13 +6,13 @@ use collision::scene::Scene;
 use kinematics::{JointVector, RobotModel, Vector3, fk_tip};
 use proptest::prelude::*;
 use std::sync::{Arc, OnceLock};
+use teleop_core::command::CommandFrame;
+use teleop_core::gate::SceneGate;
+use teleop_core::qp::Solver;
+use teleop_core::teleop::{CycleInput, Gate, Teleop, TeleopParams};
 use teleop_host::app;
-use teleop_host::command::CommandFrame;
 use teleop_host::config::Config;
 use teleop_host::demo::{PlanOptions, RUL_TARGET, plan_biopsy};
-use teleop_host::gate::SceneGate;
-use teleop_host::qp::Solver;
-use teleop_host::teleop::{CycleInput, Gate, Teleop, TeleopParams};
 
 fn scene() -> Arc<Scene> {
     static S: OnceLock<Arc<Scene>> = OnceLock::new();

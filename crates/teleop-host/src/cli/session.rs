@@ -2,6 +2,7 @@
 
 use super::{Global, output_dir, positive_seconds, stop_on_signals};
 use crate::app;
+use crate::config::Config;
 use crate::input::InputSource;
 use crate::input::keyboard::KeyboardSource;
 use anyhow::{Result, bail};
@@ -44,7 +45,53 @@ pub struct DemoArgs {
     pub serve: ServeArgs,
     /// A CT scan as the patient instead of the phantom.
     #[command(flatten)]
-    pub ct: crate::ct::CtDemoArgs,
+    pub ct: CtDemoArgs,
+}
+
+/// The CT flags of `ctbot demo`.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct CtDemoArgs {
+    /// A CT scan as the patient (DICOM folder, .nrrd/.nhdr or .nii/.nii.gz): sets
+    /// `[scene.patient] kind = "ct"` with this path; the demo goes to the best plan of the
+    /// imaging planner.
+    #[arg(long)]
+    pub ct: Option<PathBuf>,
+    /// The target in LPS mm: X,Y,Z.
+    #[arg(long, value_parser = imaging::cli::parse_point, conflicts_with = "target_label", allow_hyphen_values = true)]
+    pub target: Option<[f64; 3]>,
+    /// A label map (.nrrd/.nii); the target is the centroid of label --label.
+    #[arg(long)]
+    pub target_label: Option<PathBuf>,
+    /// The label id of the target in --target-label.
+    #[arg(long, default_value_t = 1)]
+    pub label: u32,
+}
+
+impl CtDemoArgs {
+    /// Whether the demo runs on a scan (the flag or the configuration).
+    pub fn is_ct(&self, cfg: &Config) -> bool {
+        self.ct.is_some() || cfg.scene.ct.is_some()
+    }
+
+    /// The configuration with the scan of `--ct` as the patient, and the target.
+    pub fn apply(&self, cfg: &Config) -> (Config, Option<crate::ct::CtTarget>) {
+        let mut cfg = cfg.clone();
+        if let Some(p) = &self.ct {
+            let mut ct = cfg.scene.ct.take().unwrap_or_default();
+            ct.path = p.clone();
+            cfg.scene.scene.patient = collision::scene::PatientConfig::None;
+            cfg.scene.ct = Some(ct);
+        }
+        let target = match (&self.target, &self.target_label) {
+            (Some(t), _) => Some(crate::ct::CtTarget::Point(*t)),
+            (None, Some(f)) => Some(crate::ct::CtTarget::Label {
+                path: f.clone(),
+                label: self.label,
+            }),
+            (None, None) => None,
+        };
+        (cfg, target)
+    }
 }
 
 /// Where `ctbot teleop` finds the board.
@@ -124,7 +171,7 @@ pub fn demo(g: &Global, a: &DemoArgs) -> Result<()> {
             t0: Instant::now(),
         };
         let sp = spinner(a.quiet);
-        let o = crate::ct::run_demo(&cfg, target.as_ref(), run, &sp);
+        let o = crate::ct_demo::run_demo(&cfg, target.as_ref(), run, &sp);
         sp.finish_and_clear();
         let o = o?;
         println!("plan");

@@ -45,25 +45,25 @@ pub struct Config {
 #[serde(deny_unknown_fields, default)]
 pub struct Motion {
     /// `dls` (damped least squares, the paper's loop) or `qp` (the constrained QP).
-    pub solver: crate::qp::Solver,
+    pub solver: teleop_core::qp::Solver,
     /// The frame of the device's twist: `base`, `tool` or `patient`.
-    pub frame: crate::command::CommandFrame,
+    pub frame: teleop_core::command::CommandFrame,
     /// Pivot mode: the needle line keeps passing through a fixed point.
     pub pivot: bool,
     /// The pivot is this far (m) ahead of the tip along the needle when the loop is armed.
     pub pivot_offset_m: f64,
     /// The QP's weights, distances and limits.
-    pub qp: crate::qp::QpParams,
+    pub qp: teleop_core::qp::QpParams,
 }
 
 impl Default for Motion {
     fn default() -> Self {
         Self {
-            solver: crate::qp::Solver::Dls,
-            frame: crate::command::CommandFrame::Base,
+            solver: teleop_core::qp::Solver::Dls,
+            frame: teleop_core::command::CommandFrame::Base,
             pivot: false,
             pivot_offset_m: 0.0,
-            qp: crate::qp::QpParams::default(),
+            qp: teleop_core::qp::QpParams::default(),
         }
     }
 }

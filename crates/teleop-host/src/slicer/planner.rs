@@ -8,8 +8,7 @@
 //! or the nominal placement): that is the CT-to-robot transform the workflow uses until
 //! Slicer sends its own in CALIBRATION.
 
-use crate::ct::biopsy_plan;
-use crate::demo::{BiopsyPlan, PlanOptions, plan_biopsy};
+use crate::demo::{BiopsyPlan, PlanOptions, biopsy_plan, plan_biopsy};
 use collision::scene::Scene;
 use imaging::patient::CtPatient;
 use kinematics::{Pose, RobotModel, Vector3};

@@ -10,8 +10,8 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use teleop_host::app::{self, DemoRun};
 use teleop_host::config::parse_config;
-use teleop_host::ct;
 use teleop_host::recording::{CtRegistration, read_recording, topic};
+use teleop_host::{ct, ct_demo};
 
 /// The CT sessions run one at a time: each is a real-time 400 Hz session with its
 /// board daemon.
@@ -93,7 +93,7 @@ fn registered_ct_session_reaches_the_planned_target_and_records_the_registration
     assert!(r.fre_mm < 0.3, "FRE {} mm", r.fre_mm);
     let cfg = ct_config(&scan, &section.to_toml_snippet());
     let mcap = dir.join("ct-demo.mcap");
-    let o = ct::run_demo(
+    let o = ct_demo::run_demo(
         &cfg,
         None,
         DemoRun {

@@ -296,11 +296,11 @@ fn targeting_on_a_ct_session_answers_with_the_imaging_planner() {
         "entry_mm=[{:.1}, {:.1}, {:.1}]",
         best.entry_lps_mm[0], best.entry_lps_mm[1], best.entry_lps_mm[2]
     )));
-    // MOVE_TO_TARGET would fly the imaging plan (ct::biopsy_plan of the best).
+    // MOVE_TO_TARGET would fly the imaging plan (demo::biopsy_plan of the best).
     let Some(Targeted::Reachable(plan)) = targeted else {
         panic!("not reachable: {targeted:?}");
     };
-    let want = teleop_host::ct::biopsy_plan(best, &p.placement, o.reach.standoff);
+    let want = teleop_host::demo::biopsy_plan(best, &p.placement, o.reach.standoff);
     assert!((plan.q_pre - want.q_pre).amax() < 1e-9);
     assert!((plan.entry - want.entry).norm() < 1e-9);
     // GET_IMAGE: the scan as written, in LPS, its voxels in HU.

@@ -29,7 +29,8 @@
 
 pub mod problem;
 
-use crate::teleop::{MotionStatus, TeleopParams};
+use crate::command::euler2mat;
+use crate::motion::MotionStatus;
 use collision::scene::{NearPairs, Other, PartDistance, Scene};
 use kinematics::jacobian::jacobian_from_frames;
 use kinematics::{
@@ -224,9 +225,10 @@ const AT_LIMIT: Real = 1e-9;
 type Mat7 = SMatrix<Real, 7, 7>;
 type Vec7 = SVector<Real, 7>;
 
-/// `log` of a rotation as a rotation vector (rad).
+/// `log` of a rotation as a rotation vector (rad): the kinematics' one, exact near 0 and
+/// near pi.
 fn rotation_vector(r: &kinematics::Rotation3) -> Vector3 {
-    r.scaled_axis()
+    kinematics::rotation_vector(r.matrix())
 }
 
 /// `ln |det J6|` of the frame-6 Jacobian (joints 1..6, angular rows times 0.1 m/rad),
@@ -280,13 +282,12 @@ impl QpStep {
     pub fn step(
         &mut self,
         model: &RobotModel,
-        tp: &TeleopParams,
+        dt: Real,
         q: &JointVector,
         req: &QpRequest,
         scene: Option<&Scene>,
     ) -> QpOutcome {
         let p = self.params;
-        let dt = tp.dt;
         let frames = fk_all(model, q);
         let axis: Vector3 = frames[7].rotation.matrix().column(2).into_owned();
         let p6 = frames[5].translation.vector;
@@ -506,7 +507,7 @@ impl QpStep {
         // not follow it.
         let mut next = target;
         next.translation.vector += u_lin * (s * dt);
-        next.rotation = crate::teleop::euler2mat(&(req.w * (s * dt))) * next.rotation;
+        next.rotation = euler2mat(&(req.w * (s * dt))) * next.rotation;
         let reached = match p.task {
             QpTask::Frame6 => kinematics::fk_frame6(model, &q_new),
             QpTask::Needle => kinematics::fk_tip(model, &q_new),

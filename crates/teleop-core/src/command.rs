@@ -69,6 +69,11 @@ pub fn frame6_twist(
     }
 }
 
+/// `euler2mat(roll, pitch, yaw)`: rotation about x, then y, then z (fixed axes).
+pub fn euler2mat(r: &Vector3) -> Rotation3 {
+    Rotation3::from_euler_angles(r.x, r.y, r.z)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

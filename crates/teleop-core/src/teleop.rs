@@ -26,9 +26,8 @@
 //! twist ([`crate::command`]). With [`Solver::Qp`] steps 3 to 5 are one constrained QP
 //! instead ([`crate::qp`]); the gate stays the last check.
 
-use crate::command::{CommandFrame, frame6_twist};
+use crate::command::{CommandFrame, euler2mat, frame6_twist};
 use crate::qp::{QpParams, QpRequest, QpStep, Solver};
-use collision::scene::Scene;
 use kinematics::ik::{self, IkOptions, Target, TaskFrame};
 use kinematics::{
     JacobianPoint, JointVector, Pose, Real, RobotModel, Rotation3, Vector3, fk_all, fk_frame6,
@@ -37,34 +36,7 @@ use kinematics::{
 
 /// The robot part and what it is closest to (or collides with): two small ids, named
 /// only when shown, so the loop never formats or allocates for it.
-pub use collision::ContactPair;
-
-/// What the collision scene says about one configuration.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Clearance {
-    /// Smallest distance (m) between a robot part and anything it must not touch (the
-    /// needle inside the patient's skin does not count); negative when penetrating.
-    pub distance: Real,
-    /// Whether the configuration violates the margin (collision).
-    pub collides: bool,
-    /// The closest (or colliding) pair; `None` when the gate knows no pair (nothing in
-    /// range).
-    pub pair: Option<ContactPair>,
-    /// Depth of the needle tip below the skin (m), when it is inside the patient.
-    pub needle_depth: Option<Real>,
-}
-
-/// The collision scene as the loop sees it.
-pub trait Gate {
-    /// Clearance of configuration `q`.
-    fn clearance(&mut self, q: &JointVector) -> Clearance;
-
-    /// The collision scene behind the gate, for the QP's near pairs (none by default: the
-    /// QP then has no dampers and relies on the gate alone).
-    fn collision_scene(&self) -> Option<&Scene> {
-        None
-    }
-}
+pub use crate::motion::{Clearance, ContactPair, Gate, MotionStatus};
 
 /// Tuning of the loop (from the host configuration's `limits`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -117,43 +89,6 @@ impl Default for TeleopParams {
             frame: CommandFrame::Base,
             patient_rotation: Rotation3::identity(),
             pivot_offset: None,
-        }
-    }
-}
-
-/// Why the loop slowed or held the motion in a cycle (MoveIt Servo's status codes).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum MotionStatus {
-    /// Following the input freely.
-    Following,
-    /// No motion requested (or motion inhibited by the input guard).
-    Idle,
-    /// Slowed because an obstacle is near.
-    DecelerateForCollision,
-    /// The candidate would collide: the previous command is held.
-    HaltForCollision,
-    /// Slowed near a singularity.
-    DecelerateForSingularity,
-    /// Stopped at a singularity (moving away is allowed).
-    HaltForSingularity,
-    /// A joint is held at its limit.
-    JointBound,
-    /// The needle is in the patient: only motion along its axis is allowed.
-    InsertionLocked,
-}
-
-impl MotionStatus {
-    /// A short upper-case label for the status line.
-    pub fn label(self) -> &'static str {
-        match self {
-            MotionStatus::Following => "FOLLOWING",
-            MotionStatus::Idle => "IDLE",
-            MotionStatus::DecelerateForCollision => "DECELERATE_FOR_COLLISION",
-            MotionStatus::HaltForCollision => "HALT_FOR_COLLISION",
-            MotionStatus::DecelerateForSingularity => "DECELERATE_FOR_SINGULARITY",
-            MotionStatus::HaltForSingularity => "HALT_FOR_SINGULARITY",
-            MotionStatus::JointBound => "JOINT_BOUND",
-            MotionStatus::InsertionLocked => "INSERTION_LOCKED",
         }
     }
 }
@@ -218,11 +153,6 @@ pub fn condition_number(model: &RobotModel, q: &JointVector) -> Real {
         hi = hi.max(*s);
     }
     if lo <= 0.0 { Real::INFINITY } else { hi / lo }
-}
-
-/// `euler2mat(roll, pitch, yaw)`: rotation about x, then y, then z (fixed axes).
-pub fn euler2mat(r: &Vector3) -> Rotation3 {
-    Rotation3::from_euler_angles(r.x, r.y, r.z)
 }
 
 impl Teleop {
@@ -511,7 +441,7 @@ impl Teleop {
     ) -> CycleOutput {
         let o = qp.step(
             &self.model,
-            &self.params,
+            self.params.dt,
             &self.q,
             req,
             gate.collision_scene(),
