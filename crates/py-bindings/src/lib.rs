@@ -786,7 +786,7 @@ impl Model {
     /// the bad key.
     #[staticmethod]
     fn from_toml(path: std::path::PathBuf) -> PyResult<Self> {
-        let cfg = teleop_host::config::load_config(Some(&path), &[])
+        let cfg = host_data::config::load_config(Some(&path), &[])
             .map_err(|e| ModelError::new_err(e.to_string()))?;
         let inner =
             RobotModel::new(cfg.robot).map_err(|e| ModelError::new_err(format!("robot: {e}")))?;

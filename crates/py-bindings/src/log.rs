@@ -207,9 +207,9 @@ pub fn read_log(py: Python<'_>, path: PathBuf) -> PyResult<Log> {
         )));
     }
     let data = py
-        .detach(|| teleop_host::recording::read_recording(&path))
+        .detach(|| host_data::recording::read_recording(&path))
         .map_err(|e| LogError::new_err(e.to_string()))?;
-    use teleop_host::recording::{SessionInfo, topic};
+    use host_data::recording::{SessionInfo, topic};
     // The typed reader checks the channel's schema and every field.
     let session = data
         .decode::<SessionInfo>(topic::SESSION)

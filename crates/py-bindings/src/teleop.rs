@@ -3,11 +3,13 @@
 //! insertion lock) with the collision scene as its gate, one cycle per call.
 //!
 //! The options are the host configuration's `[motion]` section (and `[limits]`), read by
-//! the host's own configuration parser and resolved by its settings: a Python keyword is
-//! a TOML key, a dict a table, and every refusal names the key path.
+//! the host's own configuration parser (the `host-data` crate) and resolved as the host
+//! resolves it: a Python keyword is a TOML key, a dict a table, and every refusal names
+//! the key path.
 
 use crate::scene::Scene;
 use crate::{Model, invalid, joint_vector, option_error, read_vec, vec_array};
+use host_data::config::{MotionSettings, motion_settings, parse_config};
 use kinematics::{JointVector, RobotModel};
 use numpy::PyArray1;
 use pyo3::prelude::*;
@@ -15,8 +17,6 @@ use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use teleop_core::gate::SceneGate;
 use teleop_core::qp::QpLevel;
 use teleop_core::teleop::{CycleInput, Teleop, TeleopParams};
-use teleop_host::config::parse_config;
-use teleop_host::settings::Settings;
 
 /// A Python option value as a TOML value (`key` names it in errors).
 fn toml_value(py: Python<'_>, obj: &Bound<'_, PyAny>, key: &str) -> PyResult<toml::Value> {
@@ -76,14 +76,14 @@ fn toml_table(py: Python<'_>, d: &Bound<'_, PyDict>, prefix: &str) -> PyResult<t
 }
 
 /// The host settings for `[motion]` = `motion` and `[limits]` = `limits`, parsed and
-/// validated as the host parses its file, resolved as the host resolves it; the patient
-/// frame is the scene's.
+/// validated as the host parses its file, resolved by `host_data::config::motion_settings`;
+/// the patient frame is the scene's.
 fn resolve(
     py: Python<'_>,
     scene: &collision::Scene,
     motion: Option<&Bound<'_, PyDict>>,
     limits: Option<&Bound<'_, PyDict>>,
-) -> PyResult<(Settings, String)> {
+) -> PyResult<(MotionSettings, String)> {
     let mut doc = toml::Table::new();
     if let Some(m) = motion {
         doc.insert("motion".into(), toml_table(py, m, "motion")?.into());
@@ -94,7 +94,7 @@ fn resolve(
     let text = toml::to_string(&doc).map_err(|e| option_error(py, e.to_string()))?;
     let mut cfg = parse_config(&text, &[], "").map_err(|e| option_error(py, e.to_string()))?;
     cfg.scene.scene.base = scene.config().base;
-    let settings = Settings::resolve(&cfg).map_err(|e| option_error(py, e.to_string()))?;
+    let settings = motion_settings(&cfg).map_err(|e| option_error(py, e.to_string()))?;
     let motion = toml::to_string(&cfg.motion).map_err(|e| option_error(py, e.to_string()))?;
     Ok((settings, motion))
 }

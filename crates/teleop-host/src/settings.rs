@@ -7,7 +7,7 @@
 //! devices, the link and the recorder take (durations, the robot model, the key map), so
 //! no other module reads the file types or converts units.
 
-use crate::config::{Config, ConfigError, DeadmanKind};
+use crate::config::{Config, ConfigError, DeadmanKind, motion_settings};
 use crate::input::guard::{DeadmanSource, GuardConfig};
 use crate::input::keyboard::KeyMap;
 use crate::input::spacenav::SpacenavOptions;
@@ -59,28 +59,10 @@ pub struct Settings {
     pub joint_speed: JointVector,
 }
 
-/// Rotation robot base <- patient axes: the `[registration]`'s (base <- LPS) when one is
-/// configured, otherwise base <- scene frame.
-fn patient_rotation(cfg: &Config) -> Result<kinematics::Rotation3, ConfigError> {
-    if let Some(reg) = &cfg.registration {
-        let r = &reg.rotation;
-        let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
-        return Ok(kinematics::Rotation3::from_matrix_unchecked(m));
-    }
-    let base = cfg.scene.base.pose().map_err(|e| ConfigError::Invalid {
-        key: "scene.base".into(),
-        message: e.to_string(),
-    })?;
-    Ok(base.rotation.inverse())
-}
-
 impl Settings {
     /// Resolves a validated configuration.
     pub fn resolve(cfg: &Config) -> Result<Self, ConfigError> {
-        let model = RobotModel::new(cfg.robot).map_err(|e| ConfigError::Invalid {
-            key: "robot".into(),
-            message: e.to_string(),
-        })?;
+        let motion = motion_settings(cfg)?;
         let key_map =
             KeyMap::from_bindings(&cfg.devices.keyboard.map).map_err(|e| ConfigError::Invalid {
                 key: "devices.keyboard.map".into(),
@@ -90,23 +72,8 @@ impl Settings {
         let sn = &cfg.devices.spacenav;
         let k = &cfg.link;
         Ok(Self {
-            model,
-            teleop: TeleopParams {
-                max_speed: l.cartesian_speed_max_m_s,
-                max_angular_speed: l.angular_speed_max_rad_s,
-                insertion_step: l.insertion_step_m,
-                decelerate_condition: l.singularity.decelerate_condition,
-                halt_condition: l.singularity.halt_condition,
-                slow_distance: l.collision.slow_distance_m,
-                stop_distance: l.collision.stop_distance_m,
-                collision_rate: l.collision.rate_per_m,
-                solver: cfg.motion.solver,
-                qp: cfg.motion.qp,
-                frame: cfg.motion.frame,
-                patient_rotation: patient_rotation(cfg)?,
-                pivot_offset: cfg.motion.pivot.then_some(cfg.motion.pivot_offset_m),
-                ..TeleopParams::default()
-            },
+            model: motion.model,
+            teleop: motion.teleop,
             guard: GuardConfig {
                 deadzone: sn.deadzone,
                 scale: sn.scale,
@@ -145,7 +112,7 @@ impl Settings {
                 flush_period_s: cfg.recording.flush_period_s,
                 compression: cfg.recording.compression,
             },
-            margin: l.collision.margin_m,
+            margin: motion.margin,
             divergence_threshold: l.mirror_divergence_m,
             joint_speed: JointVector::from_column_slice(&l.joint_move_speed),
         })

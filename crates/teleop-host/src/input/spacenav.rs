@@ -33,7 +33,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// Default socket path of spacenavd.
-pub const DEFAULT_SOCKET: &str = "/var/run/spnav.sock";
+pub const DEFAULT_SOCKET: &str = host_data::config::DEFAULT_SPACENAV_SOCKET;
 
 /// High bits of every protocol-1 request and response type.
 pub const REQ_TAG: u32 = 0x7faa_0000;

@@ -6,7 +6,7 @@ use super::invalid;
 use super::types::{
     CollisionLimits, Config, DeadmanKind, Devices, Limits, Link, Recording, Singularity, Spacenav,
 };
-use crate::input::keyboard::KeyMap;
+use crate::keys::KeyMap;
 use kinematics::RobotModel;
 
 fn finite(key: &str, v: f64) -> Result<f64, ConfigError> {

@@ -3,7 +3,7 @@
 //!
 //! `[scene]` is the collision crate's `SceneConfig`, whose patient is the MIRD phantom, a
 //! mesh or none; the host adds a fourth kind, a scan, which the imaging crate turns into
-//! patient structures ([`crate::ct`]). [`SceneSection`] holds both: the collision
+//! patient structures (the host's `ct` module). [`SceneSection`] holds both: the collision
 //! crate's scene (with `patient = none` when the patient is a scan) and the scan.
 //!
 //! ```toml
@@ -73,7 +73,7 @@ impl CtScan {
 }
 
 /// `[scene]`: the collision scene, whose patient may be a scan. Build it with
-/// [`crate::app::build_scene`], which loads the scan; `scene` alone has no patient then.
+/// the host's `app::build_scene`, which loads the scan; `scene` alone has no patient then.
 #[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
 #[serde(try_from = "toml::Table", into = "toml::Table")]
 pub struct SceneSection {

@@ -1,12 +1,14 @@
 //! The configuration's types: one struct per section with its defaults, and the
 //! serialisation to TOML.
 
-use crate::input::keyboard::default_bindings;
-use crate::input::spacenav::DEFAULT_SOCKET;
+use crate::keys::default_bindings;
 use kinematics::ModelParams;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+
+/// spacenavd's default socket.
+pub const DEFAULT_SPACENAV_SOCKET: &str = "/var/run/spnav.sock";
 
 /// The whole configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
@@ -228,7 +230,7 @@ pub struct Spacenav {
 impl Default for Spacenav {
     fn default() -> Self {
         Self {
-            socket: PathBuf::from(DEFAULT_SOCKET),
+            socket: PathBuf::from(DEFAULT_SPACENAV_SOCKET),
             negotiate: true,
             timeout_ms: 300,
             full_scale: 350.0,

@@ -103,7 +103,7 @@ impl Message for InputEventMessage {
 }
 
 /// `ctbot.BoardStatus`: the board's status as a JSON object
-/// ([`crate::logger::board_status_json`]).
+/// (the host's `logger::board_status_json`).
 #[derive(Clone, Copy, Debug)]
 pub struct BoardStatusMessage;
 

@@ -15,16 +15,18 @@
 //!
 //! One file per concern: `types` (the sections and their defaults), `validate` (the
 //! range checks), `parse` (merging, overrides, key checks, loading) and `default_toml`
-//! (the commented default file); everything is re-exported here.
+//! (the commented default file), `motion` (the loop law's tuning resolved); everything is re-exported here.
 
 mod ct;
 mod default_toml;
+mod motion;
 mod parse;
 mod types;
 mod validate;
 
 pub use ct::{CT_KIND, CtScan, RegistrationSection, SceneSection};
 pub use default_toml::default_toml;
+pub use motion::{MotionSettings, motion_settings};
 pub use parse::{apply_override, load_config, merge, parse_config};
 pub use types::*;
 
