@@ -63,7 +63,7 @@ fn scripted_biopsy_reaches_the_target_and_replays() {
     )
     .expect("demo");
     assert_reached(&o);
-    assert!(!o.session.latencies.is_empty());
+    assert!(o.session.latency.count() > 0);
     let r = app::replay(&cfg, &path).expect("replay");
     assert!(r.cycles > 1000);
     assert!(
@@ -279,8 +279,8 @@ fn link_drop_stops_the_robot_and_the_host_reconnects() {
         .expect("settings")
         .link_options(proxy.addr.clone(), key);
     opts.reconnect_initial = Duration::from_millis(50);
-    let link = Link::start(opts);
-    let wait_for = |pred: &dyn Fn(&LinkEvent) -> bool, secs: f64| -> bool {
+    let mut link = Link::start(opts);
+    fn wait_for(link: &mut Link, pred: &dyn Fn(&LinkEvent) -> bool, secs: f64) -> bool {
         let until = Instant::now() + Duration::from_secs_f64(secs);
         while Instant::now() < until {
             if link.poll().events.iter().any(pred) {
@@ -289,14 +289,18 @@ fn link_drop_stops_the_robot_and_the_host_reconnects() {
             std::thread::sleep(Duration::from_millis(5));
         }
         false
-    };
+    }
     assert!(
-        wait_for(&|e| matches!(e, LinkEvent::Connected(_)), 10.0),
+        wait_for(&mut link, &|e| matches!(e, LinkEvent::Connected(_)), 10.0),
         "connected"
     );
     link.send(LinkCommand::Arm);
     assert!(
-        wait_for(&|e| matches!(e, LinkEvent::Done(LinkCommand::Arm)), 10.0),
+        wait_for(
+            &mut link,
+            &|e| matches!(e, LinkEvent::Done(LinkCommand::Arm)),
+            10.0
+        ),
         "armed"
     );
     // Move axis 0 for half a second.
@@ -334,11 +338,11 @@ fn link_drop_stops_the_robot_and_the_host_reconnects() {
         fault.position
     );
     assert!(
-        wait_for(&|e| matches!(e, LinkEvent::Disconnected(_)), 5.0),
+        wait_for(&mut link, &|e| matches!(e, LinkEvent::Disconnected(_)), 5.0),
         "the host saw the loss"
     );
     assert!(
-        wait_for(&|e| matches!(e, LinkEvent::Connected(_)), 10.0),
+        wait_for(&mut link, &|e| matches!(e, LinkEvent::Connected(_)), 10.0),
         "the host reconnected"
     );
     link.shutdown();

@@ -14,8 +14,10 @@
 //! ```
 //!
 //! Requests that change state (`arm`, `disarm`, `reset_fault`, `home`, parameters)
-//! wait for the board's Ack/Nack. Setpoints and heartbeats are fire-and-forget; a
-//! rejected setpoint produces a Nack that is returned by [`Client::take_nacks`].
+//! wait for the board's Ack/Nack. Setpoints and heartbeats are fire-and-forget (the call
+//! does not wait); the board answers an accepted setpoint with an Ack at once
+//! ([`Client::setpoint_acked`]) and a rejected one with a Nack, returned by
+//! [`Client::take_nacks`].
 //! The daemon disables the drives when neither arrives within its communication
 //! timeout (default 50 ms hold, then disable after the grace period), so a commander
 //! must send one of them at least every ~20 ms. Setpoints must also be close to the
@@ -191,6 +193,8 @@ pub struct Client {
     nacks: Vec<Nack>,
     timeout: Duration,
     setpoint_seq: u32,
+    setpoint_frame: u64,
+    setpoint_acked: Option<u64>,
     welcome: Welcome,
 }
 
@@ -296,6 +300,8 @@ impl Client {
             nacks: Vec::new(),
             timeout: opts.timeout,
             setpoint_seq: 0,
+            setpoint_frame: 0,
+            setpoint_acked: None,
             welcome,
         })
     }
@@ -363,6 +369,12 @@ impl Client {
         match frame.message {
             Message::Status(s) => self.latest = Some(s),
             Message::Nack(n) => self.nacks.push(n),
+            Message::Ack(a) if a.request == MsgType::Setpoints => {
+                self.setpoint_acked = Some(
+                    self.setpoint_acked
+                        .map_or(a.request_seq, |o| o.max(a.request_seq)),
+                );
+            }
             _ => {}
         }
         Ok(frame)
@@ -426,8 +438,20 @@ impl Client {
             axis_mask,
             values,
         };
-        self.send(&Message::Setpoints(sp))?;
+        self.setpoint_frame = self.send(&Message::Setpoints(sp))?;
         Ok(self.setpoint_seq)
+    }
+
+    /// Frame counter of the last setpoints sent (0 before the first): what the board's
+    /// [`Ack`](crate::Ack) of them names in `request_seq`.
+    pub fn last_setpoint_frame(&self) -> u64 {
+        self.setpoint_frame
+    }
+
+    /// The highest setpoint frame counter the board has acknowledged with an Ack (the
+    /// board acks every accepted setpoint at once); `None` before the first.
+    pub fn setpoint_acked(&self) -> Option<u64> {
+        self.setpoint_acked
     }
 
     /// Sends motor-count setpoints for all 8 axes.

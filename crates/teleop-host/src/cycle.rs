@@ -10,7 +10,7 @@
 //! hand-off to the link and the recorder thread.
 
 use crate::input::{InputEvent, InputGuard, InputReading, InputSource, KeyAction};
-use crate::link::{LinkCommand, LinkEvent, LinkState};
+use crate::link::{LatencyHistogram, LinkCommand, LinkEvent, LinkState};
 use kinematics::{JointVector, RobotModel, fk_tip, mixing};
 use protocol::{FaultCode, State, Status};
 use std::time::Instant;
@@ -299,8 +299,10 @@ pub struct CycleSummary {
     pub min_clearance: Option<(f64, Option<ContactPair>)>,
     /// Faults and refusals seen, in order.
     pub faults: Vec<String>,
-    /// Link latency samples (s).
-    pub latencies: Vec<f64>,
+    /// Link latency (setpoint sent -> the board's ack), fixed-size.
+    pub latency: LatencyHistogram,
+    /// Commands the link dropped because its queue was full.
+    pub dropped_commands: u64,
     /// Largest divergence between commanded and measured tip (m), while armed.
     pub max_divergence: f64,
 }
@@ -471,20 +473,21 @@ impl HostCycle {
                 }
                 LinkEvent::Done(_) => {}
                 LinkEvent::Refused(cmd, why) => {
-                    let m = match cmd {
-                        LinkCommand::Setpoints { .. } => why.clone(),
-                        other => format!("board refused {other:?}: {why}"),
-                    };
+                    let m = format!("board refused {cmd}: {why}");
                     self.summary.faults.push(m.clone());
                     out.notes.push(Note::Log(m));
                     if matches!(cmd, LinkCommand::Arm) && self.arming == Arming::Requested {
                         self.arming = Arming::Disarmed;
                     }
+                }
+                LinkEvent::SetpointRefused { seq, reason } => {
+                    let m = format!("{reason} (setpoint {seq})");
+                    self.summary.faults.push(m.clone());
+                    out.notes.push(Note::Log(m));
                     // The board holds its last accepted setpoint (a step or joint limit
                     // refusal): continue from where it measures the robot, so the next
                     // setpoints start there instead of stepping on from the refused one.
-                    if matches!(cmd, LinkCommand::Setpoints { .. })
-                        && self.arming.armed()
+                    if self.arming.armed()
                         && let Some(qm) = link
                             .status
                             .as_ref()
@@ -503,7 +506,10 @@ impl HostCycle {
             self.arming = Arming::Armed { since };
             self.arm_acked = None;
         }
-        self.summary.latencies.extend_from_slice(&link.latencies);
+        for &l in &link.latencies {
+            self.summary.latency.record(l);
+        }
+        self.summary.dropped_commands = link.dropped_commands;
         let mut sample = None;
         if let Some(s) = link.status {
             let fresh = self.last_status.map(|o| o.board_time_ns) != Some(s.board_time_ns);

@@ -12,7 +12,7 @@
 use crate::cycle::{CycleSettings, HostCycle, Outbox};
 pub use crate::cycle::{Driver, Mode, MultiDriver, View, describe_fault};
 use crate::input::InputGuard;
-use crate::link::{Link, LinkCommand, LinkOptions};
+use crate::link::{LatencyHistogram, Link, LinkCommand, LinkOptions};
 use crate::logger::{Logger, LoggerOptions};
 use crate::recording::RecorderOptions;
 use kinematics::{JointVector, RobotModel};
@@ -81,8 +81,10 @@ pub struct SessionReport {
     pub q_cmd: JointVector,
     /// Last measured configuration.
     pub q_meas: Option<JointVector>,
-    /// Link latency samples (s): setpoint handed to the link -> board status reports it.
-    pub latencies: Vec<f64>,
+    /// Link latency: setpoint sent -> the board's ack (fixed-bucket histogram).
+    pub latency: LatencyHistogram,
+    /// Commands the link dropped because its queue was full.
+    pub dropped_commands: u64,
     /// Largest divergence between commanded and measured tip (m), armed and settled.
     pub max_divergence: f64,
     /// The recording, if any.
@@ -97,23 +99,14 @@ pub struct SessionReport {
     pub gate_refusals: u64,
 }
 
-fn percentile(v: &[f64], p: f64) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    Some(s[((s.len() - 1) as f64 * p).round() as usize])
-}
-
 impl SessionReport {
     /// Median link latency (s); `None` without samples.
     pub fn latency_p50(&self) -> Option<f64> {
-        percentile(&self.latencies, 0.5)
+        self.latency.quantile(0.5)
     }
     /// 99th-percentile link latency (s); `None` without samples.
     pub fn latency_p99(&self) -> Option<f64> {
-        percentile(&self.latencies, 0.99)
+        self.latency.quantile(0.99)
     }
 
     /// `p50 X ms, p99 Y ms` for a person, or "none (no setpoint acknowledged)".
@@ -161,7 +154,8 @@ pub fn run(
         ct_registration: opts.ct_registration.clone(),
         live: opts.live.clone(),
     })?;
-    let link = Link::start(opts.link.clone());
+    let mut link = Link::start(opts.link.clone());
+    let mut ls = Link::state_buffer();
     let mut host = HostCycle::new(
         CycleSettings {
             model: opts.model,
@@ -190,7 +184,7 @@ pub fn run(
         }
         let start = Instant::now();
         let t = k as f64 * dt;
-        let ls = link.poll();
+        link.poll_into(&mut ls);
         // Taken after the poll: every status in the snapshot arrived before it.
         let polled = Instant::now();
         let mut rec = host.step(t, polled, &ls, driver, &mut outbox);
@@ -218,7 +212,8 @@ pub fn run(
     let until = Instant::now() + Duration::from_millis(300);
     while Instant::now() < until {
         std::thread::sleep(Duration::from_millis(10));
-        if let Some(s) = link.poll().status {
+        link.poll_into(&mut ls);
+        if let Some(s) = ls.status {
             host.observe_status(s);
         }
     }
@@ -233,7 +228,8 @@ pub fn run(
         .min_clearance
         .map(|(d, pair)| (d, host.gate().pair_name(pair)));
     report.faults = summary.faults.clone();
-    report.latencies = summary.latencies.clone();
+    report.latency = summary.latency.clone();
+    report.dropped_commands = summary.dropped_commands;
     report.max_divergence = summary.max_divergence;
     report.gate_refusals = host.gate_refusals();
     report.q_cmd = host.q_cmd();
@@ -252,12 +248,17 @@ mod tests {
         let r = SessionReport::default();
         assert_eq!(r.latency_text(), "none (no setpoint acknowledged)");
         assert_eq!(r.clearance_text(), "none (the loop never commanded)");
+        let mut latency = LatencyHistogram::new();
+        for l in [0.004, 0.002, 0.003] {
+            latency.record(l);
+        }
         let r = SessionReport {
-            latencies: vec![0.004, 0.002, 0.003],
+            latency,
             min_clearance: Some((-0.0, "needle - ribs".into())),
             ..SessionReport::default()
         };
-        assert_eq!(r.latency_text(), "p50 3.00 ms, p99 4.00 ms");
+        // The midpoint of 3 ms's bucket [2.944, 3.008) ms; the largest sample caps the top.
+        assert_eq!(r.latency_text(), "p50 2.98 ms, p99 4.00 ms");
         assert_eq!(r.clearance_text(), "0.0 mm (needle - ribs)");
     }
 }

@@ -136,7 +136,14 @@ impl Session<'_> {
                     }
                 };
                 self.shared.accept_setpoint(&sp, full);
-                return true;
+                // Acknowledged at once, not at the next status tick: the host measures
+                // its setpoint latency from this answer.
+                return self
+                    .send(Message::Ack(Ack {
+                        request_seq: seq,
+                        request: t,
+                    }))
+                    .await;
             }
             Message::Arm => Action::Arm,
             Message::Disarm => Action::Disarm,

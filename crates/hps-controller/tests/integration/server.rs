@@ -393,3 +393,46 @@ fn sessions_beyond_the_limit_are_rejected_with_a_reason() {
         Ok(_) => panic!("a second session was accepted"),
     }
 }
+
+/// The board answers every accepted setpoint with an Ack of its frame at once, without a
+/// status stream (rate 0) to carry `last_setpoint_seq`; a refused one gets a Nack only.
+#[test]
+fn accepted_setpoints_are_acked_at_once_refused_ones_nacked() {
+    let d = daemon();
+    let mut o = opts(Role::Commander);
+    o.status_rate_hz = 0;
+    let mut c = Client::connect(d.local_addr(), &key(), o).expect("connect");
+    c.arm().expect("arm");
+    assert_eq!(c.setpoint_acked(), None);
+    for k in 1..=20 {
+        let mut q = [0.0; 8];
+        q[0] = 1e-5 * k as f64;
+        c.send_setpoints(Units::Joint, 0xFF, q).expect("setpoints");
+        let frame = c.last_setpoint_frame();
+        let f = c.recv_frame(Duration::from_secs(3)).expect("an answer");
+        match f.message {
+            Message::Ack(a) => {
+                assert_eq!(a.request_seq, frame, "the ack names the setpoint's frame");
+                assert_eq!(a.request, protocol::MsgType::Setpoints);
+            }
+            other => panic!("setpoint {k}: expected its Ack, got {other:?}"),
+        }
+        assert_eq!(c.setpoint_acked(), Some(frame));
+    }
+    // A step far beyond the step limit: a Nack, and the ack mark stays where it was.
+    let acked = c.setpoint_acked();
+    let mut far = [0.0; 8];
+    far[0] = 0.05;
+    c.send_setpoints(Units::Joint, 0xFF, far)
+        .expect("setpoints");
+    let f = c.recv_frame(Duration::from_secs(3)).expect("an answer");
+    assert!(
+        matches!(f.message, Message::Nack(n) if n.code == NackCode::StepLimit),
+        "got {:?}",
+        f.message
+    );
+    assert_eq!(c.setpoint_acked(), acked);
+    c.disarm().expect("disarm");
+    c.close();
+    d.shutdown();
+}

@@ -154,13 +154,10 @@ fn a_refused_setpoint_reseeds_the_command_from_the_measured_configuration() {
     // The board refuses a setpoint (step limit): the host continues from the measured
     // configuration, and with the puck released it sends exactly that.
     puck.axes = [0.0; 6];
-    let refused = LinkEvent::Refused(
-        LinkCommand::Setpoints {
-            seq: 0,
-            counts: [0; protocol::N_AXES],
-        },
-        "setpoint refused: StepLimit".into(),
-    );
+    let refused = LinkEvent::SetpointRefused {
+        seq: 7,
+        reason: "setpoint refused: StepLimit".into(),
+    };
     let (out, rec) = step(&mut h, &mut puck, vec![refused]);
     assert_eq!(h.q_cmd(), qm);
     assert_eq!(
@@ -176,7 +173,7 @@ fn a_refused_setpoint_reseeds_the_command_from_the_measured_configuration() {
     assert!(h.arming().armed(), "a refusal does not disarm");
     assert_eq!(
         h.summary().faults,
-        vec!["setpoint refused: StepLimit".to_string()]
+        vec!["setpoint refused: StepLimit (setpoint 7)".to_string()]
     );
 }
 
@@ -303,13 +300,10 @@ fn record_scripted(
         let events = match k {
             1 => vec![LinkEvent::Connected(Role::Commander)],
             ARMED_AT => vec![LinkEvent::Done(LinkCommand::Arm)],
-            _ if k == refused_at => vec![LinkEvent::Refused(
-                LinkCommand::Setpoints {
-                    seq: 0,
-                    counts: [0; protocol::N_AXES],
-                },
-                "setpoint refused: StepLimit".into(),
-            )],
+            _ if k == refused_at => vec![LinkEvent::SetpointRefused {
+                seq: k - 1,
+                reason: "setpoint refused: StepLimit".into(),
+            }],
             _ => Vec::new(),
         };
         puck.axes = if (10..=100).contains(&k) {
