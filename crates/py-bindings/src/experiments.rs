@@ -27,7 +27,7 @@ pub fn experiment<'py>(
     vertices: Option<usize>,
     bins: Option<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let opts = twin::experiments::Options {
+    let opts = experiments::Options {
         size,
         reps,
         seed,
@@ -36,7 +36,7 @@ pub fn experiment<'py>(
         bins,
     };
     let json = py
-        .detach(|| twin::experiments::run(name, &out, &opts))
+        .detach(|| experiments::run(name, &out, &opts))
         .map_err(|e| {
             if e.is_bad_input() {
                 option_error(py, e.to_string())

@@ -14,7 +14,7 @@ fn main() -> anyhow::Result<()> {
         Command::Plan(a) => imaging::cli::run(a),
         Command::Register(a) => cli::register(&g, a),
         Command::Workspace(a) => collision::cli::run(a),
-        Command::Experiments(a) => twin::cli::run(a),
+        Command::Experiments(a) => experiments::cli::run(a),
         Command::Sweep(a) => cli::sweep(&g, a),
         Command::Urdf(a) => cli::urdf(&g, a),
         Command::Config(a) => cli::config(&g, a),

@@ -79,7 +79,7 @@ pub enum Command {
     Workspace(collision::cli::Args),
     /// The paper's experiments on the dynamic twin (repeatability, accuracy, loads,
     /// workspace, cones).
-    Experiments(twin::cli::Args),
+    Experiments(experiments::cli::Args),
     /// Design and placement sweeps: runs the Python module `ctbot.sweep` (docs/SWEEPS.md).
     Sweep(SweepArgs),
     /// Write the robot as URDF (kinematic chain, joint limits, collision geometry).

@@ -1,5 +1,6 @@
-//! The paper's experiments on the twin, each writing a report directory: `report.md`
-//! (our numbers beside the paper's), `result.json` and PNG plots.
+//! The paper's experiments on the dynamic twin (the `twin` crate keeps the physics), each
+//! writing a report directory: `report.md` (our numbers beside the paper's),
+//! `result.json` and PNG plots; [`cli`] is `ctbot experiments <name>`.
 //!
 //! - `repeatability`: 64 poses x 5 visits ([`repeatability`]);
 //! - `accuracy`: 16 targets, the operator closing the loop on the tracker ([`accuracy`]);
@@ -11,6 +12,7 @@
 
 pub mod accuracy;
 pub mod bench;
+pub mod cli;
 pub mod cones;
 pub mod loads;
 pub mod lung;
@@ -18,10 +20,10 @@ pub mod plot;
 pub mod repeatability;
 pub mod workspace;
 
-use crate::TwinParams;
 use plot::{Series, chart, heat_map};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use twin::TwinParams;
 
 /// The experiments by name.
 pub const NAMES: [&str; 5] = ["repeatability", "accuracy", "loads", "workspace", "cones"];
@@ -112,7 +114,7 @@ pub enum ExperimentError {
     Options(String),
     /// The twin refused the set-up.
     #[error(transparent)]
-    Twin(#[from] crate::TwinError),
+    Twin(#[from] twin::TwinError),
     /// Writing the report failed.
     #[error("writing {path}: {msg}")]
     Write {
@@ -131,7 +133,7 @@ impl ExperimentError {
             self,
             ExperimentError::Unknown(_)
                 | ExperimentError::Options(_)
-                | ExperimentError::Twin(crate::TwinError::Param(_))
+                | ExperimentError::Twin(twin::TwinError::Param(_))
         )
     }
 }
@@ -351,7 +353,7 @@ fn run_loads(
     };
     let r = loads::run(&p, 8.0, opts.size.unwrap_or(20_000), 41)?;
     let model = kinematics::RobotModel::new(p.model)
-        .map_err(|e| crate::TwinError::Model(format!("{e:?}")))?;
+        .map_err(|e| twin::TwinError::Model(format!("{e:?}")))?;
     let (lo, hi) = (model.lower_limits(), model.upper_limits());
     let cells: Vec<Option<f64>> = r.heat.iter().map(|m| Some(m.min(10.0))).collect();
     png(

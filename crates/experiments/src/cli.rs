@@ -1,7 +1,7 @@
 //! `ctbot experiments <name>`: runs one of the paper's experiments on the twin and
 //! writes its report.
 
-use crate::experiments::{Options, run as run_experiment};
+use crate::{Options, run as run_experiment};
 use clap::Parser;
 use std::path::PathBuf;
 

@@ -5,9 +5,9 @@
 //! their angles to the mean orientation (deg).
 
 use super::bench::{Bench, ErrorSources, MoveTiming};
-use crate::{TwinError, TwinParams};
 use kinematics::{JointVector, N_JOINTS, Pose, RobotModel, Vector3, rng::SplitMix64};
 use serde::Serialize;
+use twin::{TwinError, TwinParams};
 
 /// The paper's numbers: sd 2.43 mm and 2.95 deg over 64 poses x 5.
 pub const PAPER_SD_MM: f64 = 2.43;

@@ -6,10 +6,10 @@
 //! error is the true tip's distance to the target.
 
 use super::bench::{Bench, ErrorSources, MoveTiming};
-use crate::{TwinError, TwinParams};
 use kinematics::ik::{SolveOptions, Target, solve};
 use kinematics::{JointVector, RobotModel, Vector3};
 use serde::Serialize;
+use twin::{TwinError, TwinParams};
 
 /// The paper's numbers: 0.73 +- 0.30 mm over 16 bull's-eyes.
 pub const PAPER_MEAN_MM: f64 = 0.73;

@@ -3,8 +3,8 @@
 
 use collision::math::Vector3;
 use collision::workspace::{N_DIR_BINS, direction_bin, tangents};
-use twin::experiments::cones::{self, ExactConfig};
-use twin::experiments::workspace::{Side, classify, coverage, default_scene, run_protocol};
+use experiments::cones::{self, ExactConfig};
+use experiments::workspace::{Side, classify, coverage, default_scene, run_protocol};
 
 #[test]
 fn sides_follow_the_outward_normal_in_the_transverse_plane() {
@@ -175,11 +175,11 @@ fn exact_map_places_the_needle_on_the_vertex_along_the_bin() {
 #[test]
 fn reports_are_written_with_the_coverage_by_side() {
     let out = std::env::temp_dir().join(format!("ctbot-lung-{}", std::process::id()));
-    let opts = twin::experiments::Options {
+    let opts = experiments::Options {
         size: Some(729),
         ..Default::default()
     };
-    let w = twin::experiments::run("workspace", &out, &opts).expect("workspace");
+    let w = experiments::run("workspace", &out, &opts).expect("workspace");
     assert_eq!(w["runs"].as_array().map(Vec::len), Some(2));
     assert_eq!(w["runs"][1]["summary"]["samples"], 729, "3^6 grid");
     for f in [
@@ -194,12 +194,12 @@ fn reports_are_written_with_the_coverage_by_side() {
         let b = std::fs::read(out.join("workspace").join(f)).expect("png");
         assert_eq!(&b[..4], b"\x89PNG");
     }
-    let opts = twin::experiments::Options {
+    let opts = experiments::Options {
         vertices: Some(3),
         bins: Some(4),
         ..opts
     };
-    let c = twin::experiments::run("cones", &out, &opts).expect("cones");
+    let c = experiments::run("cones", &out, &opts).expect("cones");
     assert_eq!(
         (c["vertices"].as_u64(), c["bins"].as_u64()),
         (Some(3), Some(4))
@@ -216,7 +216,7 @@ fn reports_are_written_with_the_coverage_by_side() {
 
 #[test]
 fn bad_options_are_refused_before_anything_runs() {
-    use twin::experiments::{ExperimentError, Options, run};
+    use experiments::{ExperimentError, Options, run};
     let out = std::env::temp_dir().join(format!("ctbot-lung-bad-{}", std::process::id()));
     let refused = |name: &str, opts: Options| match run(name, &out, &opts) {
         Err(e @ ExperimentError::Options(_)) => {

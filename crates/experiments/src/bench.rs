@@ -8,8 +8,8 @@
 //! transmission with friction and gravity; a rigid transmission (`compliance = 0`) puts
 //! the joints exactly at `M m`.
 
-use crate::{Twin, TwinError, TwinParams};
 use kinematics::{ActuatorVector, JointVector, Pose, Vector3, rng::SplitMix64};
+use twin::{Twin, TwinError, TwinParams};
 
 /// Which error sources are modelled.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -1,10 +1,10 @@
 //! The experiments' machinery (small sizes): error sources switch the spread on and off,
 //! compliance scales it, the operator closes the loop, reports are written.
 
+use experiments::bench::{ErrorSources, MoveTiming, TrackerNoise};
+use experiments::repeatability::{RepeatabilityConfig, run};
+use experiments::{accuracy, loads};
 use twin::TwinParams;
-use twin::experiments::bench::{ErrorSources, MoveTiming, TrackerNoise};
-use twin::experiments::repeatability::{RepeatabilityConfig, run};
-use twin::experiments::{accuracy, loads};
 
 fn quick(sources: ErrorSources) -> RepeatabilityConfig {
     RepeatabilityConfig {
@@ -146,10 +146,10 @@ fn loads_follow_the_force_and_reports_are_written() {
     assert!((b.min_margin * 2.0 - a.min_margin).abs() < 1e-9 * a.min_margin);
     assert!(b.rows.iter().all(|r| r.max_load > 0.0));
     let dir = std::env::temp_dir().join(format!("twin-exp-{}", std::process::id()));
-    let json = twin::experiments::run(
+    let json = experiments::run(
         "loads",
         &dir,
-        &twin::experiments::Options {
+        &experiments::Options {
             size: Some(100),
             ..Default::default()
         },
@@ -160,5 +160,5 @@ fn loads_follow_the_force_and_reports_are_written() {
         assert!(dir.join("loads").join(f).is_file(), "{f}");
     }
     let _ = std::fs::remove_dir_all(&dir);
-    assert!(twin::experiments::run("nope", &dir, &Default::default()).is_err());
+    assert!(experiments::run("nope", &dir, &Default::default()).is_err());
 }

@@ -3,10 +3,10 @@
 //! of the twin's transmission (`C_tip = J_v K^-1 J_v^T`, worst direction) against the
 //! paper's 1.55 N/mm.
 
-use crate::TwinParams;
 use kinematics::jacobian::{JacobianPoint, jacobian};
 use kinematics::{JointVector, N_JOINTS, RobotModel, Vector6, rng::SplitMix64};
 use serde::Serialize;
+use twin::TwinParams;
 
 /// Bearing capacities (paper): joint 4 2.49 Nm, joints 5 and 6 1.25 Nm, joint 7 177.8 N.
 pub const BEARING: [(usize, f64); 4] = [(3, 2.49), (4, 1.25), (5, 1.25), (6, 177.8)];
@@ -112,11 +112,11 @@ pub fn run(
     force: f64,
     n: usize,
     side: usize,
-) -> Result<LoadsResult, crate::TwinError> {
+) -> Result<LoadsResult, twin::TwinError> {
     let model =
-        RobotModel::new(params.model).map_err(|e| crate::TwinError::Model(format!("{e:?}")))?;
+        RobotModel::new(params.model).map_err(|e| twin::TwinError::Model(format!("{e:?}")))?;
     if n == 0 || side < 2 || !(force.is_finite() && force > 0.0) {
-        return Err(crate::TwinError::Param(
+        return Err(twin::TwinError::Param(
             "loads: n >= 1, side >= 2, force > 0 required".into(),
         ));
     }
