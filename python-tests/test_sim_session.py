@@ -39,7 +39,7 @@ def session_run(tmp_path_factory):
     script.write_text(SCRIPT)
     out = d / "rec"
     res = subprocess.run(
-        [str(ctbot_binary()), "teleop", "--mode", "sim", "--input", f"script:{script}", "--out", str(out)],
+        [str(ctbot_binary()), "teleop", "--mode", "sim", "--input", f"script:{script}", "--out", str(out), "--json", "-"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -66,6 +66,20 @@ def test_piped_status_is_plain_lines(session_run):
     # A 3.2 s script: the lines at t = 0, 1, 2 and 3 s.
     assert 3 <= len(status) <= 5, res.stderr
     assert all(line.startswith("sim | ") for line in status), status
+
+
+def test_json_results_on_stdout_and_the_summary_on_stderr(session_run, session):
+    """`--json -`: standard output is the results as JSON alone; the summary for people
+    moves to standard error and says the same."""
+    _, res = session_run
+    r = json.loads(res.stdout)
+    assert r["recording"] == str(session)
+    assert r["cycles"] > 1000, r
+    assert r["board_state"] == "Disabled"
+    acks = r["link_latency_s"]["acks"]
+    assert acks > 0 and 0 < r["link_latency_s"]["p50"] <= r["link_latency_s"]["p99"] <= r["link_latency_s"]["max"]
+    assert f"session {r['duration_s']:.1f} s, {r['cycles']} cycles" in res.stderr, res.stderr[-800:]
+    assert r["dropped_commands"] == 0 and r["dropped_records"] == 0
 
 
 def test_python_mcap_reads_the_sim_session(session):

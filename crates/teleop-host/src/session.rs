@@ -117,6 +117,36 @@ impl SessionReport {
         }
     }
 
+    /// The report as JSON (`--json`): SI units, `null` where nothing was measured.
+    pub fn to_json(&self) -> serde_json::Value {
+        let l = &self.latency;
+        serde_json::json!({
+            "duration_s": self.duration,
+            "cycles": self.cycles,
+            "overruns": self.overruns,
+            "compute_us": {"mean": self.mean_compute_us, "max": self.max_compute_us},
+            "link_latency_s": {
+                "acks": l.count(),
+                "p50": l.quantile(0.5),
+                "p99": l.quantile(0.99),
+                "max": l.max(),
+            },
+            "min_clearance": self.min_clearance.as_ref().map(|(d, pair)| {
+                serde_json::json!({"m": d, "pair": pair})
+            }),
+            "faults": self.faults,
+            "q_cmd": self.q_cmd.as_slice(),
+            "q_meas": self.q_meas.as_ref().map(|q| q.as_slice().to_vec()),
+            "max_divergence_m": self.max_divergence,
+            "recording": self.recording,
+            "board_state": self.board_state.map(|s| s.to_string()),
+            "board_fault": self.board_fault.map(|f| f.to_string()),
+            "dropped_records": self.dropped_records,
+            "dropped_commands": self.dropped_commands,
+            "gate_refusals": self.gate_refusals,
+        })
+    }
+
     /// `X mm (pair)` for a person, or "none (the loop never commanded)".
     pub fn clearance_text(&self) -> String {
         match &self.min_clearance {

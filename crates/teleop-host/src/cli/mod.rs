@@ -9,6 +9,9 @@
 mod session;
 mod tools;
 
+#[allow(unused_imports)]
+use std::io::Write as _;
+
 pub use session::{DemoArgs, ReplayArgs, TeleopArgs, demo, replay, teleop};
 pub use tools::{
     ConfigArgs, RecordDevice, RecordInputArgs, RegisterArgs, SweepArgs, SweepCommand, UrdfArgs,
@@ -125,6 +128,53 @@ pub fn write_text(flag: &str, out: Option<&Path>, text: &str, what: &str) -> Res
     }
     Ok(())
 }
+
+/// `--json FILE`: a command's results as JSON beside the summary for people.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct JsonArg {
+    /// Also write the results as JSON to this file ("-": standard output; the summary
+    /// for people then goes to standard error).
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
+impl JsonArg {
+    /// Creates the JSON file's folder now, before any long work.
+    pub fn prepare(&self) -> Result<()> {
+        match self.json.as_deref().and_then(Path::parent) {
+            Some(d) if self.json.as_deref() != Some(Path::new("-")) => output_dir("--json", d),
+            _ => Ok(()),
+        }
+    }
+
+    /// Where the summary for people goes: standard error when the JSON takes standard
+    /// output, otherwise standard output.
+    pub fn human(&self) -> Box<dyn std::io::Write> {
+        if self.json.as_deref() == Some(Path::new("-")) {
+            Box::new(std::io::stderr())
+        } else {
+            Box::new(std::io::stdout())
+        }
+    }
+
+    /// Writes `v` (pretty) if `--json` was given.
+    pub fn write(&self, v: &serde_json::Value) -> Result<()> {
+        let Some(p) = &self.json else {
+            return Ok(());
+        };
+        let text = serde_json::to_string_pretty(v)? + "\n";
+        write_text("--json", Some(p), &text, " (results as JSON)")
+    }
+}
+
+/// `writeln!` for a command's summary; a closed output (a pipe that went away) is not an
+/// error of the command.
+macro_rules! say {
+    ($w:expr, $($arg:tt)*) => {{
+        let _ = writeln!($w, $($arg)*);
+    }};
+}
+pub(crate) use say;
 
 /// A positive, finite number of seconds for `--duration`.
 pub fn positive_seconds(s: &str) -> std::result::Result<f64, String> {

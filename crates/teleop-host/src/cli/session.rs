@@ -1,12 +1,13 @@
 //! `ctbot demo`, `ctbot teleop` and `ctbot replay`: the subcommands that run a session.
 
-use super::{Global, output_dir, positive_seconds, stop_on_signals};
+use super::{Global, JsonArg, output_dir, positive_seconds, say, stop_on_signals};
 use crate::app;
 use crate::config::Config;
 use crate::input::InputSource;
 use crate::input::keyboard::KeyboardSource;
 use anyhow::{Result, bail};
 use clap::ValueEnum;
+use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -46,6 +47,9 @@ pub struct DemoArgs {
     /// A CT scan as the patient instead of the phantom.
     #[command(flatten)]
     pub ct: CtDemoArgs,
+    /// The results as JSON.
+    #[command(flatten)]
+    pub json: JsonArg,
 }
 
 /// The CT flags of `ctbot demo`.
@@ -136,6 +140,9 @@ pub struct TeleopArgs {
     /// The servers.
     #[command(flatten)]
     pub serve: ServeArgs,
+    /// The results as JSON.
+    #[command(flatten)]
+    pub json: JsonArg,
 }
 
 /// Flags of `ctbot replay`.
@@ -147,11 +154,16 @@ pub struct ReplayArgs {
     /// connected (default address 127.0.0.1:8765).
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = app::DEFAULT_LIVE_ADDRESS)]
     pub live: Option<String>,
+    /// The results as JSON.
+    #[command(flatten)]
+    pub json: JsonArg,
 }
 
 /// `ctbot demo`: the scripted simulated session (on the phantom, or on a scan).
 pub fn demo(g: &Global, a: &DemoArgs) -> Result<()> {
     let cfg = g.load()?;
+    a.json.prepare()?;
+    let mut w = a.json.human();
     let dir = a
         .out
         .clone()
@@ -174,11 +186,14 @@ pub fn demo(g: &Global, a: &DemoArgs) -> Result<()> {
         let o = crate::ct_demo::run_demo(&cfg, target.as_ref(), run, &sp);
         sp.finish_and_clear();
         let o = o?;
-        println!("plan");
-        for line in o.summary() {
-            println!("{line}");
+        say!(w, "plan");
+        let lines = o.summary();
+        for line in &lines {
+            say!(w, "{line}");
         }
-        return demo_result(&o.demo);
+        let plan =
+            serde_json::json!({ "summary": lines.iter().map(|l| l.trim()).collect::<Vec<_>>() });
+        return demo_result(&mut w, &o.demo, plan, &a.json);
     }
     eprintln!(
         "ctbot demo: building the MIRD phantom scene and planning a right-upper-lobe biopsy ..."
@@ -186,33 +201,47 @@ pub fn demo(g: &Global, a: &DemoArgs) -> Result<()> {
     let o = app::run_demo_serving(&cfg, Some(path), !a.quiet, stop_on_signals()?, &serve)?;
     let p = &o.plan;
     let mm = |v: f64| v * 1e3;
-    println!("plan");
-    println!(
+    say!(w, "plan");
+    say!(
+        w,
         "  target            ({:.1}, {:.1}, {:.1}) mm (right upper lobe, MIRD frame)",
         mm(p.target.x),
         mm(p.target.y),
         mm(p.target.z)
     );
-    println!(
+    say!(
+        w,
         "  skin entry        ({:.1}, {:.1}, {:.1}) mm, between ribs 8 and 9",
         mm(p.entry.x),
         mm(p.entry.y),
         mm(p.entry.z)
     );
-    println!(
+    say!(
+        w,
         "  needle tilt       {:.1} deg from the anterior-posterior axis",
         p.tilt.to_degrees()
     );
-    println!(
+    say!(
+        w,
         "  depth             {:.1} mm through {}",
         mm(p.depth),
         p.crossed.join(", ")
     );
-    println!(
+    say!(
+        w,
         "  bone clearance    {:.1} mm (path to ribs, spine, heart, scapulae)",
         mm(p.bone_clearance)
     );
-    demo_result(&o)
+    let plan = serde_json::json!({
+        "target_m": p.target.as_slice(),
+        "entry_m": p.entry.as_slice(),
+        "direction": p.direction.as_slice(),
+        "tilt_rad": p.tilt,
+        "depth_m": p.depth,
+        "crossed": p.crossed,
+        "bone_clearance_m": p.bone_clearance,
+    });
+    demo_result(&mut w, &o, plan, &a.json)
 }
 
 /// A spinner on standard error while the scan is read and planned (only on a terminal:
@@ -227,41 +256,54 @@ fn spinner(quiet: bool) -> indicatif::ProgressBar {
     pb
 }
 
-/// The result lines of a demo session.
-fn demo_result(o: &app::DemoOutcome) -> Result<()> {
+/// The result lines of a demo session, and its JSON.
+fn demo_result(
+    w: &mut dyn Write,
+    o: &app::DemoOutcome,
+    plan: serde_json::Value,
+    json: &JsonArg,
+) -> Result<()> {
     let mm = |v: f64| v * 1e3;
-    println!("result");
+    say!(w, "result");
     match o.pilot.tip_error {
-        Some(e) => println!(
+        Some(e) => say!(
+            w,
             "  final tip error   {:.3} mm (measured encoders -> FK vs target)",
             mm(e)
         ),
-        None => println!("  final tip error   not reached"),
+        None => say!(w, "  final tip error   not reached"),
     }
     if let Some(e) = o.pilot.commanded_error {
-        println!("  commanded error   {:.4} mm", mm(e));
+        say!(w, "  commanded error   {:.4} mm", mm(e));
     }
     if let Some(d) = o.pilot.depth {
-        println!("  depth reached     {:.1} mm below the skin", mm(d));
+        say!(w, "  depth reached     {:.1} mm below the skin", mm(d));
     }
-    println!("  path clearance    {}", o.session.clearance_text());
-    println!(
+    say!(w, "  path clearance    {}", o.session.clearance_text());
+    say!(
+        w,
         "  time              {:.1} s session ({} cycles at 400 Hz, {} late), {:.1} s setup",
-        o.session.duration, o.session.cycles, o.session.overruns, o.setup_s
+        o.session.duration,
+        o.session.cycles,
+        o.session.overruns,
+        o.setup_s
     );
-    println!(
+    say!(
+        w,
         "  loop compute      mean {:.0} us, max {:.0} us; link latency {}",
         o.session.mean_compute_us,
         o.session.max_compute_us,
         o.session.latency_text()
     );
     if o.session.dropped_records > 0 {
-        println!(
+        say!(
+            w,
             "  recorder          {} loop records dropped (queue full)",
             o.session.dropped_records
         );
     }
-    println!(
+    say!(
+        w,
         "  board             {}, fault {}; faults seen: {}",
         o.session.board_state.unwrap_or(protocol::State::Disabled),
         o.session.board_fault.unwrap_or(protocol::FaultCode::None),
@@ -272,11 +314,24 @@ fn demo_result(o: &app::DemoOutcome) -> Result<()> {
         }
     );
     for (ph, t) in &o.pilot.phases {
-        println!("  phase {:12} at {t:6.2} s", ph.to_string());
+        say!(w, "  phase {:12} at {t:6.2} s", ph.to_string());
     }
     if let Some(r) = &o.session.recording {
-        println!("recording           {}", r.display());
+        say!(w, "recording           {}", r.display());
     }
+    json.write(&serde_json::json!({
+        "plan": plan,
+        "pilot": {
+            "tip_error_m": o.pilot.tip_error,
+            "commanded_error_m": o.pilot.commanded_error,
+            "depth_m": o.pilot.depth,
+            "phases": o.pilot.phases.iter().map(|(ph, t)| {
+                serde_json::json!({"phase": ph.to_string(), "t_s": t})
+            }).collect::<Vec<_>>(),
+        },
+        "setup_s": o.setup_s,
+        "session": o.session.to_json(),
+    }))?;
     if o.pilot.tip_error.is_none() {
         bail!("the demo did not reach the target");
     }
@@ -291,6 +346,8 @@ pub fn teleop(g: &Global, a: &TeleopArgs) -> Result<()> {
     use crate::input::script::{ScriptPlayer, load_script};
     use crate::session::{Mode, MultiDriver};
     let cfg = g.load()?;
+    a.json.prepare()?;
+    let mut w = a.json.human();
     let settings = app::settings(&cfg)?;
     let mut sources: Vec<Box<dyn InputSource>> = Vec::new();
     let mut end = None;
@@ -369,7 +426,8 @@ pub fn teleop(g: &Global, a: &TeleopArgs) -> Result<()> {
     eprintln!("arm with the arm key, hold the deadman, stop with Esc/Space/Ctrl-C");
     let r = app::run_session(opts, &mut driver, guard, planner, &a.serve.serve())?;
     drop(board);
-    println!(
+    say!(
+        w,
         "session {:.1} s, {} cycles ({} late), min clearance {}, link latency {}",
         r.duration,
         r.cycles,
@@ -378,56 +436,71 @@ pub fn teleop(g: &Global, a: &TeleopArgs) -> Result<()> {
         r.latency_text()
     );
     if r.dropped_records > 0 {
-        println!(
+        say!(
+            w,
             "recorder: {} loop records dropped (queue full)",
             r.dropped_records
         );
     }
     for f in &r.faults {
-        println!("fault: {f}");
+        say!(w, "fault: {f}");
     }
     if let Some(p) = &r.recording {
-        println!("recording {}", p.display());
+        say!(w, "recording {}", p.display());
     }
-    Ok(())
+    a.json.write(&r.to_json())
 }
 
 /// `ctbot replay`: re-runs a recording's cycles through the loop law and compares.
 pub fn replay(g: &Global, a: &ReplayArgs) -> Result<()> {
     let cfg = g.load()?;
+    a.json.prepare()?;
+    let mut w = a.json.human();
     let file = &a.file;
     let r = app::replay(&cfg, file)?;
-    println!("replayed {} cycles of {}", r.cycles, file.display());
+    say!(w, "replayed {} cycles of {}", r.cycles, file.display());
     if r.missing > 0 {
-        println!(
+        say!(
+            w,
             "{} cycle(s) missing (the recorder dropped them): the replay re-started at the recorded command after each gap",
             r.missing
         );
     }
     if r.reseeds > 0 {
-        println!(
+        say!(
+            w,
             "the command re-started from the measured configuration in {} cycle(s), as recorded",
             r.reseeds
         );
     }
-    println!(
+    say!(
+        w,
         "largest difference to the recorded commanded joints: {:.3e}{}",
         r.max_difference,
         r.worst_cycle
             .map_or(String::new(), |k| format!(" (first at cycle {k})"))
     );
+    a.json.write(&serde_json::json!({
+        "file": file,
+        "cycles": r.cycles,
+        "missing": r.missing,
+        "reseeds": r.reseeds,
+        "max_difference": r.max_difference,
+        "worst_cycle": r.worst_cycle,
+        "reproduces": r.max_difference <= 1e-9,
+    }))?;
     if r.max_difference > 1e-9 {
         bail!(
             "the replay does not reproduce the recording (difference {:.3e})",
             r.max_difference
         );
     }
-    println!("the replay reproduces the recorded commanded joints");
+    say!(w, "the replay reproduces the recorded commanded joints");
     if let Some(addr) = &a.live {
         let server = app::start_live(addr)?;
         eprintln!("waiting up to 120 s for a Foxglove client ...");
         let n = app::stream_recording(file, &server, Duration::from_secs(120))?;
-        println!("streamed {n} messages of {}", file.display());
+        say!(w, "streamed {n} messages of {}", file.display());
     }
     Ok(())
 }

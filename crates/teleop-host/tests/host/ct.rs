@@ -173,6 +173,8 @@ fn ctbot_demo_ct_runs_on_the_nominal_placement_and_names_a_bad_scan() {
         .arg(format!("{},{},{}", TARGET[0], TARGET[1], TARGET[2]))
         .arg("--out")
         .arg(&dir)
+        .arg("--json")
+        .arg(dir.join("results/demo.json"))
         .output()
         .expect("ctbot demo --ct");
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -194,6 +196,35 @@ fn ctbot_demo_ct_runs_on_the_nominal_placement_and_names_a_bad_scan() {
         "{stdout}"
     );
     assert_eq!(seen, "none", "{stdout}");
+    // The same results as JSON, its folder created.
+    let j: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("results/demo.json")).expect("--json file"),
+    )
+    .expect("JSON");
+    let tip = j["pilot"]["tip_error_m"].as_f64().expect("tip error");
+    assert!(
+        stdout.contains(&format!("final tip error   {:.3} mm", tip * 1e3)),
+        "{stdout}"
+    );
+    assert!(
+        j["plan"]["summary"]
+            .as_array()
+            .is_some_and(|l| !l.is_empty())
+    );
+    let session = &j["session"];
+    assert!(
+        session["cycles"].as_u64().is_some_and(|c| c > 100),
+        "{session}"
+    );
+    assert!(
+        session["link_latency_s"]["acks"]
+            .as_u64()
+            .is_some_and(|c| c > 0),
+        "{session}"
+    );
+    assert_eq!(session["board_state"], "Disabled");
+    assert_eq!(session["faults"], serde_json::json!([]));
+    assert_eq!(session["dropped_commands"], 0);
 
     let missing = dir.join("no-such-scan.nrrd");
     let out = Command::new(env!("CARGO_BIN_EXE_ctbot"))
