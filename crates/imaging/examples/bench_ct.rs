@@ -11,7 +11,7 @@
 use collision::scene::{Scene, SceneConfig};
 use imaging::io::dicom::{WriteOptions, read_series, write_series};
 use imaging::patient::{Placement, SurfaceOptions, ct_structures};
-use imaging::plan::{PlanOptions, plan};
+use imaging::plan::{PlanImage, PlanOptions, plan};
 use imaging::synth::{SynthCt, mird_ct};
 use indicatif::ProgressBar;
 use nalgebra::Vector3;
@@ -66,16 +66,13 @@ fn main() -> anyhow::Result<()> {
             let model = kinematics::RobotModel::new(cfg.robot.model)
                 .map_err(|e| anyhow::anyhow!("{e:?}"))?;
             let t = Instant::now();
-            let r = plan(
-                &s.volume,
-                &seg,
-                &pl,
-                &scene,
-                &model,
-                &target,
-                -1500.0,
-                &PlanOptions::default(),
-            )?;
+            let image = PlanImage {
+                ct: &s.volume,
+                seg: &seg,
+                placement: &pl,
+                padding_below_hu: -1500.0,
+            };
+            let r = plan(&image, &scene, &model, &target, &PlanOptions::default())?;
             println!(
                 "plan {:.2} s: {} plans of {} directions, rejected {}",
                 t.elapsed().as_secs_f64(),

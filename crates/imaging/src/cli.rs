@@ -12,8 +12,8 @@
 
 use crate::io::load_labels;
 use crate::patient::{CtPatientConfig, OrganAtRisk, patient_from_volume};
-use crate::plan::{PlanOptions, plan};
-use crate::register::{RegisterOptions, register_points};
+use crate::plan::{PlanImage, PlanOptions, plan};
+use crate::register::register_fiducials;
 use crate::segment::label_mask;
 use anyhow::{Context, bail};
 use clap::Parser;
@@ -162,32 +162,16 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
                 &std::fs::read_to_string(p).with_context(|| p.display().to_string())?,
             )
             .with_context(|| p.display().to_string())?;
-            let r = register_points(
-                &f.robot_m
-                    .iter()
-                    .map(|v| Vector3::from(*v))
-                    .collect::<Vec<_>>(),
-                &f.image_lps_mm
-                    .iter()
-                    .map(|v| Vector3::from(*v))
-                    .collect::<Vec<_>>(),
-                &RegisterOptions::default(),
-            )?;
+            let points = |v: &[[f64; 3]]| v.iter().map(|p| Vector3::from(*p)).collect::<Vec<_>>();
+            let r = register_fiducials(&points(&f.robot_m), &points(&f.image_lps_mm))
+                .with_context(|| p.display().to_string())?;
             println!(
-                "registration: FRE {:.2} mm, leave-one-out TRE {}, outliers {:?}",
+                "registration: FRE {:.2} mm, leave-one-out TRE {}",
                 r.fre_mm,
                 r.tre_loo_mm
                     .map(|t| format!("{t:.2} mm"))
                     .unwrap_or("n/a (3 points)".into()),
-                r.outliers
             );
-            if !r.outliers.is_empty() {
-                bail!(
-                    "fiducials {:?} look wrong (leave-one-out errors {:?} mm): re-pick them",
-                    r.outliers,
-                    r.loo_errors_mm
-                );
-            }
             Some(r)
         }
         None => None,
@@ -212,16 +196,7 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         k: a.k,
         ..PlanOptions::default()
     };
-    let result = plan(
-        &patient.volume,
-        &patient.segmentation,
-        &patient.placement,
-        &scene,
-        &model,
-        &target,
-        cfg.segment.padding_below_hu,
-        &o,
-    )?;
+    let result = plan(&PlanImage::of(&patient), &scene, &model, &target, &o)?;
     sp.finish_and_clear();
     if result.nominal {
         println!(

@@ -327,6 +327,9 @@ pub struct CtPatient {
     pub structures: Vec<Structure>,
     /// What the mesh validation repaired, per structure.
     pub repairs: Vec<RepairReport>,
+    /// HU below which a voxel is padding (the segmentation's
+    /// `SegmentOptions::padding_below_hu`): the planner's skin is real only above it.
+    pub padding_below_hu: f32,
 }
 
 /// Loads, segments and places a CT and builds its patient structures: what the host
@@ -364,5 +367,6 @@ pub fn patient_from_volume(
         placement,
         structures,
         repairs,
+        padding_below_hu: cfg.segment.padding_below_hu,
     })
 }

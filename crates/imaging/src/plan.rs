@@ -293,61 +293,55 @@ fn body_normal(body: &Mask, p: &Vector3<f64>, h: f64) -> Option<Vector3<f64>> {
     g.try_normalize(1e-9)
 }
 
-/// Plans needle paths to `target_lps_mm`. `scene` holds the CT patient at `placement`
-/// (see [`crate::patient`]); `model` is the robot's kinematic model.
-#[allow(clippy::too_many_arguments)]
-pub fn plan(
-    ct: &Volume,
-    seg: &Segmentation,
-    placement: &Placement,
-    scene: &Scene,
-    model: &RobotModel,
-    target_lps_mm: &Vector3<f64>,
-    padding_below_hu: f32,
-    o: &PlanOptions,
-) -> Result<PlanResult, PlanError> {
-    if !(o.direction_step_deg >= 0.5 && o.direction_step_deg <= 45.0) {
-        return Err(PlanError::Option("direction_step_deg must be in [0.5, 45]"));
+/// The image side of a planning problem: the scan, its segmentation, its placement in
+/// the scene and the HU below which a voxel is padding (the field-of-view cut).
+#[derive(Clone, Copy)]
+pub struct PlanImage<'a> {
+    /// The CT (HU).
+    pub ct: &'a Volume,
+    /// Its segmentation (body, lungs, bone, organs at risk).
+    pub seg: &'a Segmentation,
+    /// Where the scan is in the scene.
+    pub placement: &'a Placement,
+    /// HU below which a voxel is padding (`SegmentOptions::padding_below_hu`).
+    pub padding_below_hu: f32,
+}
+
+impl<'a> PlanImage<'a> {
+    /// The planning image of a CT patient.
+    pub fn of(patient: &'a crate::patient::CtPatient) -> Self {
+        Self {
+            ct: &patient.volume,
+            seg: &patient.segmentation,
+            placement: &patient.placement,
+            padding_below_hu: patient.padding_below_hu,
+        }
     }
-    if !(o.grid_step_mm > 0.0 && o.min_bone_clearance_mm >= 0.0 && o.k > 0) {
-        return Err(PlanError::Option(
-            "grid_step_mm > 0, min_bone_clearance_mm >= 0, k > 0",
-        ));
-    }
-    let t = *target_lps_mm;
-    let ta = [t.x, t.y, t.z];
-    if ct.grid.nearest(&t).is_none() {
-        return Err(PlanError::TargetOutsideImage(ta));
-    }
-    if !seg.body.contains(&t) {
-        return Err(PlanError::TargetOutsideBody(ta));
-    }
-    if seg.bone.contains(&t) {
-        return Err(PlanError::TargetInBone(ta));
-    }
-    if let Some((name, _)) = seg.organs_at_risk.iter().find(|(_, m)| m.contains(&t)) {
-        return Err(PlanError::TargetInOrganAtRisk(ta, name.clone()));
-    }
-    let min_sp = ct
-        .grid
-        .spacing
-        .iter()
-        .cloned()
-        .fold(f64::INFINITY, f64::min);
-    let h = o.grid_step_mm.max(min_sp);
-    let depth_max_mm = max_depth(model, &o.reach) * 1e3;
-    let field = BoneField::new(
-        &seg.bone,
-        &t,
-        depth_max_mm + o.min_bone_clearance_mm + 2.0 * h,
-        h,
-    );
-    let ds = h.min(min_sp) / 2.0;
-    let posterior = Vector3::y();
-    let dirs = sphere_directions(o.direction_step_deg);
-    let check = |d: &Vector3<f64>| -> ImageCheck {
-        let ds_scene = placement.dir_to_scene(d);
-        let tilt = ds_scene.angle(&posterior).to_degrees();
+}
+
+/// What the walk along one direction needs, fixed for a plan.
+struct Walk<'a> {
+    image: PlanImage<'a>,
+    o: &'a PlanOptions,
+    field: BoneField,
+    target: Vector3<f64>,
+    /// Planning grid step (mm).
+    h: f64,
+    /// Walking step (mm).
+    ds: f64,
+    depth_max_mm: f64,
+}
+
+impl Walk<'_> {
+    /// Steps 1-5 of the module's list for direction `d`.
+    fn check(&self, d: &Vector3<f64>) -> ImageCheck {
+        let (seg, o, t, ds, h) = (self.image.seg, self.o, self.target, self.ds, self.h);
+        let tilt = self
+            .image
+            .placement
+            .dir_to_scene(d)
+            .angle(&Vector3::y())
+            .to_degrees();
         if tilt > o.max_tilt_deg {
             return ImageCheck::Angle;
         }
@@ -360,7 +354,7 @@ pub fn plan(
             if !seg.body.contains(&p) {
                 break p;
             }
-            bone = bone.min(field.at(&p));
+            bone = bone.min(self.field.at(&p));
             organ = organ || seg.organs_at_risk.iter().any(|(_, m)| m.contains(&p));
             let l = seg.lungs.contains(&p);
             if l {
@@ -373,7 +367,7 @@ pub fn plan(
             }
             in_lung = l;
             s += ds;
-            if s > depth_max_mm + ds {
+            if s > self.depth_max_mm + ds {
                 return ImageCheck::TooDeep;
             }
         };
@@ -381,8 +375,9 @@ pub fn plan(
             crossings += 1;
         }
         let depth = (s - ds / 2.0).max(0.0);
+        let ct = self.image.ct;
         let visible = ct.grid.nearest(&exit).is_some()
-            && ct.sample(&exit, f32::NEG_INFINITY) >= padding_below_hu;
+            && ct.sample(&exit, f32::NEG_INFINITY) >= self.image.padding_below_hu;
         if !visible {
             return ImageCheck::NotVisible;
         }
@@ -418,8 +413,134 @@ pub fn plan(
             tilt,
             cost,
         })
+    }
+}
+
+/// Refuses options out of range and targets the image rules out.
+fn check_request(image: &PlanImage, t: &Vector3<f64>, o: &PlanOptions) -> Result<(), PlanError> {
+    if !(o.direction_step_deg >= 0.5 && o.direction_step_deg <= 45.0) {
+        return Err(PlanError::Option("direction_step_deg must be in [0.5, 45]"));
+    }
+    if !(o.grid_step_mm > 0.0 && o.min_bone_clearance_mm >= 0.0 && o.k > 0) {
+        return Err(PlanError::Option(
+            "grid_step_mm > 0, min_bone_clearance_mm >= 0, k > 0",
+        ));
+    }
+    let ta = [t.x, t.y, t.z];
+    let seg = image.seg;
+    if image.ct.grid.nearest(t).is_none() {
+        return Err(PlanError::TargetOutsideImage(ta));
+    }
+    if !seg.body.contains(t) {
+        return Err(PlanError::TargetOutsideBody(ta));
+    }
+    if seg.bone.contains(t) {
+        return Err(PlanError::TargetInBone(ta));
+    }
+    if let Some((name, _)) = seg.organs_at_risk.iter().find(|(_, m)| m.contains(t)) {
+        return Err(PlanError::TargetInOrganAtRisk(ta, name.clone()));
+    }
+    Ok(())
+}
+
+/// Step 6: the robot on an image-feasible candidate (IK, collisions, clearance).
+fn robot_check(
+    walk: &Walk,
+    scene: &Scene,
+    model: &RobotModel,
+    c: &Candidate,
+) -> Result<Plan, ReachFailure> {
+    let (placement, o, t) = (walk.image.placement, walk.o, walk.target);
+    let entry_s = placement.to_scene(&c.entry);
+    let dir_s = placement.dir_to_scene(&c.d);
+    let nc = needle_configuration(scene, model, &entry_s, &dir_s, c.depth * 1e-3, &o.reach)?;
+    let q = nc.q_target();
+    let clearance = [nc.q_pre, q]
+        .iter()
+        .map(|q| {
+            scene
+                .min_distance(q)
+                .parts
+                .iter()
+                .filter(|p| p.part != PartId::Needle)
+                .map(|p| p.distance)
+                .fold(f64::INFINITY, f64::min)
+        })
+        .fold(f64::INFINITY, f64::min)
+        * 1e3;
+    let arr = |v: &kinematics::JointVector| std::array::from_fn(|i| v[i]);
+    Ok(Plan {
+        entry_lps_mm: [c.entry.x, c.entry.y, c.entry.z],
+        target_lps_mm: [t.x, t.y, t.z],
+        direction: [c.d.x, c.d.y, c.d.z],
+        depth_mm: c.depth,
+        bone_clearance_mm: c.bone,
+        robot_clearance_mm: clearance,
+        q: arr(&q),
+        q_pre: arr(&nc.q_pre),
+        lung_mm: c.lung_mm,
+        pleural_crossings: c.crossings,
+        incidence_deg: c.incidence,
+        tilt_deg: c.tilt,
+        cost: c.cost + (20.0 - clearance).max(0.0),
+        nominal: placement.nominal,
+    })
+}
+
+/// The cone of the feasible directions (axis: their normalised mean).
+fn direction_cone(plans: &[Plan]) -> DirectionCone {
+    let mean: Vector3<f64> = plans.iter().map(|p| Vector3::from(p.direction)).sum();
+    let axis = mean
+        .try_normalize(1e-12)
+        .unwrap_or(Vector3::from(plans[0].direction));
+    let half = plans
+        .iter()
+        .map(|p| Vector3::from(p.direction).angle(&axis).to_degrees())
+        .fold(0.0, f64::max);
+    DirectionCone {
+        axis: [axis.x, axis.y, axis.z],
+        half_angle_deg: half,
+        directions: plans.len(),
+    }
+}
+
+/// Plans needle paths to `target_lps_mm` on `image`. `scene` holds the CT patient at
+/// the image's placement (see [`crate::patient`]); `model` is the robot's kinematic
+/// model.
+pub fn plan(
+    image: &PlanImage,
+    scene: &Scene,
+    model: &RobotModel,
+    target_lps_mm: &Vector3<f64>,
+    o: &PlanOptions,
+) -> Result<PlanResult, PlanError> {
+    let t = *target_lps_mm;
+    check_request(image, &t, o)?;
+    let min_sp = image
+        .ct
+        .grid
+        .spacing
+        .iter()
+        .cloned()
+        .fold(f64::INFINITY, f64::min);
+    let h = o.grid_step_mm.max(min_sp);
+    let depth_max_mm = max_depth(model, &o.reach) * 1e3;
+    let walk = Walk {
+        image: *image,
+        o,
+        field: BoneField::new(
+            &image.seg.bone,
+            &t,
+            depth_max_mm + o.min_bone_clearance_mm + 2.0 * h,
+            h,
+        ),
+        target: t,
+        h,
+        ds: h.min(min_sp) / 2.0,
+        depth_max_mm,
     };
-    let checks: Vec<ImageCheck> = dirs.par_iter().map(check).collect();
+    let dirs = sphere_directions(o.direction_step_deg);
+    let checks: Vec<ImageCheck> = dirs.par_iter().map(|d| walk.check(d)).collect();
     let mut rej = Rejections::default();
     let mut cands = Vec::new();
     for c in checks {
@@ -440,43 +561,7 @@ pub fn plan(
     }
     let robot: Vec<Result<Plan, ReachFailure>> = cands
         .par_iter()
-        .map(|c| {
-            let entry_s = placement.to_scene(&c.entry);
-            let dir_s = placement.dir_to_scene(&c.d);
-            let nc =
-                needle_configuration(scene, model, &entry_s, &dir_s, c.depth * 1e-3, &o.reach)?;
-            let q = nc.q_target();
-            let clearance = [nc.q_pre, q]
-                .iter()
-                .map(|q| {
-                    scene
-                        .min_distance(q)
-                        .parts
-                        .iter()
-                        .filter(|p| p.part != PartId::Needle)
-                        .map(|p| p.distance)
-                        .fold(f64::INFINITY, f64::min)
-                })
-                .fold(f64::INFINITY, f64::min)
-                * 1e3;
-            let arr = |v: &kinematics::JointVector| std::array::from_fn(|i| v[i]);
-            Ok(Plan {
-                entry_lps_mm: [c.entry.x, c.entry.y, c.entry.z],
-                target_lps_mm: ta,
-                direction: [c.d.x, c.d.y, c.d.z],
-                depth_mm: c.depth,
-                bone_clearance_mm: c.bone,
-                robot_clearance_mm: clearance,
-                q: arr(&q),
-                q_pre: arr(&nc.q_pre),
-                lung_mm: c.lung_mm,
-                pleural_crossings: c.crossings,
-                incidence_deg: c.incidence,
-                tilt_deg: c.tilt,
-                cost: c.cost + (20.0 - clearance).max(0.0),
-                nominal: placement.nominal,
-            })
-        })
+        .map(|c| robot_check(&walk, scene, model, c))
         .collect();
     let mut plans = Vec::new();
     for r in robot {
@@ -493,27 +578,15 @@ pub fn plan(
             rejected: rej,
         });
     }
-    let mean: Vector3<f64> = plans.iter().map(|p| Vector3::from(p.direction)).sum();
-    let axis = mean
-        .try_normalize(1e-12)
-        .unwrap_or(Vector3::from(plans[0].direction));
-    let half = plans
-        .iter()
-        .map(|p| Vector3::from(p.direction).angle(&axis).to_degrees())
-        .fold(0.0, f64::max);
-    let cone = DirectionCone {
-        axis: [axis.x, axis.y, axis.z],
-        half_angle_deg: half,
-        directions: plans.len(),
-    };
+    let cone = direction_cone(&plans);
     plans.sort_by(|a, b| a.cost.total_cmp(&b.cost));
     plans.truncate(o.k);
     Ok(PlanResult {
-        target_lps_mm: ta,
+        target_lps_mm: [t.x, t.y, t.z],
         plans,
         cone,
         candidates: dirs.len(),
         rejected: rej,
-        nominal: placement.nominal,
+        nominal: image.placement.nominal,
     })
 }

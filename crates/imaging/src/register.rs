@@ -90,6 +90,21 @@ pub enum RegistrationError {
     /// The SVD did not converge.
     #[error("the SVD of the cross-covariance did not converge")]
     Svd,
+    /// Some fiducials disagree with the others ([`register_fiducials`]).
+    #[error(
+        "fiducials {indices:?} (0-based, in file order) look wrong (leave-one-out errors {loo:?} mm): re-pick or re-touch them",
+        loo = rounded(loo_errors_mm)
+    )]
+    Outliers {
+        /// The outliers (0-based, in the order given).
+        indices: Vec<usize>,
+        /// Every fiducial's leave-one-out error (mm).
+        loo_errors_mm: Vec<f64>,
+    },
+}
+
+fn rounded(v: &[f64]) -> Vec<f64> {
+    v.iter().map(|e| (e * 100.0).round() / 100.0).collect()
 }
 
 impl Registration {
@@ -208,4 +223,22 @@ pub fn register_points(
         tre_loo_mm,
         outliers,
     })
+}
+
+/// [`register_points`] with the default options, refused with
+/// [`RegistrationError::Outliers`] when a fiducial is an outlier: the registration a
+/// session may use (`ctbot register`, `ctbot plan --registration`).
+pub fn register_fiducials(
+    base_m: &[Vector3<f64>],
+    lps_mm: &[Vector3<f64>],
+) -> Result<Registration, RegistrationError> {
+    let r = register_points(base_m, lps_mm, &RegisterOptions::default())?;
+    if r.outliers.is_empty() {
+        Ok(r)
+    } else {
+        Err(RegistrationError::Outliers {
+            indices: r.outliers,
+            loo_errors_mm: r.loo_errors_mm,
+        })
+    }
 }

@@ -165,13 +165,10 @@ pub fn plan<'py>(
             ..Default::default()
         };
         let r = imaging::plan(
-            &p.volume,
-            &p.segmentation,
-            &p.placement,
+            &imaging::plan::PlanImage::of(&p),
             &scene,
             &model,
             &nalgebra::Vector3::from(target),
-            cfg.segment.padding_below_hu,
             &o,
         )
         .map_err(err)?;

@@ -10,7 +10,7 @@ use crate::slicer::Planner;
 use crate::slicer::planner::{CtPlanning, ct_plan_options};
 use collision::scene::Scene;
 use imaging::patient::{CtPatient, Placement, scene_patient_from_ct};
-use imaging::register::{RegisterOptions, Registration, register_points};
+use imaging::register::{Registration, register_fiducials};
 use imaging::segment::label_mask;
 use indicatif::ProgressBar;
 use kinematics::{Pose, Vector3};
@@ -25,8 +25,6 @@ pub struct CtScene {
     pub patient: Arc<CtPatient>,
     /// The placement as recorded on `/ct/registration` (timestamp 0).
     pub registration: CtRegistration,
-    /// HU below which a voxel is padding (`[scene.patient.segment]`).
-    pub padding_below_hu: f32,
 }
 
 impl CtScene {
@@ -37,7 +35,6 @@ impl CtScene {
             self.scene.clone(),
             CtPlanning {
                 patient: self.patient.clone(),
-                padding_below_hu: self.padding_below_hu,
                 options: ct_plan_options(),
             },
         )
@@ -74,7 +71,6 @@ pub fn build(cfg: &Config, progress: &ProgressBar) -> Result<CtScene, AppError> 
         scene,
         patient: Arc::new(patient),
         registration,
-        padding_below_hu: ct.segment.padding_below_hu,
     })
 }
 
@@ -175,21 +171,7 @@ pub fn read_pairs(path: &Path) -> Result<(Vec<Vector3>, Vec<Vector3>), AppError>
 /// refused when a fiducial is an outlier.
 pub fn register_csv(path: &Path) -> Result<(Registration, RegistrationSection), AppError> {
     let (robot, image) = read_pairs(path)?;
-    let r = register_points(&robot, &image, &RegisterOptions::default())
-        .map_err(|e| ct_error(path, e))?;
-    if !r.outliers.is_empty() {
-        return Err(ct_error(
-            path,
-            format!(
-                "fiducials {:?} (0-based, in file order) look wrong (leave-one-out errors {:?} mm): re-pick or re-touch them",
-                r.outliers,
-                r.loo_errors_mm
-                    .iter()
-                    .map(|e| (e * 100.0).round() / 100.0)
-                    .collect::<Vec<_>>()
-            ),
-        ));
-    }
+    let r = register_fiducials(&robot, &image).map_err(|e| ct_error(path, e))?;
     let section = RegistrationSection::from_registration(&r);
     Ok((r, section))
 }

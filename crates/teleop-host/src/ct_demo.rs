@@ -8,7 +8,7 @@ use crate::error::AppError;
 use crate::recording::CtRegistration;
 use crate::settings::Settings;
 use crate::slicer::planner::ct_plan_options;
-use imaging::plan::{PlanResult, plan};
+use imaging::plan::{PlanImage, PlanResult, plan};
 use indicatif::ProgressBar;
 use kinematics::Vector3;
 
@@ -51,13 +51,10 @@ pub fn run_demo(
     let o = ct_plan_options();
     let p = &built.patient;
     let plans = plan(
-        &p.volume,
-        &p.segmentation,
-        &p.placement,
+        &PlanImage::of(p),
         &built.scene,
         &settings.model,
         &Vector3::from(target),
-        built.padding_below_hu,
         &o,
     )
     .map_err(|e| AppError::Plan(e.to_string()))?;

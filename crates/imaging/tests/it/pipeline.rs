@@ -5,8 +5,7 @@ use crate::common::{ct, synth_options};
 use collision::phantom::{inside_lung, inside_trunk};
 use collision::scene::{Scene, SceneConfig};
 use imaging::patient::{CtPatient, CtPatientConfig, patient_from_volume};
-use imaging::plan::{PlanError, PlanOptions, plan};
-use imaging::segment::SegmentOptions;
+use imaging::plan::{PlanError, PlanImage, PlanOptions, plan};
 use imaging::synth::inside_bone_mm;
 use kinematics::RobotModel;
 use nalgebra::Vector3;
@@ -147,13 +146,10 @@ fn planned_paths_pass_between_the_ribs_and_are_reachable() {
     let w = world();
     let o = PlanOptions::default();
     let r = plan(
-        &w.patient.volume,
-        &w.patient.segmentation,
-        &w.patient.placement,
+        &PlanImage::of(&w.patient),
         &w.scene,
         &w.model,
         &Vector3::from(TARGET),
-        SegmentOptions::default().padding_below_hu,
         &o,
     )
     .expect("plans");
@@ -193,13 +189,10 @@ fn infeasible_targets_say_why() {
     let w = world();
     let run = |t: [f64; 3]| {
         plan(
-            &w.patient.volume,
-            &w.patient.segmentation,
-            &w.patient.placement,
+            &PlanImage::of(&w.patient),
             &w.scene,
             &w.model,
             &Vector3::from(t),
-            SegmentOptions::default().padding_below_hu,
             &PlanOptions::default(),
         )
     };
@@ -247,13 +240,13 @@ fn organs_at_risk_are_avoided_by_the_planner_and_refused_by_the_gate() {
     let w = world();
     let run = |seg: &imaging::Segmentation, scene: &Scene| {
         plan(
-            &w.patient.volume,
-            seg,
-            &w.patient.placement,
+            &PlanImage {
+                seg,
+                ..PlanImage::of(&w.patient)
+            },
             scene,
             &w.model,
             &Vector3::from(TARGET),
-            SegmentOptions::default().padding_below_hu,
             &PlanOptions {
                 k: 1,
                 ..PlanOptions::default()

@@ -287,18 +287,84 @@ impl QpStep {
         req: &QpRequest,
         scene: Option<&Scene>,
     ) -> QpOutcome {
-        let p = self.params;
         let frames = fk_all(model, q);
+        let task = self.task_rows(model, &frames, dt, req);
+        let mut sec = self.secondary_motion(model, q);
+        let (dampers, escape) = self.load_dampers(model, scene, &frames, q, &mut sec);
+        // Only in the null space of the task (and of the insertion row).
+        let t7: Mat7 = task.m.fixed_columns::<7>(0).into_owned();
+        let sec = match t7.pseudo_inverse(1e-9) {
+            Ok(pinv) => (Mat7::identity() - pinv * t7) * sec,
+            Err(_) => Vec7::zeros(),
+        };
+        self.load_cost(&task, &sec);
+        if req.inside {
+            self.load_lock(model, &frames, &task.axis);
+        }
+        self.last = QpSolves {
+            dampers: dampers as u32,
+            ..QpSolves::default()
+        };
+        let Some((z, level)) = self.solve_levels(model, q, req, dt, task.arm_held, &escape) else {
+            self.levels[2] += 1;
+            self.last.level = QpLevel::Held;
+            self.forget();
+            return QpOutcome {
+                q: *q,
+                scale: 0.0,
+                status: if dampers > 0 {
+                    MotionStatus::HaltForCollision
+                } else {
+                    MotionStatus::JointBound
+                },
+                level: QpLevel::Held,
+                dampers,
+            };
+        };
+        self.levels[if level == QpLevel::Full { 0 } else { 1 }] += 1;
+        self.last.level = level;
+        let d = &self.data;
+        let mut qd = JointVector::from_fn(|i, _| {
+            if task.arm_held && i < 6 {
+                0.0
+            } else {
+                z[i].clamp(d.lo[i], d.hi[i])
+            }
+        });
+        qd[6] = qd[6].clamp(req.u7.min(0.0), req.u7.max(0.0));
+        let s = z[7].clamp(0.0, 1.0);
+        let q_new = model.clamp(&(q + qd * dt));
+        self.prev_qd = (q_new - q) / dt;
+        self.advance_target(model, &task, &q_new, req, s, dt);
+        QpOutcome {
+            q: q_new,
+            scale: s,
+            status: step_status(model, &q_new, s, dampers, req.inside),
+            level,
+            dampers,
+        }
+    }
+
+    /// The weighted task rows `M z - m0` (z = [qdot; s]) of the request at `frames`,
+    /// with the drift correction toward the integrated target (seeded here when none).
+    fn task_rows(
+        &mut self,
+        model: &RobotModel,
+        frames: &[Pose; 8],
+        dt: Real,
+        req: &QpRequest,
+    ) -> TaskRows {
+        let p = &self.params;
         let axis: Vector3 = frames[7].rotation.matrix().column(2).into_owned();
         let p6 = frames[5].translation.vector;
         let (task_pose, jt) = match p.task {
             QpTask::Frame6 => (
                 frames[5],
-                jacobian_from_frames(model, &frames, JacobianPoint::Frame6),
+                jacobian_from_frames(model, frames, JacobianPoint::Frame6),
             ),
             QpTask::Needle => (
                 frames[7],
-                jacobian_from_frames(model, &frames, JacobianPoint::Tip),
+                jacobian_from_frames(model, frames, JacobianPoint::Tip),
             ),
         };
         let pt = task_pose.translation.vector;
@@ -322,7 +388,6 @@ impl QpStep {
             QpTask::Frame6 => Matrix3::identity(),
         };
         let l = p.angular_length_m;
-        // The weighted task rows M z - m0 (z = [qdot; s]).
         let mut m = SMatrix::<Real, 7, N_VARS>::zeros();
         let mut m0 = Vec7::zeros();
         let ja = proj * jt.fixed_rows::<3>(3) * l;
@@ -342,8 +407,22 @@ impl QpStep {
         m[(6, 6)] = wi;
         m[(6, 7)] = -wi * req.u7;
         let u_norm2 = u_lin.norm_squared() + ua.norm_squared() + wi * wi * req.u7 * req.u7;
+        TaskRows {
+            m,
+            m0,
+            u_norm2,
+            u_lin,
+            axis,
+            proj,
+            target,
+            arm_held,
+        }
+    }
 
-        // Secondary motion: joint limits, clearance, manipulability.
+    /// The secondary motion before the null-space projection: toward the middle of the
+    /// joint ranges and toward more manipulability.
+    fn secondary_motion(&self, model: &RobotModel, q: &JointVector) -> Vec7 {
+        let p = &self.params;
         let mut sec = Vec7::zeros();
         for i in 0..6 {
             let jl = model.joint(i);
@@ -363,46 +442,60 @@ impl QpStep {
             }
             sec += g * (p.manipulability_gain / (g.norm_squared() + 1.0));
         }
-        // Dampers (and the clearance term) from the near pairs.
+        sec
+    }
+
+    /// Loads a damper row for every near pair of `scene` at `q` and adds the clearance
+    /// term to `sec`. Returns the dampers loaded and which of them demand an escape
+    /// (a pair inside the safety distance).
+    fn load_dampers(
+        &mut self,
+        model: &RobotModel,
+        scene: Option<&Scene>,
+        frames: &[Pose; 8],
+        q: &JointVector,
+        sec: &mut Vec7,
+    ) -> (usize, [bool; problem::DAMPER_ROWS]) {
+        let p = &self.params;
         let d = &mut self.data;
         d.damper_a = [[0.0; 7]; problem::DAMPER_ROWS];
         d.damper_b = [1.0; problem::DAMPER_ROWS];
         let mut dampers = 0;
-        let (di, ds) = (p.influence_distance_m, p.safety_distance_m);
         let mut escape = [false; problem::DAMPER_ROWS];
-        if let Some(scene) = scene {
-            scene.near_pairs(q, di, &mut self.near);
-            let base = scene.base_pose();
-            let inv = base.inverse();
-            for (k, pd) in self.near.as_slice().iter().enumerate() {
-                let Some(row) = damper_row(model, scene, &frames, &inv, pd) else {
-                    continue;
-                };
-                let b = p.damper_speed_m_s * (pd.distance - ds) / (di - ds);
-                d.damper_a[k] = core::array::from_fn(|j| -row[j]);
-                d.damper_b[k] = b;
-                escape[k] = b > 0.0;
-                dampers += 1;
-                let f = ((di - pd.distance) / (di - ds)).clamp(0.0, 1.0);
-                let g2 = row.norm_squared();
-                if g2 > 1e-12 {
-                    sec += row * (p.clearance_gain_m_s * f * f / g2);
-                }
-            }
-        } else {
+        let Some(scene) = scene else {
             self.near.clear();
-        }
-        // Only in the null space of the task (and of the insertion row).
-        let t7: Mat7 = m.fixed_columns::<7>(0).into_owned();
-        let sec = match t7.pseudo_inverse(1e-9) {
-            Ok(pinv) => (Mat7::identity() - pinv * t7) * sec,
-            Err(_) => Vec7::zeros(),
+            return (dampers, escape);
         };
+        let (di, ds) = (p.influence_distance_m, p.safety_distance_m);
+        scene.near_pairs(q, di, &mut self.near);
+        let inv = scene.base_pose().inverse();
+        for (k, pd) in self.near.as_slice().iter().enumerate() {
+            let Some(row) = damper_row(model, scene, frames, &inv, pd) else {
+                continue;
+            };
+            let b = p.damper_speed_m_s * (pd.distance - ds) / (di - ds);
+            d.damper_a[k] = core::array::from_fn(|j| -row[j]);
+            d.damper_b[k] = b;
+            escape[k] = b > 0.0;
+            dampers += 1;
+            let f = ((di - pd.distance) / (di - ds)).clamp(0.0, 1.0);
+            let g2 = row.norm_squared();
+            if g2 > 1e-12 {
+                *sec += row * (p.clearance_gain_m_s * f * f / g2);
+            }
+        }
+        (dampers, escape)
+    }
 
-        // Cost: P = 2 (M'M + diag(lambda, .., w_s U)), c = -2 M' m0 - 2 w_s U e_s - 2 lambda sec.
-        let mtm = m.transpose() * m;
-        let mtm0 = m.transpose() * m0;
-        let ws = p.scale_weight * u_norm2 + 1e-12;
+    /// Loads the cost `P = 2 (M'M + diag(lambda, .., w_s U))`,
+    /// `c = -2 M' m0 - 2 w_s U e_s - 2 lambda sec`, scaled to order one (the solver's
+    /// tolerances are absolute).
+    fn load_cost(&mut self, task: &TaskRows, sec: &Vec7) {
+        let p = &self.params;
+        let d = &mut self.data;
+        let mtm = task.m.transpose() * task.m;
+        let mtm0 = task.m.transpose() * task.m0;
+        let ws = p.scale_weight * task.u_norm2 + 1e-12;
         for i in 0..N_VARS {
             for j in 0..N_VARS {
                 d.p[i][j] = 2.0 * mtm[(i, j)];
@@ -415,50 +508,54 @@ impl QpStep {
         }
         d.p[7][7] += 2.0 * ws;
         d.c[7] -= 2.0 * ws;
-        // The same optimum with a cost of order one (the solver's tolerances are absolute).
-        let k = 1.0 / (u_norm2 + 1e-10);
+        let k = 1.0 / (task.u_norm2 + 1e-10);
         for i in 0..N_VARS {
             for j in 0..N_VARS {
                 d.p[i][j] *= k;
             }
             d.c[i] *= k;
         }
+    }
 
-        // The insertion lock: no lateral tip velocity, no rotation.
-        if req.inside {
-            let jtip = jacobian_from_frames(model, &frames, JacobianPoint::Tip);
-            let e1 = axis
-                .cross(&Vector3::x())
-                .try_normalize(1e-6)
-                .unwrap_or_else(|| axis.cross(&Vector3::y()).normalize());
-            let e2 = axis.cross(&e1);
-            for j in 0..7 {
-                let lin: Vector3 = jtip.fixed_view::<3, 1>(0, j).into_owned();
-                d.lock_a[0][j] = e1.dot(&lin);
-                d.lock_a[1][j] = e2.dot(&lin);
-                for r in 0..3 {
-                    d.lock_a[2 + r][j] = jtip[(3 + r, j)];
-                }
+    /// Loads the insertion lock: no lateral tip velocity, no rotation.
+    fn load_lock(&mut self, model: &RobotModel, frames: &[Pose; 8], axis: &Vector3) {
+        let d = &mut self.data;
+        let jtip = jacobian_from_frames(model, frames, JacobianPoint::Tip);
+        let e1 = axis
+            .cross(&Vector3::x())
+            .try_normalize(1e-6)
+            .unwrap_or_else(|| axis.cross(&Vector3::y()).normalize());
+        let e2 = axis.cross(&e1);
+        for j in 0..7 {
+            let lin: Vector3 = jtip.fixed_view::<3, 1>(0, j).into_owned();
+            d.lock_a[0][j] = e1.dot(&lin);
+            d.lock_a[1][j] = e2.dot(&lin);
+            for r in 0..3 {
+                d.lock_a[2 + r][j] = jtip[(3 + r, j)];
             }
-            d.lock_b = [0.0; problem::LOCK_ROWS];
         }
+        d.lock_b = [0.0; problem::LOCK_ROWS];
+    }
 
-        // Levels: full, relaxed, held.
-        let mut level = QpLevel::Full;
-        let mut z = None;
-        self.last = QpSolves {
-            dampers: dampers as u32,
-            ..QpSolves::default()
-        };
-        for relaxed in [false, true] {
+    /// Solves in levels: the full problem, then relaxed (no acceleration limits, no
+    /// damper demanding an escape). `None` when neither has a solution.
+    fn solve_levels(
+        &mut self,
+        model: &RobotModel,
+        q: &JointVector,
+        req: &QpRequest,
+        dt: Real,
+        arm_held: bool,
+        escape: &[bool; problem::DAMPER_ROWS],
+    ) -> Option<([Real; N_VARS], QpLevel)> {
+        for (relaxed, level) in [(false, QpLevel::Full), (true, QpLevel::Relaxed)] {
             self.bounds(model, q, req.u7, dt, !relaxed, arm_held);
             if relaxed {
-                for (k, e) in escape.iter().enumerate() {
+                for (b, e) in self.data.damper_b.iter_mut().zip(escape) {
                     if *e {
-                        self.data.damper_b[k] = 0.0;
+                        *b = 0.0;
                     }
                 }
-                level = QpLevel::Relaxed;
             }
             let pr = if req.inside {
                 &mut self.locked
@@ -468,88 +565,41 @@ impl QpStep {
             let res = pr.solve(&self.data);
             self.last.solves += 1;
             self.last.iterations += pr.iterations();
-            if let Ok(sol) = res {
-                z = Some(sol);
-                break;
+            if let Ok(z) = res {
+                return Some((z, level));
             }
         }
-        let Some(z) = z else {
-            self.levels[2] += 1;
-            self.last.level = QpLevel::Held;
-            self.forget();
-            return QpOutcome {
-                q: *q,
-                scale: 0.0,
-                status: if dampers > 0 {
-                    MotionStatus::HaltForCollision
-                } else {
-                    MotionStatus::JointBound
-                },
-                level: QpLevel::Held,
-                dampers,
-            };
-        };
-        self.levels[if level == QpLevel::Full { 0 } else { 1 }] += 1;
-        self.last.level = level;
-        let d = &self.data;
-        let mut qd = JointVector::from_fn(|i, _| {
-            if arm_held && i < 6 {
-                0.0
-            } else {
-                z[i].clamp(d.lo[i], d.hi[i])
-            }
-        });
-        qd[6] = qd[6].clamp(req.u7.min(0.0), req.u7.max(0.0));
-        let s = z[7].clamp(0.0, 1.0);
-        let q_new = model.clamp(&(q + qd * dt));
-        self.prev_qd = (q_new - q) / dt;
-        // The target advances by the scaled command; it is re-seeded when the arm could
-        // not follow it.
-        let mut next = target;
-        next.translation.vector += u_lin * (s * dt);
+        None
+    }
+
+    /// Advances the target by the scaled command; re-seeds it at the reached pose when
+    /// the arm could not follow it.
+    fn advance_target(
+        &mut self,
+        model: &RobotModel,
+        task: &TaskRows,
+        q_new: &JointVector,
+        req: &QpRequest,
+        s: Real,
+        dt: Real,
+    ) {
+        let p = &self.params;
+        let mut next = task.target;
+        next.translation.vector += task.u_lin * (s * dt);
         next.rotation = euler2mat(&(req.w * (s * dt))) * next.rotation;
         let reached = match p.task {
-            QpTask::Frame6 => kinematics::fk_frame6(model, &q_new),
-            QpTask::Needle => kinematics::fk_tip(model, &q_new),
+            QpTask::Frame6 => kinematics::fk_frame6(model, q_new),
+            QpTask::Needle => kinematics::fk_tip(model, q_new),
         };
         let e_lin = (next.translation.vector - reached.translation.vector).norm();
-        let e_ang = (proj * rotation_vector(&(next.rotation * reached.rotation.inverse()))).norm();
-        self.target = if e_lin.max(e_ang * l) > p.reseed_error_m {
+        let e_ang =
+            (task.proj * rotation_vector(&(next.rotation * reached.rotation.inverse()))).norm();
+        self.target = if e_lin.max(e_ang * p.angular_length_m) > p.reseed_error_m {
             Some(reached)
         } else {
             Some(next)
         };
-        let status = if s >= 0.999 {
-            if req.inside {
-                MotionStatus::InsertionLocked
-            } else {
-                MotionStatus::Following
-            }
-        } else if dampers > 0 {
-            if s <= 1e-3 {
-                MotionStatus::HaltForCollision
-            } else {
-                MotionStatus::DecelerateForCollision
-            }
-        } else if (0..7).any(|i| {
-            let j = model.joint(i);
-            q_new[i] <= j.lower + AT_LIMIT || q_new[i] >= j.upper - AT_LIMIT
-        }) {
-            MotionStatus::JointBound
-        } else if req.inside {
-            MotionStatus::InsertionLocked
-        } else {
-            MotionStatus::Following
-        };
-        QpOutcome {
-            q: q_new,
-            scale: s,
-            status,
-            level,
-            dampers,
-        }
     }
-
     /// Writes the variable bounds: joint limits as velocity bounds, speed limits and (when
     /// `accel`) the acceleration limits around the previous velocity; q7 between 0 and
     /// the requested insertion speed; q1..q6 at zero when `arm_held`; the scale in [0, 1].
@@ -602,6 +652,50 @@ impl QpStep {
         }
         d.lo[7] = 0.0;
         d.hi[7] = 1.0;
+    }
+}
+
+/// The task of one step: the weighted rows, the commanded linear velocity of the task
+/// point, the needle axis, the angular projection and the target.
+struct TaskRows {
+    m: SMatrix<Real, 7, N_VARS>,
+    m0: Vec7,
+    u_norm2: Real,
+    u_lin: Vector3,
+    axis: Vector3,
+    proj: Matrix3<Real>,
+    target: Pose,
+    arm_held: bool,
+}
+
+/// The status a person reads after a step reached `q_new` at scale `s`.
+fn step_status(
+    model: &RobotModel,
+    q_new: &JointVector,
+    s: Real,
+    dampers: usize,
+    inside: bool,
+) -> MotionStatus {
+    let tracking = if inside {
+        MotionStatus::InsertionLocked
+    } else {
+        MotionStatus::Following
+    };
+    if s >= 0.999 {
+        tracking
+    } else if dampers > 0 {
+        if s <= 1e-3 {
+            MotionStatus::HaltForCollision
+        } else {
+            MotionStatus::DecelerateForCollision
+        }
+    } else if (0..7).any(|i| {
+        let j = model.joint(i);
+        q_new[i] <= j.lower + AT_LIMIT || q_new[i] >= j.upper - AT_LIMIT
+    }) {
+        MotionStatus::JointBound
+    } else {
+        tracking
     }
 }
 

@@ -35,10 +35,9 @@ pub struct Planned {
 /// The scan of a CT session as the imaging planner takes it.
 #[derive(Clone, Debug)]
 pub struct CtPlanning {
-    /// The scan, its segmentation (with the organs at risk) and its placement.
+    /// The scan, its segmentation (with the organs at risk), its placement and its
+    /// padding threshold.
     pub patient: Arc<CtPatient>,
-    /// HU below which a voxel is padding (the field-of-view cut, not skin).
-    pub padding_below_hu: f32,
     /// The imaging planner's settings.
     pub options: imaging::plan::PlanOptions,
 }
@@ -147,13 +146,10 @@ impl Planner {
                 let p = &c.patient;
                 let target_lps = p.placement.to_lps(target);
                 let r = imaging::plan::plan(
-                    &p.volume,
-                    &p.segmentation,
-                    &p.placement,
+                    &imaging::plan::PlanImage::of(p),
                     &self.scene,
                     model,
                     &target_lps,
-                    c.padding_below_hu,
                     &c.options,
                 )
                 .map_err(|e| e.to_string())?;

@@ -262,13 +262,10 @@ fn targeting_on_a_ct_session_answers_with_the_imaging_planner() {
     o.reach.margin = teleop_host::app::settings(&cfg).expect("settings").margin;
     let p = &built.patient;
     let r = imaging::plan::plan(
-        &p.volume,
-        &p.segmentation,
-        &p.placement,
+        &imaging::plan::PlanImage::of(p),
         &built.scene,
         &model,
         &Vector3::from(TARGET),
-        built.padding_below_hu,
         &o,
     )
     .expect("the imaging planner plans the target");
