@@ -1,6 +1,6 @@
 //! Registration against known transforms with noise; refusals of degenerate sets.
 
-use imaging::register::{RegisterOptions, RegistrationError, register_points};
+use imaging::register::{RegisterOptions, RegistrationError, register_fiducials, register_points};
 use kinematics::rng::SplitMix64;
 use nalgebra::{Rotation3, Vector3};
 
@@ -75,6 +75,18 @@ fn flags_an_outlier_and_refuses_degenerate_sets() {
     robot[4].x += 0.015; // 15 mm: a fiducial picked wrongly
     let reg = register_points(&robot, &lps, &RegisterOptions::default()).expect("register");
     assert_eq!(reg.outliers, vec![4], "{:?}", reg.loo_errors_mm);
+    // The checked registration refuses the same set, naming the fiducial.
+    match register_fiducials(&robot, &lps) {
+        Err(e @ RegistrationError::Outliers { .. }) => {
+            let RegistrationError::Outliers { indices, .. } = &e else {
+                unreachable!()
+            };
+            assert_eq!(indices, &vec![4]);
+            assert!(e.to_string().contains("fiducials [4]"), "{e}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(register_fiducials(&robot[..4], &lps[..4]).is_ok());
     let o = RegisterOptions::default();
     assert_eq!(
         register_points(&robot[..2], &lps[..2], &o),
