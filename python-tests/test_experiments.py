@@ -12,11 +12,13 @@ def test_loads_report_matches_the_returned_dict(tmp_path):
     d = tmp_path / "loads"
     assert {p.name for p in d.iterdir()} >= {"report.md", "result.json", "margin_q4_q5.png"}
     assert json.loads((d / "result.json").read_text()) == r
-    # Each limit's margin is its capacity over the largest load the samples put on it, and
-    # the smallest margin of any sample is the smallest of the limits' margins.
+    # Each limit's margin is its capacity over the largest load the samples put on it (a
+    # load that is zero up to rounding floored at 1e-12), and the smallest margin of any
+    # sample is the smallest of the limits' margins.
     for row in r["rows"]:
         assert row["max_load"] > 0
-        assert row["margin"] == pytest.approx(row["capacity"] / row["max_load"], rel=1e-12)
+        expected = row["capacity"] / max(row["max_load"], 1e-12)
+        assert row["margin"] == pytest.approx(expected, rel=1e-12)
     assert r["min_margin"] == pytest.approx(min(row["margin"] for row in r["rows"]), rel=1e-12)
     assert r["min_margin"] > 0 and r["min_stiffness"] > 0
     assert len(r["heat"]) == r["heat_side"] ** 2

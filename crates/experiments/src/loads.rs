@@ -78,7 +78,8 @@ pub struct LimitRow {
     pub max_load: f64,
     /// Capacity (Nm or N).
     pub capacity: f64,
-    /// capacity / max load.
+    /// capacity / max load, the load floored at 1e-12 (a limit the samples never load, up
+    /// to rounding, has a margin of `capacity * 1e12`).
     pub margin: f64,
     /// The paper's figure, when it gives one.
     pub paper: Option<f64>,

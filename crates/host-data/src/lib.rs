@@ -1,7 +1,7 @@
 //! The host's data layer, shared by `ctbot` and the Python module without the host's I/O:
 //!
 //! - [`config`]: the TOML configuration (one schema with its defaults, unknown keys
-//!   refused, validation naming the key path) and [`config::motion_params`], the loop
+//!   refused, validation naming the key path) and [`config::motion_settings`], the loop
 //!   law's tuning resolved from it;
 //! - [`input`]: the input vocabulary (device state, events, command keys) and [`keys`],
 //!   the key names and the key map;

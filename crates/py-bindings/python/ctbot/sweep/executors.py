@@ -12,7 +12,7 @@ import os
 import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Callable, Iterator, Optional, Sequence
+from typing import Any, Callable, Generator, Optional, Sequence
 
 from .connect import check_reachable
 from .evaluate import error_row, init_worker, local_task, ray_task, worker_env
@@ -33,7 +33,7 @@ def run_local(
     points: Sequence[Point],
     workers: int,
     task: Callable[[int, dict], dict] = local_task,
-) -> Iterator[dict[str, Any]]:
+) -> Generator[dict[str, Any], None, None]:
     """Runs the points in `workers` fresh ("spawn") processes, each given the spec once
     at its start and then `task(index, values)` per point; at most two points are
     queued per worker, so an interrupted run leaves little started-but-unsaved work.
@@ -111,7 +111,7 @@ def ray_session(address: Optional[str], **init: Any) -> bool:
 
 def run_ray(
     spec: Spec, points: Sequence[Point], address: Optional[str] = None
-) -> Iterator[dict[str, Any]]:
+) -> Generator[dict[str, Any], None, None]:
     """Runs each point as a Ray task (`num_cpus = spec.threads`) on the connected
     cluster (connecting first, see `ray_session`). The spec (base scene, parameters,
     body meshes) goes into the object store once with `ray.put`; each task carries only

@@ -341,8 +341,8 @@ def _parameter(key: str, decl: Any, spec: Spec, fail) -> Parameter:
         raise fail(f"parameters.{key}: a {kind.__name__} setting takes values = [...], not a range")
     if "min" not in decl or "max" not in decl:
         raise fail(f"parameters.{key}: a range needs both min and max")
-    low = _typed(decl["min"], float, f"parameters.{key}.min", fail)
-    high = _typed(decl["max"], float, f"parameters.{key}.max", fail)
+    low = float(_typed(decl["min"], float, f"parameters.{key}.min", fail))
+    high = float(_typed(decl["max"], float, f"parameters.{key}.max", fail))
     if not low < high:
         raise fail(f"parameters.{key}: min ({low}) must be below max ({high})")
     if kind is int and not (float(low).is_integer() and float(high).is_integer()):

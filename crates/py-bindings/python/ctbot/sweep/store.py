@@ -16,11 +16,11 @@ from typing import Any, Iterable, Optional
 try:
     import pyarrow as pa
     import pyarrow.parquet as pq
-except ImportError as e:  # the sweep's optional dependency
+except ImportError as _missing:  # the sweep's optional dependency
     raise ImportError(
         "ctbot.sweep writes its results with pyarrow: pip install pyarrow "
         "(or install ctbot with its [sweep] extra)"
-    ) from e
+    ) from _missing
 
 from .evaluate import TIMING
 from .spec import METRICS, Spec
