@@ -116,10 +116,14 @@ pub struct TeleopStepResult {
     /// The joint velocities (7,) of the cycle: (q - q_before) / dt.
     qdot: Py<PyArray1<f64>>,
     /// The loop status: "following", "idle", "decelerate_for_collision",
-    /// "halt_for_collision", "decelerate_for_singularity", "halt_for_singularity",
-    /// "joint_bound" or "insertion_locked".
+    /// "halt_for_collision", "slide_along_obstacle", "decelerate_for_singularity",
+    /// "halt_for_singularity", "joint_bound" or "insertion_locked".
     status: String,
-    /// Scaling of the commanded motion applied (0..1).
+    /// The constraint that bound the motion: "none", "obstacle <part> - <other>",
+    /// "joint limit q<i>", "acceleration q<i>", "speed q<i>", "insertion lock",
+    /// "singularity" or "infeasible".
+    constraint: String,
+    /// The fraction of the commanded motion executed (0..1).
     scale: f64,
     /// Clearance (m) of the commanded configuration to the scene.
     clearance: f64,
@@ -266,6 +270,7 @@ impl TeleopStep {
             q: vec_array(py, out.q.as_slice()).unbind(),
             qdot: vec_array(py, qdot.as_slice()).unbind(),
             status: out.status.label().to_lowercase(),
+            constraint: out.constraint.display(self.gate.scene()).to_string(),
             scale: out.scale,
             clearance: out.clearance.distance,
             condition: out.condition,

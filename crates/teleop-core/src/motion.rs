@@ -45,6 +45,9 @@ pub enum MotionStatus {
     DecelerateForCollision,
     /// The candidate would collide: the previous command is held.
     HaltForCollision,
+    /// An obstacle blocks part of the command: the rest is executed (the QP step slides
+    /// along the obstacle).
+    SlideAlongObstacle,
     /// Slowed near a singularity.
     DecelerateForSingularity,
     /// Stopped at a singularity (moving away is allowed).
@@ -63,10 +66,80 @@ impl MotionStatus {
             MotionStatus::Idle => "IDLE",
             MotionStatus::DecelerateForCollision => "DECELERATE_FOR_COLLISION",
             MotionStatus::HaltForCollision => "HALT_FOR_COLLISION",
+            MotionStatus::SlideAlongObstacle => "SLIDE_ALONG_OBSTACLE",
             MotionStatus::DecelerateForSingularity => "DECELERATE_FOR_SINGULARITY",
             MotionStatus::HaltForSingularity => "HALT_FOR_SINGULARITY",
             MotionStatus::JointBound => "JOINT_BOUND",
             MotionStatus::InsertionLocked => "INSERTION_LOCKED",
+        }
+    }
+}
+
+/// The constraint that bound a cycle's motion: what dropped (part of) the command.
+/// `Copy`, no allocation; [`Constraint::display`] names it for a person.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Constraint {
+    /// Nothing bound the motion (the command was executed, or there was none).
+    #[default]
+    None,
+    /// A collision damper: the pair's approach speed is at its bound.
+    Obstacle(ContactPair),
+    /// A joint at its position limit (index 0..6).
+    JointLimit(u8),
+    /// A joint at its acceleration limit.
+    JointAcceleration(u8),
+    /// A joint at its speed limit.
+    JointSpeed(u8),
+    /// The insertion lock in tissue removed the lateral part of the command.
+    InsertionLock,
+    /// The DLS step slowed or held near a singularity.
+    Singularity,
+    /// No motion satisfies the constraints: the command holds.
+    Infeasible,
+}
+
+impl Constraint {
+    /// Which of two tight constraints to report (the larger).
+    pub fn rank(self) -> u8 {
+        match self {
+            Constraint::None => 0,
+            Constraint::JointSpeed(_) => 1,
+            Constraint::JointAcceleration(_) => 2,
+            Constraint::InsertionLock => 3,
+            Constraint::Singularity => 4,
+            Constraint::JointLimit(_) => 5,
+            Constraint::Obstacle(_) => 6,
+            Constraint::Infeasible => 7,
+        }
+    }
+
+    /// The constraint as text: `none`, `obstacle link 5 - bore`, `joint limit q6`,
+    /// `acceleration q2`, `speed q1`, `insertion lock`, `singularity`, `infeasible`.
+    pub fn display(self, scene: &Scene) -> ConstraintDisplay<'_> {
+        ConstraintDisplay {
+            constraint: self,
+            scene,
+        }
+    }
+}
+
+/// [`Constraint`] with the scene that names its pair.
+pub struct ConstraintDisplay<'s> {
+    constraint: Constraint,
+    scene: &'s Scene,
+}
+
+impl core::fmt::Display for ConstraintDisplay<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self.constraint {
+            Constraint::None => f.write_str("none"),
+            Constraint::Obstacle(p) => write!(f, "obstacle {}", p.display(self.scene)),
+            Constraint::JointLimit(i) => write!(f, "joint limit q{}", i + 1),
+            Constraint::JointAcceleration(i) => write!(f, "acceleration q{}", i + 1),
+            Constraint::JointSpeed(i) => write!(f, "speed q{}", i + 1),
+            Constraint::InsertionLock => f.write_str("insertion lock"),
+            Constraint::Singularity => f.write_str("singularity"),
+            Constraint::Infeasible => f.write_str("infeasible"),
         }
     }
 }

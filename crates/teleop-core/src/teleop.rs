@@ -36,7 +36,7 @@ use kinematics::{
 
 /// The robot part and what it is closest to (or collides with): two small ids, named
 /// only when shown, so the loop never formats or allocates for it.
-pub use crate::motion::{Clearance, ContactPair, Gate, MotionStatus};
+pub use crate::motion::{Clearance, Constraint, ContactPair, Gate, MotionStatus};
 
 /// Tuning of the loop (from the host configuration's `limits`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -84,7 +84,7 @@ impl Default for TeleopParams {
             slow_distance: 0.02,
             stop_distance: 0.002,
             collision_rate: 300.0,
-            solver: Solver::Dls,
+            solver: Solver::default(),
             qp: QpParams::default(),
             frame: CommandFrame::Base,
             patient_rotation: Rotation3::identity(),
@@ -113,8 +113,11 @@ pub struct CycleOutput {
     pub q: JointVector,
     /// Status of this cycle.
     pub status: MotionStatus,
-    /// Product of the collision and singularity scalings applied (0..1).
+    /// The fraction of the command executed (0..1): the product of the collision and
+    /// singularity scalings (DLS), the executed part of the commanded task motion (QP).
     pub scale: Real,
+    /// The constraint that bound the motion (what dropped part of the command).
+    pub constraint: Constraint,
     /// Clearance of the commanded configuration.
     pub clearance: Clearance,
     /// Condition number of the frame-6 Jacobian at the commanded configuration.
@@ -216,6 +219,15 @@ impl Teleop {
         });
     }
 
+    /// [`reseed`](Self::reseed) at `q` moving at `qdot` (the QP's acceleration limits start
+    /// from it): a replay re-starting in the middle of a motion.
+    pub fn reseed_moving(&mut self, q: &JointVector, qdot: &JointVector) {
+        self.reseed(q);
+        if let Some(qp) = &mut self.qp {
+            qp.set_previous_velocity(qdot);
+        }
+    }
+
     /// The needle axis (tip z) at the commanded configuration.
     pub fn needle_axis(&self) -> Vector3 {
         fk_tip(&self.model, &self.q)
@@ -263,6 +275,13 @@ impl Teleop {
                 MotionStatus::Following
             },
             scale: 1.0,
+            constraint: if clearance.collides {
+                clearance
+                    .pair
+                    .map_or(Constraint::None, Constraint::Obstacle)
+            } else {
+                Constraint::None
+            },
             clearance,
             condition: condition_number(&self.model, &q),
             target: self.target,
@@ -283,6 +302,7 @@ impl Teleop {
                 q: s.q,
                 status,
                 scale: 0.0,
+                constraint: dls_constraint(&s.model, &s.q, status, &clearance),
                 clearance,
                 condition: cond,
                 target: s.target,
@@ -423,6 +443,7 @@ impl Teleop {
             q: self.q,
             status,
             scale,
+            constraint: dls_constraint(&self.model, &self.q, status, &clearance),
             clearance,
             condition: condition_number(&self.model, &self.q),
             target: self.target,
@@ -451,12 +472,20 @@ impl Teleop {
         } else {
             gate.clearance(&o.q)
         };
-        let (q, status, scale, clearance) = if clearance.collides {
+        let (q, status, scale, constraint, clearance) = if clearance.collides {
             self.gate_refusals += 1;
             qp.forget();
-            (self.q, MotionStatus::HaltForCollision, 0.0, here)
+            (
+                self.q,
+                MotionStatus::HaltForCollision,
+                0.0,
+                clearance
+                    .pair
+                    .map_or(Constraint::None, Constraint::Obstacle),
+                here,
+            )
         } else {
-            (o.q, o.status, o.scale, clearance)
+            (o.q, o.status, o.scale, o.constraint, clearance)
         };
         self.q = q;
         self.target = fk_frame6(&self.model, &self.q);
@@ -464,10 +493,39 @@ impl Teleop {
             q,
             status,
             scale,
+            constraint,
             clearance,
             condition: condition_number(&self.model, &q),
             target: self.target,
         }
+    }
+}
+
+/// The constraint a DLS cycle (or a hold) reports from its status: the nearest pair when
+/// it slowed or held for a collision, the first joint at a limit, the insertion lock.
+fn dls_constraint(
+    model: &RobotModel,
+    q: &JointVector,
+    status: MotionStatus,
+    clearance: &Clearance,
+) -> Constraint {
+    match status {
+        MotionStatus::DecelerateForCollision
+        | MotionStatus::HaltForCollision
+        | MotionStatus::SlideAlongObstacle => clearance
+            .pair
+            .map_or(Constraint::None, Constraint::Obstacle),
+        MotionStatus::DecelerateForSingularity | MotionStatus::HaltForSingularity => {
+            Constraint::Singularity
+        }
+        MotionStatus::JointBound => (0..7)
+            .find(|&i| {
+                let j = model.joint(i);
+                q[i] <= j.lower + 1e-9 || q[i] >= j.upper - 1e-9
+            })
+            .map_or(Constraint::None, |i| Constraint::JointLimit(i as u8)),
+        MotionStatus::InsertionLocked => Constraint::InsertionLock,
+        MotionStatus::Following | MotionStatus::Idle => Constraint::None,
     }
 }
 
@@ -511,6 +569,14 @@ mod tests {
         }
     }
 
+    /// The paper's law (damped least squares with the whole step scaled).
+    fn dls_params() -> TeleopParams {
+        TeleopParams {
+            solver: Solver::Dls,
+            ..TeleopParams::default()
+        }
+    }
+
     fn start() -> (RobotModel, JointVector) {
         (
             RobotModel::paper(),
@@ -530,7 +596,7 @@ mod tests {
     #[test]
     fn follows_the_papers_law_and_the_speed_limit() {
         let (m, q) = start();
-        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let mut t = Teleop::new(m, dls_params(), q);
         let mut gate = Wall::far(m);
         let p0 = fk_frame6(&m, &q).translation.vector;
         // 0.008 m/s at gamma 0.5 for one second: 4 mm along y.
@@ -570,7 +636,7 @@ mod tests {
     #[test]
     fn approaching_a_wall_slows_and_never_commands_contact() {
         let (m, q) = start();
-        let mut t = Teleop::new(m, TeleopParams::default(), q);
+        let mut t = Teleop::new(m, dls_params(), q);
         let x0 = fk_all(&m, &q)
             .iter()
             .map(|f| f.translation.vector.x)
@@ -666,7 +732,7 @@ mod tests {
     #[test]
     fn insertion_lock_allows_only_motion_along_the_needle() {
         // 100 insertion steps of 0.1 mm.
-        let inserted = drive_locked(TeleopParams::default());
+        let inserted = drive_locked(dls_params());
         assert!((inserted - 100.0 * 1e-4).abs() < 1e-12, "{inserted}");
     }
 

@@ -1,17 +1,19 @@
 //! The loop's step side by side on the MIRD scene near the skin: the damped-least-squares
 //! step (`Teleop::cycle` with `dls`) and the QP step (`qp`: near pairs, dampers, one
-//! clarabel solve), each with its gate queries. Also prints, outside criterion, the
+//! solve) with each of its solvers (`qp_active_set`, the default; `qp_clarabel`, the
+//! interior-point reference), each with its gate queries. Also prints, outside criterion, the
 //! median and p99 over 20 000 cycles and the heap allocations per cycle in steady state
 //! (a counting global allocator).
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use kinematics::Vector3;
 use kinematics::{JointVector, RobotModel};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::hint::black_box;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 use teleop_core::gate::SceneGate;
-use teleop_core::qp::{QpSolves, Solver};
+use teleop_core::qp::{QpBackend, QpParams, QpRequest, QpSolves, QpStep, Solver};
 use teleop_core::teleop::{CycleInput, Teleop, TeleopParams};
 use teleop_host::app;
 use teleop_host::config::Config;
@@ -66,16 +68,23 @@ fn bench(c: &mut Criterion) {
     let (scene, plan) = app::phantom_biopsy(&cfg, &model).expect("scene and plan");
     let q0: JointVector = plan.q_pre;
     let mut group = c.benchmark_group("step_mird");
-    for solver in [Solver::Dls, Solver::Qp] {
+    for (name, solver, backend) in [
+        ("dls", Solver::Dls, QpBackend::default()),
+        ("qp_active_set", Solver::Qp, QpBackend::ActiveSet),
+        ("qp_clarabel", Solver::Qp, QpBackend::Clarabel),
+    ] {
         let params = TeleopParams {
             solver,
+            qp: QpParams {
+                backend,
+                ..QpParams::default()
+            },
             ..TeleopParams::default()
         };
         let mut gate = SceneGate::new(scene.clone(), 0.002);
         let mut t = Teleop::new(model, params, q0);
-        let name = format!("{solver:?}").to_lowercase();
         let mut k = 0u64;
-        group.bench_function(&name, |b| {
+        group.bench_function(name, |b| {
             b.iter(|| {
                 k += 1;
                 black_box(t.cycle(&input(k), &mut gate));
@@ -118,6 +127,41 @@ fn bench(c: &mut Criterion) {
         );
     }
     group.finish();
+    // The QP step alone (no gate, no law around it), per solver, from the same start on
+    // the same inputs: near pairs, dampers, cost, one or two solves.
+    for backend in [QpBackend::ActiveSet, QpBackend::Clarabel] {
+        let mut step = QpStep::new(QpParams {
+            backend,
+            ..QpParams::default()
+        });
+        let dt = TeleopParams::default().dt;
+        let mut q = q0;
+        let mut times = Vec::with_capacity(20_000);
+        let before = ALLOCATIONS.load(Ordering::Relaxed);
+        for k in 0..20_000u64 {
+            let t = input(k).twist;
+            let req = QpRequest {
+                v: Vector3::new(t[0], t[1], t[2]),
+                w: Vector3::new(t[3], t[4], t[5]),
+                u7: 0.0,
+                inside: false,
+            };
+            let t0 = Instant::now();
+            let o = black_box(step.step(&model, dt, &q, &req, Some(&scene)));
+            times.push(t0.elapsed().as_secs_f64() * 1e6);
+            q = o.q;
+        }
+        let allocs = ALLOCATIONS.load(Ordering::Relaxed) - before;
+        times.sort_by(f64::total_cmp);
+        println!(
+            "QpStep::step alone ({backend:?}): median {:.1} us, p99 {:.1} us, max {:.1} us over 20000 steps; {:.3} allocations per step; levels full/relaxed/held {:?}",
+            times[10_000],
+            times[19_800],
+            times[19_999],
+            allocs as f64 / 20_000.0,
+            step.levels
+        );
+    }
 }
 
 /// The thread's involuntary context switches so far (preemptions by other processes), 0

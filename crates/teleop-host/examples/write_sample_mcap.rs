@@ -160,6 +160,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 enabled: true,
                 branch: "teleop".into(),
                 status: "FOLLOWING".into(),
+                constraint: "none".into(),
                 scale: 1.0,
                 reseed_q: None,
             },

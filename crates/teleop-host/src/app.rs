@@ -262,13 +262,20 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
     let mut reseeds = 0;
     let mut missing = 0;
     let mut previous: Option<u64> = None;
+    // After a gap: the recorded command of the first cycle after it (the second one then
+    // also gives the velocity the QP's acceleration limits start from).
+    let mut resync: Option<Option<JointVector>> = None;
+    let dt = settings.teleop.dt;
     for (t, c) in data.decode::<TeleopCycle>(topic::TELEOP_CYCLE)? {
         let rec_q = recorded.get(&t).copied();
         // Cycles the recorder dropped (queue full) leave a gap: the law cannot run across
-        // it, so the replay re-starts at the recorded command after it.
+        // it, so the replay re-starts at the recorded commands of the two cycles after it
+        // (the position, then the velocity).
         let skipped = previous.map_or(0, |p| c.cycle.saturating_sub(p + 1));
         missing += skipped;
-        let gap = skipped > 0;
+        if skipped > 0 {
+            resync = Some(None);
+        }
         previous = Some(c.cycle);
         let input = CycleInput {
             twist: c.twist,
@@ -280,8 +287,17 @@ pub fn replay(cfg: &Config, path: &Path) -> Result<ReplayOutcome, AppError> {
             AppError::Replay(format!("cycle {}: unknown branch {:?}", c.cycle, c.branch))
         })?;
         let q = match branch {
-            Branch::Teleop if let Some(r) = rec_q.filter(|_| gap) => {
-                teleop.reseed(&r);
+            Branch::Teleop if let (Some(first), Some(r)) = (resync, rec_q) => {
+                match first {
+                    None => {
+                        teleop.reseed(&r);
+                        resync = Some(Some(r));
+                    }
+                    Some(q0) => {
+                        teleop.reseed_moving(&r, &((r - q0) / dt));
+                        resync = None;
+                    }
+                }
                 r
             }
             Branch::Teleop => {

@@ -16,7 +16,7 @@ use protocol::{FaultCode, State, Status};
 use std::time::Instant;
 use teleop_core::gate::SceneGate;
 use teleop_core::teleop::{
-    ContactPair, CycleInput, CycleOutput, MotionStatus, Teleop, TeleopParams,
+    Constraint, ContactPair, CycleInput, CycleOutput, MotionStatus, Teleop, TeleopParams,
 };
 
 /// Where the board is.
@@ -55,6 +55,8 @@ pub struct View {
     pub armed: bool,
     /// Status of the last cycle.
     pub status: MotionStatus,
+    /// The constraint that bound the last cycle's motion.
+    pub constraint: Constraint,
     /// Depth of the needle below the skin (m) at the commanded configuration.
     pub depth: Option<f64>,
     /// Current gamma.
@@ -74,6 +76,7 @@ impl View {
             q_meas: Some(q),
             armed,
             status: MotionStatus::Idle,
+            constraint: Constraint::None,
             depth: None,
             gamma,
             board: None,
@@ -319,6 +322,7 @@ pub struct HostCycle {
     last_status: Option<Status>,
     last_fault: FaultCode,
     status: MotionStatus,
+    constraint: Constraint,
     depth: Option<f64>,
     seq: u64,
     statuses_seen: u64,
@@ -361,6 +365,7 @@ impl HostCycle {
             last_status: None,
             last_fault: FaultCode::None,
             status: MotionStatus::Idle,
+            constraint: Constraint::None,
             depth: None,
             seq: 0,
             statuses_seen: 0,
@@ -420,6 +425,7 @@ impl HostCycle {
             q_meas: self.q_meas,
             armed: self.arming.armed(),
             status: self.status,
+            constraint: self.constraint,
             depth: self.depth,
             gamma: self.guard.gamma(),
             board: self.last_status,
@@ -639,6 +645,7 @@ impl HostCycle {
             ),
         };
         self.status = cyc.status;
+        self.constraint = cyc.constraint;
         self.depth = cyc.clearance.needle_depth;
         let mut divergence = None;
         if armed {

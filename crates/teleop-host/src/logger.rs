@@ -30,6 +30,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync
 use std::thread::JoinHandle;
 use std::time::Duration;
 use teleop_core::gate::SceneGate;
+use teleop_core::teleop::Constraint;
 
 /// Capacity of the cycle queue: two seconds of the 400 Hz loop.
 pub const CYCLE_QUEUE: usize = 800;
@@ -390,6 +391,7 @@ impl Worker {
                     enabled: c.input.enabled,
                     branch: c.branch.name().into(),
                     status: c.out.status.label().into(),
+                    constraint: c.out.constraint.display(scene).to_string(),
                     scale: c.out.scale,
                     reseed_q: c.reseed.map(|q| q.into()),
                 },
@@ -462,7 +464,7 @@ pub fn status_line(opts: &LoggerOptions, c: &CycleRecord) -> String {
         None => "none".into(),
     };
     format!(
-        "{} | {} | {} | gamma {:.1} | tip ({} {} {}) mm | depth {} | clearance {} | {}{}{}",
+        "{} | {} | {} | gamma {:.1} | tip ({} {} {}) mm | depth {} | clearance {} | {}{}{}{}",
         opts.mode.name(),
         if c.armed { "ARMED" } else { "disarmed" },
         board,
@@ -476,6 +478,10 @@ pub fn status_line(opts: &LoggerOptions, c: &CycleRecord) -> String {
             .map_or("-".to_string(), |d| format!("{} mm", mm(d))),
         clearance,
         c.out.status.label(),
+        match c.out.constraint {
+            Constraint::None => String::new(),
+            k => format!(" ({})", k.display(scene)),
+        },
         if c.branch == Branch::JointMove {
             " (joint move)"
         } else {

@@ -67,10 +67,10 @@ const COMMENTS: &[(&str, &str)] = &[
     ),
     (
         "motion.solver",
-        "\"dls\": damped least squares toward the frame-6 target with singularity and collision\n\
-         scaling (the paper's loop); \"qp\": the constrained QP (clarabel) with collision dampers.\n\
-         The default is \"dls\": a QP cycle costs about 200 us and it does not end the demo's\n\
-         frame-6 alignment (docs/TELEOP.md).",
+        "\"qp\" (the default): the constrained QP with collision dampers; a push into an obstacle\n\
+         slides along it, and the binding constraint is reported. \"dls\": damped least squares\n\
+         toward the frame-6 target with singularity and collision scaling of the whole step (the\n\
+         paper's loop; docs/TELEOP.md).",
     ),
     (
         "motion.frame",
@@ -86,11 +86,18 @@ const COMMENTS: &[(&str, &str)] = &[
     ("motion.pivot_offset_m", ""),
     (
         "motion.qp",
-        "The QP: minimise |W (T qdot - s u - c)|^2 + scale_weight U (1 - s)^2 + damping |qdot - qdot_sec|^2.",
+        "The QP: minimise |W (T qdot - u)|^2 + damping |qdot - qdot_sec|^2 under the joint,\n\
+         damper and insertion-lock constraints; no scale of the whole twist: what the constraints\n\
+         allow of the command is executed, so a push into an obstacle slides along it.",
     ),
     (
         "motion.qp.task",
         "\"needle\": tip position and axis (5-D, roll free); \"frame6\": the frame-6 pose (6-D).",
+    ),
+    (
+        "motion.qp.backend",
+        "\"active_set\": the dense dual active-set solver (exact, warm-started); \"clarabel\": the\n\
+         interior-point reference.",
     ),
     (
         "motion.qp.angular_length_m",
@@ -99,11 +106,6 @@ const COMMENTS: &[(&str, &str)] = &[
     (
         "motion.qp.insertion_weight",
         "Weight of the insertion row (q7 follows the key steps) against the linear rows.",
-    ),
-    (
-        "motion.qp.scale_weight",
-        "Weight of the task scale's shortfall (1 - s)^2: small keeps the commanded direction and\n\
-         scales the speed down when a constraint blocks it.",
     ),
     (
         "motion.qp.damping",
@@ -135,10 +137,6 @@ const COMMENTS: &[(&str, &str)] = &[
     (
         "motion.qp.joint_acceleration_max",
         "Acceleration limits [q1..q6] (m/s^2, rad/s^2); q7 moves by the insertion key steps.",
-    ),
-    (
-        "motion.qp.reseed_error_m",
-        "Tracking error (m) beyond which the target is re-seeded from the command.",
     ),
     ("devices", "Input devices and input safety."),
     (

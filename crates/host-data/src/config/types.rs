@@ -46,7 +46,8 @@ pub struct Config {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Motion {
-    /// `dls` (damped least squares, the paper's loop) or `qp` (the constrained QP).
+    /// `qp` (the constrained QP, the default) or `dls` (damped least squares, the paper's
+    /// loop).
     pub solver: teleop_core::qp::Solver,
     /// The frame of the device's twist: `base`, `tool` or `patient`.
     pub frame: teleop_core::command::CommandFrame,
@@ -61,7 +62,7 @@ pub struct Motion {
 impl Default for Motion {
     fn default() -> Self {
         Self {
-            solver: teleop_core::qp::Solver::Dls,
+            solver: teleop_core::qp::Solver::Qp,
             frame: teleop_core::command::CommandFrame::Base,
             pivot: false,
             pivot_offset_m: 0.0,

@@ -284,7 +284,6 @@ impl super::types::Motion {
         let q = &self.qp;
         positive("motion.qp.angular_length_m", q.angular_length_m)?;
         positive("motion.qp.insertion_weight", q.insertion_weight)?;
-        positive("motion.qp.scale_weight", q.scale_weight)?;
         positive("motion.qp.damping", q.damping)?;
         non_negative("motion.qp.safety_distance_m", q.safety_distance_m)?;
         if finite("motion.qp.influence_distance_m", q.influence_distance_m)? <= q.safety_distance_m
@@ -307,7 +306,7 @@ impl super::types::Motion {
         for (i, v) in q.joint_acceleration_max.iter().enumerate() {
             positive(&format!("motion.qp.joint_acceleration_max[{i}]"), *v)?;
         }
-        positive("motion.qp.reseed_error_m", q.reseed_error_m)
+        Ok(())
     }
 }
 

@@ -422,9 +422,11 @@ schema_struct! {
         /// Which branch produced the command: `follow` (not armed), `teleop` (the law) or
         /// `joint_move` (a joint-space move).
         pub branch: String,
-        /// Motion status label (e.g. `FOLLOWING`).
+        /// Motion status label (e.g. `FOLLOWING`, `SLIDE_ALONG_OBSTACLE`).
         pub status: String,
-        /// Speed scale applied (0..1).
+        /// The constraint that bound the motion: `none`, `obstacle <part> - <other>`, `joint limit q<i>`, `acceleration q<i>`, `speed q<i>`, `insertion lock`, `singularity` or `infeasible`.
+        pub constraint: String,
+        /// The fraction of the command executed (0..1).
         pub scale: f64,
         /// The configuration the command re-started from before this cycle's law ran (the board acknowledged an arm or refused a setpoint: the command continues from the measurement); null when it did not.
         pub reseed_q: Option<[f64; 7]>,

@@ -284,6 +284,7 @@ class TeleopStepResult:
     q: npt.NDArray[np.float64]
     qdot: npt.NDArray[np.float64]
     status: str
+    constraint: str
     scale: float
     clearance: float
     condition: float

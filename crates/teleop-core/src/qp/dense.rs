@@ -172,8 +172,8 @@ impl DenseQp {
         let res = self.run(p, &mut x);
         self.prev = [false; MAX_ROWS];
         if res.is_ok() {
-            for &i in self.active() {
-                self.prev[i] = true;
+            for k in 0..self.q {
+                self.prev[self.active[k]] = true;
             }
         }
         res.map(|_| x)
@@ -393,7 +393,10 @@ mod tests {
         p.push_ge(c, 1.0);
         let mut s = DenseQp::new();
         let x = s.solve(&p).expect("solved");
-        assert!((x[0] + 0.6).abs() < 1e-12 && (x[1] - 0.8).abs() < 1e-12, "{x}");
+        assert!(
+            (x[0] + 0.6).abs() < 1e-12 && (x[1] - 0.8).abs() < 1e-12,
+            "{x}"
+        );
         assert_eq!(s.active(), &[0]);
         assert!(s.multipliers()[0] > 0.0);
         // The warm start adds the same row first and needs no drop.

@@ -1,10 +1,10 @@
-//! The constrained differential-IK step (the `qp` solver of the loop): one convex QP per
-//! cycle, solved with clarabel, over the seven joint velocities and a task scale.
+//! The constrained differential-IK step (the `qp` solver of the loop, the default): one
+//! convex QP per cycle over the seven joint velocities, least-squares tracking of the
+//! commanded twist under hard constraints.
 //!
 //! ```text
-//! minimize    |W (T qdot - s u - c)|^2  +  w_s U (1 - s)^2  +  lambda |qdot - qdot_sec|^2
-//! subject to  lo <= qdot <= hi            (joint limits, speed and acceleration limits)
-//!             0 <= s <= 1                 (the task is scaled down, never reversed)
+//! minimize    |W (T qdot - u)|^2  +  lambda |qdot - qdot_sec|^2
+//! subject to  lo <= qdot <= hi            (joint position, speed and acceleration limits)
 //!             n_k' J_k qdot >= -xi (d_k - d_s) / (d_i - d_s)   for every pair with d_k < d_i
 //!             lateral tip velocity = 0, angular velocity = 0    while the tip is inside
 //!             qdot_1 .. qdot_6 = 0                              in a pure insertion
@@ -12,32 +12,41 @@
 //!
 //! - `T` is the task Jacobian: frame 6 (6-D, the paper's task) or the needle (tip position
 //!   and axis, 5-D: the angular rows are projected off the needle axis, so the roll is
-//!   free), plus a row `qdot_7 = s u_7` for the insertion (scaled with the task: a
-//!   blocked insertion slows, it never slides sideways); `u` the commanded task velocity
-//!   (m/s, rad/s), `c` the drift correction toward the integrated target (error / dt);
-//!   `W` weighs the angular rows by a length (m/rad). `U = |W u|^2` makes the scale cost
-//!   independent of the speed.
+//!   free), plus a row `qdot_7 = u_7` for the insertion; `u` the commanded task velocity
+//!   (m/s, rad/s). There is no integrated target to pull back to: what a cycle could not
+//!   execute is dropped, not owed (a drift correction toward an integrated target would
+//!   keep pulling toward the part of the command a constraint refused).
+//!   `W` is diagonal, per axis: 1 on the linear rows, `angular_length_m` (m/rad) on the
+//!   angular ones, `sqrt(insertion_weight)` on the insertion row.
+//! - There is no scale of the whole twist: the component of the command the constraints
+//!   allow is executed and the rest is dropped, so a push into a wall slides along it.
+//!   Which constraint bound the step is reported ([`Constraint`]).
 //! - `qdot_sec` is the secondary motion, projected into the null space of the task: away
 //!   from near obstacles (clearance), toward the middle of the joint ranges, toward more
 //!   manipulability (`ln |det J6|`).
-//! - The dampers use the witness points of every near pair ([`collision::scene::NearPairs`])
-//!   with the Jacobian of the point on the part (minus the other part's for a self pair).
+//! - The dampers (Faverjon and Tournassoud) use the witness points of every near pair
+//!   ([`collision::scene::NearPairs`]) with the Jacobian of the point on the part (minus
+//!   the other part's for a self pair).
 //!
-//! Infeasibility is handled explicitly in levels (`QpLevel`): the full problem; then the
-//! acceleration limits dropped and no damper demanding an escape (a stop is always
-//! feasible); then a hold. The gate still checks the result.
+//! Solvers ([`QpBackend`]): the dense dual active-set method of [`dense`] (the default:
+//! exact on its active set, warm-started from the last cycle's active set, everything on
+//! the stack) and clarabel (the interior-point reference of the tests). Infeasibility is
+//! handled explicitly in levels (`QpLevel`): the full problem; then the acceleration limits
+//! dropped and no damper demanding an escape (a stop is always feasible); then a hold. The
+//! gate still checks the result.
 
+pub mod dense;
 pub mod problem;
 
-use crate::command::euler2mat;
-use crate::motion::MotionStatus;
+use crate::motion::{Constraint, MotionStatus};
 use collision::scene::{NearPairs, Other, PartDistance, Scene};
+use dense::{DenseProblem, DenseQp};
 use kinematics::jacobian::jacobian_from_frames;
 use kinematics::{
     JacobianPoint, JointVector, Pose, Real, RobotModel, Vector3, fk_all, jacobian_at_point,
 };
 use nalgebra::{Matrix3, SMatrix, SVector};
-use problem::{N_VARS, Problem, ProblemData};
+use problem::{BoundKind, N_VARS, Problem, ProblemData};
 use serde::{Deserialize, Serialize};
 
 /// Which loop step the session uses.
@@ -45,10 +54,10 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "lowercase")]
 pub enum Solver {
     /// Damped least squares toward the frame-6 target, then singularity and collision
-    /// scaling (the paper's loop).
-    #[default]
+    /// scaling of the whole step (the paper's loop).
     Dls,
-    /// The constrained QP of this module.
+    /// The constrained QP of this module (the default).
+    #[default]
     Qp,
 }
 
@@ -63,6 +72,17 @@ pub enum QpTask {
     Frame6,
 }
 
+/// Which solver solves the QP.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QpBackend {
+    /// The dense dual active-set solver of [`dense`] (the default).
+    #[default]
+    ActiveSet,
+    /// clarabel's interior-point method (the reference).
+    Clarabel,
+}
+
 /// Weights, distances and limits of the QP (config `motion.qp`; this `Default` is the
 /// configuration's default).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -70,12 +90,12 @@ pub enum QpTask {
 pub struct QpParams {
     /// What the QP tracks.
     pub task: QpTask,
+    /// Which solver solves it.
+    pub backend: QpBackend,
     /// Length (m/rad) weighing the angular task rows against the linear ones.
     pub angular_length_m: Real,
     /// Weight of the insertion row against the linear rows.
     pub insertion_weight: Real,
-    /// Weight `w_s` of the task scale's shortfall `(1 - s)^2`, relative to the tracking.
-    pub scale_weight: Real,
     /// Damping `lambda` of the joint velocities ((m/s)^2 per (rad/s)^2).
     pub damping: Real,
     /// Safety distance `d_s` of the dampers (m): no approach below it.
@@ -96,18 +116,15 @@ pub struct QpParams {
     /// Acceleration limits of q1..q6 (m/s^2, rad/s^2); q7 moves by the insertion key
     /// steps and has none.
     pub joint_acceleration_max: [Real; 6],
-    /// Tracking error (m, or rad times `angular_length_m`) beyond which the target is
-    /// re-seeded from the command.
-    pub reseed_error_m: Real,
 }
 
 impl Default for QpParams {
     fn default() -> Self {
         Self {
             task: QpTask::Needle,
+            backend: QpBackend::ActiveSet,
             angular_length_m: 0.1,
             insertion_weight: 1.0,
-            scale_weight: 0.05,
             damping: 1e-7,
             safety_distance_m: 0.0025,
             influence_distance_m: 0.02,
@@ -117,7 +134,6 @@ impl Default for QpParams {
             manipulability_gain: 0.05,
             joint_speed_max: [0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.05],
             joint_acceleration_max: [0.5, 0.5, 5.0, 5.0, 5.0, 5.0],
-            reseed_error_m: 0.001,
         }
     }
 }
@@ -155,26 +171,31 @@ pub struct QpRequest {
 pub struct QpOutcome {
     /// The next configuration (within the joint limits).
     pub q: JointVector,
-    /// The task scale `s` reached (0..1).
+    /// The fraction of the commanded task motion executed (0..1): its weighted projection
+    /// on the command over the command's weighted norm.
     pub scale: Real,
     /// The status a person reads.
     pub status: MotionStatus,
+    /// The constraint that bound the step (what dropped part of the command).
+    pub constraint: Constraint,
     /// How it was solved.
     pub level: QpLevel,
     /// Near pairs that got a damper.
     pub dampers: usize,
 }
 
-/// The QP state of a loop: two solvers built once (with and without the insertion lock),
-/// the value buffers, the near pairs, the previous joint velocity and the task target.
+/// The QP state of a loop: the solvers built once (the active-set one, and clarabel's
+/// with and without the insertion lock), the value buffers, the near pairs, the previous
+/// joint velocity and the task target.
 pub struct QpStep {
     params: QpParams,
-    free: Problem,
-    locked: Problem,
+    dense: DenseQp,
+    dense_problem: DenseProblem,
+    free: Option<Problem>,
+    locked: Option<Problem>,
     data: ProblemData,
     near: NearPairs,
     prev_qd: JointVector,
-    target: Option<Pose>,
     /// Cycles per level (Full, Relaxed, Held), for the benchmarks and the comparison.
     pub levels: [u64; 3],
     /// What the last step's solves took, for the benchmarks.
@@ -182,7 +203,8 @@ pub struct QpStep {
 }
 
 /// The solves of one step: how many (1, or 2 when the full problem found no solution),
-/// the interior-point iterations they took in all, the level reached and the dampers.
+/// the iterations they took in all (interior-point iterations, or active-set additions and
+/// drops), the level reached and the dampers.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct QpSolves {
     /// Solves run (0 without a task, 1 or 2).
@@ -199,7 +221,6 @@ impl Clone for QpStep {
     fn clone(&self) -> Self {
         let mut c = QpStep::new(self.params);
         c.prev_qd = self.prev_qd;
-        c.target = self.target;
         c.levels = self.levels;
         c
     }
@@ -215,21 +236,14 @@ impl std::fmt::Debug for QpStep {
     }
 }
 
-/// Narrowest velocity box given to the solver (m/s or rad/s).
-const MIN_BOX: Real = 2e-4;
-
-/// A joint this close to a limit (m or rad) is at it, for the status: the interior-point
-/// solution stops a hair inside the velocity bound.
+/// A joint this close to a limit (m or rad) is at it, for the status.
 const AT_LIMIT: Real = 1e-9;
+
+/// A constraint row with less slack than this (m/s or rad/s) binds, for the report.
+const TIGHT: Real = 1e-7;
 
 type Mat7 = SMatrix<Real, 7, 7>;
 type Vec7 = SVector<Real, 7>;
-
-/// `log` of a rotation as a rotation vector (rad): the kinematics' one, exact near 0 and
-/// near pi.
-fn rotation_vector(r: &kinematics::Rotation3) -> Vector3 {
-    kinematics::rotation_vector(r.matrix())
-}
 
 /// `ln |det J6|` of the frame-6 Jacobian (joints 1..6, angular rows times 0.1 m/rad),
 /// the manipulability measure.
@@ -245,16 +259,18 @@ fn log_manipulability(model: &RobotModel, q: &JointVector) -> Real {
 }
 
 impl QpStep {
-    /// A QP step with `params` (two clarabel solvers are built here, once).
+    /// A QP step with `params` (the solvers are built here, once).
     pub fn new(params: QpParams) -> Self {
+        let clarabel = params.backend == QpBackend::Clarabel;
         Self {
             params,
-            free: Problem::new(false),
-            locked: Problem::new(true),
+            dense: DenseQp::new(),
+            dense_problem: DenseProblem::default(),
+            free: clarabel.then(|| Problem::new(false)),
+            locked: clarabel.then(|| Problem::new(true)),
             data: ProblemData::default(),
             near: NearPairs::default(),
             prev_qd: JointVector::zeros(),
-            target: None,
             levels: [0; 3],
             last: QpSolves::default(),
         }
@@ -265,11 +281,16 @@ impl QpStep {
         &self.params
     }
 
-    /// Forgets the target and the previous velocity (after a hold or a re-seed): the next
-    /// step starts from rest at the commanded configuration.
+    /// Forgets the previous velocity and the warm start (after a hold or a re-seed): the
+    /// next step starts from rest at the commanded configuration.
     pub fn forget(&mut self) {
-        self.target = None;
         self.prev_qd = JointVector::zeros();
+        self.dense.forget();
+    }
+
+    /// Sets the previous cycle's joint velocity, which the acceleration limits start from.
+    pub fn set_previous_velocity(&mut self, qdot: &JointVector) {
+        self.prev_qd = *qdot;
     }
 
     /// The near pairs of the last step (scene frame).
@@ -288,13 +309,12 @@ impl QpStep {
         scene: Option<&Scene>,
     ) -> QpOutcome {
         let frames = fk_all(model, q);
-        let task = self.task_rows(model, &frames, dt, req);
+        let task = self.task_rows(model, &frames, req);
         let mut sec = self.secondary_motion(model, q);
         let (dampers, escape) = self.load_dampers(model, scene, &frames, q, &mut sec);
         // Only in the null space of the task (and of the insertion row).
-        let t7: Mat7 = task.m.fixed_columns::<7>(0).into_owned();
-        let sec = match t7.pseudo_inverse(1e-9) {
-            Ok(pinv) => (Mat7::identity() - pinv * t7) * sec,
+        let sec = match task.m.pseudo_inverse(1e-9) {
+            Ok(pinv) => (Mat7::identity() - pinv * task.m) * sec,
             Err(_) => Vec7::zeros(),
         };
         self.load_cost(&task, &sec);
@@ -317,6 +337,7 @@ impl QpStep {
                 } else {
                     MotionStatus::JointBound
                 },
+                constraint: Constraint::Infeasible,
                 level: QpLevel::Held,
                 dampers,
             };
@@ -332,28 +353,29 @@ impl QpStep {
             }
         });
         qd[6] = qd[6].clamp(req.u7.min(0.0), req.u7.max(0.0));
-        let s = z[7].clamp(0.0, 1.0);
+        let constraint = self.binding(&qd, req.inside);
         let q_new = model.clamp(&(q + qd * dt));
-        self.prev_qd = (q_new - q) / dt;
-        self.advance_target(model, &task, &q_new, req, s, dt);
+        let qd = (q_new - q) / dt;
+        self.prev_qd = qd;
+        // The executed part of the command (weighted), against the command.
+        let done = task.m * qd;
+        let s = if task.u_norm2 > 0.0 {
+            (done.dot(&task.u) / task.u_norm2).clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
         QpOutcome {
             q: q_new,
             scale: s,
-            status: step_status(model, &q_new, s, dampers, req.inside),
+            status: step_status(model, &q_new, s, constraint, req.inside),
+            constraint,
             level,
             dampers,
         }
     }
 
-    /// The weighted task rows `M z - m0` (z = [qdot; s]) of the request at `frames`,
-    /// with the drift correction toward the integrated target (seeded here when none).
-    fn task_rows(
-        &mut self,
-        model: &RobotModel,
-        frames: &[Pose; 8],
-        dt: Real,
-        req: &QpRequest,
-    ) -> TaskRows {
+    /// The weighted task rows `M qdot - u` of the request at `frames`.
+    fn task_rows(&self, model: &RobotModel, frames: &[Pose; 8], req: &QpRequest) -> TaskRows {
         let p = &self.params;
         let axis: Vector3 = frames[7].rotation.matrix().column(2).into_owned();
         let p6 = frames[5].translation.vector;
@@ -369,52 +391,40 @@ impl QpStep {
         };
         let pt = task_pose.translation.vector;
         let mut u_lin = req.v + req.w.cross(&(pt - p6));
-        // The insertion moves the needle task's tip along the needle, scaled with the
-        // rest of the task: a blocked insertion slows, it never slides sideways.
+        // The insertion moves the needle task's tip along the needle.
         if p.task == QpTask::Needle {
             u_lin += axis * req.u7;
         }
         // A pure insertion (insertion keys, no twist) moves q7 alone, as the paper's
         // keyboard does: the arm holds, so the needle line stays where the operator
-        // aligned it. Left to the cost, a damper that slows the insertion (the needle near
-        // a rib) is traded against a small motion of the arm off the line for more scale,
-        // which no later cycle corrects (the target is re-seeded between key presses).
+        // aligned it (a damper that blocks the insertion near a rib must not turn it
+        // into a motion of the arm off the line).
         let arm_held = req.u7 != 0.0 && req.v == Vector3::zeros() && req.w == Vector3::zeros();
-        let target = *self.target.get_or_insert(task_pose);
-        let c_lin = (target.translation.vector - pt) / dt;
-        let c_ang = rotation_vector(&(target.rotation * task_pose.rotation.inverse())) / dt;
         let proj = match p.task {
             QpTask::Needle => Matrix3::identity() - axis * axis.transpose(),
             QpTask::Frame6 => Matrix3::identity(),
         };
         let l = p.angular_length_m;
-        let mut m = SMatrix::<Real, 7, N_VARS>::zeros();
-        let mut m0 = Vec7::zeros();
+        let mut m = Mat7::zeros();
+        let mut u = Vec7::zeros();
         let ja = proj * jt.fixed_rows::<3>(3) * l;
         let ua = proj * req.w * l;
-        let ca = proj * c_ang * l;
         for r in 0..3 {
             for j in 0..7 {
                 m[(r, j)] = jt[(r, j)];
                 m[(3 + r, j)] = ja[(r, j)];
             }
-            m[(r, 7)] = -u_lin[r];
-            m[(3 + r, 7)] = -ua[r];
-            m0[r] = c_lin[r];
-            m0[3 + r] = ca[r];
+            u[r] = u_lin[r];
+            u[3 + r] = ua[r];
         }
         let wi = p.insertion_weight.sqrt();
         m[(6, 6)] = wi;
-        m[(6, 7)] = -wi * req.u7;
-        let u_norm2 = u_lin.norm_squared() + ua.norm_squared() + wi * wi * req.u7 * req.u7;
+        u[6] = wi * req.u7;
         TaskRows {
             m,
-            m0,
-            u_norm2,
-            u_lin,
+            u,
+            u_norm2: u.norm_squared(),
             axis,
-            proj,
-            target,
             arm_held,
         }
     }
@@ -487,33 +497,20 @@ impl QpStep {
         (dampers, escape)
     }
 
-    /// Loads the cost `P = 2 (M'M + diag(lambda, .., w_s U))`,
-    /// `c = -2 M' m0 - 2 w_s U e_s - 2 lambda sec`, scaled to order one (the solver's
-    /// tolerances are absolute).
+    /// Loads the cost `P = 2 (M'M + lambda I)`, `c = -2 M' u - 2 lambda sec`, scaled to
+    /// order one (the interior-point solver's tolerances are absolute).
     fn load_cost(&mut self, task: &TaskRows, sec: &Vec7) {
         let p = &self.params;
         let d = &mut self.data;
         let mtm = task.m.transpose() * task.m;
-        let mtm0 = task.m.transpose() * task.m0;
-        let ws = p.scale_weight * task.u_norm2 + 1e-12;
-        for i in 0..N_VARS {
-            for j in 0..N_VARS {
-                d.p[i][j] = 2.0 * mtm[(i, j)];
-            }
-            d.c[i] = -2.0 * mtm0[i];
-        }
-        for i in 0..7 {
-            d.p[i][i] += 2.0 * p.damping;
-            d.c[i] -= 2.0 * p.damping * sec[i];
-        }
-        d.p[7][7] += 2.0 * ws;
-        d.c[7] -= 2.0 * ws;
+        let mtm0 = task.m.transpose() * task.u;
         let k = 1.0 / (task.u_norm2 + 1e-10);
         for i in 0..N_VARS {
             for j in 0..N_VARS {
-                d.p[i][j] *= k;
+                d.p[i][j] = 2.0 * k * mtm[(i, j)];
             }
-            d.c[i] *= k;
+            d.p[i][i] += 2.0 * k * p.damping;
+            d.c[i] = -2.0 * k * (mtm0[i] + p.damping * sec[i]);
         }
     }
 
@@ -549,7 +546,16 @@ impl QpStep {
         escape: &[bool; problem::DAMPER_ROWS],
     ) -> Option<([Real; N_VARS], QpLevel)> {
         for (relaxed, level) in [(false, QpLevel::Full), (true, QpLevel::Relaxed)] {
-            self.bounds(model, q, req.u7, dt, !relaxed, arm_held);
+            self.data.bounds(
+                model,
+                &self.params,
+                q,
+                &self.prev_qd,
+                req.u7,
+                dt,
+                !relaxed,
+                arm_held,
+            );
             if relaxed {
                 for (b, e) in self.data.damper_b.iter_mut().zip(escape) {
                     if *e {
@@ -557,123 +563,135 @@ impl QpStep {
                     }
                 }
             }
-            let pr = if req.inside {
-                &mut self.locked
-            } else {
-                &mut self.free
+            let res = match self.params.backend {
+                QpBackend::ActiveSet => {
+                    self.load_dense(req.inside);
+                    let r = self.dense.solve(&self.dense_problem);
+                    self.last.iterations += self.dense.iterations;
+                    r.ok().map(|x| core::array::from_fn(|i| x[i]))
+                }
+                QpBackend::Clarabel => {
+                    let pr = if req.inside {
+                        self.locked.as_mut()
+                    } else {
+                        self.free.as_mut()
+                    }
+                    .expect("clarabel's problems are built with the clarabel backend");
+                    let r = pr.solve(&self.data);
+                    self.last.iterations += pr.iterations();
+                    r.ok()
+                }
             };
-            let res = pr.solve(&self.data);
             self.last.solves += 1;
-            self.last.iterations += pr.iterations();
-            if let Ok(z) = res {
+            if let Some(z) = res {
                 return Some((z, level));
             }
         }
         None
     }
 
-    /// Advances the target by the scaled command; re-seeds it at the reached pose when
-    /// the arm could not follow it.
-    fn advance_target(
-        &mut self,
-        model: &RobotModel,
-        task: &TaskRows,
-        q_new: &JointVector,
-        req: &QpRequest,
-        s: Real,
-        dt: Real,
-    ) {
-        let p = &self.params;
-        let mut next = task.target;
-        next.translation.vector += task.u_lin * (s * dt);
-        next.rotation = euler2mat(&(req.w * (s * dt))) * next.rotation;
-        let reached = match p.task {
-            QpTask::Frame6 => kinematics::fk_frame6(model, q_new),
-            QpTask::Needle => kinematics::fk_tip(model, q_new),
-        };
-        let e_lin = (next.translation.vector - reached.translation.vector).norm();
-        let e_ang =
-            (task.proj * rotation_vector(&(next.rotation * reached.rotation.inverse()))).norm();
-        self.target = if e_lin.max(e_ang * p.angular_length_m) > p.reseed_error_m {
-            Some(reached)
-        } else {
-            Some(next)
-        };
-    }
-    /// Writes the variable bounds: joint limits as velocity bounds, speed limits and (when
-    /// `accel`) the acceleration limits around the previous velocity; q7 between 0 and
-    /// the requested insertion speed; q1..q6 at zero when `arm_held`; the scale in [0, 1].
-    fn bounds(
-        &mut self,
-        model: &RobotModel,
-        q: &JointVector,
-        u7: Real,
-        dt: Real,
-        accel: bool,
-        arm_held: bool,
-    ) {
-        let p = &self.params;
-        let d = &mut self.data;
-        for i in 0..7 {
-            let j = model.joint(i);
-            let vmax = p.joint_speed_max[i];
-            let mut lo = (-vmax).max((j.lower - q[i]) / dt).min(0.0);
-            let mut hi = vmax.min((j.upper - q[i]) / dt).max(0.0);
-            if i == 6 {
-                lo = lo.max(u7.min(0.0));
-                hi = hi.min(u7.max(0.0));
+    /// Writes the problem data as the dense solver's rows (`>=` form): the lock
+    /// equalities, the bounds, the dampers in use.
+    fn load_dense(&mut self, locked: bool) {
+        let d = &self.data;
+        let dp = &mut self.dense_problem;
+        dp.g = Mat7::from_fn(|i, j| 0.5 * (d.p[i][j] + d.p[j][i]));
+        dp.a = Vec7::from(d.c);
+        dp.clear_rows();
+        if locked {
+            for (a, b) in d.lock_a.iter().zip(d.lock_b) {
+                dp.push_eq(*a, b);
             }
-            // q7 moves by the insertion key steps (the paper's 0.1 mm): no acceleration
-            // limit, so a single step is taken in one cycle.
-            if accel && i < 6 {
-                let (alo, ahi) = (
-                    self.prev_qd[i] - p.joint_acceleration_max[i] * dt,
-                    self.prev_qd[i] + p.joint_acceleration_max[i] * dt,
-                );
-                // The acceleration limit yields to the joint and speed limits.
-                if alo <= hi && ahi >= lo {
-                    lo = lo.max(alo);
-                    hi = hi.min(ahi);
+        }
+        for i in 0..N_VARS {
+            let mut e = [0.0; N_VARS];
+            e[i] = 1.0;
+            dp.push_ge(e, d.lo[i]);
+            e[i] = -1.0;
+            dp.push_ge(e, -d.hi[i]);
+        }
+        for (a, b) in d.damper_a.iter().zip(d.damper_b) {
+            if a.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            dp.push_ge(core::array::from_fn(|j| -a[j]), -b);
+        }
+    }
+
+    /// The constraint that bound the step at `qd`: the nearest damper at its bound, else
+    /// a joint at its position, acceleration or speed bound, else the insertion lock in
+    /// tissue.
+    fn binding(&self, qd: &JointVector, inside: bool) -> Constraint {
+        let d = &self.data;
+        let mut nearest: Option<(Real, usize)> = None;
+        for k in 0..problem::DAMPER_ROWS {
+            let a = &d.damper_a[k];
+            if a.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            let lhs: Real = (0..7).map(|j| a[j] * qd[j]).sum();
+            if lhs >= d.damper_b[k] - TIGHT {
+                let dist = self.near.as_slice()[k].distance;
+                if nearest.is_none_or(|(n, _)| dist < n) {
+                    nearest = Some((dist, k));
                 }
             }
-            if arm_held && i < 6 {
-                (lo, hi) = (0.0, 0.0);
-            }
-            // An interior-point method needs an interior: a box narrower than
-            // `MIN_BOX` (a joint at a limit, q7 without a key step) is widened to it; the
-            // configuration is clamped to the limits and q7 to its request afterwards.
-            if hi - lo < MIN_BOX {
-                let mid = 0.5 * (hi + lo);
-                lo = mid - 0.5 * MIN_BOX;
-                hi = mid + 0.5 * MIN_BOX;
-            }
-            d.lo[i] = lo;
-            d.hi[i] = hi;
         }
-        d.lo[7] = 0.0;
-        d.hi[7] = 1.0;
+        if let Some((_, k)) = nearest
+            && let Some(pair) = self.near.as_slice()[k].pair()
+        {
+            return Constraint::Obstacle(pair);
+        }
+        let mut best = Constraint::None;
+        for i in 0..6 {
+            for (upper, bound, kind) in [
+                (false, d.lo[i], d.lo_kind[i]),
+                (true, d.hi[i], d.hi_kind[i]),
+            ] {
+                let tight = if upper {
+                    qd[i] >= bound - TIGHT
+                } else {
+                    qd[i] <= bound + TIGHT
+                };
+                if !tight {
+                    continue;
+                }
+                let c = match kind {
+                    BoundKind::Position => Constraint::JointLimit(i as u8),
+                    BoundKind::Acceleration => Constraint::JointAcceleration(i as u8),
+                    BoundKind::Speed => Constraint::JointSpeed(i as u8),
+                    BoundKind::Request => continue,
+                };
+                if c.rank() > best.rank() {
+                    best = c;
+                }
+            }
+        }
+        if best == Constraint::None && inside {
+            Constraint::InsertionLock
+        } else {
+            best
+        }
     }
 }
 
-/// The task of one step: the weighted rows, the commanded linear velocity of the task
-/// point, the needle axis, the angular projection and the target.
+/// The task of one step: the weighted rows `M`, the weighted command `u`, its squared
+/// norm, the needle axis and whether the arm holds (a pure insertion).
 struct TaskRows {
-    m: SMatrix<Real, 7, N_VARS>,
-    m0: Vec7,
+    m: Mat7,
+    u: Vec7,
     u_norm2: Real,
-    u_lin: Vector3,
     axis: Vector3,
-    proj: Matrix3<Real>,
-    target: Pose,
     arm_held: bool,
 }
 
-/// The status a person reads after a step reached `q_new` at scale `s`.
+/// The status a person reads after a step reached `q_new` having executed the fraction
+/// `s` of the command, bound by `constraint`.
 fn step_status(
     model: &RobotModel,
     q_new: &JointVector,
     s: Real,
-    dampers: usize,
+    constraint: Constraint,
     inside: bool,
 ) -> MotionStatus {
     let tracking = if inside {
@@ -681,21 +699,18 @@ fn step_status(
     } else {
         MotionStatus::Following
     };
-    if s >= 0.999 {
-        tracking
-    } else if dampers > 0 {
-        if s <= 1e-3 {
-            MotionStatus::HaltForCollision
-        } else {
-            MotionStatus::DecelerateForCollision
+    match constraint {
+        Constraint::Obstacle(_) if s <= 1e-3 => MotionStatus::HaltForCollision,
+        Constraint::Obstacle(_) => MotionStatus::SlideAlongObstacle,
+        _ if s >= 0.999 => tracking,
+        _ if (0..7).any(|i| {
+            let j = model.joint(i);
+            q_new[i] <= j.lower + AT_LIMIT || q_new[i] >= j.upper - AT_LIMIT
+        }) =>
+        {
+            MotionStatus::JointBound
         }
-    } else if (0..7).any(|i| {
-        let j = model.joint(i);
-        q_new[i] <= j.lower + AT_LIMIT || q_new[i] >= j.upper - AT_LIMIT
-    }) {
-        MotionStatus::JointBound
-    } else {
-        tracking
+        _ => tracking,
     }
 }
 

@@ -2,22 +2,24 @@
 //! cycle only overwrites the values in place (`DefaultSolver::update_P/q/A/b`): no
 //! solver is built and no matrix is allocated in the loop.
 //!
-//! Variables `z = [qdot_1 .. qdot_7, s]` (joint velocities in m/s or rad/s, the task scale
-//! `s` in [0, 1]). `minimize 1/2 z' P z + c' z` subject to, in this row order:
+//! Variables `z = [qdot_1 .. qdot_7]` (joint velocities in m/s or rad/s).
+//! `minimize 1/2 z' P z + c' z` subject to, in this row order:
 //!
 //! - `LOCK_ROWS` equalities (zero cone; only in the locked problem): the insertion lock;
 //! - `2 N_VARS` bounds `lo_i <= z_i <= hi_i` (nonnegative cone);
 //! - `NEAR_CAPACITY` damper rows `a_k' qdot <= b_k` (nonnegative cone); unused rows are
 //!   `0 <= 1`.
 
+use super::QpParams;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use collision::scene::NEAR_CAPACITY;
+use kinematics::{JointVector, RobotModel};
 
-/// Number of variables: seven joint velocities and the task scale.
-pub const N_VARS: usize = 8;
+/// Number of variables: the seven joint velocities.
+pub const N_VARS: usize = 7;
 /// Equality rows of the insertion lock: two lateral tip velocities, three angular.
 pub const LOCK_ROWS: usize = 5;
 /// Damper rows (one per near pair).
@@ -34,6 +36,10 @@ pub struct ProblemData {
     pub lo: [f64; N_VARS],
     /// Upper bounds.
     pub hi: [f64; N_VARS],
+    /// What set each lower bound.
+    pub lo_kind: [BoundKind; N_VARS],
+    /// What set each upper bound.
+    pub hi_kind: [BoundKind; N_VARS],
     /// Damper rows over the joint velocities (`a_k' qdot <= b_k`).
     pub damper_a: [[f64; 7]; DAMPER_ROWS],
     /// Damper right-hand sides.
@@ -55,10 +61,97 @@ impl Default for ProblemData {
             c: [0.0; N_VARS],
             lo: [-1.0; N_VARS],
             hi: [1.0; N_VARS],
+            lo_kind: [BoundKind::Speed; N_VARS],
+            hi_kind: [BoundKind::Speed; N_VARS],
             damper_a: [[0.0; 7]; DAMPER_ROWS],
             damper_b: [1.0; DAMPER_ROWS],
             lock_a: [[0.0; 7]; LOCK_ROWS],
             lock_b: [0.0; LOCK_ROWS],
+        }
+    }
+}
+
+/// What set a velocity bound.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BoundKind {
+    /// The joint's speed limit.
+    Speed,
+    /// The joint's position limit (the bound reaches it in one cycle).
+    Position,
+    /// The acceleration limit around the previous velocity.
+    Acceleration,
+    /// The request itself (q7 between 0 and the insertion asked for; the arm held in a
+    /// pure insertion).
+    Request,
+}
+
+/// Narrowest velocity box given to the interior-point solver (m/s or rad/s): it needs an
+/// interior, so a narrower box (a joint at a limit, q7 without a key step) is widened to
+/// it; the step clamps the configuration to the limits and q7 to its request afterwards.
+const MIN_BOX: f64 = 2e-4;
+
+impl ProblemData {
+    /// Writes the variable bounds: joint limits as velocity bounds, speed limits and (when
+    /// `accel`) the acceleration limits around the previous velocity `prev_qd`; q7
+    /// between 0 and the requested insertion speed `u7`; q1..q6 at zero when `arm_held`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn bounds(
+        &mut self,
+        model: &RobotModel,
+        p: &QpParams,
+        q: &JointVector,
+        prev_qd: &JointVector,
+        u7: f64,
+        dt: f64,
+        accel: bool,
+        arm_held: bool,
+    ) {
+        for i in 0..N_VARS {
+            let j = model.joint(i);
+            let vmax = p.joint_speed_max[i];
+            let (mut lo, mut lo_kind) = ((-vmax).min(0.0), BoundKind::Speed);
+            let (mut hi, mut hi_kind) = (vmax.max(0.0), BoundKind::Speed);
+            let to_lower = ((j.lower - q[i]) / dt).min(0.0);
+            let to_upper = ((j.upper - q[i]) / dt).max(0.0);
+            if to_lower >= lo {
+                (lo, lo_kind) = (to_lower, BoundKind::Position);
+            }
+            if to_upper <= hi {
+                (hi, hi_kind) = (to_upper, BoundKind::Position);
+            }
+            if i == 6 {
+                if u7.min(0.0) > lo {
+                    (lo, lo_kind) = (u7.min(0.0), BoundKind::Request);
+                }
+                if u7.max(0.0) < hi {
+                    (hi, hi_kind) = (u7.max(0.0), BoundKind::Request);
+                }
+            }
+            // q7 moves by the insertion key steps (the paper's 0.1 mm): no acceleration
+            // limit, so a single step is taken in one cycle.
+            if accel && i < 6 {
+                let (alo, ahi) = (
+                    prev_qd[i] - p.joint_acceleration_max[i] * dt,
+                    prev_qd[i] + p.joint_acceleration_max[i] * dt,
+                );
+                // The acceleration limit yields to the joint and speed limits.
+                if alo <= hi && ahi >= lo {
+                    if alo > lo {
+                        (lo, lo_kind) = (alo, BoundKind::Acceleration);
+                    }
+                    if ahi < hi {
+                        (hi, hi_kind) = (ahi, BoundKind::Acceleration);
+                    }
+                }
+            }
+            if arm_held && i < 6 {
+                (lo, hi) = (0.0, 0.0);
+                (lo_kind, hi_kind) = (BoundKind::Request, BoundKind::Request);
+            }
+            self.lo[i] = lo;
+            self.hi[i] = hi;
+            self.lo_kind[i] = lo_kind;
+            self.hi_kind[i] = hi_kind;
         }
     }
 }
@@ -126,13 +219,11 @@ impl Problem {
         let mut colptr = vec![0];
         let mut rowval = Vec::new();
         for j in 0..N_VARS {
-            if j < 7 && locked {
+            if locked {
                 rowval.extend(0..LOCK_ROWS);
             }
             rowval.extend([off + 2 * j, off + 2 * j + 1]);
-            if j < 7 {
-                rowval.extend((0..DAMPER_ROWS).map(|k| off + 2 * N_VARS + k));
-            }
+            rowval.extend((0..DAMPER_ROWS).map(|k| off + 2 * N_VARS + k));
             colptr.push(rowval.len());
         }
         let mut a_vals = vec![0.0; rowval.len()];
@@ -188,7 +279,7 @@ impl Problem {
         q_vals.copy_from_slice(&d.c);
         let mut k = 0;
         for j in 0..N_VARS {
-            if j < 7 && locked {
+            if locked {
                 for row in &d.lock_a {
                     a_vals[k] = row[j];
                     k += 1;
@@ -197,11 +288,9 @@ impl Problem {
             a_vals[k] = 1.0;
             a_vals[k + 1] = -1.0;
             k += 2;
-            if j < 7 {
-                for row in &d.damper_a {
-                    a_vals[k] = row[j];
-                    k += 1;
-                }
+            for row in &d.damper_a {
+                a_vals[k] = row[j];
+                k += 1;
             }
         }
         let mut r = 0;
@@ -210,8 +299,14 @@ impl Problem {
             r = LOCK_ROWS;
         }
         for j in 0..N_VARS {
-            b_vals[r + 2 * j] = d.hi[j];
-            b_vals[r + 2 * j + 1] = -d.lo[j];
+            let (mut lo, mut hi) = (d.lo[j], d.hi[j]);
+            if hi - lo < MIN_BOX && hi >= lo {
+                let mid = 0.5 * (hi + lo);
+                lo = mid - 0.5 * MIN_BOX;
+                hi = mid + 0.5 * MIN_BOX;
+            }
+            b_vals[r + 2 * j] = hi;
+            b_vals[r + 2 * j + 1] = -lo;
         }
         b_vals[r + 2 * N_VARS..].copy_from_slice(&d.damper_b);
     }
@@ -267,13 +362,13 @@ mod tests {
             let mut pr = Problem::new(locked);
             // min 1/2 |z - t|^2 with t outside the box for variable 0.
             let mut d = ProblemData {
-                c: [-2.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, -0.3],
+                c: [-2.0, 0.5, 0.0, 0.0, 0.0, 0.0, -0.3],
                 ..ProblemData::default()
             };
             let z = pr.solve(&d).expect("solved");
             assert!((z[0] - 1.0).abs() < 1e-6, "{z:?}");
             assert!((z[1] + 0.5).abs() < 1e-6);
-            assert!((z[7] - 0.3).abs() < 1e-6);
+            assert!((z[6] - 0.3).abs() < 1e-6);
             // A damper row z0 + z1 <= 0.2 and new data in the same solver.
             d.damper_a[3][0] = 1.0;
             d.damper_a[3][1] = 1.0;

@@ -32,10 +32,14 @@ use kinematics::{JointVector, RobotModel, fk_frame6, fk_tip};
 pub use planner::{Planned, Planner};
 use protocol::{FaultCode, State};
 use std::sync::mpsc::{Receiver, TryRecvError};
+use teleop_core::teleop::Constraint;
 pub use workflow::{Phase, Targeted, Workflow};
 
 /// The OpenIGTLink port by convention, on loopback.
 pub const DEFAULT_ADDRESS: &str = "127.0.0.1:18944";
+
+/// Shortest period (s) of the `ROBOT` status sent because the binding constraint changed.
+const CONSTRAINT_PERIOD_S: f64 = 0.1;
 
 /// Messages taken from the server per cycle (the rest wait for the next cycles).
 const MESSAGES_PER_CYCLE: usize = 32;
@@ -87,6 +91,7 @@ pub struct SlicerDriver<'a> {
     last_stream: f64,
     last_status: f64,
     last_state: Option<(Phase, bool, Option<State>, FaultCode)>,
+    last_constraint: Constraint,
     received: u64,
 }
 
@@ -136,6 +141,7 @@ impl<'a> SlicerDriver<'a> {
             last_stream: f64::NEG_INFINITY,
             last_status: f64::NEG_INFINITY,
             last_state: None,
+            last_constraint: Constraint::None,
             received: 0,
         })
     }
@@ -243,7 +249,7 @@ impl<'a> SlicerDriver<'a> {
                 code,
                 phase.name(),
                 format!(
-                    "phase={}; armed={}; board={}; fault={fault:?}; frame={}; ct_from={}; planner={}; motion={:?}",
+                    "phase={}; armed={}; board={}; fault={fault:?}; frame={}; ct_from={}; planner={}; motion={:?}; constraint={}",
                     phase.name(),
                     v.armed,
                     board
@@ -253,6 +259,7 @@ impl<'a> SlicerDriver<'a> {
                     self.workflow.frames().calibration_source(),
                     self.planner.name(),
                     v.status,
+                    v.constraint.display(self.planner.scene()),
                 ),
             ),
         }
@@ -281,8 +288,15 @@ impl<'a> SlicerDriver<'a> {
             v.board.map(|s| s.state),
             v.board.map(|s| s.fault).unwrap_or(FaultCode::None),
         );
-        if self.last_state != Some(state) || v.t - self.last_status >= self.opts.status_period_s {
+        // A new binding constraint is told too, at most every CONSTRAINT_PERIOD_S.
+        let constraint =
+            v.constraint != self.last_constraint && v.t - self.last_status >= CONSTRAINT_PERIOD_S;
+        if self.last_state != Some(state)
+            || constraint
+            || v.t - self.last_status >= self.opts.status_period_s
+        {
             self.last_state = Some(state);
+            self.last_constraint = v.constraint;
             self.last_status = v.t;
             self.send(self.robot_status(v), stamp);
         }
