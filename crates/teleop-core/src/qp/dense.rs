@@ -190,9 +190,7 @@ impl DenseQp {
             }
             let t = (p.rhs[k] - n.dot(x)) / zn;
             *x += z * t;
-            for i in 0..self.q {
-                self.u[i] -= t * r[i];
-            }
+            self.dual_step(t, &r);
             if !self.add(&n) {
                 return Err(DenseError::Infeasible);
             }
@@ -214,12 +212,9 @@ impl DenseQp {
                 // Partial step: the active inequality whose multiplier reaches zero first.
                 let mut t1 = f64::INFINITY;
                 let mut drop = None;
-                for i in p.n_eq.min(self.q)..self.q {
-                    if self.active[i] < p.n_eq {
-                        continue;
-                    }
-                    if r[i] > 0.0 {
-                        let t = self.u[i] / r[i];
+                for (i, ri) in r.iter().enumerate().take(self.q) {
+                    if self.active[i] >= p.n_eq && *ri > 0.0 {
+                        let t = self.u[i] / ri;
                         if t < t1 {
                             t1 = t;
                             drop = Some(i);
@@ -237,18 +232,14 @@ impl DenseQp {
                     let Some(k) = drop else {
                         return Err(DenseError::Infeasible);
                     };
-                    for i in 0..self.q {
-                        self.u[i] -= t1 * r[i];
-                    }
+                    self.dual_step(t1, &r);
                     up += t1;
                     self.remove(k);
                     continue;
                 }
                 let t = t1.min(t2);
                 *x += z * t;
-                for i in 0..self.q {
-                    self.u[i] -= t * r[i];
-                }
+                self.dual_step(t, &r);
                 up += t;
                 if t2 <= t1 {
                     if !self.add(&n) {
@@ -291,6 +282,14 @@ impl DenseQp {
         best.map(|b| b.2)
     }
 
+    /// The multipliers of the active set after a step of length `t` along the dual
+    /// direction `r`.
+    fn dual_step(&mut self, t: f64, r: &[f64; N]) {
+        for (u, ri) in self.u.iter_mut().zip(r).take(self.q) {
+            *u -= t * ri;
+        }
+    }
+
     /// The primal direction `z = J2 J2' n` and the dual direction `r = R^-1 J1' n`.
     fn directions(&self, n: &Vec7) -> (Vec7, [f64; N]) {
         let d = self.j.transpose() * n;
@@ -301,8 +300,8 @@ impl DenseQp {
         let mut r = [0.0; N];
         for i in (0..self.q).rev() {
             let mut s = d[i];
-            for k in i + 1..self.q {
-                s -= self.r[(i, k)] * r[k];
+            for (k, rk) in r.iter().enumerate().take(self.q).skip(i + 1) {
+                s -= self.r[(i, k)] * rk;
             }
             r[i] = s / self.r[(i, i)];
         }
