@@ -139,6 +139,24 @@ pub struct Teleop {
     gate_refusals: u64,
 }
 
+/// IK iterations of a DLS step while the needle is in the tissue.
+const LOCKED_IK_ITERATIONS: u32 = 8;
+
+/// In the tissue, the largest motion of the tip off the needle's axis (m) and the largest
+/// turn of the axis (rad) a DLS candidate may make in one cycle.
+pub const LOCK_TOLERANCE: Real = 1e-6;
+
+/// Whether the step from `q` to `q_new` keeps the needle's line: its axis turns by at
+/// most [`LOCK_TOLERANCE`] and its tip moves off the axis by at most as much.
+fn keeps_axis(model: &RobotModel, q: &JointVector, q_new: &JointVector) -> bool {
+    let (a, b) = (fk_tip(model, q), fk_tip(model, q_new));
+    let axis: Vector3 = a.rotation.matrix().column(2).into_owned();
+    let d = b.translation.vector - a.translation.vector;
+    let lateral = (d - axis * d.dot(&axis)).norm();
+    let turn = b.rotation.matrix().column(2).into_owned().angle(&axis);
+    lateral <= LOCK_TOLERANCE && turn <= LOCK_TOLERANCE
+}
+
 /// Condition number of the 6x6 frame-6 Jacobian (joints 1..6), orientation rows scaled by
 /// 0.1 m/rad, from its singular values.
 pub fn condition_number(model: &RobotModel, q: &JointVector) -> Real {
@@ -237,14 +255,17 @@ impl Teleop {
             .into_owned()
     }
 
-    fn step_to(&self, target: &Pose, q7: Real) -> Option<(JointVector, u8)> {
+    fn step_to(&self, target: &Pose, q7: Real, inside: bool) -> Option<(JointVector, u8)> {
         let mut q = self.q;
         q[6] = q7;
         let t = Target::Pose {
             frame: TaskFrame::Frame6,
             pose: *target,
         };
-        ik::step(&self.model, &q, &t, &self.ik, 2)
+        // In the tissue the step must keep the needle's axis: iterate until the damped
+        // step's residual is negligible (a turn of about 1e-5 rad per cycle after two).
+        let iterations = if inside { LOCKED_IK_ITERATIONS } else { 2 };
+        ik::step(&self.model, &q, &t, &self.ik, iterations)
             .ok()
             .map(|s| (s.q, s.at_limit))
     }
@@ -373,7 +394,8 @@ impl Teleop {
             Pose::from_parts((base.translation.vector + dp).into(), dr * base.rotation)
         };
         let base = self.target;
-        let Some((q_full, limit_full)) = self.step_to(&candidate_target(1.0, &base), q7) else {
+        let Some((q_full, limit_full)) = self.step_to(&candidate_target(1.0, &base), q7, inside)
+        else {
             return hold(self, MotionStatus::HaltForSingularity, here, cond_here);
         };
         // Singularity scaling (always allow moving away).
@@ -416,7 +438,7 @@ impl Teleop {
             (q_full, limit_full, full)
         } else if scale > 0.0 {
             let q7s = self.q[6] + (q7 - self.q[6]) * scale;
-            match self.step_to(&candidate_target(scale, &base), q7s) {
+            match self.step_to(&candidate_target(scale, &base), q7s, inside) {
                 Some((qn, lim)) => {
                     let c = gate.clearance(&qn);
                     (qn, lim, c)
@@ -425,6 +447,18 @@ impl Teleop {
             }
         } else {
             return hold(self, status, here, cond_here);
+        };
+        // In the tissue the IK's residual must not turn the needle or move its tip off
+        // the axis: such a candidate is replaced by the insertion alone (the arm holds, q7
+        // moves), which keeps the axis exactly.
+        let lock_fallback = inside && !keeps_axis(&self.model, &self.q, &q_new);
+        let (q_new, clearance) = if lock_fallback {
+            let mut qn = self.q;
+            qn[6] = q_new[6];
+            let c = gate.clearance(&qn);
+            (qn, c)
+        } else {
+            (q_new, clearance)
         };
         if clearance.collides {
             self.gate_refusals += 1;
@@ -435,7 +469,7 @@ impl Teleop {
         }
         self.q = q_new;
         self.target = candidate_target(scale, &base);
-        if at_limit != 0 {
+        if at_limit != 0 || lock_fallback {
             // The arm could not follow: re-seed so the target does not run away.
             self.target = fk_frame6(&self.model, &self.q);
         }

@@ -10,13 +10,16 @@
 //! directions with gamma changes, deadman flicker (motion enabled every other cycle), a
 //! stuck axis (one axis held at full scale), insertion and retraction bursts, and full
 //! deflection into the nearest obstacle (the tip driven at full speed along the nearest
-//! pair's witness direction, re-aimed every cycle). Prints the count, the failures, the
-//! gate's refusals (candidates it held back: safe, but the step should make them rare)
-//! and the time, with a progress line every 10 000 streams; exits 1 on a failure.
+//! pair's witness direction, re-aimed every cycle). A failure is a commanded configuration
+//! outside the joint limits or colliding, or a cycle that starts and ends with the needle
+//! in the tissue and turns the needle's axis or moves its tip off the axis by more than
+//! `teleop::LOCK_TOLERANCE` (1e-6 rad, 1 um). Prints the count, the failures of each kind, the gate's refusals
+//! (candidates it held back: safe, but the step should make them rare) and the time, with
+//! a progress line every 10 000 streams; exits 1 on a failure.
 
 use collision::scene::NearPairs;
 use kinematics::rng::SplitMix64;
-use kinematics::{JointVector, RobotModel};
+use kinematics::{JointVector, RobotModel, Vector3, fk_tip};
 use std::time::Instant;
 use teleop_core::gate::SceneGate;
 use teleop_core::qp::Solver;
@@ -28,6 +31,11 @@ use teleop_host::config::Config;
 fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.next_f64()
 }
+
+/// Largest motion of the tip off the needle's axis, and turn of the axis, in one cycle in
+/// the tissue (m, rad): the tolerance of the DLS step's own lock check.
+const LATERAL_MAX: f64 = teleop_core::teleop::LOCK_TOLERANCE;
+const TURN_MAX: f64 = teleop_core::teleop::LOCK_TOLERANCE;
 
 /// How many kinds of segment there are.
 const KINDS: u64 = 7;
@@ -151,6 +159,8 @@ fn main() {
         };
         let started = Instant::now();
         let (mut failures, mut total_cycles, mut refusals) = (0u64, 0u64, 0u64);
+        let (mut lock_cycles, mut lock_failures) = (0u64, 0u64);
+        let (mut max_lateral, mut max_turned) = (0.0f64, 0.0f64);
         for stream in 0..n {
             // A random collision-free start.
             let q0: JointVector = loop {
@@ -160,6 +170,7 @@ fn main() {
                 }
             };
             let mut t = Teleop::new(model, params, q0);
+            let mut inside = gate.clearance(&q0).needle_depth.is_some();
             let mut k = 0;
             while k < cycles {
                 let kind = rng.next_u64() % KINDS;
@@ -173,8 +184,32 @@ fn main() {
                     } else {
                         segment_input(kind, j, &dir, gamma, axis)
                     };
+                    let before = fk_tip(&model, t.q());
                     let out = t.cycle(&input, &mut gate);
                     total_cycles += 1;
+                    let inside_now = out.clearance.needle_depth.is_some();
+                    if inside && inside_now {
+                        lock_cycles += 1;
+                        let after = fk_tip(&model, &out.q);
+                        let axis = |p: &kinematics::Pose| -> Vector3 {
+                            p.rotation.matrix().column(2).into_owned()
+                        };
+                        let a0 = axis(&before);
+                        let d = after.translation.vector - before.translation.vector;
+                        let lateral = (d - a0 * d.dot(&a0)).norm();
+                        let turned = axis(&after).angle(&a0);
+                        max_lateral = max_lateral.max(lateral);
+                        max_turned = max_turned.max(turned);
+                        if lateral > LATERAL_MAX || turned > TURN_MAX {
+                            lock_failures += 1;
+                            if lock_failures <= 5 {
+                                eprintln!(
+                                    "{solver:?} stream {stream}: in the tissue the needle moved {lateral:e} m off its axis and turned {turned:e} rad"
+                                );
+                            }
+                        }
+                    }
+                    inside = inside_now;
                     if !model.within_limits(&out.q) || gate.scene().check(&out.q, 0.002).is_err() {
                         failures += 1;
                         if failures <= 5 {
@@ -198,10 +233,10 @@ fn main() {
         }
         let s = started.elapsed().as_secs_f64();
         println!(
-            "{solver:?}: {n} streams, {total_cycles} cycles, {failures} failures, {refusals} gate refusals, {s:.1} s ({:.1} us per cycle)",
+            "{solver:?}: {n} streams, {total_cycles} cycles, {failures} failures (limits or collision), {lock_failures} insertion-lock failures in {lock_cycles} cycles in the tissue (largest motion off the axis {max_lateral:.1e} m, turn {max_turned:.1e} rad in a cycle), {refusals} gate refusals, {s:.1} s ({:.1} us per cycle)",
             s * 1e6 / total_cycles.max(1) as f64
         );
-        failed |= failures > 0;
+        failed |= failures > 0 || lock_failures > 0;
     }
     if failed {
         std::process::exit(1);
