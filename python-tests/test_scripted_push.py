@@ -18,17 +18,19 @@ MARGIN = 0.002
 
 
 def push_script(into, along) -> str:
-    """Arm, hold the deadman, push at full deflection along (into + along) / sqrt(2)."""
+    """Arm, hold the deadman, push at full deflection along (into + along) / sqrt(2),
+    with a hand's tremor (a few thousandths of full scale every 0.25 s: the input guard
+    stops an axis that holds one value for 5 s as stuck)."""
     d = (np.asarray(into) + np.asarray(along)) / np.sqrt(2.0)
-    axes = " ".join(f"{v:.6f}" for v in d)
-    return (
-        "# ctbot input script v1\n"
-        "0.0 key arm\n"
-        "0.5 key deadman\n"
-        f"0.5 motion {axes} 0 0 0\n"
-        f"{SECONDS:.1f} keyup deadman\n"
-        f"{SECONDS + 0.2:.1f} end\n"
-    )
+    lines = ["# ctbot input script v1", "0.0 key arm", "0.5 key deadman"]
+    t, k = 0.5, 0
+    while t < SECONDS:
+        tremor = 0.002 * np.sin(1.7 * k + np.arange(3))
+        axes = " ".join(f"{v:.6f}" for v in d + tremor * (np.abs(d) > 0))
+        lines.append(f"{t:.2f} motion {axes} 0 0 0")
+        t, k = t + 0.25, k + 1
+    lines += [f"{SECONDS:.2f} keyup deadman", f"{SECONDS + 0.2:.2f} end"]
+    return "\n".join(lines) + "\n"
 
 
 def read(path, topic):
@@ -57,6 +59,8 @@ def test_a_push_into_the_bore_wall_slides_along_it(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads(res.stdout)
     assert r["gate_refusals"] == 0, r
+    # Every setpoint within the board's limits (motor speeds, steps): none refused.
+    assert not r["faults"], r["faults"][:5]
     assert r["min_clearance"]["m"] >= MARGIN, r
     (rec,) = sorted(out.glob("*.mcap"))
     cycles = list(read(rec, "/teleop/cycle"))
@@ -68,5 +72,6 @@ def test_a_push_into_the_bore_wall_slides_along_it(tmp_path):
     at_contact = next(p for t, p in tips if t >= contact)
     slide = (tips[-1][1] - at_contact).dot(along)
     assert slide >= 0.030, f"slid {slide * 1e3:.1f} mm along the wall after first contact"
+    print(f"first contact at {(contact - cycles[0][0]) * 1e-9:.1f} s, then {slide * 1e3:.1f} mm along the wall")
     distances = [m["min_distance_m"] for _, m in read(rec, "/collision/distances")]
     assert min(distances) >= MARGIN

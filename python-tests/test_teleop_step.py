@@ -59,13 +59,20 @@ def test_a_push_into_the_bore_wall_slows_to_zero_and_keeps_its_distance(model, s
         assert results[-1].dampers > 0
     else:
         assert clearances.min() >= MARGIN
-    # It came close to the wall (from 30 mm) and stopped there.
+    # It came close to the wall (from 30 mm) and stays there.
     assert clearances[-1] < 0.004
-    tip_speed = np.linalg.norm(
-        model.fk(results[-1].q)[:3, 3] - model.fk(results[-101].q)[:3, 3]
-    ) / (100 * step.dt)
-    assert tip_speed < 5e-4
-    assert results[-1].status in ("decelerate_for_collision", "halt_for_collision")
+    if solver == "qp":
+        # The part at the wall is held at the safety distance while the rest of the
+        # command is executed: the arm turns so that the tip keeps some of the motion.
+        assert results[-1].status in ("slide_along_obstacle", "halt_for_collision")
+        assert results[-1].constraint.startswith("obstacle ") and results[-1].constraint.endswith(" - bore")
+        assert abs(clearances[-1] - clearances[-101]) < 1e-4
+    else:
+        tip_speed = np.linalg.norm(
+            model.fk(results[-1].q)[:3, 3] - model.fk(results[-101].q)[:3, 3]
+        ) / (100 * step.dt)
+        assert tip_speed < 5e-4
+        assert results[-1].status in ("decelerate_for_collision", "halt_for_collision")
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -161,8 +168,11 @@ def test_a_task_blocked_by_a_joint_limit_reports_it(model, scene):
     results = run(step, twist, 200)
     assert step.q[5] <= model.upper[5]
     assert step.q[5] == pytest.approx(model.upper[5], abs=1e-6)
-    assert results[-1].scale < 1e-3
+    # The part of the twist the other joints can make is still made; q6's part is
+    # dropped, and the step says which limit dropped it.
+    assert results[-1].scale < 0.5
     assert results[-1].status == "joint_bound"
+    assert results[-1].constraint == "joint limit q6"
 
 
 def rotation_vector(r: np.ndarray) -> np.ndarray:
@@ -173,18 +183,23 @@ def rotation_vector(r: np.ndarray) -> np.ndarray:
     return angle / (2 * np.sin(angle)) * axis
 
 
-def test_a_frame6_alignment_stalled_at_a_joint_limit_reports_it(model, scene):
+def test_a_frame6_alignment_through_a_joint_limit_converges(model, scene):
     # The demo's pre-insertion pose (q6 0.3 mrad below its upper limit) is the goal; the
     # start is off by 5 mm on q1 and 20 / 30 mrad on q3 / q4. A proportional alignment
-    # drives q6 to its limit, where the frame-6 task (no redundancy) cannot go on.
+    # drives q6 to its limit within a few cycles; the frame-6 task has no redundancy, so
+    # q6's part of the error is dropped there while the other joints go on, until q6 can
+    # come back off the limit. (With one scale for the whole task it stalled at 7 mm.)
     goal_q = np.array([-0.116787, -0.081932, -0.081948, -0.137177, 0.740275, 0.871659, 0.002])
     goal = model.fk_all(goal_q)[5]
     q0 = goal_q + [0.005, 0, -0.02, 0.03, 0, 0, 0]
     step = ctbot.TeleopStep(scene, q0, qp={"task": "frame6"})
-    for _ in range(60):
+    constraints = []
+    for _ in range(1500):
         f6 = model.fk_all(step.q)[5]
         err = np.r_[goal[:3, 3] - f6[:3, 3], rotation_vector(goal[:3, :3] @ f6[:3, :3].T)]
         r = step.step(err * 3.0)
-    assert step.q[5] == pytest.approx(model.upper[5], abs=1e-9)
-    assert r.scale < 1e-3 and r.dampers == 0
-    assert r.status == "joint_bound"
+        constraints.append(r.constraint)
+    assert constraints[4] == "joint limit q6", constraints[:20]
+    assert np.linalg.norm(err[:3]) < 1e-6 and np.linalg.norm(err[3:]) < 1e-5, err
+    assert step.q[5] == pytest.approx(goal_q[5], abs=1e-6)
+    assert step.gate_refusals == 0

@@ -785,5 +785,6 @@ impl Controller {
         s.pwm = self.duty;
         s.aux = self.inputs.aux;
         s.timing = timing.stats;
+        self.out.holding = self.stale_since.is_some();
     }
 }

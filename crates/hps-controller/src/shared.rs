@@ -163,6 +163,9 @@ pub struct LoopStatus {
     pub velocity_limit: [f64; N_AXES],
     /// The loop is running (false after shutdown).
     pub running: bool,
+    /// The loop holds its targets at their stopping points (the commander went silent or
+    /// lost its lease): the next setpoint's step is measured from these targets.
+    pub holding: bool,
 }
 
 impl Default for LoopStatus {
@@ -173,6 +176,7 @@ impl Default for LoopStatus {
             action_result: ActionResult::Ok,
             param_value: 0.0,
             param_old: 0.0,
+            holding: false,
             velocity_limit: [0.0; N_AXES],
             soft_min: [0.0; N_AXES],
             soft_max: [0.0; N_AXES],

@@ -90,6 +90,8 @@ pub enum Constraint {
     JointAcceleration(u8),
     /// A joint at its speed limit.
     JointSpeed(u8),
+    /// A motor at its speed limit (index 0..6), through the mixing.
+    MotorSpeed(u8),
     /// The insertion lock in tissue removed the lateral part of the command.
     InsertionLock,
     /// The DLS step slowed or held near a singularity.
@@ -103,7 +105,7 @@ impl Constraint {
     pub fn rank(self) -> u8 {
         match self {
             Constraint::None => 0,
-            Constraint::JointSpeed(_) => 1,
+            Constraint::JointSpeed(_) | Constraint::MotorSpeed(_) => 1,
             Constraint::JointAcceleration(_) => 2,
             Constraint::InsertionLock => 3,
             Constraint::Singularity => 4,
@@ -114,7 +116,7 @@ impl Constraint {
     }
 
     /// The constraint as text: `none`, `obstacle link 5 - bore`, `joint limit q6`,
-    /// `acceleration q2`, `speed q1`, `insertion lock`, `singularity`, `infeasible`.
+    /// `acceleration q2`, `speed q1`, `motor speed m1`, `insertion lock`, `singularity`, `infeasible`.
     pub fn display(self, scene: &Scene) -> ConstraintDisplay<'_> {
         ConstraintDisplay {
             constraint: self,
@@ -137,6 +139,7 @@ impl core::fmt::Display for ConstraintDisplay<'_> {
             Constraint::JointLimit(i) => write!(f, "joint limit q{}", i + 1),
             Constraint::JointAcceleration(i) => write!(f, "acceleration q{}", i + 1),
             Constraint::JointSpeed(i) => write!(f, "speed q{}", i + 1),
+            Constraint::MotorSpeed(i) => write!(f, "motor speed m{}", i + 1),
             Constraint::InsertionLock => f.write_str("insertion lock"),
             Constraint::Singularity => f.write_str("singularity"),
             Constraint::Infeasible => f.write_str("infeasible"),

@@ -138,6 +138,11 @@ const COMMENTS: &[(&str, &str)] = &[
         "motion.qp.joint_acceleration_max",
         "Acceleration limits [q1..q6] (m/s^2, rad/s^2); q7 moves by the insertion key steps.",
     ),
+    (
+        "motion.qp.motor_speed_max_counts_s",
+        "Speed limits of the seven motors (counts/s) through the mixing: the board's velocity\n\
+         limits (a faster command is refused by the board's step limit).",
+    ),
     ("devices", "Input devices and input safety."),
     (
         "devices.input",

@@ -306,6 +306,9 @@ impl super::types::Motion {
         for (i, v) in q.joint_acceleration_max.iter().enumerate() {
             positive(&format!("motion.qp.joint_acceleration_max[{i}]"), *v)?;
         }
+        for (i, v) in q.motor_speed_max_counts_s.iter().enumerate() {
+            positive(&format!("motion.qp.motor_speed_max_counts_s[{i}]"), *v)?;
+        }
         Ok(())
     }
 }

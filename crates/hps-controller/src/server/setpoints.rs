@@ -87,12 +87,23 @@ impl ServerShared {
         // next cycle, so a second one that arrives before (a host catching up after a
         // late cycle, or a link sending queued setpoints back to back) is one step from
         // the first, not two from the loop's hold target.
+        // While the loop holds (its commander went silent), the reference is the target
+        // it holds, its stopping point: a hold never enlarges the next step. A setpoint
+        // accepted in the last two periods (the loop has not taken it yet) stays the
+        // reference of a burst that resumes the motion.
         let (reference, since) = {
             let c = self.commands();
-            (
-                c.last_target.unwrap_or(st.status.target),
-                c.last_accept.map(|t| t.elapsed().as_secs_f64()),
-            )
+            let recent = c
+                .last_accept
+                .is_some_and(|t| t.elapsed().as_secs_f64() < 2.0 * self.limits.setpoint_period_s);
+            if st.holding && !recent {
+                (st.status.target, None)
+            } else {
+                (
+                    c.last_target.unwrap_or(st.status.target),
+                    c.last_accept.map(|t| t.elapsed().as_secs_f64()),
+                )
+            }
         };
         // A host that stalled may catch up, up to MAX_CATCH_UP periods' worth of motion.
         let period = self.limits.setpoint_period_s;
@@ -138,14 +149,17 @@ impl ServerShared {
     }
 
     /// Records an accepted setpoint (`full`, from [`Self::check_setpoint`]): the reference
-    /// of the next step and the targets the loop takes on its next cycle.
+    /// of the next step and the targets the loop takes on its next cycle. The loop takes
+    /// the whole merged target (every enabled axis), the one the joint limits were checked
+    /// on: two masked setpoints between two loop cycles cannot leave the loop with a
+    /// target nobody checked.
     pub(super) fn accept_setpoint(&self, sp: &Setpoints, full: [i64; N_AXES]) {
         let mut g = self.commands();
         let c = &mut *g;
         c.last_target = Some(full);
         c.last_accept = Some(Instant::now());
         c.snap.targets = full;
-        c.snap.target_mask = sp.axis_mask;
+        c.snap.target_mask = self.enabled_mask;
         c.snap.host_setpoint_seq = sp.seq;
         c.snap.setpoint_seq = c.snap.setpoint_seq.wrapping_add(1);
         c.snap.alive = c.snap.alive.wrapping_add(1);

@@ -24,7 +24,7 @@ use nalgebra::{SMatrix, SVector};
 /// Variables.
 pub const N: usize = 7;
 /// Most constraints of one problem (equalities and inequalities).
-pub const MAX_ROWS: usize = 48;
+pub const MAX_ROWS: usize = 64;
 
 type Mat = SMatrix<f64, N, N>;
 type Vec7 = SVector<f64, N>;
@@ -378,7 +378,7 @@ impl DenseQp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::qp::problem::{DAMPER_ROWS, LOCK_ROWS, Problem, ProblemData};
+    use crate::qp::problem::{DAMPER_ROWS, LOCK_ROWS, N_VARS, Problem, ProblemData};
     use proptest::prelude::*;
 
     /// The textbook case: min 1/2 (x^2 + y^2) + x s.t. x + 2 y >= 1 (others free).
@@ -429,8 +429,9 @@ mod tests {
             0usize..=DAMPER_ROWS,
             prop::collection::vec(-1.0f64..1.0, 7 * LOCK_ROWS),
             any::<bool>(),
+            prop::collection::vec(-8.0f64..8.0, 7 * N_VARS),
         )
-            .prop_map(|(m, c, bx, da, db, nd, la, locked)| {
+            .prop_map(|(m, c, bx, da, db, nd, la, locked, ma)| {
                 let mut d = ProblemData::default();
                 let m = nalgebra::SMatrix::<f64, 9, 7>::from_column_slice(&m);
                 let g = m.transpose() * m + SMatrix::<f64, 7, 7>::identity() * 1e-3;
@@ -450,6 +451,9 @@ mod tests {
                 }
                 for k in 0..LOCK_ROWS {
                     d.lock_a[k] = core::array::from_fn(|j| la[7 * k + j]);
+                }
+                for k in 0..N_VARS {
+                    d.motor_a[k] = core::array::from_fn(|j| ma[7 * k + j]);
                 }
                 (d, locked)
             })
@@ -475,6 +479,10 @@ mod tests {
         }
         for (a, b) in d.damper_a.iter().zip(d.damper_b) {
             p.push_ge(core::array::from_fn(|j| -a[j]), -b);
+        }
+        for a in &d.motor_a {
+            p.push_ge(*a, -1.0);
+            p.push_ge(core::array::from_fn(|j| -a[j]), -1.0);
         }
         p
     }

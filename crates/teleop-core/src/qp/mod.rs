@@ -116,6 +116,13 @@ pub struct QpParams {
     /// Acceleration limits of q1..q6 (m/s^2, rad/s^2); q7 moves by the insertion key
     /// steps and has none.
     pub joint_acceleration_max: [Real; 6],
+    /// Speed limits of the seven motors (counts/s), through the mixing. Motors 1..6: the
+    /// board's velocity limits (its default configuration), which its trajectory shaper
+    /// enforces; a faster command runs ahead of the motors and, at the step margin (4x),
+    /// is refused. Motor 7 (the needle): the board's step limit (4x its velocity limit),
+    /// so an insertion key step of 0.1 mm is taken in one cycle and the board's shaper
+    /// spreads it over a few.
+    pub motor_speed_max_counts_s: [Real; 7],
 }
 
 impl Default for QpParams {
@@ -134,6 +141,15 @@ impl Default for QpParams {
             manipulability_gain: 0.05,
             joint_speed_max: [0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.05],
             joint_acceleration_max: [0.5, 0.5, 5.0, 5.0, 5.0, 5.0],
+            motor_speed_max_counts_s: [
+                250_000.0,
+                250_000.0,
+                250_000.0,
+                250_000.0,
+                250_000.0,
+                250_000.0,
+                1_000_000.0,
+            ],
         }
     }
 }
@@ -318,6 +334,7 @@ impl QpStep {
             Err(_) => Vec7::zeros(),
         };
         self.load_cost(&task, &sec);
+        self.load_motors(model);
         if req.inside {
             self.load_lock(model, &frames, &task.axis);
         }
@@ -514,6 +531,23 @@ impl QpStep {
         }
     }
 
+    /// Loads the motor speed rows: motor `i`'s speed in counts/s per joint velocity
+    /// (`M^-1` of the mixing over the drive's radians per count), over its limit.
+    fn load_motors(&mut self, model: &RobotModel) {
+        let p = &self.params;
+        let columns: [kinematics::ActuatorVector; N_VARS] = core::array::from_fn(|j| {
+            kinematics::mixing::actuators_from_joints(
+                model,
+                &JointVector::from_fn(|r, _| if r == j { 1.0 } else { 0.0 }),
+            )
+        });
+        for i in 0..N_VARS {
+            let scale =
+                1.0 / (model.params().drives[i].rad_per_count() * p.motor_speed_max_counts_s[i]);
+            self.data.motor_a[i] = core::array::from_fn(|j| columns[j][i] * scale);
+        }
+    }
+
     /// Loads the insertion lock: no lateral tip velocity, no rotation.
     fn load_lock(&mut self, model: &RobotModel, frames: &[Pose; 8], axis: &Vector3) {
         let d = &mut self.data;
@@ -616,6 +650,10 @@ impl QpStep {
             }
             dp.push_ge(core::array::from_fn(|j| -a[j]), -b);
         }
+        for a in &d.motor_a {
+            dp.push_ge(*a, -1.0);
+            dp.push_ge(core::array::from_fn(|j| -a[j]), -1.0);
+        }
     }
 
     /// The constraint that bound the step at `qd`: the nearest damper at its bound, else
@@ -643,6 +681,12 @@ impl QpStep {
             return Constraint::Obstacle(pair);
         }
         let mut best = Constraint::None;
+        for (i, a) in d.motor_a.iter().enumerate() {
+            let speed: Real = (0..7).map(|j| a[j] * qd[j]).sum();
+            if speed.abs() >= 1.0 - 1e-6 {
+                best = Constraint::MotorSpeed(i as u8);
+            }
+        }
         for i in 0..6 {
             for (upper, bound, kind) in [
                 (false, d.lo[i], d.lo_kind[i]),

@@ -8,7 +8,8 @@
 //! - `LOCK_ROWS` equalities (zero cone; only in the locked problem): the insertion lock;
 //! - `2 N_VARS` bounds `lo_i <= z_i <= hi_i` (nonnegative cone);
 //! - `NEAR_CAPACITY` damper rows `a_k' qdot <= b_k` (nonnegative cone); unused rows are
-//!   `0 <= 1`.
+//!   `0 <= 1`;
+//! - `MOTOR_ROWS` motor speed rows `+-motor_a_i' qdot <= 1` (nonnegative cone).
 
 use super::QpParams;
 use clarabel::algebra::CscMatrix;
@@ -24,6 +25,8 @@ pub const N_VARS: usize = 7;
 pub const LOCK_ROWS: usize = 5;
 /// Damper rows (one per near pair).
 pub const DAMPER_ROWS: usize = NEAR_CAPACITY;
+/// Motor speed rows: each motor's speed (through the mixing) within its limit, both ways.
+pub const MOTOR_ROWS: usize = 2 * N_VARS;
 
 /// The values of one cycle's problem, written by the caller.
 #[derive(Clone, Debug)]
@@ -48,6 +51,9 @@ pub struct ProblemData {
     pub lock_a: [[f64; 7]; LOCK_ROWS],
     /// Lock right-hand sides.
     pub lock_b: [f64; LOCK_ROWS],
+    /// Motor speeds per joint velocity, each row divided by the motor's speed limit: the
+    /// rows `-1 <= motor_a_i' qdot <= 1`.
+    pub motor_a: [[f64; 7]; N_VARS],
 }
 
 impl Default for ProblemData {
@@ -67,6 +73,7 @@ impl Default for ProblemData {
             damper_b: [1.0; DAMPER_ROWS],
             lock_a: [[0.0; 7]; LOCK_ROWS],
             lock_b: [0.0; LOCK_ROWS],
+            motor_a: [[0.0; 7]; N_VARS],
         }
     }
 }
@@ -197,7 +204,7 @@ fn settings() -> DefaultSettings<f64> {
 
 /// Rows of the constraint matrix.
 fn n_rows(locked: bool) -> usize {
-    (if locked { LOCK_ROWS } else { 0 }) + 2 * N_VARS + DAMPER_ROWS
+    (if locked { LOCK_ROWS } else { 0 }) + 2 * N_VARS + DAMPER_ROWS + MOTOR_ROWS
 }
 
 impl Problem {
@@ -224,6 +231,7 @@ impl Problem {
             }
             rowval.extend([off + 2 * j, off + 2 * j + 1]);
             rowval.extend((0..DAMPER_ROWS).map(|k| off + 2 * N_VARS + k));
+            rowval.extend((0..MOTOR_ROWS).map(|k| off + 2 * N_VARS + DAMPER_ROWS + k));
             colptr.push(rowval.len());
         }
         let mut a_vals = vec![0.0; rowval.len()];
@@ -246,7 +254,9 @@ impl Problem {
         if locked {
             cones.push(SupportedConeT::ZeroConeT(LOCK_ROWS));
         }
-        cones.push(SupportedConeT::NonnegativeConeT(2 * N_VARS + DAMPER_ROWS));
+        cones.push(SupportedConeT::NonnegativeConeT(
+            2 * N_VARS + DAMPER_ROWS + MOTOR_ROWS,
+        ));
         let solver = DefaultSolver::new(&pm, &q_vals, &am, &b_vals, &cones, settings())
             .expect("the problem's fixed dimensions are consistent");
         Self {
@@ -292,6 +302,11 @@ impl Problem {
                 a_vals[k] = row[j];
                 k += 1;
             }
+            for row in &d.motor_a {
+                a_vals[k] = row[j];
+                a_vals[k + 1] = -row[j];
+                k += 2;
+            }
         }
         let mut r = 0;
         if locked {
@@ -308,7 +323,8 @@ impl Problem {
             b_vals[r + 2 * j] = hi;
             b_vals[r + 2 * j + 1] = -lo;
         }
-        b_vals[r + 2 * N_VARS..].copy_from_slice(&d.damper_b);
+        b_vals[r + 2 * N_VARS..r + 2 * N_VARS + DAMPER_ROWS].copy_from_slice(&d.damper_b);
+        b_vals[r + 2 * N_VARS + DAMPER_ROWS..].fill(1.0);
     }
 
     /// Whether this is the problem with the insertion lock.
