@@ -541,10 +541,10 @@ impl QpStep {
                 &JointVector::from_fn(|r, _| if r == j { 1.0 } else { 0.0 }),
             )
         });
-        for i in 0..N_VARS {
+        for (i, row) in self.data.motor_a.iter_mut().enumerate() {
             let scale =
                 1.0 / (model.params().drives[i].rad_per_count() * p.motor_speed_max_counts_s[i]);
-            self.data.motor_a[i] = core::array::from_fn(|j| columns[j][i] * scale);
+            *row = core::array::from_fn(|j| columns[j][i] * scale);
         }
     }
 
