@@ -23,6 +23,7 @@ use crate::hal::{Board, FPGA_WATCHDOG_NS, Inputs, N_ADC};
 use crate::pid::{Pid, RateLimiter};
 use crate::shared::{Action, ActionResult, CommandSnapshot, LoopStatus};
 use crate::{N_AXES, ParamError, SetParamError};
+use kinematics::{N_JOINTS, RobotModel, mixing};
 use protocol::{FaultCode, LoopTiming, NackCode, ParamId, ParamRef, State};
 
 /// Timing of the cycle, measured by the loop that calls [`Controller::step`].
@@ -65,6 +66,42 @@ struct Homing {
     mask: u8,
     phase: [Phase; N_AXES],
     started: Nanos,
+    /// How far beyond its limit each joint was when homing started (rad or m; 0 when
+    /// inside): homing may never take a joint further out than that.
+    beyond_at_start: [f64; N_JOINTS],
+}
+
+/// The joints' limits the loop checks homing against: the kinematic model's, widened by a
+/// tolerance (rad or m) that covers the stopping distance of a homing axis.
+#[derive(Clone, Copy, Debug)]
+struct JointBox {
+    model: RobotModel,
+    lower: [f64; N_JOINTS],
+    upper: [f64; N_JOINTS],
+}
+
+/// Allowance beyond a joint limit while homing (rad or m): a homing search in progress is
+/// stopped at its limit, with room for the axis's stopping distance at homing speed.
+const HOMING_JOINT_TOLERANCE: f64 = 0.02;
+
+impl JointBox {
+    fn new(model: RobotModel) -> Self {
+        let lo = model.lower_limits();
+        let hi = model.upper_limits();
+        JointBox {
+            model,
+            lower: core::array::from_fn(|j| lo[j] - HOMING_JOINT_TOLERANCE),
+            upper: core::array::from_fn(|j| hi[j] + HOMING_JOINT_TOLERANCE),
+        }
+    }
+
+    /// How far each joint at motor counts `counts` is beyond its widened limit (0 inside).
+    fn beyond(&self, counts: &[i64; N_AXES]) -> [f64; N_JOINTS] {
+        let mut m: kinematics::CountVector = [0; N_JOINTS];
+        m.copy_from_slice(&counts[..N_JOINTS]);
+        let q = mixing::joints_from_counts(&self.model, &m);
+        core::array::from_fn(|j| (self.lower[j] - q[j]).max(q[j] - self.upper[j]).max(0.0))
+    }
 }
 
 /// Distance used as "infinitely far" to make the rate limiter move at constant speed.
@@ -108,6 +145,7 @@ pub struct Controller {
     last_now: Nanos,
     inputs: Inputs,
     limit_active: u8,
+    joints: JointBox,
     out: LoopStatus,
 }
 
@@ -152,6 +190,8 @@ impl Controller {
             last_now: 0,
             inputs: Inputs::default(),
             limit_active: 0,
+            // The board's kinematic model, as its server's setpoint checks use.
+            joints: JointBox::new(RobotModel::paper()),
             out: LoopStatus {
                 running: true,
                 ..LoopStatus::default()
@@ -555,6 +595,7 @@ impl Controller {
                     mask: m,
                     phase,
                     started: now,
+                    beyond_at_start: self.joints.beyond(self.enc.position()),
                 });
                 self.state = State::Homing;
                 Ok
@@ -582,6 +623,13 @@ impl Controller {
 
     fn homing_step(&mut self, now: Nanos) {
         let Some(mut h) = self.homing else { return };
+        // A motor's search may drive a coupled joint out of its range (the switch of one
+        // motor is not a joint limit): stop with a fault of its own, PWM zero this cycle.
+        let beyond = self.joints.beyond(self.enc.position());
+        if let Some(j) = (0..N_JOINTS).find(|&j| beyond[j] > h.beyond_at_start[j]) {
+            self.latch(FaultCode::JointLimit, j as u8, beyond[j]);
+            return;
+        }
         for i in 0..N_AXES {
             if h.mask & (1 << i) == 0 {
                 continue;

@@ -56,7 +56,7 @@ pub use message::*;
 
 /// Protocol version carried by [`Hello`] and [`Welcome`]. Peers with a different major
 /// version are rejected during the handshake.
-pub const PROTOCOL_VERSION: Version = Version { major: 2, minor: 0 };
+pub const PROTOCOL_VERSION: Version = Version { major: 2, minor: 1 };
 
 /// Number of motor axes on the board (7 used + 1 spare).
 pub const N_AXES: usize = 8;

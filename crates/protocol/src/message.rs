@@ -150,6 +150,9 @@ wire_enum!(
         BoardIo = 11,
         /// The daemon is shutting down.
         Shutdown = 12,
+        /// A joint (through the mixing) went beyond its limit where no setpoint could take
+        /// it: while homing (a coupled joint driven out by one motor's search).
+        JointLimit = 13,
     }
 );
 

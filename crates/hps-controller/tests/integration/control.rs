@@ -264,13 +264,57 @@ fn homing_times_out_when_a_switch_is_broken() {
         .run_until(5000, |s, _| s.status.state == State::Fault)
         .expect("fault");
     let s = sim.last().status;
-    assert_eq!((s.fault, s.fault_axis), (FaultCode::HomingTimeout, 2));
-    assert!(
-        (2990..=3010).contains(&took),
-        "timed out after {took} ms (limit 3 s)"
-    );
+    // Motor 3's endless search turns the coupled joint q4 out of its range before the
+    // 3 s timeout: the joint-limit check stops it first.
+    assert_eq!((s.fault, s.fault_axis), (FaultCode::JointLimit, 3));
+    assert!(took < 3000, "stopped after {took} ms");
     assert_eq!(s.pwm, [0; 8]);
     assert!(!sim.observe().powered);
     assert_eq!(s.homed_mask & (1 << 2), 0, "the broken axis is not homed");
-    assert_eq!(s.homed_mask & 0b0111_1011, 0b0111_1011, "the others are");
+}
+
+/// Homing one motor from the zero pose (the counts are the pose): its search toward the
+/// switch would drive a coupled joint beyond its limit (measured before the check: q6 at
+/// 1.18 rad, 0.30 rad beyond). The loop stops it at the limit with a fault of its own, PWM
+/// zero in the same cycle, and the joint ends within the tolerance plus the stopping
+/// distance.
+#[test]
+fn homing_never_drives_a_coupled_joint_beyond_its_limit() {
+    let model = kinematics::RobotModel::paper();
+    let hi = model.upper_limits();
+    let lo = model.lower_limits();
+    for axis in 0..7u8 {
+        let cfg = test_config();
+        let mut sim = Sim::new(&cfg);
+        sim.action(Action::Arm);
+        assert_eq!(sim.action(Action::Home(1 << axis)), ActionResult::Ok);
+        let mut worst: f64 = 0.0;
+        for _ in 0..6000 {
+            let st = *sim.step();
+            let o = sim.observe();
+            let mut m = [0i64; 7];
+            m.copy_from_slice(&o.true_counts[..7]);
+            let q = kinematics::mixing::joints_from_counts(&model, &m);
+            for j in 0..7 {
+                worst = worst.max((lo[j] - q[j]).max(q[j] - hi[j]));
+            }
+            if st.status.state != State::Homing {
+                break;
+            }
+        }
+        let s = sim.last().status;
+        assert!(
+            matches!(s.fault, FaultCode::None | FaultCode::JointLimit),
+            "axis {axis}: {:?}",
+            s.fault
+        );
+        if s.fault == FaultCode::JointLimit {
+            assert_eq!(s.pwm, [0; 8]);
+            assert!(!sim.observe().powered);
+        }
+        assert!(
+            worst < 0.03,
+            "axis {axis}: a joint went {worst} beyond its limit"
+        );
+    }
 }
