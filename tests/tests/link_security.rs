@@ -267,7 +267,7 @@ fn set_param_cannot_widen_safety_limits() {
     let log = d.terminate();
     assert!(
         log.contains(&format!(
-            "SetParam axis 0 SoftMax: {soft_max} -> {}",
+            "SetParam SoftMax: axis 0 SoftMax: {soft_max} -> {}",
             soft_max - 1000.0
         )),
         "{log}"

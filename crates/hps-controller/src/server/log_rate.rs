@@ -1,8 +1,11 @@
-//! Rate-limited logging of security events: the first of each kind per peer and second
-//! in full, the rest summarised once a second.
+//! Rate-limited logging of session events, for key holders as for outsiders: the first of
+//! each kind per peer and second in full (nothing security-relevant is lost: every kind's
+//! first occurrence is kept), the rest counted and summarised once a second ("127.0.0.1:
+//! authenticated as Observer: 979 more in the last second").
 
 use super::{ServerShared, log};
 use std::net::IpAddr;
+use std::sync::atomic::Ordering;
 
 impl ServerShared {
     /// Logs an event of `kind` for `ip`: the first of each kind per second in full, the
@@ -21,7 +24,12 @@ impl ServerShared {
             }
         });
         if first {
+            self.counters.events_logged.fetch_add(1, Ordering::Relaxed);
             log(format_args!("{ip}: {kind}: {detail}"));
+        } else {
+            self.counters
+                .events_summarised
+                .fetch_add(1, Ordering::Relaxed);
         }
     }
 

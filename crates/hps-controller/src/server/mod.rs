@@ -76,6 +76,10 @@ pub struct ServerCounters {
     pub refused_setpoints: AtomicU32,
     /// Leases released because the commander went silent or its link timed out.
     pub leases_revoked: AtomicU32,
+    /// Session events logged in full (the first of each kind per peer and second).
+    pub events_logged: AtomicU64,
+    /// Session events counted into a summary line instead.
+    pub events_summarised: AtomicU64,
 }
 
 /// State shared by the sessions.

@@ -6,8 +6,8 @@ use super::{ServerShared, log};
 use crate::shared::{Action, ActionResult};
 use protocol::session::Sealer;
 use protocol::{
-    Ack, DecodeError, FaultCode, MAX_FRAME, Message, MsgType, Nack, NackCode, ParamValue, Role,
-    State,
+    Ack, DecodeError, FaultCode, MAX_FRAME, Message, MsgType, Nack, NackCode, ParamId, ParamValue,
+    Role, State,
 };
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -171,10 +171,14 @@ impl Session<'_> {
                     .await
             }
             (ActionResult::Ok, Message::SetParam(p)) => {
-                log(format_args!(
-                    "{}: SetParam axis {} {:?}: {old} -> {value}",
-                    self.peer, p.param.axis, p.param.id
-                ));
+                self.shared.event(
+                    self.peer.ip(),
+                    set_param_kind(p.param.id),
+                    format_args!(
+                        "axis {} {:?}: {old} -> {value} ({})",
+                        p.param.axis, p.param.id, self.peer
+                    ),
+                );
                 self.send(Message::ParamValue(ParamValue {
                     param: p.param,
                     value,
@@ -238,7 +242,14 @@ pub(super) async fn run_session(
         commander: granted == Role::Commander,
         id,
     };
-    log(format_args!("{peer}: authenticated as {granted:?}"));
+    shared.event(
+        ip,
+        match granted {
+            Role::Commander => "authenticated as Commander",
+            Role::Observer => "authenticated as Observer",
+        },
+        format_args!("{peer}"),
+    );
 
     // Status stream; a full queue drops a status (the counter skips, which is allowed).
     let rate = status_rate_hz.min(shared.cfg.max_status_rate_hz);
@@ -342,9 +353,31 @@ pub(super) async fn run_session(
         End::Closed => {}
     }
     if s.commander && shared.release_lease(s.id) {
-        log(format_args!("{peer}: commander left; lease released"));
+        shared.event(ip, "commander left; lease released", format_args!("{peer}"));
     }
     drop(s);
     drop(tx);
     let _ = tokio::time::timeout(Duration::from_millis(200), writer).await;
+}
+
+/// The log kind of a parameter change: one per parameter, so a change of one (a safety
+/// limit) is never summarised into the changes of another (a gain) in the same second.
+fn set_param_kind(id: ParamId) -> &'static str {
+    match id {
+        ParamId::Kp => "SetParam Kp",
+        ParamId::Ki => "SetParam Ki",
+        ParamId::Kd => "SetParam Kd",
+        ParamId::DerivativeFilter => "SetParam DerivativeFilter",
+        ParamId::Kff => "SetParam Kff",
+        ParamId::IntegratorLimit => "SetParam IntegratorLimit",
+        ParamId::MaxDuty => "SetParam MaxDuty",
+        ParamId::VelocityLimit => "SetParam VelocityLimit",
+        ParamId::AccelerationLimit => "SetParam AccelerationLimit",
+        ParamId::SoftMin => "SetParam SoftMin",
+        ParamId::SoftMax => "SetParam SoftMax",
+        ParamId::FollowingErrorLimit => "SetParam FollowingErrorLimit",
+        ParamId::CurrentLimit => "SetParam CurrentLimit",
+        ParamId::CommTimeout => "SetParam CommTimeout",
+        ParamId::CommGrace => "SetParam CommGrace",
+    }
 }

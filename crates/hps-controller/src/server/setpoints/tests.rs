@@ -153,3 +153,26 @@ fn masked_setpoints_merge_into_the_one_target_the_loop_takes() {
     assert_eq!(snap.targets[1], start[1] + 8);
     assert_eq!(&snap.targets[2..N_JOINTS], &start[2..N_JOINTS]);
 }
+
+/// A key holder reconnecting as an observer thousands of times (measured: 947 log lines a
+/// second): the first event of each kind per peer and second is logged in full, the rest
+/// are counted into one summary line per second; a new second logs the first again.
+#[test]
+fn a_key_holders_events_are_rate_limited_and_summarised() {
+    let (b, _st_w, _st) = board();
+    let ip: std::net::IpAddr = [127, 0, 0, 1].into();
+    for _ in 0..2940 {
+        b.event(ip, "authenticated as Observer", format_args!("reconnect"));
+    }
+    // A change of a safety limit in the same second is a kind of its own: logged.
+    b.event(ip, "SetParam SoftMax", format_args!("axis 0"));
+    let c = &b.counters;
+    assert_eq!(c.events_logged.load(std::sync::atomic::Ordering::Relaxed), 2);
+    assert_eq!(
+        c.events_summarised.load(std::sync::atomic::Ordering::Relaxed),
+        2939
+    );
+    b.flush_logs();
+    b.event(ip, "authenticated as Observer", format_args!("reconnect"));
+    assert_eq!(c.events_logged.load(std::sync::atomic::Ordering::Relaxed), 3);
+}
