@@ -88,6 +88,11 @@ pub struct ServerConfig {
     pub auth_backoff_base_ms: u64,
     /// Longest back-off, ms.
     pub auth_backoff_max_ms: u64,
+    /// The host's address (an IP, e.g. `"10.0.0.2"`): its handshakes always find room in
+    /// the handshake pool (the oldest handshake of another address is evicted, even one
+    /// that sent its Hello), so a few keyless addresses holding half-open handshakes
+    /// cannot lock the configured host out. None: no reservation.
+    pub host_address: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -97,13 +102,14 @@ impl Default for ServerConfig {
             key_file: Some(PathBuf::from("/etc/ctbot/psk.hex")),
             max_clients: 8,
             max_pending: 4,
-            max_pending_per_peer: 2,
+            max_pending_per_peer: 1,
             max_connections: 16,
             max_status_rate_hz: 1000,
             handshake_timeout_ms: 500,
             lease_silence_factor: 20.0,
             auth_backoff_base_ms: 200,
             auth_backoff_max_ms: 30_000,
+            host_address: None,
         }
     }
 }
@@ -408,6 +414,13 @@ impl Config {
                 "server.max_connections {} must be >= max_clients + max_pending ({})",
                 sv.max_connections,
                 sv.max_clients + sv.max_pending
+            ));
+        }
+        if let Some(a) = &sv.host_address
+            && a.parse::<std::net::IpAddr>().is_err()
+        {
+            return bad(format!(
+                "server.host_address {a:?} is not an IP address (e.g. \"10.0.0.2\")"
             ));
         }
         if !(1..=500).contains(&sv.handshake_timeout_ms) {

@@ -98,6 +98,8 @@ pub struct ServerShared {
     peers: Mutex<HashMap<IpAddr, Peer>>,
     enabled_mask: u8,
     require_homing: bool,
+    /// The configured host's address, whose handshakes always find room.
+    host_address: Option<IpAddr>,
     next_id: AtomicU64,
     /// Event counters.
     pub counters: ServerCounters,
@@ -141,6 +143,11 @@ impl ServerShared {
         status: TbReader<LoopStatus>,
     ) -> Arc<Self> {
         let limits = SetpointLimits::new(&setup.model, setup.setpoint_period_s, setup.step_margin);
+        let host_address = setup
+            .cfg
+            .host_address
+            .as_deref()
+            .and_then(|a| a.parse().ok());
         Arc::new(ServerShared {
             cfg: setup.cfg,
             key: setup.key,
@@ -161,6 +168,7 @@ impl ServerShared {
             peers: Mutex::new(HashMap::new()),
             enabled_mask: setup.enabled_mask,
             require_homing: setup.require_homing,
+            host_address,
             next_id: AtomicU64::new(1),
             counters: ServerCounters::default(),
         })

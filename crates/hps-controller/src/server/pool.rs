@@ -75,7 +75,20 @@ impl ServerShared {
     pub(super) fn admit(&self, id: u64, ip: IpAddr) -> Option<(Arc<AtomicBool>, Arc<Notify>)> {
         let mut pool = self.pending.lock().unwrap_or_else(|p| p.into_inner());
         let from_peer = pool.iter().filter(|e| e.ip == ip).count();
-        if from_peer >= self.cfg.max_pending_per_peer {
+        let reserved = self.host_address == Some(ip);
+        if reserved
+            && from_peer < self.cfg.max_pending_per_peer
+            && pool.len() >= self.cfg.max_pending
+        {
+            // The configured host always gets in: the oldest handshake of another
+            // address makes room, idle or not.
+            let idx = pool
+                .iter()
+                .position(|e| !e.hello_seen.load(Ordering::Relaxed) && e.ip != ip)
+                .or_else(|| pool.iter().position(|e| e.ip != ip))?;
+            let e = pool.remove(idx);
+            e.evict.notify_one();
+        } else if from_peer >= self.cfg.max_pending_per_peer {
             // The peer's own oldest idle connection makes room, or nothing does.
             let idx = pool
                 .iter()

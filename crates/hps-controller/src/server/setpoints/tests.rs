@@ -12,6 +12,11 @@ const VELOCITY: f64 = 4000.0;
 
 /// A board whose loop is Enabled and holds `target` (the joints' mid-range).
 fn board() -> (Arc<ServerShared>, TbWriter<LoopStatus>, LoopStatus) {
+    board_with(ServerConfig::default())
+}
+
+/// [`board`] with server configuration `cfg`.
+fn board_with(cfg: ServerConfig) -> (Arc<ServerShared>, TbWriter<LoopStatus>, LoopStatus) {
     let model = RobotModel::paper();
     let mid = (model.lower_limits() + model.upper_limits()) / 2.0;
     let c = mixing::counts_from_joints(&model, &mid).expect("mid-range counts");
@@ -29,7 +34,7 @@ fn board() -> (Arc<ServerShared>, TbWriter<LoopStatus>, LoopStatus) {
     st_w.publish(&st);
     let shared = ServerShared::new(
         ServerSetup {
-            cfg: ServerConfig::default(),
+            cfg,
             key: vec![0; 32],
             model,
             enabled_mask: 0x7F,
@@ -167,12 +172,56 @@ fn a_key_holders_events_are_rate_limited_and_summarised() {
     // A change of a safety limit in the same second is a kind of its own: logged.
     b.event(ip, "SetParam SoftMax", format_args!("axis 0"));
     let c = &b.counters;
-    assert_eq!(c.events_logged.load(std::sync::atomic::Ordering::Relaxed), 2);
     assert_eq!(
-        c.events_summarised.load(std::sync::atomic::Ordering::Relaxed),
+        c.events_logged.load(std::sync::atomic::Ordering::Relaxed),
+        2
+    );
+    assert_eq!(
+        c.events_summarised
+            .load(std::sync::atomic::Ordering::Relaxed),
         2939
     );
     b.flush_logs();
     b.event(ip, "authenticated as Observer", format_args!("reconnect"));
-    assert_eq!(c.events_logged.load(std::sync::atomic::Ordering::Relaxed), 3);
+    assert_eq!(
+        c.events_logged.load(std::sync::atomic::Ordering::Relaxed),
+        3
+    );
+}
+
+/// Four keyless addresses each holding a handshake that sent its Hello fill the pool
+/// (measured: 19 of 20 legitimate handshakes refused Busy). One handshake per address is
+/// admitted; the configured host's address always finds room (the oldest handshake of
+/// another address is evicted); any other new address is still refused while the pool is
+/// full of handshakes in progress.
+#[test]
+fn half_open_handshakes_cannot_lock_the_configured_host_out() {
+    let cfg = ServerConfig {
+        host_address: Some("10.0.0.2".into()),
+        ..ServerConfig::default()
+    };
+    let (b, _st_w, _st) = board_with(cfg);
+    let attackers: Vec<std::net::IpAddr> = (1..=4).map(|i| [192, 168, 0, i].into()).collect();
+    let mut evicted = Vec::new();
+    for (id, ip) in attackers.iter().enumerate() {
+        let (hello, evict) = b.admit(id as u64, *ip).expect("room for four");
+        hello.store(true, std::sync::atomic::Ordering::Relaxed);
+        evicted.push(evict);
+    }
+    // A second handshake from an attacker's address finds no idle one of its own to
+    // replace: refused.
+    assert!(b.admit(10, attackers[0]).is_none(), "one pending handshake per address");
+    // Another address: refused while every pending handshake is past its Hello.
+    assert!(b.admit(11, [172, 16, 0, 9].into()).is_none());
+    // The host: admitted, the oldest attacker evicted.
+    assert!(b.admit(12, [10, 0, 0, 2].into()).is_some(), "the host gets in");
+    assert_eq!(b.pending.lock().expect("pool").len(), 4);
+    assert!(
+        !b.pending
+            .lock()
+            .expect("pool")
+            .iter()
+            .any(|e| e.ip == attackers[0]),
+        "the oldest attacker made room"
+    );
 }
