@@ -2,7 +2,7 @@
 //! `hps-controller` binary with its mock FPGA. Every test asserts that nothing moved
 //! that should not have, and that the legitimate host still connects, arms and moves.
 
-use protocol::client::{Client, ClientError};
+use protocol::client::{Client, ClientError, ClientOptions};
 use protocol::session::Sealer;
 use protocol::{
     FaultCode, HEADER_LEN, MAX_FRAME, Message, NackCode, ParamId, RejectReason, Role, Setpoints,
@@ -318,25 +318,93 @@ fn a_silent_commander_loses_the_lease_and_a_new_one_takes_over() {
     );
 }
 
+/// A commander that keeps sending setpoints and never reads (measured before: the board's
+/// send queue grew to 3 MB in 9 s, and after the fault the lease stayed held until the
+/// kernel's TCP timeout, 2.2 s, because the session waited for room to queue an ack):
+/// once its replies back up its session ends and the lease is free, the robot holds, and
+/// the legitimate host takes over.
+#[test]
+fn a_commander_that_does_not_read_loses_the_lease() {
+    let dir = scratch("frozen");
+    let d = Daemon::spawn(&dir, "mock", "", "");
+    let mut frozen = Client::connect(
+        &d.addr,
+        &key(),
+        ClientOptions {
+            status_rate_hz: 1000,
+            ..opts(Role::Commander)
+        },
+    )
+    .expect("connect");
+    assert_eq!(frozen.role(), Role::Commander);
+    frozen.arm().expect("arm");
+    let here = frozen.recv_status().expect("status").position;
+    let mut obs = connect(&d.addr, Role::Observer);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let t0 = Instant::now();
+    let sender = std::thread::spawn(move || {
+        // Setpoints that hold the arm where it is, at the loop's rate; nothing is read.
+        while !stop2.load(std::sync::atomic::Ordering::Relaxed)
+            && t0.elapsed() < Duration::from_secs(60)
+        {
+            if frozen.send_counts(here).is_err() {
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(2500));
+        }
+    });
+    let s = wait_status(&mut obs, 60, |s| !s.lease_held);
+    let released = t0.elapsed();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    sender.join().expect("sender");
+    for (i, (p, h)) in s.position.iter().zip(here).enumerate().take(7) {
+        assert!((p - h).abs() <= 30, "axis {i} moved from {h} to {p}");
+    }
+    eprintln!(
+        "lease released {:.1} s after the flood began",
+        released.as_secs_f64()
+    );
+    drop(obs);
+    legit_moves(&d.addr);
+    let log = d.terminate();
+    assert!(
+        log.contains("session ended: the peer does not read"),
+        "{log}"
+    );
+}
+
 #[test]
 fn floods_are_logged_as_summaries() {
     let dir = scratch("flood");
     let d = Daemon::spawn(&dir, "mock", "", "");
     let _commander = connect(&d.addr, Role::Commander);
-    let mut obs = connect(&d.addr, Role::Observer);
+    let mut flooder = connect(&d.addr, Role::Observer);
     let t0 = Instant::now();
+    // 5 000 commands without the lease, none of the nacks read: the board answers until
+    // its reply queue stays full, then ends the session of a peer that does not read.
+    let mut sent = 0;
     for _ in 0..5000 {
-        obs.send_counts([1000; 8]).expect("flood");
+        if let Err(e) = flooder.send_counts([1000; 8]) {
+            eprintln!("flood ended after {sent}: {e}");
+            break;
+        }
+        sent += 1;
     }
+    assert!(
+        sent > 16,
+        "{sent} commands before the board ended the flood"
+    );
     // Garbage connections too.
     for _ in 0..50 {
         if let Ok(mut s) = TcpStream::connect(&d.addr) {
             let _ = s.write_all(&[0x55; 64]);
         }
     }
-    let _ = obs.recv_status();
+    drop(flooder);
     let secs = t0.elapsed().as_secs() + 2;
     drop(_commander);
+    let mut obs = connect(&d.addr, Role::Observer);
     wait_status(&mut obs, 5, |s| !s.lease_held);
     drop(obs);
     legit_moves(&d.addr);

@@ -11,7 +11,7 @@ use protocol::{
 };
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use tokio::io::AsyncWriteExt;
 use tokio::net::tcp::OwnedWriteHalf;
@@ -19,12 +19,43 @@ use tokio::sync::{mpsc, watch};
 
 /// A writer task owns the socket's write half and the session's sealer, so frames are
 /// sealed in the order they are written (the counter never goes backwards on the wire).
-/// The channel is bounded: memory per connection is fixed.
+/// Replies go through a bounded queue (memory per connection is fixed; a peer that lets
+/// it fill is not reading, and its session ends); the status stream through a single
+/// slot, latest wins, so statuses never take a reply's place nor pile up.
 const OUT_QUEUE: usize = 16;
 
-async fn writer_task(mut wr: OwnedWriteHalf, mut sealer: Sealer, mut rx: mpsc::Receiver<Message>) {
+/// Longest wait for room in the reply queue before the peer counts as not reading.
+const REPLY_WAIT: Duration = Duration::from_millis(250);
+
+async fn writer_task(
+    mut wr: OwnedWriteHalf,
+    mut sealer: Sealer,
+    mut rx: mpsc::Receiver<Message>,
+    mut status: watch::Receiver<Option<protocol::Status>>,
+) {
     let mut buf = [0u8; MAX_FRAME];
-    while let Some(msg) = rx.recv().await {
+    // The stream ends (no ticker: a status rate of 0, or the session ending) without
+    // ending the replies.
+    let mut streaming = true;
+    loop {
+        let msg = tokio::select! {
+            biased;
+            m = rx.recv() => match m {
+                Some(m) => m,
+                None => break,
+            },
+            changed = status.changed(), if streaming => {
+                if changed.is_err() {
+                    streaming = false;
+                    continue;
+                }
+                let latest = *status.borrow_and_update();
+                match latest {
+                    Some(st) => Message::Status(st),
+                    None => continue,
+                }
+            }
+        };
         let n = match sealer.seal(&msg, &mut buf) {
             Ok((n, _)) => n,
             Err(e) => {
@@ -45,11 +76,28 @@ struct Session<'a> {
     out: mpsc::Sender<Message>,
     commander: bool,
     id: u64,
+    /// The reply queue was full: the peer does not read.
+    not_reading: AtomicBool,
 }
 
 impl Session<'_> {
+    /// Queues a reply, waiting at most [`REPLY_WAIT`] for room: a session never blocks
+    /// on its peer's socket for longer (its lease watch must keep running). A queue that
+    /// stays full means the peer does not read: the reply is dropped and the session ends.
     async fn send(&self, msg: Message) -> bool {
-        self.out.send(msg).await.is_ok()
+        match self.out.try_send(msg) {
+            Ok(()) => true,
+            Err(mpsc::error::TrySendError::Full(msg)) => {
+                match tokio::time::timeout(REPLY_WAIT, self.out.send(msg)).await {
+                    Ok(r) => r.is_ok(),
+                    Err(_) => {
+                        self.not_reading.store(true, Ordering::Relaxed);
+                        false
+                    }
+                }
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => false,
+        }
     }
 
     async fn nack(&self, seq: u64, request: MsgType, code: NackCode) -> bool {
@@ -211,6 +259,7 @@ impl Session<'_> {
 /// Why a session ended.
 enum End {
     Closed,
+    NotReading,
     BadFrame(DecodeError),
     Silent(Duration),
     CommTimeout,
@@ -234,13 +283,15 @@ pub(super) async fn run_session(
     } = est;
     let ip = peer.ip();
     let (tx, rx) = mpsc::channel::<Message>(OUT_QUEUE);
-    let writer = tokio::spawn(writer_task(wr, sealer, rx));
+    let (status_tx, status_rx) = watch::channel(None);
+    let mut writer = tokio::spawn(writer_task(wr, sealer, rx, status_rx));
     let mut s = Session {
         shared: &shared,
         peer,
         out: tx.clone(),
         commander: granted == Role::Commander,
         id,
+        not_reading: AtomicBool::new(false),
     };
     shared.event(
         ip,
@@ -251,20 +302,18 @@ pub(super) async fn run_session(
         format_args!("{peer}"),
     );
 
-    // Status stream; a full queue drops a status (the counter skips, which is allowed).
+    // Status stream: the latest status replaces one the writer has not sent yet (the
+    // counter skips, which is allowed).
     let rate = status_rate_hz.min(shared.cfg.max_status_rate_hz);
     let ticker = (rate > 0).then(|| {
         let sh = shared.clone();
-        let tx2 = tx.clone();
         tokio::spawn(async move {
             let mut iv = tokio::time::interval(Duration::from_nanos(1_000_000_000 / rate as u64));
             iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
             loop {
                 iv.tick().await;
-                let st = sh.status().status;
-                match tx2.try_send(Message::Status(st)) {
-                    Ok(()) | Err(mpsc::error::TrySendError::Full(_)) => {}
-                    Err(mpsc::error::TrySendError::Closed(_)) => break,
+                if status_tx.send(Some(sh.status().status)).is_err() {
+                    break;
                 }
             }
         })
@@ -305,7 +354,11 @@ pub(super) async fn run_session(
             Ok((f, _)) => {
                 last_valid = Instant::now();
                 if !s.command(f.counter, f.message).await {
-                    break End::Closed;
+                    break if s.not_reading.load(Ordering::Relaxed) {
+                        End::NotReading
+                    } else {
+                        End::Closed
+                    };
                 }
             }
             Err(e) => break End::BadFrame(e),
@@ -350,6 +403,13 @@ pub(super) async fn run_session(
             let _ =
                 tokio::time::timeout(Duration::from_millis(100), s.send(Message::Status(st))).await;
         }
+        End::NotReading => {
+            shared.event(
+                ip,
+                "session ended: the peer does not read",
+                format_args!("{OUT_QUEUE} replies unsent ({peer})"),
+            );
+        }
         End::Closed => {}
     }
     if s.commander && shared.release_lease(s.id) {
@@ -357,7 +417,14 @@ pub(super) async fn run_session(
     }
     drop(s);
     drop(tx);
-    let _ = tokio::time::timeout(Duration::from_millis(200), writer).await;
+    // The writer may be stuck on a peer that does not read: it gets 200 ms to flush,
+    // then the socket is dropped.
+    if tokio::time::timeout(Duration::from_millis(200), &mut writer)
+        .await
+        .is_err()
+    {
+        writer.abort();
+    }
 }
 
 /// The log kind of a parameter change: one per parameter, so a change of one (a safety

@@ -210,11 +210,17 @@ fn half_open_handshakes_cannot_lock_the_configured_host_out() {
     }
     // A second handshake from an attacker's address finds no idle one of its own to
     // replace: refused.
-    assert!(b.admit(10, attackers[0]).is_none(), "one pending handshake per address");
+    assert!(
+        b.admit(10, attackers[0]).is_none(),
+        "one pending handshake per address"
+    );
     // Another address: refused while every pending handshake is past its Hello.
     assert!(b.admit(11, [172, 16, 0, 9].into()).is_none());
     // The host: admitted, the oldest attacker evicted.
-    assert!(b.admit(12, [10, 0, 0, 2].into()).is_some(), "the host gets in");
+    assert!(
+        b.admit(12, [10, 0, 0, 2].into()).is_some(),
+        "the host gets in"
+    );
     assert_eq!(b.pending.lock().expect("pool").len(), 4);
     assert!(
         !b.pending
