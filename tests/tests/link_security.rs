@@ -318,6 +318,50 @@ fn a_silent_commander_loses_the_lease_and_a_new_one_takes_over() {
     );
 }
 
+/// An on-path relay without the key drops a frame (measured before: it dropped a
+/// Setpoints and the Disarm and forwarded the heartbeats; 1.5 s later the robot was still
+/// Active, 57 014 counts past the commanded stop). The counters of the reliable stream are
+/// consecutive: the next frame shows the gap, the board ends the session, the loop holds
+/// and faults, and the host's next read fails.
+#[test]
+fn a_dropped_frame_ends_the_session_and_the_robot_holds() {
+    let dir = scratch("gap");
+    let d = Daemon::spawn(&dir, "mock", "", "");
+    let mut c = connect_commander(&d.addr);
+    c.arm().expect("arm");
+    let start = wait_status(&mut c, 3, |s| s.state == State::Enabled);
+    c.send_counts(start.position).expect("setpoint");
+    // The Disarm the relay drops, then heartbeats it forwards.
+    c.skip_counter().expect("dropped frame");
+    let t0 = Instant::now();
+    let mut ended = false;
+    while t0.elapsed() < Duration::from_secs(3) {
+        if c.heartbeat().is_err() {
+            ended = true;
+            break;
+        }
+        match c.recv_frame(Duration::from_millis(20)) {
+            Err(ClientError::Closed | ClientError::Io(_)) => {
+                ended = true;
+                break;
+            }
+            _ => {}
+        }
+    }
+    assert!(ended, "the host noticed the session end");
+    let mut obs = connect(&d.addr, Role::Observer);
+    let s = wait_status(&mut obs, 5, |s| s.state == State::Fault);
+    assert_eq!(s.fault, FaultCode::CommTimeout, "held, then faulted");
+    assert!(!s.lease_held);
+    assert!(at_rest(&s, &start), "nothing moved: {s:?}");
+    assert_eq!(s.pwm, [0; 8]);
+    drop(obs);
+    drop(c);
+    legit_moves(&d.addr);
+    let log = d.terminate();
+    assert!(log.contains("frames were dropped on the way"), "{log}");
+}
+
 /// A commander that keeps sending setpoints and never reads (measured before: the board's
 /// send queue grew to 3 MB in 9 s, and after the fault the lease stayed held until the
 /// kernel's TCP timeout, 2.2 s, because the session waited for room to queue an ack):

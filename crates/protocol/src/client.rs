@@ -348,6 +348,17 @@ impl Client {
         Ok(c)
     }
 
+    /// Uses up this session's next counter without sending anything (robustness tests:
+    /// what a relay that drops one frame of the stream leaves behind).
+    pub fn skip_counter(&mut self) -> Result<(), ClientError> {
+        let mut buf = [0u8; MAX_FRAME];
+        self.session
+            .tx
+            .seal(&Message::Heartbeat(Heartbeat { host_time_ns: 0 }), &mut buf)
+            .map_err(ClientError::Encode)?;
+        Ok(())
+    }
+
     /// Seals `msg` without sending it and without using up a counter of this session
     /// (tests: a captured frame to replay or tamper with).
     pub fn seal_copy(&self, msg: &Message) -> Result<Vec<u8>, ClientError> {

@@ -96,6 +96,14 @@ pub enum DecodeError {
         /// The last accepted counter.
         last: u64,
     },
+    /// A sealed frame's counter skips one or more (a frame of the reliable stream was
+    /// dropped on the way: a relay without the key can drop, but not forge).
+    Gap {
+        /// Counter carried by the frame.
+        counter: u64,
+        /// The counter expected (the last accepted one plus one).
+        expected: u64,
+    },
     /// A session message arrived in a plain frame (before the session exists).
     ExpectedHandshake(MsgType),
     /// A handshake message arrived inside an established session.
@@ -146,6 +154,10 @@ impl core::fmt::Display for DecodeError {
             DecodeError::Replayed { counter, last } => {
                 write!(f, "frame counter {counter} not above the last one ({last})")
             }
+            DecodeError::Gap { counter, expected } => write!(
+                f,
+                "frame counter {counter} skips from {expected}: frames were dropped on the way"
+            ),
             DecodeError::ExpectedHandshake(t) => {
                 write!(f, "{t:?} before the session is established")
             }

@@ -192,13 +192,17 @@ impl Opener {
     ///
     /// [`DecodeError::Incomplete`] asks for more bytes; every other error means the
     /// stream can no longer be trusted and the session must end. A frame is accepted
-    /// only if its tag verifies (constant time) and its counter is above the last
-    /// accepted one; only then is the payload decoded. Never panics.
+    /// only if its tag verifies (constant time) and its counter is the last accepted one
+    /// plus one (the stream is reliable: a lower one is a replay or a reorder, a higher
+    /// one means frames were dropped on the way); only then is the payload decoded.
+    /// Never panics.
     pub fn open(&mut self, buf: &[u8]) -> Result<(Frame, usize), DecodeError> {
         let (h, frame) = split_frame(buf)?;
         self.verify(&h, frame)?;
-        let message = decode_payload(&h, frame)?;
+        // The peer sealed this counter: it is used, even if its payload does not decode
+        // (which ends the session anyway).
         self.last = h.counter;
+        let message = decode_payload(&h, frame)?;
         Ok((
             Frame {
                 counter: h.counter,
@@ -221,6 +225,12 @@ impl Opener {
             return Err(DecodeError::Replayed {
                 counter: h.counter,
                 last: self.last,
+            });
+        }
+        if h.counter != self.last + 1 {
+            return Err(DecodeError::Gap {
+                counter: h.counter,
+                expected: self.last + 1,
             });
         }
         Ok(())

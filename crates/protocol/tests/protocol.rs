@@ -223,8 +223,10 @@ proptest! {
     #[test]
     fn decode_encode_roundtrip(m in arb_message(), skip in 0u64..5) {
         let (mut host, mut board) = sessions();
+        // Earlier frames of the stream, each delivered (the stream is consecutive).
         for _ in 0..skip {
-            let _ = encode(&mut host.tx, &Message::Arm);
+            let earlier = encode(&mut host.tx, &Message::Arm);
+            decode(&mut board.rx, &earlier).expect("earlier frame");
         }
         let bytes = encode(&mut host.tx, &m);
         prop_assert_eq!(parse_header(&bytes).map(|h| h.frame_len), Ok(bytes.len()));
@@ -430,11 +432,28 @@ fn session_and_handshake_messages_stay_in_their_frames() {
 }
 
 #[test]
-fn counters_must_strictly_increase() {
+fn counters_must_be_consecutive() {
     let (mut host, mut board) = sessions();
     let a = encode(&mut host.tx, &Message::Arm);
     let b = encode(&mut host.tx, &Message::Disarm);
     let c = encode(&mut host.tx, &Message::ResetFault);
+    // A frame dropped on the way (a relay without the key dropping a Disarm): the next
+    // one is refused, and the session ends.
+    assert_eq!(
+        board.rx.open(&b),
+        Err(DecodeError::Gap {
+            counter: 2,
+            expected: 1
+        })
+    );
+    assert!(board.rx.open(&a).is_ok());
+    assert_eq!(
+        board.rx.open(&a),
+        Err(DecodeError::Replayed {
+            counter: 1,
+            last: 1
+        })
+    );
     assert!(board.rx.open(&b).is_ok());
     assert_eq!(
         board.rx.open(&a),
@@ -443,15 +462,7 @@ fn counters_must_strictly_increase() {
             last: 2
         })
     );
-    assert_eq!(
-        board.rx.open(&b),
-        Err(DecodeError::Replayed {
-            counter: 2,
-            last: 2
-        })
-    );
-    // A gap is allowed (the board drops status frames when a client reads slowly).
-    let (f, _) = board.rx.open(&c).expect("later counter");
+    let (f, _) = board.rx.open(&c).expect("the next counter");
     assert_eq!(f.counter, 3);
 }
 
