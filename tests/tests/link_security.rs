@@ -340,12 +340,11 @@ fn a_dropped_frame_ends_the_session_and_the_robot_holds() {
             ended = true;
             break;
         }
-        match c.recv_frame(Duration::from_millis(20)) {
-            Err(ClientError::Closed | ClientError::Io(_)) => {
-                ended = true;
-                break;
-            }
-            _ => {}
+        if let Err(ClientError::Closed | ClientError::Io(_)) =
+            c.recv_frame(Duration::from_millis(20))
+        {
+            ended = true;
+            break;
         }
     }
     assert!(ended, "the host noticed the session end");
