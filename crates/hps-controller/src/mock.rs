@@ -167,6 +167,8 @@ pub enum Injection {
         /// Forced state.
         forced: Option<bool>,
     },
+    /// Make every register read fail (true: a bus error on the FPGA bridge) or work again.
+    ReadError(bool),
 }
 
 /// What an outside observer sees of the simulation (a test, or the daemon's sim mode).
@@ -278,6 +280,7 @@ pub struct MockBoard<C: Clock> {
     pwm: [i16; N_AXES],
     disabled: bool,
     estop: bool,
+    read_error: bool,
     last_pet: Option<Nanos>,
     wd_reset: bool,
     rng: u64,
@@ -329,6 +332,7 @@ impl<C: Clock> MockBoard<C> {
             pwm: [0; N_AXES],
             disabled: true,
             estop: false,
+            read_error: false,
             last_pet: None,
             wd_reset: true,
             leds: 0,
@@ -370,6 +374,7 @@ impl<C: Clock> MockBoard<C> {
                 self.update_reset(self.t);
             }
             Injection::Switch { axis, forced } => self.axes[axis].switch_forced = forced,
+            Injection::ReadError(on) => self.read_error = on,
         }
     }
 
@@ -525,6 +530,9 @@ impl<C: Clock> Board for MockBoard<C> {
 
     fn read_inputs(&mut self, out: &mut Inputs) -> Result<(), MockError> {
         self.advance();
+        if self.read_error {
+            return Err(MockError);
+        }
         for i in 0..N_AXES {
             out.encoders[i] = self.counter(i);
         }

@@ -1,6 +1,7 @@
 //! Integration tests of the board daemon, all against the mock plant.
 //!
 //! - `control`: step response, setpoint shaping, homing, re-arming, in simulated time.
+//! - `fault_table`: the fault-injection table of docs/CONTROLLER.md, measured.
 //! - `faults`: every supervisor fault: safe state, how fast (simulated time), what was
 //!   reported, and that the encoder positions survived.
 //! - `server`: the network server in-process (real time, loopback): handshake,
@@ -10,6 +11,7 @@
 #![allow(clippy::needless_range_loop)]
 
 mod control;
+mod fault_table;
 mod faults;
 mod server;
 
