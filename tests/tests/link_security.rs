@@ -318,6 +318,58 @@ fn a_silent_commander_loses_the_lease_and_a_new_one_takes_over() {
     );
 }
 
+/// Four keyless addresses each keep a handshake open after its Hello (measured before: 19
+/// of 20 legitimate handshakes refused `Busy` while it lasted). A fifth address is
+/// refused while they last; the configured host's address still gets in at once.
+#[test]
+fn half_open_handshakes_do_not_lock_the_host_out() {
+    let dir = scratch("halfopen");
+    let d = Daemon::spawn(&dir, "mock", "host_address = \"127.0.0.2\"", "");
+    let hello = |src: [u8; 4]| {
+        let mut s = connect_from(src, &d.addr);
+        let mut out = [0u8; MAX_FRAME];
+        let (_, n) = protocol::session::HostHandshake::start(
+            protocol::Hello {
+                version: protocol::PROTOCOL_VERSION,
+                role: Role::Commander,
+                status_rate_hz: 10,
+                client_nonce: [7; protocol::session::NONCE_LEN],
+            },
+            &mut out,
+        )
+        .expect("hello");
+        s.write_all(&out[..n]).expect("send hello");
+        s
+    };
+    let held: Vec<TcpStream> = (10..14).map(|i| hello([127, 0, 0, i])).collect();
+    std::thread::sleep(Duration::from_millis(50));
+    // Another address finds the pool full of handshakes past their Hello.
+    let other = connect_from([127, 0, 0, 20], &d.addr);
+    let r = Client::handshake(
+        other,
+        &key(),
+        opts(Role::Observer),
+        protocol::PROTOCOL_VERSION,
+    );
+    assert!(
+        r.is_err(),
+        "a fifth address is refused while the pool is full"
+    );
+    // The configured host: the oldest half-open handshake makes room.
+    let host = connect_from([127, 0, 0, 2], &d.addr);
+    let c = Client::handshake(
+        host,
+        &key(),
+        opts(Role::Commander),
+        protocol::PROTOCOL_VERSION,
+    )
+    .expect("the configured host gets in during the attack");
+    assert_eq!(c.role(), Role::Commander);
+    drop(c);
+    drop(held);
+    legit_moves(&d.addr);
+}
+
 /// An on-path relay without the key drops a frame (measured before: it dropped a
 /// Setpoints and the Disarm and forwarded the heartbeats; 1.5 s later the robot was still
 /// Active, 57 014 counts past the commanded stop). The counters of the reliable stream are
