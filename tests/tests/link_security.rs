@@ -469,6 +469,33 @@ fn a_commander_that_does_not_read_loses_the_lease() {
     );
 }
 
+/// A key holder reconnecting as an observer as fast as it can (measured before: 2 940
+/// reconnects logged 947 lines a second): its events are summarised like an outsider's,
+/// one line per kind and second plus a count.
+#[test]
+fn a_key_holders_reconnects_are_logged_as_summaries() {
+    let dir = scratch("reconnects");
+    let d = Daemon::spawn(&dir, "mock", "", "");
+    let t0 = Instant::now();
+    let mut n = 0;
+    while n < 300 && t0.elapsed() < Duration::from_secs(20) {
+        drop(connect(&d.addr, Role::Observer));
+        n += 1;
+    }
+    let secs = t0.elapsed().as_secs() + 2;
+    legit_moves(&d.addr);
+    let log = d.terminate();
+    let lines = log.matches("authenticated as Observer").count();
+    assert!(
+        lines <= 2 * secs as usize + 2,
+        "{lines} lines for {n} reconnects in {secs} s:\n{log}"
+    );
+    assert!(
+        log.contains("authenticated as Observer: ") && log.contains("more in the last second"),
+        "{log}"
+    );
+}
+
 #[test]
 fn floods_are_logged_as_summaries() {
     let dir = scratch("flood");
