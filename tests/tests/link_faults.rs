@@ -179,3 +179,125 @@ fn thirty_percent_frame_loss_ends_the_session_in_the_safe_state() {
     );
     assert!(took < Duration::from_millis(800), "{took:?}");
 }
+
+/// The host's binary next to this test's (`target/<profile>/ctbot`).
+fn ctbot_binary() -> std::path::PathBuf {
+    let exe = std::env::current_exe().expect("current exe");
+    let bin = exe
+        .parent()
+        .and_then(std::path::Path::parent)
+        .expect("target/<profile>")
+        .join("ctbot");
+    assert!(
+        bin.exists(),
+        "{} not found: `cargo test --workspace` builds it",
+        bin.display()
+    );
+    bin
+}
+
+/// The board daemon killed (SIGKILL) in the middle of a teleoperated session of the real
+/// host (`ctbot teleop --mode robot`, a scripted push): the host notices the lost link,
+/// disarms, says so on its log and in its results, and ends its session normally.
+#[test]
+fn the_board_killed_mid_session_the_host_goes_safe_and_says_so() {
+    use std::io::BufRead;
+    let dir = scratch("boardkill");
+    let d = Daemon::spawn(&dir, "mock", "", "");
+    let key_file = dir.join("psk.hex");
+    let script = dir.join("push.txt");
+    let mut lines = vec![
+        "# ctbot input script v1".to_string(),
+        "0.0 key arm".into(),
+        "0.5 key deadman".into(),
+    ];
+    for k in 0..24 {
+        // A hand's tremor keeps the guard from taking the held axis for a stuck one.
+        lines.push(format!(
+            "{:.2} motion 0 {:.4} 0 0 0 0",
+            0.5 + 0.25 * k as f64,
+            0.3 + 0.001 * (k % 3) as f64
+        ));
+    }
+    lines.push("6.5 keyup deadman".into());
+    lines.push("7.0 end".into());
+    std::fs::write(&script, lines.join("\n") + "\n").expect("script");
+    let mut host = std::process::Command::new(ctbot_binary())
+        .args([
+            "teleop",
+            "--mode",
+            "robot",
+            "--address",
+            &d.addr,
+            "--no-record",
+            "--json",
+            "-",
+        ])
+        .arg("--input")
+        .arg(format!("script:{}", script.display()))
+        .arg("--set")
+        .arg(format!("link.key_file=\"{}\"", key_file.display()))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("ctbot");
+    let stderr = host.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel::<(Instant, String)>();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send((Instant::now(), line));
+        }
+    });
+    let mut log = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    // Armed and moving first.
+    while let Ok((t, l)) = rx.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+        log.push((t, l.clone()));
+        if l.contains("board armed") {
+            break;
+        }
+    }
+    assert!(
+        log.iter().any(|(_, l)| l.contains("board armed")),
+        "{log:?}"
+    );
+    std::thread::sleep(Duration::from_millis(1500));
+    let killed = Instant::now();
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(
+        unsafe { libc::kill(d.pid() as libc::pid_t, libc::SIGKILL) },
+        0
+    );
+    let mut noticed = None;
+    while let Ok((t, l)) = rx.recv_timeout(Duration::from_secs(20)) {
+        if noticed.is_none() && t >= killed && l.contains("link:") {
+            noticed = Some(t - killed);
+        }
+        log.push((t, l));
+    }
+    let out = host.wait_with_output().expect("host exits");
+    let text: Vec<&str> = log.iter().map(|(_, l)| l.as_str()).collect();
+    assert!(
+        out.status.success(),
+        "{:?}\n{}",
+        out.status,
+        text.join("\n")
+    );
+    let noticed = noticed.unwrap_or_else(|| {
+        panic!(
+            "the host never said the link was lost:\n{}",
+            text.join("\n")
+        )
+    });
+    eprintln!(
+        "the host noticed the board's death after {:.0} ms",
+        noticed.as_secs_f64() * 1e3
+    );
+    assert!(noticed < Duration::from_secs(3), "{noticed:?}");
+    let r = String::from_utf8_lossy(&out.stdout);
+    assert!(r.contains("link lost"), "the results say so: {r}");
+    let _ = d.wait_exit(5);
+}
