@@ -301,3 +301,104 @@ fn the_board_killed_mid_session_the_host_goes_safe_and_says_so() {
     assert!(r.contains("link lost"), "the results say so: {r}");
     let _ = d.wait_exit(5);
 }
+
+/// The recording's disk fills in the middle of a session of the real host against the
+/// real daemon (the host runs under a file-size limit, `ulimit -f`, with SIGXFSZ ignored:
+/// its writes fail as on a full disk). The host stops, naming the recording and the
+/// failure, and leaves the board disarmed (or, had the Disarm been lost, the board would
+/// hold and fault): PWM zero, outputs off, lease free.
+#[test]
+fn a_full_disk_during_recording_stops_the_host_and_the_board_goes_safe() {
+    use std::io::BufRead;
+    let dir = scratch("diskfull");
+    let d = Daemon::spawn(&dir, "mock", "", "");
+    let key_file = dir.join("psk.hex");
+    let script = dir.join("push.txt");
+    let mut lines = vec![
+        "# ctbot input script v1".to_string(),
+        "0.0 key arm".into(),
+        "0.5 key deadman".into(),
+    ];
+    for k in 0..60 {
+        lines.push(format!(
+            "{:.2} motion 0 {:.4} 0 0 0 0",
+            0.5 + 0.25 * k as f64,
+            0.3 + 0.001 * (k % 3) as f64
+        ));
+    }
+    lines.push("15.5 keyup deadman".into());
+    lines.push("16.0 end".into());
+    std::fs::write(&script, lines.join("\n") + "\n").expect("script");
+    let out_dir = dir.join("rec");
+    // About 1 MB of recording: a few seconds of the session.
+    let cmd = format!(
+        "trap '' XFSZ; ulimit -f 1000; exec '{}' teleop --mode robot --address {} --input 'script:{}' --out '{}' --set 'link.key_file=\"{}\"'",
+        ctbot_binary().display(),
+        d.addr,
+        script.display(),
+        out_dir.display(),
+        key_file.display()
+    );
+    let mut host = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(cmd)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("host");
+    let stderr = host.stderr.take().expect("stderr");
+    let mut failed_at = None;
+    let mut text = Vec::new();
+    for line in std::io::BufReader::new(stderr)
+        .lines()
+        .map_while(Result::ok)
+    {
+        if failed_at.is_none() && line.starts_with("Error:") {
+            failed_at = Some(Instant::now());
+        }
+        text.push(line);
+    }
+    let status = host.wait().expect("host exits");
+    let failed_at = failed_at.unwrap_or_else(|| panic!("no error reported:\n{}", text.join("\n")));
+    assert!(!status.success(), "the host stops on the failed recording");
+    let error = text
+        .iter()
+        .find(|l| l.starts_with("Error:"))
+        .expect("error line");
+    assert!(
+        error.contains(".mcap") && error.contains("I/O error"),
+        "{error}"
+    );
+    // A fresh observer: its first statuses are the board's state after the host left.
+    let mut obs = connect(&d.addr, Role::Observer);
+    let s = wait_status(&mut obs, 5, |s| {
+        matches!(s.state, State::Disabled | State::Fault) && !s.outputs_enabled && !s.lease_held
+    });
+    let safe = failed_at.elapsed();
+    assert!(
+        s.state == State::Disabled || s.fault == FaultCode::CommTimeout,
+        "{s:?}"
+    );
+    assert_eq!(s.pwm, [0; 8]);
+    assert!(
+        s.last_setpoint_seq > 0,
+        "it was moving when the disk filled"
+    );
+    eprintln!(
+        "disk full: the board {:?} {:.0} ms after the host's error (after {} setpoints)",
+        s.state,
+        safe.as_secs_f64() * 1e3,
+        s.last_setpoint_seq
+    );
+    assert!(safe < Duration::from_secs(2), "{safe:?}");
+    let recorded: u64 = std::fs::read_dir(&out_dir)
+        .expect("recording dir")
+        .map(|e| e.expect("entry").metadata().expect("meta").len())
+        .sum();
+    assert!(
+        recorded > 500_000,
+        "the recording up to the failure is kept: {recorded} bytes"
+    );
+    drop(obs);
+    let _ = d.terminate();
+}
