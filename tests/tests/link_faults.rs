@@ -132,12 +132,11 @@ fn fault_then_safe(name: &str, fault: impl FnOnce(&Faults)) -> (Duration, protoc
             }
         }
     });
+    // Running: the loop took the stream's setpoints (Active), read through the statuses
+    // the observer has queued since it connected; then a second of normal operation.
+    let s = wait_status(&mut obs, 5, |s| s.state == State::Active);
+    assert_eq!(s.fault, FaultCode::None, "{name}: running");
     std::thread::sleep(Duration::from_secs(1));
-    let s = wait_status(&mut obs, 2, |_| true);
-    if (s.state, s.fault) != (State::Active, FaultCode::None) {
-        stop.store(true, Ordering::Relaxed);
-        panic!("{name}: not running: {:?}\n{}", s.state, d.terminate());
-    }
     let t0 = Instant::now();
     fault(&faults);
     let s = wait_status(&mut obs, 5, |s| s.state == State::Fault);

@@ -342,7 +342,8 @@ fn half_open_handshakes_do_not_lock_the_host_out() {
         s
     };
     let held: Vec<TcpStream> = (10..14).map(|i| hello([127, 0, 0, i])).collect();
-    std::thread::sleep(Duration::from_millis(50));
+    // Time for the board to read the four Hellos (well inside its 500 ms deadline).
+    std::thread::sleep(Duration::from_millis(150));
     // Another address finds the pool full of handshakes past their Hello.
     let other = connect_from([127, 0, 0, 20], &d.addr);
     let r = Client::handshake(
