@@ -16,6 +16,15 @@ use system_tests::daemon::{
     wait_status, write_key,
 };
 
+/// Held by the tests that load the machine for seconds (a 1 kHz status flood) and by those
+/// that judge "nothing moved" to a few counts, so that they do not run side by side on a
+/// small CI machine.
+static QUIET: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn quiet() -> std::sync::MutexGuard<'static, ()> {
+    QUIET.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// The legitimate host: connects as commander, resets a fault if needed, arms, moves a
 /// little, and disarms.
 fn legit_moves(addr: &str) {
@@ -63,6 +72,7 @@ fn connect_from(src: [u8; 4], to: &str) -> TcpStream {
 
 #[test]
 fn injected_replayed_and_tampered_frames_end_the_session_without_motion() {
+    let _quiet = quiet();
     let dir = scratch("inject");
     let d = Daemon::spawn(&dir, "mock", "", "");
     // A frame sealed in an earlier session, captured on the wire.
@@ -421,6 +431,7 @@ fn a_dropped_frame_ends_the_session_and_the_robot_holds() {
 /// the legitimate host takes over.
 #[test]
 fn a_commander_that_does_not_read_loses_the_lease() {
+    let _quiet = quiet();
     let dir = scratch("frozen");
     let d = Daemon::spawn(&dir, "mock", "", "");
     let mut frozen = Client::connect(
@@ -518,16 +529,18 @@ fn floods_are_logged_as_summaries() {
         sent > 16,
         "{sent} commands before the board ended the flood"
     );
+    drop(flooder);
+    // The observer of the end connects before the garbage below (which may put this
+    // address in the handshake back-off).
+    let mut obs = connect(&d.addr, Role::Observer);
     // Garbage connections too.
     for _ in 0..50 {
         if let Ok(mut s) = TcpStream::connect(&d.addr) {
             let _ = s.write_all(&[0x55; 64]);
         }
     }
-    drop(flooder);
     let secs = t0.elapsed().as_secs() + 2;
     drop(_commander);
-    let mut obs = connect(&d.addr, Role::Observer);
     wait_status(&mut obs, 5, |s| !s.lease_held);
     drop(obs);
     legit_moves(&d.addr);
