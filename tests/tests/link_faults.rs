@@ -195,6 +195,31 @@ fn ctbot_binary() -> std::path::PathBuf {
     bin
 }
 
+/// A scripted push in `dir` (`push.txt`): arm, hold the deadman, move along y at 0.3 of
+/// full scale until `seconds`, with a hand's tremor (a new reading every 0.25 s keeps the
+/// input guard from taking the held axis for a stuck one).
+fn push_script(dir: &std::path::Path, seconds: f64) -> std::path::PathBuf {
+    let mut lines = vec![
+        "# ctbot input script v1".to_string(),
+        "0.0 key arm".into(),
+        "0.5 key deadman".into(),
+    ];
+    let mut k = 0;
+    while 0.5 + 0.25 * (k as f64) < seconds {
+        lines.push(format!(
+            "{:.2} motion 0 {:.4} 0 0 0 0",
+            0.5 + 0.25 * k as f64,
+            0.3 + 0.001 * (k % 3) as f64
+        ));
+        k += 1;
+    }
+    lines.push(format!("{seconds:.2} keyup deadman"));
+    lines.push(format!("{:.2} end", seconds + 0.5));
+    let script = dir.join("push.txt");
+    std::fs::write(&script, lines.join("\n") + "\n").expect("script");
+    script
+}
+
 /// The board daemon killed (SIGKILL) in the middle of a teleoperated session of the real
 /// host (`ctbot teleop --mode robot`, a scripted push): the host notices the lost link,
 /// disarms, says so on its log and in its results, and ends its session normally.
@@ -204,23 +229,7 @@ fn the_board_killed_mid_session_the_host_goes_safe_and_says_so() {
     let dir = scratch("boardkill");
     let d = Daemon::spawn(&dir, "mock", "", "");
     let key_file = dir.join("psk.hex");
-    let script = dir.join("push.txt");
-    let mut lines = vec![
-        "# ctbot input script v1".to_string(),
-        "0.0 key arm".into(),
-        "0.5 key deadman".into(),
-    ];
-    for k in 0..24 {
-        // A hand's tremor keeps the guard from taking the held axis for a stuck one.
-        lines.push(format!(
-            "{:.2} motion 0 {:.4} 0 0 0 0",
-            0.5 + 0.25 * k as f64,
-            0.3 + 0.001 * (k % 3) as f64
-        ));
-    }
-    lines.push("6.5 keyup deadman".into());
-    lines.push("7.0 end".into());
-    std::fs::write(&script, lines.join("\n") + "\n").expect("script");
+    let script = push_script(&dir, 6.5);
     let mut host = std::process::Command::new(ctbot_binary())
         .args([
             "teleop",
@@ -312,22 +321,7 @@ fn a_full_disk_during_recording_stops_the_host_and_the_board_goes_safe() {
     let dir = scratch("diskfull");
     let d = Daemon::spawn(&dir, "mock", "", "");
     let key_file = dir.join("psk.hex");
-    let script = dir.join("push.txt");
-    let mut lines = vec![
-        "# ctbot input script v1".to_string(),
-        "0.0 key arm".into(),
-        "0.5 key deadman".into(),
-    ];
-    for k in 0..60 {
-        lines.push(format!(
-            "{:.2} motion 0 {:.4} 0 0 0 0",
-            0.5 + 0.25 * k as f64,
-            0.3 + 0.001 * (k % 3) as f64
-        ));
-    }
-    lines.push("15.5 keyup deadman".into());
-    lines.push("16.0 end".into());
-    std::fs::write(&script, lines.join("\n") + "\n").expect("script");
+    let script = push_script(&dir, 15.5);
     let out_dir = dir.join("rec");
     // About 1 MB of recording: a few seconds of the session.
     let cmd = format!(

@@ -77,6 +77,27 @@ impl Sim {
         &self.last
     }
 
+    /// Steps until the fault latches and the plant sees zero PWM with the drives disabled
+    /// (at most `max` cycles): the cycles from now to the latch (detection) and from the
+    /// latch to that safe state; `None` when either does not happen in time.
+    pub fn time_to_safe(&mut self, max: usize) -> Option<(usize, usize)> {
+        let mut detect = None;
+        for k in 1..=max {
+            let st = *self.step();
+            let o = self.observe();
+            if detect.is_none() && st.status.state == State::Fault {
+                detect = Some(k);
+            }
+            if let Some(d) = detect
+                && o.pwm == [0; N_AXES]
+                && !o.powered
+            {
+                return Some((d, k - d));
+            }
+        }
+        None
+    }
+
     /// Runs `n` cycles.
     pub fn run(&mut self, n: usize) -> &LoopStatus {
         for _ in 0..n {
@@ -190,4 +211,65 @@ pub fn step_response(cfg: &Config, axis: usize, step: f64, duration_ms: usize) -
         settling_time_s: settle as f64 * dt,
         steady_state_error: ((1.0 - last) * step).abs(),
     }
+}
+
+/// A fault injected into a running simulation: its name, the fault it must latch, and how
+/// to inject it.
+pub type FaultInjection = (&'static str, FaultCode, fn(&mut Sim));
+
+/// The injections that work the same whatever the plant (the board's inputs, the
+/// supervisor's timing, the host's link): the rows shared by the fault-injection tables of
+/// the mock plant and the twin plant (docs/CONTROLLER.md).
+pub fn board_fault_injections() -> [FaultInjection; 8] {
+    [
+        ("FPGA register read error", FaultCode::BoardIo, |s| {
+            s.inject(Injection::ReadError(true))
+        }),
+        (
+            "encoder jump (50 000 counts on axis 4)",
+            FaultCode::EncoderJump,
+            |s| {
+                s.inject(Injection::EncoderJump {
+                    axis: 4,
+                    counts: 50_000,
+                })
+            },
+        ),
+        (
+            "over-current (4 A on axis 3)",
+            FaultCode::OverCurrent,
+            |s| s.inject(Injection::ExtraCurrent { axis: 3, amps: 4.0 }),
+        ),
+        (
+            "limit switch (axis 5, outside homing)",
+            FaultCode::LimitSwitch,
+            |s| {
+                s.inject(Injection::Switch {
+                    axis: 5,
+                    forced: Some(true),
+                })
+            },
+        ),
+        ("e-stop", FaultCode::EStop, |s| {
+            s.inject(Injection::EStop(true))
+        }),
+        (
+            "loop overrun (every cycle 1.2 ms late)",
+            FaultCode::LoopOverrun,
+            |s| {
+                s.timing.overrun = true;
+                s.timing.lateness_ns = 1_200_000;
+            },
+        ),
+        (
+            "host killed (heartbeats stop)",
+            FaultCode::CommTimeout,
+            |s| s.host_alive = false,
+        ),
+        (
+            "host link closed (lease lost)",
+            FaultCode::CommTimeout,
+            |s| s.cmd.lease_active = false,
+        ),
+    ]
 }

@@ -116,55 +116,7 @@ mod tests {
     /// twin_fault_table -- --nocapture` prints the rows.
     #[test]
     fn twin_fault_table() {
-        use crate::mock::Injection;
-        type Setup = fn(&mut Sim);
-        let rows: [(&str, FaultCode, Setup); 8] = [
-            ("FPGA register read error", FaultCode::BoardIo, |s| {
-                s.inject(Injection::ReadError(true))
-            }),
-            (
-                "encoder jump (50 000 counts on axis 4)",
-                FaultCode::EncoderJump,
-                |s| {
-                    s.inject(Injection::EncoderJump {
-                        axis: 3,
-                        counts: 50_000,
-                    })
-                },
-            ),
-            (
-                "over-current (4 A on axis 3)",
-                FaultCode::OverCurrent,
-                |s| s.inject(Injection::ExtraCurrent { axis: 2, amps: 4.0 }),
-            ),
-            ("limit switch (axis 5)", FaultCode::LimitSwitch, |s| {
-                s.inject(Injection::Switch {
-                    axis: 4,
-                    forced: Some(true),
-                })
-            }),
-            ("e-stop", FaultCode::EStop, |s| {
-                s.inject(Injection::EStop(true))
-            }),
-            (
-                "loop overrun (every cycle 1.2 ms late)",
-                FaultCode::LoopOverrun,
-                |s| {
-                    s.timing.overrun = true;
-                    s.timing.lateness_ns = 1_200_000;
-                },
-            ),
-            (
-                "host killed (heartbeats stop)",
-                FaultCode::CommTimeout,
-                |s| s.host_alive = false,
-            ),
-            (
-                "host link closed (lease lost)",
-                FaultCode::CommTimeout,
-                |s| s.cmd.lease_active = false,
-            ),
-        ];
+        let rows = crate::sim::board_fault_injections();
         println!(
             "| fault (twin plant) | latched as | injection -> detection | detection -> PWM 0, drives off |"
         );
@@ -181,23 +133,7 @@ mod tests {
             sim.run(500);
             assert_eq!(sim.state(), (State::Active, FaultCode::None), "{name}");
             setup(&mut sim);
-            let mut detect = None;
-            let mut safe = None;
-            for k in 1..=2_000 {
-                let st = *sim.step();
-                let o = sim.observe();
-                if detect.is_none() && st.status.state == State::Fault {
-                    detect = Some(k);
-                }
-                if let Some(d) = detect
-                    && o.pwm == [0; N_AXES]
-                    && !o.powered
-                {
-                    safe = Some(k - d);
-                    break;
-                }
-            }
-            let (detect, safe) = (detect.expect(name), safe.expect(name));
+            let (detect, safe) = sim.time_to_safe(2_000).expect(name);
             assert_eq!(sim.last().status.fault, code, "{name}");
             assert!(safe <= 20, "{name}: {safe} ms");
             println!("| {name} | {code:?} | {detect} ms | {safe} ms |");
