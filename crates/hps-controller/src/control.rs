@@ -20,10 +20,11 @@ use crate::config::{AxisConfig, Config, ControlConfig, CounterResetPolicy, check
 use crate::encoder::{EncoderEvent, EncoderTracker};
 use crate::hal::LimitWiring;
 use crate::hal::{Board, FPGA_WATCHDOG_NS, Inputs, N_ADC};
+use crate::joints::JointBox;
 use crate::pid::{Pid, RateLimiter};
 use crate::shared::{Action, ActionResult, CommandSnapshot, LoopStatus};
 use crate::{N_AXES, ParamError, SetParamError};
-use kinematics::{N_JOINTS, RobotModel, mixing};
+use kinematics::{N_JOINTS, RobotModel};
 use protocol::{FaultCode, LoopTiming, NackCode, ParamId, ParamRef, State};
 
 /// Timing of the cycle, measured by the loop that calls [`Controller::step`].
@@ -71,38 +72,9 @@ struct Homing {
     beyond_at_start: [f64; N_JOINTS],
 }
 
-/// The joints' limits the loop checks homing against: the kinematic model's, widened by a
-/// tolerance (rad or m) that covers the stopping distance of a homing axis.
-#[derive(Clone, Copy, Debug)]
-struct JointBox {
-    model: RobotModel,
-    lower: [f64; N_JOINTS],
-    upper: [f64; N_JOINTS],
-}
-
 /// Allowance beyond a joint limit while homing (rad or m): a homing search in progress is
 /// stopped at its limit, with room for the axis's stopping distance at homing speed.
 const HOMING_JOINT_TOLERANCE: f64 = 0.02;
-
-impl JointBox {
-    fn new(model: RobotModel) -> Self {
-        let lo = model.lower_limits();
-        let hi = model.upper_limits();
-        JointBox {
-            model,
-            lower: core::array::from_fn(|j| lo[j] - HOMING_JOINT_TOLERANCE),
-            upper: core::array::from_fn(|j| hi[j] + HOMING_JOINT_TOLERANCE),
-        }
-    }
-
-    /// How far each joint at motor counts `counts` is beyond its widened limit (0 inside).
-    fn beyond(&self, counts: &[i64; N_AXES]) -> [f64; N_JOINTS] {
-        let mut m: kinematics::CountVector = [0; N_JOINTS];
-        m.copy_from_slice(&counts[..N_JOINTS]);
-        let q = mixing::joints_from_counts(&self.model, &m);
-        core::array::from_fn(|j| (self.lower[j] - q[j]).max(q[j] - self.upper[j]).max(0.0))
-    }
-}
 
 /// Distance used as "infinitely far" to make the rate limiter move at constant speed.
 const FAR: f64 = 1.0e12;
@@ -191,7 +163,7 @@ impl Controller {
             inputs: Inputs::default(),
             limit_active: 0,
             // The board's kinematic model, as its server's setpoint checks use.
-            joints: JointBox::new(RobotModel::paper()),
+            joints: JointBox::new(&RobotModel::paper(), |_| HOMING_JOINT_TOLERANCE),
             out: LoopStatus {
                 running: true,
                 ..LoopStatus::default()

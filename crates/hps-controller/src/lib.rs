@@ -26,6 +26,7 @@ pub mod daemon;
 pub mod encoder;
 pub mod fpga;
 pub mod hal;
+pub mod joints;
 pub mod mock;
 pub mod pid;
 pub mod rt;

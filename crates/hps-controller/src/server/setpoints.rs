@@ -3,6 +3,7 @@
 
 use super::ServerShared;
 use crate::N_AXES;
+use crate::joints::JointBox;
 use crate::shared::LoopStatus;
 use kinematics::{JointVector, N_JOINTS, RobotModel, mixing};
 use protocol::{NackCode, Setpoints, State, Units};
@@ -11,10 +12,8 @@ use std::time::Instant;
 /// The board's joint-space limits, from its kinematic model and configuration.
 #[derive(Clone, Copy, Debug)]
 pub struct SetpointLimits {
-    /// Lower joint limits (m / rad), widened by the rounding tolerance.
-    pub lower: [f64; N_JOINTS],
-    /// Upper joint limits, widened by the rounding tolerance.
-    pub upper: [f64; N_JOINTS],
+    /// The joint limits, widened by the rounding tolerance.
+    pub joints: JointBox,
     /// Setpoint period the step limit assumes, s.
     pub setpoint_period_s: f64,
     /// Factor on velocity limit x period for the largest step.
@@ -25,21 +24,14 @@ impl SetpointLimits {
     /// Limits of `model`, with a tolerance of one count per motor (the rounding of a
     /// joint target to counts can move it that far beyond the limit).
     pub fn new(model: &RobotModel, setpoint_period_s: f64, step_margin: f64) -> Self {
-        let lo = model.lower_limits();
-        let hi = model.upper_limits();
         let m = model.mixing();
-        let mut lower = [0.0; N_JOINTS];
-        let mut upper = [0.0; N_JOINTS];
-        for j in 0..N_JOINTS {
-            let tol: f64 = (0..N_JOINTS)
+        let joints = JointBox::new(model, |j| {
+            (0..N_JOINTS)
                 .map(|i| m[(j, i)].abs() * model.params().drives[i].rad_per_count())
-                .sum();
-            lower[j] = lo[j] - tol;
-            upper[j] = hi[j] + tol;
-        }
+                .sum()
+        });
         SetpointLimits {
-            lower,
-            upper,
+            joints,
             setpoint_period_s,
             step_margin,
         }
@@ -131,19 +123,12 @@ impl ServerShared {
         }
         // Joint limits after the mixing inverse. A joint already beyond its limit (the
         // robot powered up there) may only move back towards the range.
-        let joints = |c: &[i64; N_AXES]| {
-            let mut m: kinematics::CountVector = [0; N_JOINTS];
-            m.copy_from_slice(&c[..N_JOINTS]);
-            mixing::joints_from_counts(&self.model, &m)
-        };
-        let (q, q_ref) = (joints(&full), joints(&reference));
-        let l = &self.limits;
-        let beyond = |j: usize, v: f64| (l.lower[j] - v).max(v - l.upper[j]).max(0.0);
-        for j in 0..N_JOINTS {
-            let v = beyond(j, q[j]);
-            if v > 0.0 && v > beyond(j, q_ref[j]) {
-                return Err(NackCode::JointLimit);
-            }
+        let (beyond, beyond_ref) = (
+            self.limits.joints.beyond(&full),
+            self.limits.joints.beyond(&reference),
+        );
+        if (0..N_JOINTS).any(|j| beyond[j] > 0.0 && beyond[j] > beyond_ref[j]) {
+            return Err(NackCode::JointLimit);
         }
         Ok(full)
     }

@@ -4,21 +4,10 @@
 //! (PWM zero and the drives disabled, at the plant). `cargo test -p hps-controller --test
 //! integration fault_table -- --nocapture` prints the rows.
 
-use crate::test_config;
+use crate::{armed_at_rest, test_config};
 use hps_controller::mock::Injection;
-use hps_controller::shared::Action;
-use hps_controller::sim::{FaultInjection, Sim, board_fault_injections};
-use protocol::{FaultCode, State};
-
-/// An armed simulation holding distinct positions on axes 0..6.
-fn armed() -> Sim {
-    let mut sim = Sim::new(&test_config());
-    sim.action(Action::Arm);
-    sim.targets([5_000, -4_000, 3_000, -2_000, 1_000, 2_000, 4_000, 0], 0xFF);
-    sim.run(300);
-    assert_eq!(sim.state(), (State::Active, FaultCode::None));
-    sim
-}
+use hps_controller::sim::{FaultInjection, board_fault_injections};
+use protocol::FaultCode;
 
 #[test]
 fn fault_table() {
@@ -61,7 +50,7 @@ fn fault_table() {
     println!("| fault | latched as | injection -> detection | detection -> PWM 0, drives off |");
     println!("|---|---|---|---|");
     for (name, code, setup) in rows {
-        let mut sim = armed();
+        let mut sim = armed_at_rest(&test_config());
         setup(&mut sim);
         let (detect, safe) = sim.time_to_safe(2_000).expect(name);
         assert_eq!(sim.last().status.fault, code, "{name}");

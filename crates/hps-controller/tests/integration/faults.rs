@@ -1,22 +1,11 @@
 //! Each supervisor fault: the safe state, how fast it is reached (simulated time), what
 //! is reported, and that encoder positions survive.
 
-use crate::test_config;
-use hps_controller::config::Config;
+use crate::{armed_at_rest, test_config};
 use hps_controller::mock::Injection;
 use hps_controller::shared::Action;
 use hps_controller::sim::Sim;
 use protocol::{FaultCode, ParamId, ParamRef, State};
-
-/// An armed simulation that has moved axis 0..6 to distinct positions and holds them.
-fn armed_at_rest(cfg: &Config) -> Sim {
-    let mut sim = Sim::new(cfg);
-    sim.action(Action::Arm);
-    sim.targets([5_000, -4_000, 3_000, -2_000, 1_000, 2_000, 4_000, 0], 0xFF);
-    sim.run(300);
-    assert_eq!(sim.state(), (State::Active, FaultCode::None));
-    sim
-}
 
 /// Asserts the safe state of the last cycle: Fault with `code` (and `axis`), PWM zero
 /// in the status and at the plant, drives unpowered.

@@ -16,6 +16,9 @@ mod faults;
 mod server;
 
 use hps_controller::config::{Config, RtPolicy};
+use hps_controller::shared::Action;
+use hps_controller::sim::Sim;
+use protocol::{FaultCode, State};
 
 /// The default configuration, made deterministic for tests.
 pub fn test_config() -> Config {
@@ -28,4 +31,15 @@ pub fn test_config() -> Config {
 /// The key as bytes.
 pub fn key() -> Vec<u8> {
     (0..32u8).collect()
+}
+
+/// An armed simulation of `cfg` that has moved axes 0..6 to distinct positions and holds
+/// them.
+pub fn armed_at_rest(cfg: &Config) -> Sim {
+    let mut sim = Sim::new(cfg);
+    sim.action(Action::Arm);
+    sim.targets([5_000, -4_000, 3_000, -2_000, 1_000, 2_000, 4_000, 0], 0xFF);
+    sim.run(300);
+    assert_eq!(sim.state(), (State::Active, FaultCode::None));
+    sim
 }
