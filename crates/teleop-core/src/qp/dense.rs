@@ -460,30 +460,8 @@ mod tests {
     }
 
     fn dense_of(d: &ProblemData, locked: bool) -> DenseProblem {
-        let mut p = DenseProblem {
-            g: Mat::from_fn(|i, j| d.p[i][j]),
-            a: Vec7::from(d.c),
-            ..DenseProblem::default()
-        };
-        if locked {
-            for (a, b) in d.lock_a.iter().zip(d.lock_b) {
-                p.push_eq(*a, b);
-            }
-        }
-        for i in 0..N {
-            let mut e = [0.0; N];
-            e[i] = 1.0;
-            p.push_ge(e, d.lo[i]);
-            e[i] = -1.0;
-            p.push_ge(e, -d.hi[i]);
-        }
-        for (a, b) in d.damper_a.iter().zip(d.damper_b) {
-            p.push_ge(core::array::from_fn(|j| -a[j]), -b);
-        }
-        for a in &d.motor_a {
-            p.push_ge(*a, -1.0);
-            p.push_ge(core::array::from_fn(|j| -a[j]), -1.0);
-        }
+        let mut p = DenseProblem::default();
+        d.to_dense(locked, &mut p);
         p
     }
 

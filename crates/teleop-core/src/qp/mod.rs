@@ -212,6 +212,8 @@ pub struct QpStep {
     data: ProblemData,
     near: NearPairs,
     prev_qd: JointVector,
+    /// The motor speed rows depend on the model alone: loaded on the first step.
+    motors_loaded: bool,
     /// Cycles per level (Full, Relaxed, Held), for the benchmarks and the comparison.
     pub levels: [u64; 3],
     /// What the last step's solves took, for the benchmarks.
@@ -287,6 +289,7 @@ impl QpStep {
             data: ProblemData::default(),
             near: NearPairs::default(),
             prev_qd: JointVector::zeros(),
+            motors_loaded: false,
             levels: [0; 3],
             last: QpSolves::default(),
         }
@@ -334,7 +337,10 @@ impl QpStep {
             Err(_) => Vec7::zeros(),
         };
         self.load_cost(&task, &sec);
-        self.load_motors(model);
+        if !self.motors_loaded {
+            self.load_motors(model);
+            self.motors_loaded = true;
+        }
         if req.inside {
             self.load_lock(model, &frames, &task.axis);
         }
@@ -599,7 +605,7 @@ impl QpStep {
             }
             let res = match self.params.backend {
                 QpBackend::ActiveSet => {
-                    self.load_dense(req.inside);
+                    self.data.to_dense(req.inside, &mut self.dense_problem);
                     let r = self.dense.solve(&self.dense_problem);
                     self.last.iterations += self.dense.iterations;
                     r.ok().map(|x| core::array::from_fn(|i| x[i]))
@@ -622,38 +628,6 @@ impl QpStep {
             }
         }
         None
-    }
-
-    /// Writes the problem data as the dense solver's rows (`>=` form): the lock
-    /// equalities, the bounds, the dampers in use.
-    fn load_dense(&mut self, locked: bool) {
-        let d = &self.data;
-        let dp = &mut self.dense_problem;
-        dp.g = Mat7::from_fn(|i, j| 0.5 * (d.p[i][j] + d.p[j][i]));
-        dp.a = Vec7::from(d.c);
-        dp.clear_rows();
-        if locked {
-            for (a, b) in d.lock_a.iter().zip(d.lock_b) {
-                dp.push_eq(*a, b);
-            }
-        }
-        for i in 0..N_VARS {
-            let mut e = [0.0; N_VARS];
-            e[i] = 1.0;
-            dp.push_ge(e, d.lo[i]);
-            e[i] = -1.0;
-            dp.push_ge(e, -d.hi[i]);
-        }
-        for (a, b) in d.damper_a.iter().zip(d.damper_b) {
-            if a.iter().all(|v| *v == 0.0) {
-                continue;
-            }
-            dp.push_ge(core::array::from_fn(|j| -a[j]), -b);
-        }
-        for a in &d.motor_a {
-            dp.push_ge(*a, -1.0);
-            dp.push_ge(core::array::from_fn(|j| -a[j]), -1.0);
-        }
     }
 
     /// The constraint that bound the step at `qd`: the nearest damper at its bound, else

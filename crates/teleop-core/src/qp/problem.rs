@@ -12,12 +12,14 @@
 //! - `MOTOR_ROWS` motor speed rows `+-motor_a_i' qdot <= 1` (nonnegative cone).
 
 use super::QpParams;
+use super::dense::DenseProblem;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use collision::scene::NEAR_CAPACITY;
 use kinematics::{JointVector, RobotModel};
+use nalgebra::{SMatrix, SVector};
 
 /// Number of variables: the seven joint velocities.
 pub const N_VARS: usize = 7;
@@ -74,6 +76,38 @@ impl Default for ProblemData {
             lock_a: [[0.0; 7]; LOCK_ROWS],
             lock_b: [0.0; LOCK_ROWS],
             motor_a: [[0.0; 7]; N_VARS],
+        }
+    }
+}
+
+impl ProblemData {
+    /// Writes the problem as the dense solver's (`>=` rows): the lock equalities when
+    /// `locked`, the bounds, the dampers in use, the motor speed rows.
+    pub fn to_dense(&self, locked: bool, dp: &mut DenseProblem) {
+        dp.g = SMatrix::from_fn(|i, j| 0.5 * (self.p[i][j] + self.p[j][i]));
+        dp.a = SVector::from(self.c);
+        dp.clear_rows();
+        if locked {
+            for (a, b) in self.lock_a.iter().zip(self.lock_b) {
+                dp.push_eq(*a, b);
+            }
+        }
+        for i in 0..N_VARS {
+            let mut e = [0.0; N_VARS];
+            e[i] = 1.0;
+            dp.push_ge(e, self.lo[i]);
+            e[i] = -1.0;
+            dp.push_ge(e, -self.hi[i]);
+        }
+        for (a, b) in self.damper_a.iter().zip(self.damper_b) {
+            if a.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            dp.push_ge(core::array::from_fn(|j| -a[j]), -b);
+        }
+        for a in &self.motor_a {
+            dp.push_ge(*a, -1.0);
+            dp.push_ge(core::array::from_fn(|j| -a[j]), -1.0);
         }
     }
 }
