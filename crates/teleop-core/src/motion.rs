@@ -75,6 +75,17 @@ impl MotionStatus {
     }
 }
 
+/// A joint this close to a limit (m or rad) is at it: a solver's step stops a hair inside.
+const AT_LIMIT: Real = 1e-9;
+
+/// The first joint of `q` at one of its limits, if any.
+pub fn joint_at_limit(model: &kinematics::RobotModel, q: &JointVector) -> Option<usize> {
+    (0..7).find(|&i| {
+        let j = model.joint(i);
+        q[i] <= j.lower + AT_LIMIT || q[i] >= j.upper - AT_LIMIT
+    })
+}
+
 /// The constraint that bound a cycle's motion: what dropped (part of) the command.
 /// `Copy`, no allocation; [`Constraint::display`] names it for a person.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]

@@ -552,11 +552,7 @@ fn dls_constraint(
         MotionStatus::DecelerateForSingularity | MotionStatus::HaltForSingularity => {
             Constraint::Singularity
         }
-        MotionStatus::JointBound => (0..7)
-            .find(|&i| {
-                let j = model.joint(i);
-                q[i] <= j.lower + 1e-9 || q[i] >= j.upper - 1e-9
-            })
+        MotionStatus::JointBound => crate::motion::joint_at_limit(model, q)
             .map_or(Constraint::None, |i| Constraint::JointLimit(i as u8)),
         MotionStatus::InsertionLocked => Constraint::InsertionLock,
         MotionStatus::Following | MotionStatus::Idle => Constraint::None,

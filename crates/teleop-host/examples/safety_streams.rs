@@ -32,10 +32,9 @@ fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.next_f64()
 }
 
-/// Largest motion of the tip off the needle's axis, and turn of the axis, in one cycle in
-/// the tissue (m, rad): the tolerance of the DLS step's own lock check.
-const LATERAL_MAX: f64 = teleop_core::teleop::LOCK_TOLERANCE;
-const TURN_MAX: f64 = teleop_core::teleop::LOCK_TOLERANCE;
+/// Largest motion of the tip off the needle's axis (m), and turn of the axis (rad), in one
+/// cycle in the tissue: the tolerance of the DLS step's own lock check.
+const LOCK_TOLERANCE: f64 = teleop_core::teleop::LOCK_TOLERANCE;
 
 /// How many kinds of segment there are.
 const KINDS: u64 = 7;
@@ -200,7 +199,7 @@ fn main() {
                         let turned = axis(&after).angle(&a0);
                         max_lateral = max_lateral.max(lateral);
                         max_turned = max_turned.max(turned);
-                        if lateral > LATERAL_MAX || turned > TURN_MAX {
+                        if lateral > LOCK_TOLERANCE || turned > LOCK_TOLERANCE {
                             lock_failures += 1;
                             if lock_failures <= 5 {
                                 eprintln!(

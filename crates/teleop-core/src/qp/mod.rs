@@ -254,9 +254,6 @@ impl std::fmt::Debug for QpStep {
     }
 }
 
-/// A joint this close to a limit (m or rad) is at it, for the status.
-const AT_LIMIT: Real = 1e-9;
-
 /// A constraint row with less slack than this (m/s or rad/s) binds, for the report.
 const TIGHT: Real = 1e-7;
 
@@ -721,13 +718,7 @@ fn step_status(
         Constraint::Obstacle(_) if s <= 1e-3 => MotionStatus::HaltForCollision,
         Constraint::Obstacle(_) => MotionStatus::SlideAlongObstacle,
         _ if s >= 0.999 => tracking,
-        _ if (0..7).any(|i| {
-            let j = model.joint(i);
-            q_new[i] <= j.lower + AT_LIMIT || q_new[i] >= j.upper - AT_LIMIT
-        }) =>
-        {
-            MotionStatus::JointBound
-        }
+        _ if crate::motion::joint_at_limit(model, q_new).is_some() => MotionStatus::JointBound,
         _ => tracking,
     }
 }
