@@ -40,6 +40,8 @@ mod log_rate;
 mod pool;
 mod session;
 mod setpoints;
+#[cfg(test)]
+mod tests;
 
 pub use setpoints::SetpointLimits;
 
