@@ -12,11 +12,13 @@
 //! - [`report`]: PNG slices and the PLY scene of a plan; [`cli`]: `ctbot plan`.
 //! - [`synth`]: a synthetic CT of the MIRD phantom for tests and benchmarks.
 //! - [`morph`]: morphology, components, hole filling, distance transform.
+//! - [`needle`]: finding an inserted needle (tip, axis, skin entry) in a check scan.
 //!
 //! Units: LPS millimetres in the image, metres in the scene (see [`patient`]).
 
 pub mod io;
 pub mod morph;
+pub mod needle;
 pub mod patient;
 pub mod plan;
 pub mod reach;
