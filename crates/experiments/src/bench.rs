@@ -92,13 +92,6 @@ pub struct Bench {
     rigid_q: JointVector,
 }
 
-/// A standard normal sample (Box-Muller).
-pub fn normal(rng: &mut SplitMix64) -> f64 {
-    let u1 = rng.next_f64().max(1e-300);
-    let u2 = rng.next_f64();
-    (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
-}
-
 impl Bench {
     /// A bench with `sources`, starting at `q0`.
     pub fn new(
@@ -190,16 +183,10 @@ impl Bench {
         if n.position_sd == 0.0 && n.rotation_sd == 0.0 {
             return t;
         }
-        let dp = Vector3::new(
-            normal(&mut self.rng),
-            normal(&mut self.rng),
-            normal(&mut self.rng),
-        ) * n.position_sd;
-        let dr = Vector3::new(
-            normal(&mut self.rng),
-            normal(&mut self.rng),
-            normal(&mut self.rng),
-        ) * n.rotation_sd;
+        let dp =
+            Vector3::new(self.rng.normal(), self.rng.normal(), self.rng.normal()) * n.position_sd;
+        let dr =
+            Vector3::new(self.rng.normal(), self.rng.normal(), self.rng.normal()) * n.rotation_sd;
         let rot = nalgebra::Rotation3::new(dr) * t.rotation;
         Pose::from_parts((t.translation.vector + dp).into(), rot)
     }

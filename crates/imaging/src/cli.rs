@@ -116,6 +116,24 @@ fn spinner(quiet: bool, msg: &'static str) -> ProgressBar {
     pb
 }
 
+/// The steps of `ctbot plan` after reading: the CT patient of `volume` (segmentation,
+/// meshes, placement), its scene (`scene_cfg` with the CT patient) and the plans to
+/// `target` (LPS mm).
+pub fn plan_volume(
+    volume: crate::Volume,
+    cfg: &CtPatientConfig,
+    scene_cfg: &SceneConfig,
+    o: &PlanOptions,
+    target: &Vector3<f64>,
+) -> anyhow::Result<(crate::CtPatient, Scene, crate::PlanResult)> {
+    let patient = patient_from_volume(volume, cfg, scene_cfg)?;
+    let scene = Scene::from_structures(scene_cfg, patient.structures.clone())?;
+    let model = kinematics::RobotModel::new(scene_cfg.robot.model)
+        .map_err(|e| anyhow::anyhow!("robot model: {e:?}"))?;
+    let result = plan(&PlanImage::of(&patient), &scene, &model, target, o)?;
+    Ok((patient, scene, result))
+}
+
 /// Runs `ctbot plan`.
 pub fn run(a: &Args) -> anyhow::Result<()> {
     // The output folders first: a missing one is found before minutes of work, and the
@@ -176,28 +194,20 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         }
         None => None,
     };
-    let sp = spinner(a.quiet, "segmenting and meshing");
+    let sp = spinner(a.quiet, "segmenting, meshing and planning");
     let cfg = CtPatientConfig {
         target_lps_mm: Some([target.x, target.y, target.z]),
         registration,
         organs_at_risk: a.organs_at_risk.clone(),
         ..CtPatientConfig::default()
     };
-    let patient = patient_from_volume(volume, &cfg, &scene_cfg)?;
-    sp.finish_and_clear();
-    println!("{}", patient.segmentation.fov.summary());
-    let sp = spinner(a.quiet, "building the scene");
-    let scene = Scene::from_structures(&scene_cfg, patient.structures.clone())?;
-    sp.finish_and_clear();
-    let model = kinematics::RobotModel::new(scene_cfg.robot.model)
-        .map_err(|e| anyhow::anyhow!("robot model: {e:?}"))?;
-    let sp = spinner(a.quiet, "planning");
     let o = PlanOptions {
         k: a.k,
         ..PlanOptions::default()
     };
-    let result = plan(&PlanImage::of(&patient), &scene, &model, &target, &o)?;
+    let (patient, scene, result) = plan_volume(volume, &cfg, &scene_cfg, &o, &target)?;
     sp.finish_and_clear();
+    println!("{}", patient.segmentation.fov.summary());
     if result.nominal {
         println!(
             "NOMINAL placement (no registration): supine, centred in the bore, target at scene z = {} m",

@@ -44,10 +44,15 @@ pub struct NeedleOptions {
     pub min_length_mm: f64,
     /// Depth below the skin the tip must reach (mm); wires on the skin never do.
     pub min_tip_depth_mm: f64,
-    /// Largest RMS distance of the component's voxels from its fitted centre line (mm).
+    /// Largest RMS distance of the component's voxels from its fitted centre line (mm;
+    /// at least 0.45 of the coarsest voxel size).
     pub max_residual_mm: f64,
     /// Components examined at most (largest first).
     pub max_components: usize,
+    /// CT number of steel on an unlimited scale (HU): where the scanner's scale clips the
+    /// needle, the half-maximum of the clipped profile lies past the tip, by an amount
+    /// this and the voxel size give.
+    pub steel_hu: f32,
 }
 
 impl Default for NeedleOptions {
@@ -58,6 +63,7 @@ impl Default for NeedleOptions {
             min_tip_depth_mm: 4.0,
             max_residual_mm: 1.5,
             max_components: 64,
+            steel_hu: 20_000.0,
         }
     }
 }
@@ -100,6 +106,12 @@ pub struct NeedleDetection {
     pub confidence: f64,
     /// Length of the needle seen in the scan (mm).
     pub length_mm: f64,
+    /// Unit axis of the needle where it enters (at the skin, or the outermost point seen),
+    /// toward the tip: the guide's line.
+    pub shaft_axis: [f64; 3],
+    /// Curvature of the fitted centre line (1/mm): perpendicular to the axis, toward the
+    /// side the needle bends to.
+    pub curvature_per_mm: [f64; 3],
     /// Largest distance of the fitted centre line from its chord (mm): the bend.
     pub bend_mm: f64,
     /// RMS distance of the voxels from the centre line (mm).
@@ -124,6 +136,8 @@ impl NeedleDetection {
             entry_seen: false,
             confidence: 0.0,
             length_mm: 0.0,
+            shaft_axis: [0.0; 3],
+            curvature_per_mm: [0.0; 3],
             bend_mm: 0.0,
             residual_mm: 0.0,
             candidate_voxels,
@@ -160,6 +174,11 @@ impl CentreLine {
         let d1 = self.k1[1] + 2.0 * self.k1[2] * t;
         let d2 = self.k2[1] + 2.0 * self.k2[2] * t;
         (self.a + self.b1 * d1 + self.b2 * d2).normalize()
+    }
+
+    /// Curvature vector (1/mm), perpendicular to `a` (small slopes).
+    fn curvature(&self) -> Vector3<f64> {
+        (self.b1 * self.k1[2] + self.b2 * self.k2[2]) * 2.0
     }
 
     /// Largest distance of the curve from its chord between t_min and t_max.
@@ -305,17 +324,142 @@ fn sparse_components(idx: &[usize], dims: [usize; 3]) -> Vec<Vec<usize>> {
     out
 }
 
-/// Shape of one component: its centre line, length and residual.
-fn fit_component(ct: &Volume, comp: &[usize], thr: f32) -> Option<(CentreLine, f64)> {
+/// The component's voxels as weighted points (LPS mm; weight: HU above the threshold).
+fn component_points(ct: &Volume, comp: &[usize], thr: f32) -> Vec<(Vector3<f64>, f64)> {
     let g = &ct.grid;
-    let pts: Vec<(Vector3<f64>, f64)> = comp
-        .iter()
+    comp.iter()
         .map(|&v| {
             let [i, j, k] = g.ijk(v);
             let p = g.to_lps(&Vector3::new(i as f64, j as f64, k as f64));
             (p, f64::from(ct.data[v] - thr) + 1.0)
         })
-        .collect();
+        .collect()
+}
+
+/// Straight pieces of a component that is not one straight piece (a needle touching a
+/// lead or a clip): RANSAC lines through pairs of its points, the one with the most
+/// weight within `band` mm taken and its points removed, up to three times.
+fn straight_pieces(
+    pts: &[(Vector3<f64>, f64)],
+    min_length: f64,
+    band: f64,
+) -> Vec<Vec<(Vector3<f64>, f64)>> {
+    let mut rest: Vec<(Vector3<f64>, f64)> = pts.to_vec();
+    let mut out = Vec::new();
+    let mut rng = kinematics::rng::SplitMix64::new(0x4E45_4544_4C45);
+    for _ in 0..3 {
+        if rest.len() < 4 {
+            break;
+        }
+        let mut best: Option<(f64, Vector3<f64>, Vector3<f64>)> = None;
+        for _ in 0..300 {
+            let a = rest[(rng.next_u64() % rest.len() as u64) as usize].0;
+            let b = rest[(rng.next_u64() % rest.len() as u64) as usize].0;
+            let Some(d) = (b - a).try_normalize(1e-9) else {
+                continue;
+            };
+            if (b - a).norm() < 0.5 * min_length {
+                continue;
+            }
+            let score: f64 = rest
+                .iter()
+                .filter(|(p, _)| {
+                    let v = p - a;
+                    (v - d * v.dot(&d)).norm() <= band
+                })
+                .map(|(_, w)| w)
+                .sum();
+            if best.as_ref().is_none_or(|(s, _, _)| score > *s) {
+                best = Some((score, a, d));
+            }
+        }
+        let Some((_, a, d)) = best else {
+            break;
+        };
+        let (inl, out_pts): (Vec<_>, Vec<_>) = rest.iter().partition(|(p, _)| {
+            let v = p - a;
+            (v - d * v.dot(&d)).norm() <= band
+        });
+        if inl.len() < 4 {
+            break;
+        }
+        out.push(inl);
+        rest = out_pts;
+    }
+    out
+}
+
+/// A piece's centre, axis and extent along the axis.
+type PieceFit = (Vector3<f64>, Vector3<f64>, f64, f64);
+
+/// Joins pieces that continue one another: axes within 8 deg (when both are long enough
+/// for their axes to mean something: 10 mm and 4 voxels), the centre of one within max(2 mm, half a voxel) of the other's line, and at
+/// most 15 mm apart along it (a needle broken where its partial volume dips under the
+/// threshold).
+fn join_collinear(
+    g: &crate::volume::Grid,
+    mut pieces: Vec<Vec<(Vector3<f64>, f64)>>,
+    voxel_mm: f64,
+) -> Vec<Vec<(Vector3<f64>, f64)>> {
+    let tol = (0.5 * voxel_mm).max(2.0);
+    loop {
+        let fits: Vec<Option<PieceFit>> = pieces
+            .iter()
+            .map(|p| {
+                if p.len() < 3 {
+                    return None;
+                }
+                let (l, _) = fit_points(g, p)?;
+                Some((l.c, l.a, l.t_min, l.t_max))
+            })
+            .collect();
+        let mut join = None;
+        'search: for i in 0..pieces.len() {
+            for j in i + 1..pieces.len() {
+                let (Some((ci, ai, lo_i, hi_i)), Some((cj, aj, lo_j0, hi_j0))) = (fits[i], fits[j])
+                else {
+                    continue;
+                };
+                // A short piece's own axis means little (one thick slice): only long
+                // pieces must agree in direction.
+                let reliable = (4.0 * voxel_mm).max(10.0);
+                let long = hi_i - lo_i >= reliable && hi_j0 - lo_j0 >= reliable;
+                if long && ai.dot(&aj).abs() < 8f64.to_radians().cos() {
+                    continue;
+                }
+                let off = |c: Vector3<f64>, p: Vector3<f64>, a: Vector3<f64>| {
+                    let v = p - c;
+                    (v - a * v.dot(&a)).norm()
+                };
+                if off(ci, cj, ai) > tol || (long && off(cj, ci, aj) > tol) {
+                    continue;
+                }
+                // The gap between the extents along i's axis.
+                let (mut lo_j, mut hi_j) = (f64::INFINITY, f64::NEG_INFINITY);
+                for (p, _) in &pieces[j] {
+                    let t = (p - ci).dot(&ai);
+                    lo_j = lo_j.min(t);
+                    hi_j = hi_j.max(t);
+                }
+                let gap = (lo_j - hi_i).max(lo_i - hi_j);
+                if gap <= 15.0 {
+                    join = Some((i, j));
+                    break 'search;
+                }
+            }
+        }
+        match join {
+            Some((i, j)) => {
+                let pj = pieces.swap_remove(j);
+                pieces[i].extend(pj);
+            }
+            None => return pieces,
+        }
+    }
+}
+
+/// Shape of a set of weighted points: its centre line and residual.
+fn fit_points(g: &crate::volume::Grid, pts: &[(Vector3<f64>, f64)]) -> Option<(CentreLine, f64)> {
     let wsum: f64 = pts.iter().map(|p| p.1).sum();
     let c = pts.iter().map(|(p, w)| p * *w).sum::<Vector3<f64>>() / wsum;
     let cov = pts
@@ -348,6 +492,14 @@ fn fit_component(ct: &Volume, comp: &[usize], thr: f32) -> Option<(CentreLine, f
         t_min,
         t_max,
     };
+    // A bend smaller than half the coarsest voxel is not resolved (thick slices put the
+    // voxels on a staircase a quadratic would follow): the straight principal axis then.
+    let mut line = line;
+    let coarse = g.spacing.iter().cloned().fold(0.0, f64::max);
+    if line.bend() < 0.5 * coarse {
+        line.k1 = [0.0; 3];
+        line.k2 = [0.0; 3];
+    }
     let ss: f64 = pts
         .iter()
         .zip(&ts)
@@ -358,7 +510,12 @@ fn fit_component(ct: &Volume, comp: &[usize], thr: f32) -> Option<(CentreLine, f
 
 /// Tip position along the centre line: the half-maximum of the intensity profile, searched
 /// from `t_end - 8 mm` to `t_end + 8 mm` in the direction `sign`.
-fn tip_along(ct: &Volume, line: &CentreLine, t_end: f64, sign: f64) -> f64 {
+///
+/// A voxel averages the needle over its extent `w` along the axis, so the voxels' share
+/// of steel falls linearly from 1 to 0 over `w` centred on the tip; the half-maximum of
+/// the profile sits where that share is `f_h` = (half - background) / (steel -
+/// background), i.e. `(0.5 - f_h) w` past the tip (0 when the scale does not clip).
+fn tip_along(ct: &Volume, line: &CentreLine, t_end: f64, sign: f64, steel_hu: f32) -> f64 {
     let step = 0.1;
     let n = (16.0 / step) as usize;
     let ts: Vec<f64> = (0..=n)
@@ -375,12 +532,17 @@ fn tip_along(ct: &Volume, line: &CentreLine, t_end: f64, sign: f64) -> f64 {
     let plateau = median(&prof[(2.0 / step) as usize..(6.0 / step) as usize]);
     let bg = median(&prof[(12.0 / step) as usize..]);
     let half = 0.5 * (plateau + bg);
+    let f_h = f64::from((half - bg) / (steel_hu.max(plateau) - bg).max(1.0));
+    let sp = ct.grid.spacing;
+    let u = ct.grid.direction.transpose() * tan;
+    let w = u.x.abs() * sp[0] + u.y.abs() * sp[1] + u.z.abs() * sp[2];
+    let bias = (0.5 - f_h).max(0.0) * w;
     // The first crossing below the half-maximum after the plateau.
     let start = (4.0 / step) as usize;
     for i in start..prof.len() - 1 {
         if prof[i] >= half && prof[i + 1] < half {
             let f = f64::from((prof[i] - half) / (prof[i] - prof[i + 1]));
-            return ts[i] + sign * f * step;
+            return ts[i] + sign * (f * step - bias);
         }
     }
     t_end
@@ -405,13 +567,33 @@ pub fn locate_needle(
     let mut rejected = NeedleRejections::default();
     let mut best: Option<(f64, NeedleDetection)> = None;
     let n_comp = comps.len().min(o.max_components);
+    // Thick slices put a needle's voxels on a staircase up to half a slice off its line.
+    let max_residual = o.max_residual_mm.max(0.45 * voxel_mm);
+    let mut pieces: Vec<Vec<(Vector3<f64>, f64)>> = Vec::new();
     for comp in comps.iter().take(o.max_components) {
-        // A component of a few voxels cannot reach the minimum length.
+        let pts = component_points(ct, comp, o.threshold_hu);
+        // A component of a few voxels cannot reach the minimum length alone, but may be a
+        // piece of a needle whose partial volume dipped below the threshold.
         if (comp.len() as f64) < o.min_length_mm / voxel_mm {
-            rejected.too_short += 1;
+            pieces.push(pts);
             continue;
         }
-        let Some((line, residual)) = fit_component(ct, comp, o.threshold_hu) else {
+        match fit_points(&ct.grid, &pts) {
+            Some((_, res)) if res > max_residual => {
+                // The band holds a needle's voxels on a thick slice's staircase.
+                let split = straight_pieces(&pts, o.min_length_mm, (0.6 * voxel_mm).max(1.5));
+                if split.is_empty() {
+                    rejected.not_straight += 1;
+                }
+                pieces.extend(split);
+            }
+            Some(_) => pieces.push(pts),
+            None => {}
+        }
+    }
+    let pieces = join_collinear(&ct.grid, pieces, voxel_mm);
+    for pts in &pieces {
+        let Some((line, residual)) = fit_points(&ct.grid, pts) else {
             continue;
         };
         let length = line.t_max - line.t_min;
@@ -419,7 +601,7 @@ pub fn locate_needle(
             rejected.too_short += 1;
             continue;
         }
-        if residual > o.max_residual_mm {
+        if residual > max_residual {
             rejected.not_straight += 1;
             continue;
         }
@@ -445,7 +627,7 @@ pub fn locate_needle(
             rejected.not_in_body += 1;
             continue;
         }
-        let t_tip = tip_along(ct, &line, t_end, sign);
+        let t_tip = tip_along(ct, &line, t_end, sign, o.steel_hu);
         let tip = if (t_tip - t_end) * sign > 0.0 {
             line.at(t_end) + line.tangent(t_end) * sign * (t_tip - t_end) * sign
         } else {
@@ -469,7 +651,7 @@ pub fn locate_needle(
         let entry = line.at(t_entry);
         let inside_mm = (t_end - t_entry).abs();
         let mut score = (inside_mm / 20.0).min(1.0)
-            * (-(residual / o.max_residual_mm).powi(2)).exp().max(0.2)
+            * (-(residual / max_residual).powi(2)).exp().max(0.2)
             * if entry_seen { 1.0 } else { 0.85 };
         if let Some(pr) = prior {
             let (e, t) = (
@@ -494,6 +676,8 @@ pub fn locate_needle(
             entry_seen,
             confidence: score.clamp(0.0, 1.0),
             length_mm: (t_tip - t_out).abs(),
+            shaft_axis: (line.tangent(t_entry) * sign).into(),
+            curvature_per_mm: line.curvature().into(),
             bend_mm: line.bend(),
             residual_mm: residual,
             candidate_voxels: idx.len(),

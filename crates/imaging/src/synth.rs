@@ -141,9 +141,7 @@ pub fn mird_ct(o: &SynthCt) -> (Volume, Volume) {
                         }
                     }
                 }
-                let u1 = rng.next_f64().max(1e-12);
-                let u2 = rng.next_f64();
-                let g = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                let g = rng.normal();
                 *v = acc / (ss * ss * ss) as f32 + (g * o.noise_hu) as f32;
                 if let Some((nc, r)) = o.nodule
                     && (c - Vector3::from(nc)).norm() <= r

@@ -19,5 +19,8 @@ fn main() -> anyhow::Result<()> {
         Command::Urdf(a) => cli::urdf(&g, a),
         Command::Config(a) => cli::config(&g, a),
         Command::RecordInput(a) => cli::record_input(&g, a),
+        Command::Receive(a) => procedure::cli::receive(a, cli::stop_on_signals()?),
+        Command::LocateNeedle(a) => procedure::cli::locate(a),
+        Command::Procedure(a) => procedure::cli::procedure(a),
     }
 }

@@ -91,6 +91,15 @@ pub enum Command {
     Config(ConfigArgs),
     /// Record live input into a script file (the scripted-input format).
     RecordInput(RecordInputArgs),
+    /// A DICOM storage node (C-ECHO, C-STORE of CT images): writes each series under
+    /// `OUT/<SeriesInstanceUID>/` and prints one line per completed series.
+    Receive(procedure::cli::ReceiveArgs),
+    /// Find an inserted needle in a check scan: tip, axis, skin entry (JSON).
+    LocateNeedle(procedure::cli::LocateArgs),
+    /// A simulated CT-guided biopsy end to end: planning scan, alignment, insertion in
+    /// steps, check scans over DICOM, needle localisation, correction, confirmation
+    /// (docs/PROCEDURE.md).
+    Procedure(procedure::cli::ProcedureArgs),
 }
 
 /// SIGINT and SIGTERM as a flag the session polls (it stops at its next cycle, flushing

@@ -1,0 +1,418 @@
+//! `ctbot receive`, `ctbot locate-needle` and `ctbot procedure`: their flags and runs.
+
+use crate::host::Policy;
+use crate::run::{Options, Patient, ProcedureRecord, Rig, median_p90, prepare, run_one};
+use anyhow::{Context, Result, bail};
+use dicom_node::{NodeConfig, NodeEvent, StorageNode};
+use imaging::needle::{NeedleOptions, NeedlePrior, locate_needle};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Flags of `ctbot receive`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReceiveArgs {
+    /// TCP port to listen on (0: any free port, printed).
+    #[arg(long, default_value_t = 11112)]
+    pub port: u16,
+    /// Address to bind.
+    #[arg(long, default_value = "0.0.0.0")]
+    pub bind: String,
+    /// The node's AE title.
+    #[arg(long, default_value = "CTBOT")]
+    pub ae_title: String,
+    /// Calling AE titles allowed (repeatable; none: any).
+    #[arg(long = "allow", value_name = "AE")]
+    pub allow: Vec<String>,
+    /// Folder the series are written under (`DIR/<SeriesInstanceUID>/`).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Exit 0 after the first completed series.
+    #[arg(long)]
+    pub once: bool,
+}
+
+/// Runs `ctbot receive` until `stop` is set (or after one series with `--once`).
+pub fn receive(a: &ReceiveArgs, stop: Arc<AtomicBool>) -> Result<()> {
+    let mut cfg = NodeConfig::new(&a.ae_title, &a.out);
+    cfg.allowed_calling = a.allow.clone();
+    let node =
+        StorageNode::bind((a.bind.as_str(), a.port), cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let addr = node.local_addr();
+    let h = node.spawn();
+    eprintln!(
+        "DICOM storage node {} listening on {addr}, writing under {}",
+        a.ae_title,
+        a.out.display()
+    );
+    while !stop.load(Ordering::SeqCst) {
+        match h.events.recv_timeout(Duration::from_millis(200)) {
+            Ok(NodeEvent::Series(s)) => {
+                println!(
+                    "series {} from {}: {} instance(s) in {}",
+                    s.series_uid,
+                    s.calling_ae,
+                    s.instances,
+                    s.dir.display()
+                );
+                if a.once {
+                    break;
+                }
+            }
+            Ok(e) => eprintln!("{}", describe(&e)),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                bail!("the DICOM node stopped")
+            }
+        }
+    }
+    h.stop();
+    Ok(())
+}
+
+fn describe(e: &NodeEvent) -> String {
+    match e {
+        NodeEvent::Series(s) => format!("series {}", s.series_uid),
+        NodeEvent::Rejected { peer, reason } => format!("refused {peer}: {reason}"),
+        NodeEvent::InstanceFailed {
+            peer,
+            sop_instance,
+            status,
+            reason,
+        } => format!("{peer}: instance {sop_instance} refused (status {status:#06x}): {reason}"),
+        NodeEvent::Aborted {
+            peer,
+            stored,
+            reason,
+        } => format!(
+            "{peer}: association ended without release after {stored} instance(s): {reason}"
+        ),
+    }
+}
+
+/// Flags of `ctbot locate-needle`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct LocateArgs {
+    /// The check scan (DICOM folder, NRRD or NIfTI).
+    #[arg(long)]
+    pub ct: PathBuf,
+    /// The series to read from a DICOM folder with several (SeriesInstanceUID).
+    #[arg(long)]
+    pub series: Option<String>,
+    /// A plan (`ctbot plan --json` output, or one plan object) used as a prior.
+    #[arg(long)]
+    pub plan: Option<PathBuf>,
+    /// Write the result as JSON here ("-": standard output).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// HU at or above which a voxel is metal.
+    #[arg(long, default_value_t = 2000.0)]
+    pub threshold_hu: f32,
+}
+
+/// Reads a plan prior: a `ctbot plan --json` result (its first plan) or one plan.
+fn read_prior(p: &Path) -> Result<NeedlePrior> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?;
+    let plan = v.get("plans").and_then(|ps| ps.get(0)).unwrap_or(&v);
+    let point = |k: &str| -> Result<[f64; 3]> {
+        let a = plan
+            .get(k)
+            .and_then(|x| x.as_array())
+            .with_context(|| format!("{}: no {k}", p.display()))?;
+        if a.len() != 3 {
+            bail!("{}: {k} is not three numbers", p.display());
+        }
+        let mut out = [0.0; 3];
+        for (o, x) in out.iter_mut().zip(a) {
+            *o = x
+                .as_f64()
+                .with_context(|| format!("{}: {k} is not three numbers", p.display()))?;
+        }
+        Ok(out)
+    };
+    Ok(NeedlePrior {
+        entry_lps_mm: point("entry_lps_mm")?,
+        target_lps_mm: point("target_lps_mm")?,
+    })
+}
+
+/// Runs `ctbot locate-needle`.
+pub fn locate(a: &LocateArgs) -> Result<()> {
+    if let Some(d) = a
+        .json
+        .as_deref()
+        .and_then(Path::parent)
+        .filter(|d| !d.as_os_str().is_empty())
+    {
+        std::fs::create_dir_all(d)
+            .with_context(|| format!("--json: cannot create {}", d.display()))?;
+    }
+    let prior = a.plan.as_deref().map(read_prior).transpose()?;
+    let vol = imaging::load_ct(&a.ct, a.series.as_deref(), &ProgressBar::hidden())?;
+    let o = NeedleOptions {
+        threshold_hu: a.threshold_hu,
+        ..NeedleOptions::default()
+    };
+    let d = locate_needle(&vol, prior.as_ref(), &o);
+    let r = |v: [f64; 3]| v.map(|x| (x * 100.0).round() / 100.0);
+    if d.found {
+        eprintln!(
+            "needle: tip {:?} mm, axis {:?}, entry {:?} mm{}, {:.0} mm seen, bend {:.1} mm, confidence {:.2} ({:.3} s)",
+            r(d.tip_lps_mm),
+            d.axis.map(|x| (x * 1000.0).round() / 1000.0),
+            r(d.entry_lps_mm),
+            if d.entry_seen {
+                ""
+            } else {
+                " (skin not in the scan)"
+            },
+            d.length_mm,
+            d.bend_mm,
+            d.confidence,
+            d.elapsed_s
+        );
+    } else {
+        eprintln!(
+            "no needle: {} metal voxel(s) in {} component(s); rejected: {} too short, {} not straight, {} not in the body",
+            d.candidate_voxels,
+            d.components,
+            d.rejected.too_short,
+            d.rejected.not_straight,
+            d.rejected.not_in_body
+        );
+    }
+    let text = serde_json::to_string_pretty(&d)? + "\n";
+    match a.json.as_deref() {
+        Some(p) if p.as_os_str() != "-" => {
+            std::fs::write(p, text).with_context(|| format!("writing {}", p.display()))?
+        }
+        _ => print!("{text}"),
+    }
+    Ok(())
+}
+
+/// Flags of `ctbot procedure`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ProcedureArgs {
+    /// A planning CT instead of the MIRD phantom (DICOM folder, NRRD or NIfTI).
+    #[arg(long, requires = "target_label")]
+    pub ct: Option<PathBuf>,
+    /// Label map marking the target in `--ct`.
+    #[arg(long)]
+    pub target_label: Option<PathBuf>,
+    /// The target's label in `--target-label`.
+    #[arg(long, default_value_t = 1)]
+    pub label: u32,
+    /// Procedures to run (seeds seed, seed+1, ...).
+    #[arg(long, default_value_t = 1)]
+    pub runs: usize,
+    /// Seed of the first run.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Observe the check scans only: no re-aim, no re-insertion.
+    #[arg(long)]
+    pub no_correction: bool,
+    /// Also run every seed without correction and report both side by side.
+    #[arg(long)]
+    pub compare: bool,
+    /// Output folder: procedure.json (one run) or runs.json.
+    #[arg(long, default_value = "procedure-report")]
+    pub report: PathBuf,
+    /// Keep the check scans (under the report folder's `scans/`).
+    #[arg(long)]
+    pub keep_scans: bool,
+    /// Slice thickness of the check scans (mm).
+    #[arg(long, default_value_t = 1.25)]
+    pub slice_mm: f64,
+    /// Less output.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The summary of a batch.
+#[derive(Serialize)]
+struct Summary {
+    tip_to_target_mm: Stat,
+    check_scans: Count,
+    effective_dose_msv: Stat,
+    duration_s: Stat,
+    within_2_7_mm: f64,
+}
+
+#[derive(Serialize)]
+struct Stat {
+    median: f64,
+    p90: f64,
+}
+
+#[derive(Serialize)]
+struct Count {
+    median: f64,
+    mean: f64,
+}
+
+fn summary(runs: &[ProcedureRecord]) -> Summary {
+    let stat = |f: &dyn Fn(&ProcedureRecord) -> f64| {
+        let v: Vec<f64> = runs.iter().map(f).collect();
+        let (median, p90) = median_p90(&v);
+        Stat { median, p90 }
+    };
+    let scans: Vec<f64> = runs.iter().map(|r| r.check_scans as f64).collect();
+    Summary {
+        tip_to_target_mm: stat(&|r| r.tip_to_target_mm),
+        check_scans: Count {
+            median: median_p90(&scans).0,
+            mean: scans.iter().sum::<f64>() / scans.len().max(1) as f64,
+        },
+        effective_dose_msv: stat(&|r| r.effective_dose_msv),
+        duration_s: stat(&|r| r.duration_s),
+        within_2_7_mm: runs.iter().filter(|r| r.tip_to_target_mm <= 2.7).count() as f64
+            / runs.len().max(1) as f64,
+    }
+}
+
+/// Runs `ctbot procedure`.
+pub fn procedure(a: &ProcedureArgs) -> Result<()> {
+    if a.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    if !(0.5..=10.0).contains(&a.slice_mm) {
+        bail!("--slice-mm {} outside 0.5..=10", a.slice_mm);
+    }
+    std::fs::create_dir_all(&a.report)
+        .with_context(|| format!("--report: cannot create {}", a.report.display()))?;
+    let patient = match (&a.ct, &a.target_label) {
+        (Some(ct), Some(l)) => Patient::Ct {
+            ct: ct.clone(),
+            labels: l.clone(),
+            label: a.label,
+        },
+        (None, None) => Patient::Phantom,
+        _ => bail!("--ct and --target-label go together"),
+    };
+    let mut o = Options {
+        keep_scans: a.keep_scans,
+        ..Options::default()
+    };
+    o.scanner.slice_mm = a.slice_mm;
+    let work = if a.keep_scans {
+        a.report.join("scans")
+    } else {
+        std::env::temp_dir().join(format!("ctbot-procedure-{}", std::process::id()))
+    };
+    let rig = Rig::start(&work, a.keep_scans)?;
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new_spinner()
+    };
+    bar.enable_steady_tick(Duration::from_millis(120));
+    let setup = prepare(&patient, &o, &rig, &bar)?;
+    bar.finish_and_clear();
+    eprintln!(
+        "plan: entry {:?} mm, target {:?} mm, depth {:.1} mm; planning scan {} slices, DLP {:.0} mGy cm",
+        setup.plan.entry.map(|v| (v * 10.0).round() / 10.0),
+        <[f64; 3]>::from(setup.target).map(|v| (v * 10.0).round() / 10.0),
+        (setup.target - setup.plan.e()).dot(&setup.plan.d()),
+        setup.planning.slices,
+        setup.planning.dlp_mgy_cm
+    );
+    let modes: Vec<bool> = if a.compare {
+        vec![true, false]
+    } else {
+        vec![!a.no_correction]
+    };
+    let total = (a.runs * modes.len()) as u64;
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total).with_style(
+            ProgressStyle::with_template("procedures [{bar:40}] {pos}/{len} {msg} (eta {eta})")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        )
+    };
+    let verbose = a.runs == 1 && !a.quiet;
+    let log = |s: String| {
+        if verbose {
+            bar.suspend(|| eprintln!("{s}"));
+        }
+    };
+    let mut results: Vec<(bool, Vec<ProcedureRecord>)> = Vec::new();
+    for &correct in &modes {
+        let mut oo = o.clone();
+        oo.policy = Policy {
+            correct,
+            ..Policy::default()
+        };
+        let mut runs = Vec::with_capacity(a.runs);
+        for i in 0..a.runs {
+            let seed = a.seed + i as u64;
+            let r = run_one(&setup, &oo, &rig, seed, &log)?;
+            bar.set_message(format!("seed {seed}: {:.2} mm", r.tip_to_target_mm));
+            bar.inc(1);
+            runs.push(r);
+        }
+        results.push((correct, runs));
+    }
+    bar.finish_and_clear();
+    if !a.keep_scans {
+        let _ = std::fs::remove_dir_all(&work);
+    }
+    for (correct, runs) in &results {
+        let s = summary(runs);
+        println!(
+            "{} ({} run(s)): tip-to-target median {:.2} mm, p90 {:.2} mm, {:.0}% within 2.7 mm; check scans median {:.0} (mean {:.2}); effective dose median {:.2} mSv; time median {:.0} s",
+            if *correct {
+                "with correction"
+            } else {
+                "without correction"
+            },
+            runs.len(),
+            s.tip_to_target_mm.median,
+            s.tip_to_target_mm.p90,
+            100.0 * s.within_2_7_mm,
+            s.check_scans.median,
+            s.check_scans.mean,
+            s.effective_dose_msv.median,
+            s.duration_s.median,
+        );
+    }
+    if a.runs == 1 && results.len() == 1 {
+        let r = &results[0].1[0];
+        let p = a.report.join("procedure.json");
+        std::fs::write(&p, serde_json::to_string_pretty(r)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
+        println!(
+            "tip-to-target {:.2} mm after {} check scan(s), DLP {:.1} mGy cm ({:.2} mSv), {:.0} s; wrote {}",
+            r.tip_to_target_mm,
+            r.check_scans,
+            r.dlp_mgy_cm,
+            r.effective_dose_msv,
+            r.duration_s,
+            p.display()
+        );
+    } else {
+        let mut v = serde_json::Map::new();
+        for (correct, runs) in &results {
+            let key = |k: &str| {
+                if results.len() == 1 || *correct {
+                    k.to_string()
+                } else {
+                    format!("{k}_without_correction")
+                }
+            };
+            v.insert(key("runs"), serde_json::to_value(runs)?);
+            v.insert(key("summary"), serde_json::to_value(summary(runs))?);
+        }
+        let p = a.report.join("runs.json");
+        std::fs::write(&p, serde_json::to_string_pretty(&v)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}

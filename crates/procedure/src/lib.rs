@@ -1,0 +1,17 @@
+//! The CT-guided needle procedure: check scans, needle deviation, correction, and the
+//! simulator that stands in for the scanner and the patient (docs/PROCEDURE.md).
+//!
+//! - [`scanner`]: the simulated CT scanner (anatomy, metal with partial volume, beam
+//!   hardening streaks, noise, the 12-bit scale).
+//! - [`sim`]: the simulated patient and robot, with seeded error sources.
+//! - [`host`]: the host's side: deviation, registration update, decisions.
+//! - [`run`]: one procedure end to end, the two sides meeting over DICOM.
+//! - [`eval`]: localisation against known truth (tests, benchmarks).
+//! - [`cli`]: `ctbot receive`, `ctbot locate-needle` and `ctbot procedure`.
+
+pub mod cli;
+pub mod eval;
+pub mod host;
+pub mod run;
+pub mod scanner;
+pub mod sim;

@@ -1,0 +1,627 @@
+//! One simulated CT-guided biopsy, end to end: planning scan, registration, alignment,
+//! insertion in steps, check scans over DICOM, localisation, correction, confirmation.
+//!
+//! Two parties meet only through the DICOM storage node and the robot commands: the
+//! [`Simulator`] (scanner, patient, robot errors; it holds the truth) and the [`Host`]
+//! (it reads what the node stored, finds the needle, decides). The truth is read back only
+//! to score the run (tip-to-target).
+
+use crate::host::{Decision, Deviation, Host, Line, Policy};
+use crate::scanner::{Anatomy, ScanContents, ScannerSettings, check_scan};
+use crate::sim::{Draw, ErrorModel, NeedleTruth, pushed_target};
+use anyhow::{Context, Result, bail};
+use dicom_node::{NodeConfig, NodeHandle, StorageNode, store_files};
+use imaging::io::dicom::{WriteOptions, write_series};
+use imaging::needle::{NeedleDetection, NeedleOptions, NeedlePrior, locate_needle};
+use imaging::plan::PlanOptions;
+use imaging::synth::{SynthCt, mird_ct};
+use imaging::volume::Volume;
+use imaging::{CtPatientConfig, load_ct};
+use indicatif::ProgressBar;
+use nalgebra::{Point3, Rotation3, Vector3};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Effective dose per DLP for the chest (mSv per mGy cm).
+pub const CHEST_MSV_PER_MGY_CM: f64 = 0.014;
+/// AE title of the simulated scanner.
+pub const SCANNER_AE: &str = "SIMCT";
+
+/// Durations of the procedure's steps (s), for its modelled time.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Timing {
+    /// Aligning the guide to the planned line.
+    pub align_s: f64,
+    /// Insertion speed (mm/s).
+    pub insert_mm_per_s: f64,
+    /// Retraction speed (mm/s).
+    pub retract_mm_per_s: f64,
+    /// A check scan: table move, breath hold, scan, reconstruction, transfer.
+    pub scan_s: f64,
+    /// The operator's review of each decision.
+    pub review_s: f64,
+    /// A re-aim of the guide.
+    pub reaim_s: f64,
+}
+
+impl Default for Timing {
+    fn default() -> Self {
+        Self {
+            align_s: 30.0,
+            insert_mm_per_s: 2.0,
+            retract_mm_per_s: 5.0,
+            scan_s: 25.0,
+            review_s: 10.0,
+            reaim_s: 5.0,
+        }
+    }
+}
+
+/// Everything a procedure run is set up with.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Options {
+    /// The scanner.
+    pub scanner: ScannerSettings,
+    /// The error sources.
+    pub errors: ErrorModel,
+    /// The host's rules.
+    pub policy: Policy,
+    /// Step durations.
+    pub timing: Timing,
+    /// Margin of a check scan beyond the needle's expected extent in z (mm).
+    pub scan_margin_mm: f64,
+    /// Keep the check scans on disk (they are removed once read otherwise).
+    pub keep_scans: bool,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            scanner: ScannerSettings::default(),
+            errors: ErrorModel::default(),
+            policy: Policy::default(),
+            timing: Timing::default(),
+            scan_margin_mm: 8.0,
+            keep_scans: false,
+        }
+    }
+}
+
+/// A scan's geometry and dose.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ScanRecord {
+    /// SeriesInstanceUID.
+    pub series_uid: String,
+    /// Slices.
+    pub slices: usize,
+    /// z of the first and last slice centre (mm).
+    pub z_range_mm: [f64; 2],
+    /// Slice thickness (mm).
+    pub slice_mm: f64,
+    /// Scan length (cm): slices x thickness.
+    pub length_cm: f64,
+    /// CTDIvol (mGy).
+    pub ctdi_mgy: f64,
+    /// DLP (mGy cm).
+    pub dlp_mgy_cm: f64,
+    /// Seconds from the first C-STORE to the series handed on by the node.
+    pub transfer_s: f64,
+}
+
+/// One check scan and what followed it.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// Depth commanded when the scan was taken (mm).
+    pub commanded_depth_mm: f64,
+    /// Whether this was the confirmation at the final depth.
+    pub confirmation: bool,
+    /// The scan.
+    pub scan: ScanRecord,
+    /// The needle found.
+    pub detection: NeedleDetection,
+    /// The target as found in this scan (LPS mm).
+    pub target_lps_mm: [f64; 3],
+    /// The deviation.
+    pub deviation: Deviation,
+    /// What the host did.
+    pub decision: Decision,
+    /// Truth (simulator): the tip's distance from the target when scanned (mm).
+    pub true_tip_to_target_mm: f64,
+    /// Truth (simulator): the found tip's distance from the real tip (mm).
+    pub true_localisation_error_mm: f64,
+}
+
+/// The result of one procedure (`procedure.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ProcedureRecord {
+    /// The run's seed.
+    pub seed: u64,
+    /// Whether corrections were made.
+    pub correction: bool,
+    /// Truth: the final tip's distance from the (displaced) target centre (mm).
+    pub tip_to_target_mm: f64,
+    /// Check scans taken (intermediate and confirmation; the planning scan not counted).
+    pub check_scans: usize,
+    /// Dose-length product of the planning and the check scans (mGy cm).
+    pub dlp_mgy_cm: f64,
+    /// Effective dose (mSv): DLP x 0.014 (chest).
+    pub effective_dose_msv: f64,
+    /// Modelled procedure time from alignment to the accepted confirmation (s).
+    pub duration_s: f64,
+    /// Computer time of the run (s): rendering, transfer, localisation, decisions.
+    pub compute_s: f64,
+    /// Re-insertions made.
+    pub reinsertions: usize,
+    /// Re-aims made.
+    pub adjustments: usize,
+    /// The planned line.
+    pub plan: Line,
+    /// Planned target (LPS mm).
+    pub planned_target_lps_mm: [f64; 3],
+    /// Planned depth (mm).
+    pub planned_depth_mm: f64,
+    /// Every checkpoint.
+    pub checkpoints: Vec<Checkpoint>,
+}
+
+/// The planning scan, its plan, and the anatomy check scans are rendered from: shared by
+/// the runs of a batch.
+pub struct Setup {
+    /// The anatomy on the check-scan grid.
+    pub anatomy: Anatomy,
+    /// The planned line.
+    pub plan: Line,
+    /// Planned target (LPS mm).
+    pub target: Vector3<f64>,
+    /// Nodule radius (mm, equivalent sphere of the target label).
+    pub target_radius_mm: f64,
+    /// Whether the nodule is rendered by the simulator (the phantom) or part of the CT.
+    pub rendered_nodule: bool,
+    /// The planning scan.
+    pub planning: ScanRecord,
+}
+
+/// Where the planning CT comes from.
+#[derive(Clone, Debug)]
+pub enum Patient {
+    /// The MIRD phantom with its nodule (right upper lobe).
+    Phantom,
+    /// A CT and a label map marking the target.
+    Ct {
+        /// The CT (DICOM folder, NRRD or NIfTI).
+        ct: PathBuf,
+        /// The label map.
+        labels: PathBuf,
+        /// The target's label.
+        label: u32,
+    },
+}
+
+/// The host's DICOM node and the folders of a batch.
+pub struct Rig {
+    node: NodeHandle,
+    addr: String,
+    sim_dir: PathBuf,
+    keep: bool,
+}
+
+impl Rig {
+    /// Starts the host's node on a free loopback port, storing under `work/received`;
+    /// the simulated scanner writes under `work/scanner`.
+    pub fn start(work: &Path, keep: bool) -> Result<Self> {
+        let recv = work.join("received");
+        let mut cfg = NodeConfig::new("CTBOT", &recv);
+        cfg.allowed_calling = vec![SCANNER_AE.into()];
+        let node = StorageNode::bind("127.0.0.1:0", cfg)
+            .map_err(|e| anyhow::anyhow!("the host's DICOM node: {e}"))?
+            .spawn();
+        let addr = node.addr().to_string();
+        let sim_dir = work.join("scanner");
+        std::fs::create_dir_all(&sim_dir)
+            .with_context(|| format!("creating {}", sim_dir.display()))?;
+        Ok(Self {
+            node,
+            addr,
+            sim_dir,
+            keep,
+        })
+    }
+
+    /// The scanner sends `vol` as series `uid`; returns the folder the host's node stored
+    /// it in and the seconds from the first C-STORE to the hand-on.
+    fn send(&self, vol: &Volume, uid: &str) -> Result<(PathBuf, f64)> {
+        let dir = self.sim_dir.join(uid);
+        let o = WriteOptions {
+            series_uid: uid.into(),
+            ..WriteOptions::default()
+        };
+        let files = write_series(vol, &dir, &o)?;
+        let t = Instant::now();
+        store_files(&self.addr, SCANNER_AE, "CTBOT", &files)
+            .map_err(|e| anyhow::anyhow!("sending series {uid}: {e}"))?;
+        let (s, other) = self.node.next_series(Duration::from_secs(60));
+        let s = s.with_context(|| format!("series {uid} was not handed on: {other:?}"))?;
+        if s.series_uid != uid {
+            bail!("the node handed on {} instead of {uid}", s.series_uid);
+        }
+        let secs = t.elapsed().as_secs_f64();
+        if !self.keep {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        Ok((s.dir, secs))
+    }
+
+    fn done_with(&self, dir: &Path) {
+        if !self.keep {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
+}
+
+fn dose(uid: &str, vol: &Volume, ctdi: f64, transfer_s: f64) -> ScanRecord {
+    let g = &vol.grid;
+    let length_cm = g.dims[2] as f64 * g.spacing[2] / 10.0;
+    ScanRecord {
+        series_uid: uid.into(),
+        slices: g.dims[2],
+        z_range_mm: [
+            g.origin.z,
+            g.origin.z + g.spacing[2] * (g.dims[2] - 1) as f64,
+        ],
+        slice_mm: g.spacing[2],
+        length_cm,
+        ctdi_mgy: ctdi,
+        dlp_mgy_cm: ctdi * length_cm,
+        transfer_s,
+    }
+}
+
+/// Takes the planning scan (sent to the host over DICOM), plans on what the host
+/// received, and samples the anatomy around the planned path.
+pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar) -> Result<Setup> {
+    progress.set_message("planning scan");
+    let (planning_ct, target, radius, rendered) = match patient {
+        Patient::Phantom => {
+            let synth = SynthCt::default();
+            let (ct, _) = mird_ct(&synth);
+            let (c, r) = synth.nodule.context("the phantom has a nodule")?;
+            (ct, Vector3::from(c), r, true)
+        }
+        Patient::Ct { ct, labels, label } => {
+            let v = load_ct(ct, None, &ProgressBar::hidden())?;
+            let l = imaging::load_labels(labels)?;
+            let m = imaging::segment::label_mask(&l, *label, &v.grid);
+            let c = m
+                .centroid()
+                .with_context(|| format!("{}: no voxel with label {label}", labels.display()))?;
+            let r = (m.volume_mm3() * 3.0 / (4.0 * std::f64::consts::PI)).cbrt();
+            (v, c, r, false)
+        }
+    };
+    let uid = "1.2.826.0.1.3680043.10.1291.3.1".to_string();
+    let (dir, transfer_s) = rig.send(&planning_ct, &uid)?;
+    let ctdi = o.scanner.planning_ctdi_mgy;
+    let planning = dose(&uid, &planning_ct, ctdi, transfer_s);
+    drop(planning_ct);
+    // The host plans on what it received.
+    let received = load_ct(&dir, None, &ProgressBar::hidden())?;
+    rig.done_with(&dir);
+    progress.set_message("planning the needle path");
+    let scene_cfg = collision::scene::SceneConfig {
+        patient: collision::scene::PatientConfig::None,
+        ..Default::default()
+    };
+    let cfg = CtPatientConfig {
+        target_lps_mm: Some(target.into()),
+        ..CtPatientConfig::default()
+    };
+    let (_, _, result) = imaging::cli::plan_volume(
+        received.clone(),
+        &cfg,
+        &scene_cfg,
+        &PlanOptions::default(),
+        &target,
+    )?;
+    let best = result
+        .plans
+        .first()
+        .context("no feasible needle path to the target")?;
+    let plan = Line::new(
+        Vector3::from(best.entry_lps_mm),
+        Vector3::from(best.direction),
+    );
+    progress.set_message("sampling the anatomy for the check scans");
+    let e = plan.e();
+    let z = [e.z.min(target.z) - 35.0, e.z.max(target.z) + 35.0];
+    let anatomy = if rendered {
+        Anatomy::new(&o.scanner, z)
+    } else {
+        Anatomy::from_volume(&received, &o.scanner, z)
+    };
+    Ok(Setup {
+        anatomy,
+        plan,
+        target,
+        target_radius_mm: radius,
+        rendered_nodule: rendered,
+        planning,
+    })
+}
+
+/// The simulator: scanner, patient and robot truth.
+pub struct Simulator<'a> {
+    setup: &'a Setup,
+    o: &'a Options,
+    draw: Draw,
+    needle: Option<NeedleTruth>,
+    target: Vector3<f64>,
+    scans: usize,
+    seed: u64,
+}
+
+impl<'a> Simulator<'a> {
+    /// A patient and robot with the errors of `seed`.
+    pub fn new(setup: &'a Setup, o: &'a Options, seed: u64) -> Self {
+        Self {
+            setup,
+            o,
+            draw: Draw::new(&o.errors, seed, &setup.plan.e(), &setup.plan.d()),
+            needle: None,
+            target: setup.target,
+            scans: 0,
+            seed,
+        }
+    }
+
+    /// The guide's real line for a commanded one.
+    fn real(&mut self, cmd: &Line) -> (Vector3<f64>, Vector3<f64>) {
+        let iso = self.draw.registration;
+        let e = (iso * Point3::from(cmd.e())).coords + self.draw.compliance_offset;
+        let d = (iso.rotation * (self.draw.compliance_tilt * cmd.d())).normalize();
+        (e, d)
+    }
+
+    /// Aligns the guide to `cmd` with the needle tip at the skin.
+    pub fn align(&mut self, cmd: &Line) {
+        let (e, d) = self.real(cmd);
+        // The needle meets the skin where the real line crosses the commanded entry's
+        // depth (the entries differ by the registration error only).
+        self.needle = Some(NeedleTruth::at_skin(e, d, self.draw.bevel_angle));
+    }
+
+    /// Inserts to the commanded depth.
+    pub fn insert_to(&mut self, depth_mm: f64) {
+        let real = (depth_mm - self.o.errors.depth_shortfall_mm).max(0.0);
+        let k = self.draw.curvature;
+        if let Some(n) = &mut self.needle {
+            let now = n.depth();
+            if real > now {
+                n.insert(real - now, k);
+            }
+            let (tip, dir) = (n.tip(), n.tip_dir);
+            if self.setup.rendered_nodule {
+                self.target = pushed_target(
+                    &self.setup.target,
+                    self.setup.target_radius_mm,
+                    self.draw.push_mm,
+                    &tip,
+                    &dir,
+                );
+            }
+        }
+    }
+
+    /// Re-aims the guide by `r` with the needle in tissue.
+    pub fn steer(&mut self, r: &Rotation3<f64>) {
+        let eff = self.draw.steering;
+        let part = Rotation3::from_scaled_axis(r.scaled_axis() * eff);
+        let dir = self
+            .needle
+            .as_ref()
+            .map(|n| n.tip_dir)
+            .unwrap_or(Vector3::z());
+        let bl = self.draw.backlash(&self.o.errors, &dir);
+        if let Some(n) = &mut self.needle {
+            // Backlash: a lateral slip of the guide, felt at the tip as a tilt over the depth.
+            let tilt = Rotation3::from_scaled_axis(dir.cross(&bl) / n.depth().max(10.0));
+            n.steer(&(tilt * part), r);
+        }
+    }
+
+    /// Pulls back to the commanded depth and re-aims the guide to `cmd` through the hole.
+    pub fn retract_and_realign(&mut self, depth_mm: f64, cmd: &Line) {
+        let real = (depth_mm - self.o.errors.depth_shortfall_mm).max(0.0);
+        let (_, d) = self.real(cmd);
+        let bl = self.draw.backlash(&self.o.errors, &d);
+        let d = (d + bl / 100.0).normalize();
+        if let Some(n) = &mut self.needle {
+            n.retract_to(real);
+            n.realign(d);
+        }
+    }
+
+    /// A check scan of z range `z` (mm), rendered and written as a series.
+    pub fn scan(&mut self, z: [f64; 2]) -> (Volume, String) {
+        self.scans += 1;
+        let g = &self.setup.anatomy.volume.grid;
+        let k = |z: f64| {
+            ((z - g.origin.z) / g.spacing[2])
+                .round()
+                .clamp(0.0, (g.dims[2] - 1) as f64) as usize
+        };
+        let (k0, k1) = (k(z[0].min(z[1])), k(z[0].max(z[1])) + 1);
+        let contents = ScanContents {
+            nodule: self
+                .setup
+                .rendered_nodule
+                .then(|| (self.target.into(), self.setup.target_radius_mm)),
+            metal: self.needle.as_ref().map(|n| n.metal()).unwrap_or_default(),
+        };
+        let vol = check_scan(
+            &self.setup.anatomy,
+            &self.o.scanner,
+            &contents,
+            k0..k1,
+            self.seed.wrapping_mul(1000).wrapping_add(self.scans as u64),
+        );
+        let uid = format!("1.2.826.0.1.3680043.10.1291.4.{}.{}", self.seed, self.scans);
+        (vol, uid)
+    }
+
+    /// Truth: the tip's distance from the target centre (mm).
+    pub fn tip_to_target(&self) -> f64 {
+        self.needle
+            .as_ref()
+            .map(|n| (n.tip() - self.target).norm())
+            .unwrap_or(f64::INFINITY)
+    }
+
+    /// Truth: the tip.
+    pub fn tip(&self) -> Vector3<f64> {
+        self.needle.as_ref().map(|n| n.tip()).unwrap_or_default()
+    }
+}
+
+/// Runs one procedure with the errors of `seed`.
+pub fn run_one(
+    setup: &Setup,
+    o: &Options,
+    rig: &Rig,
+    seed: u64,
+    log: &dyn Fn(String),
+) -> Result<ProcedureRecord> {
+    let t0 = Instant::now();
+    let mut sim = Simulator::new(setup, o, seed);
+    let mut host = Host::new(
+        setup.plan,
+        setup.target,
+        setup.target_radius_mm,
+        o.policy.clone(),
+    );
+    let tm = &o.timing;
+    let mut time = tm.align_s;
+    sim.align(&host.command);
+    let mut checkpoints = Vec::new();
+    let mut adjustments = 0;
+    let mut scans_taken = 0usize;
+    let mut check_dlp = 0.0;
+    let planned_depth = host.final_depth_mm;
+    let prior = NeedlePrior {
+        entry_lps_mm: setup.plan.entry,
+        target_lps_mm: setup.target.into(),
+    };
+    loop {
+        if scans_taken >= 12 {
+            bail!("seed {seed}: the loop did not converge in 12 check scans");
+        }
+        let depth = host.next_depths()[0];
+        {
+            time += (depth - host.depth_mm).max(0.0) / tm.insert_mm_per_s;
+            sim.insert_to(depth);
+            host.depth_mm = depth;
+            let confirmation = depth >= host.final_depth_mm - 0.5;
+            // The operator's prescription: the needle's expected extent in z, with margin;
+            // when the needle is not in it, once more with a wider one.
+            let mut found = None;
+            for widen in [0.0, 30.0] {
+                let (tip_b, entry_b) = (host.believed_tip(), host.anchor_entry());
+                let m = o.scan_margin_mm + widen;
+                let z = [tip_b.z.min(entry_b.z) - m, tip_b.z.max(entry_b.z) + m];
+                let (vol, uid) = sim.scan(z);
+                let (dir, transfer_s) = rig.send(&vol, &uid)?;
+                let scan = dose(&uid, &vol, o.scanner.check_ctdi_mgy, transfer_s);
+                check_dlp += scan.dlp_mgy_cm;
+                drop(vol);
+                time += tm.scan_s + tm.review_s;
+                // The host reads what its node stored.
+                let received = load_ct(&dir, None, &ProgressBar::hidden())?;
+                rig.done_with(&dir);
+                let det = locate_needle(&received, Some(&prior), &NeedleOptions::default());
+                scans_taken += 1;
+                if det.found {
+                    found = Some((scan, received, det));
+                    break;
+                }
+                log(format!(
+                    "seed {seed}: no needle in check scan {uid}; scanning a wider range"
+                ));
+            }
+            let Some((scan, received, det)) = found else {
+                bail!("seed {seed}: no needle found in two check scans at depth {depth:.0} mm");
+            };
+            let true_tip = sim.tip();
+            let true_ttt = sim.tip_to_target();
+            host.relocate_target(&received);
+            let dev = host.deviation(&det);
+            let (decision, guide) = host.decide(&det, &dev);
+            log(format!(
+                "seed {seed} {} at {:.0} mm: tip {:.2} mm off the line, {:.1} deg, predicted miss {:.2} mm, remaining {:.1} mm -> {decision}",
+                if confirmation {
+                    "confirmation"
+                } else {
+                    "check scan"
+                },
+                depth,
+                dev.lateral_offset_mm,
+                dev.angle_deg,
+                dev.predicted_miss_mm,
+                dev.remaining_mm,
+            ));
+            checkpoints.push(Checkpoint {
+                commanded_depth_mm: depth,
+                confirmation,
+                scan,
+                target_lps_mm: host.target.into(),
+                true_localisation_error_mm: (Vector3::from(det.tip_lps_mm) - true_tip).norm(),
+                detection: det,
+                deviation: dev,
+                decision: decision.clone(),
+                true_tip_to_target_mm: true_ttt,
+            });
+            match decision {
+                Decision::Continue | Decision::Observe => {}
+                Decision::Adjust { .. } => {
+                    adjustments += 1;
+                    time += tm.reaim_s;
+                    if let Some(r) = guide {
+                        sim.steer(&r);
+                    }
+                }
+                Decision::RetractReinsert { to_depth_mm, .. } => {
+                    time += (depth - to_depth_mm).max(0.0) / tm.retract_mm_per_s + tm.reaim_s;
+                    sim.retract_and_realign(to_depth_mm, &host.command);
+                }
+                Decision::Done { .. } => break,
+            }
+        }
+    }
+    let dlp = setup.planning.dlp_mgy_cm + check_dlp;
+    Ok(ProcedureRecord {
+        seed,
+        correction: o.policy.correct,
+        tip_to_target_mm: sim.tip_to_target(),
+        check_scans: scans_taken,
+        dlp_mgy_cm: dlp,
+        effective_dose_msv: dlp * CHEST_MSV_PER_MGY_CM,
+        duration_s: time,
+        compute_s: t0.elapsed().as_secs_f64(),
+        reinsertions: host.reinsertions,
+        adjustments,
+        plan: setup.plan,
+        planned_target_lps_mm: setup.target.into(),
+        planned_depth_mm: planned_depth,
+        checkpoints,
+    })
+}
+
+/// Median and 90th percentile of `v` (nearest rank).
+pub fn median_p90(v: &[f64]) -> (f64, f64) {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let rank = |q: f64| s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
+    (rank(0.5), rank(0.9))
+}
