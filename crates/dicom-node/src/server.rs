@@ -251,6 +251,16 @@ fn accept_loop(
 /// allow-list when there is one.
 struct Access {
     allowed: Vec<String>,
+    /// The titles of a refused request, for the event.
+    refused: Arc<std::sync::Mutex<Option<String>>>,
+}
+
+impl Access {
+    fn refuse(&self, what: String) {
+        if let Ok(mut r) = self.refused.lock() {
+            *r = Some(what);
+        }
+    }
 }
 
 impl AccessControl for Access {
@@ -262,6 +272,7 @@ impl AccessControl for Access {
         _user: Option<&UserIdentity>,
     ) -> Result<(), AssociationRJServiceUserReason> {
         if called_ae_title.trim() != this_ae_title.trim() {
+            self.refuse(format!("called AE title {:?}", called_ae_title.trim()));
             return Err(AssociationRJServiceUserReason::CalledAETitleNotRecognized);
         }
         if !self.allowed.is_empty()
@@ -270,6 +281,10 @@ impl AccessControl for Access {
                 .iter()
                 .any(|a| a.trim() == calling_ae_title.trim())
         {
+            self.refuse(format!(
+                "calling AE title {:?} not allowed",
+                calling_ae_title.trim()
+            ));
             return Err(AssociationRJServiceUserReason::CallingAETitleNotRecognized);
         }
         Ok(())
@@ -300,9 +315,11 @@ fn serve_association(stream: TcpStream, cfg: &NodeConfig, tx: &Sender<NodeEvent>
         .peer_addr()
         .map(|a| a.to_string())
         .unwrap_or_else(|_| "?".into());
+    let refused = Arc::new(std::sync::Mutex::new(None));
     let mut opts = ServerAssociationOptions::new()
         .ae_access_control(Access {
             allowed: cfg.allowed_calling.clone(),
+            refused: refused.clone(),
         })
         .ae_title(cfg.ae_title.as_str())
         .max_pdu_length(cfg.max_pdu_length)
@@ -317,9 +334,13 @@ fn serve_association(stream: TcpStream, cfg: &NodeConfig, tx: &Sender<NodeEvent>
     let mut assoc = match opts.establish(stream) {
         Ok(a) => a,
         Err(e) => {
+            let who = refused.lock().ok().and_then(|r| r.clone());
             let _ = tx.send(NodeEvent::Rejected {
                 peer: addr,
-                reason: e.to_string(),
+                reason: match who {
+                    Some(w) => format!("{w}: {e}"),
+                    None => e.to_string(),
+                },
             });
             return;
         }

@@ -96,6 +96,16 @@ impl Grid {
         Some(out)
     }
 
+    /// The voxel index ranges (per axis, clipped to the grid) of the voxels whose
+    /// centres may lie in the box between the LPS corners `a` and `b` (mm).
+    pub fn index_ranges(&self, a: &Vector3<f64>, b: &Vector3<f64>) -> [std::ops::Range<usize>; 3] {
+        let (lo, hi) = (self.to_ijk(a), self.to_ijk(b));
+        std::array::from_fn(|ax| {
+            let (l, h) = (lo[ax].min(hi[ax]).floor(), lo[ax].max(hi[ax]).ceil());
+            (l.max(0.0) as usize)..((h + 1.0).max(0.0) as usize).min(self.dims[ax])
+        })
+    }
+
     /// Smallest and largest LPS corner of the voxel centres' bounding box (mm).
     pub fn lps_bounds(&self) -> (Vector3<f64>, Vector3<f64>) {
         let mut lo = Vector3::repeat(f64::INFINITY);

@@ -305,6 +305,16 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
     } else {
         std::env::temp_dir().join(format!("ctbot-procedure-{}", std::process::id()))
     };
+    // The scratch folder goes when the run ends, also on an error.
+    struct Scratch(Option<PathBuf>);
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            if let Some(d) = &self.0 {
+                let _ = std::fs::remove_dir_all(d);
+            }
+        }
+    }
+    let _scratch = Scratch((!a.keep_scans).then(|| work.clone()));
     let rig = Rig::start(&work, a.keep_scans)?;
     let bar = if a.quiet {
         ProgressBar::hidden()
@@ -360,9 +370,6 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         results.push((correct, runs));
     }
     bar.finish_and_clear();
-    if !a.keep_scans {
-        let _ = std::fs::remove_dir_all(&work);
-    }
     for (correct, runs) in &results {
         let s = summary(runs);
         println!(

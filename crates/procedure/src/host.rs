@@ -264,18 +264,13 @@ impl Host {
         let r = self.target_radius_mm;
         let reach = 2.0 * r + 3.0;
         let c = self.target;
-        let Some(seed) = g.nearest(&c) else {
+        if g.nearest(&c).is_none() {
             return;
-        };
+        }
         let soft = |v: f32| (-400.0..=400.0).contains(&v);
         // The seed: the soft-tissue voxel nearest the last position.
-        let lo = g.to_ijk(&(c - Vector3::repeat(reach)));
-        let hi = g.to_ijk(&(c + Vector3::repeat(reach)));
-        let rng = |a: usize| {
-            let (l, h) = (lo[a].min(hi[a]).floor(), lo[a].max(hi[a]).ceil());
-            (l.max(0.0) as usize)..((h + 1.0).max(0.0) as usize).min(g.dims[a])
-        };
-        let (ri, rj, rk) = (rng(0), rng(1), rng(2));
+        let [ri, rj, rk] =
+            g.index_ranges(&(c - Vector3::repeat(reach)), &(c + Vector3::repeat(reach)));
         let inside = |i: usize, j: usize, k: usize| {
             ri.contains(&i)
                 && rj.contains(&j)
@@ -296,7 +291,6 @@ impl Host {
                 }
             }
         }
-        let _ = seed;
         let Some(s) = start else {
             return;
         };
@@ -501,5 +495,97 @@ impl Host {
             },
             Some(guide),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn detection(entry: Vector3<f64>, tip: Vector3<f64>) -> NeedleDetection {
+        let axis = (tip - entry).normalize();
+        NeedleDetection {
+            found: true,
+            tip_lps_mm: tip.into(),
+            axis: axis.into(),
+            entry_lps_mm: entry.into(),
+            entry_seen: true,
+            confidence: 1.0,
+            length_mm: (tip - entry).norm() + 40.0,
+            shaft_axis: axis.into(),
+            curvature_per_mm: [0.0; 3],
+            bend_mm: 0.0,
+            residual_mm: 0.3,
+            candidate_voxels: 100,
+            components: 1,
+            rejected: Default::default(),
+            elapsed_s: 0.0,
+        }
+    }
+
+    fn host() -> Host {
+        let plan = Line::new(Vector3::zeros(), Vector3::z());
+        Host::new(plan, Vector3::new(0.0, 0.0, 80.0), 5.0, Policy::default())
+    }
+
+    #[test]
+    fn on_the_line_it_continues_to_the_target() {
+        let mut h = host();
+        h.depth_mm = 48.0;
+        let d = detection(Vector3::zeros(), Vector3::new(0.0, 0.0, 48.0));
+        let dev = h.deviation(&d);
+        assert!(dev.lateral_offset_mm < 1e-9 && (dev.remaining_mm - 32.0).abs() < 1e-9);
+        assert_eq!(h.decide(&d, &dev).0, Decision::Continue);
+        assert!((h.final_depth_mm - 80.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_shifted_needle_teaches_the_registration_and_is_re_aimed() {
+        let mut h = host();
+        h.depth_mm = 48.0;
+        // The whole needle 2 mm off in x: a registration translation.
+        let off = Vector3::new(2.0, 0.0, 0.0);
+        let d = detection(off, off + Vector3::new(0.0, 0.0, 48.0));
+        let dev = h.deviation(&d);
+        assert!((dev.predicted_miss_mm - 2.0).abs() < 1e-9);
+        let (dec, guide) = h.decide(&d, &dev);
+        // The correction learned is the shift.
+        let moved = h.correction * Point3::origin();
+        assert!((moved.coords - off).norm() < 1e-9, "{moved}");
+        let Decision::Adjust { angle_deg } = dec else {
+            panic!("{dec:?}");
+        };
+        // Needed: atan(2 / 32) = 3.58 deg at the tip, over the steering estimate.
+        assert!((angle_deg - (2.0f64 / 32.0).atan().to_degrees() / 0.65).abs() < 1e-6);
+        // Turned toward -x.
+        let g = guide.expect("a guide rotation");
+        assert!((g * Vector3::z()).x < 0.0);
+    }
+
+    #[test]
+    fn the_confirmation_accepts_or_re_inserts() {
+        let mut h = host();
+        h.depth_mm = h.final_depth_mm;
+        let d = detection(Vector3::zeros(), Vector3::new(0.5, 0.0, 80.0));
+        let dev = h.deviation(&d);
+        assert_eq!(h.decide(&d, &dev).0, Decision::Done { accepted: true });
+        let mut h = host();
+        h.depth_mm = h.final_depth_mm;
+        let d = detection(Vector3::zeros(), Vector3::new(4.0, 0.0, 80.0));
+        let dev = h.deviation(&d);
+        let (dec, _) = h.decide(&d, &dev);
+        assert!(matches!(dec, Decision::RetractReinsert { .. }), "{dec:?}");
+        assert_eq!(h.reinsertions, 1);
+        // The new command, seen through the learned correction, aims at the target.
+        let l = h.command.moved(&h.correction);
+        assert!(l.distance(&h.target) < 1e-6);
+        // Observation only: no decision changes the command.
+        let mut h = host();
+        h.policy.correct = false;
+        h.depth_mm = 48.0;
+        let d = detection(Vector3::zeros(), Vector3::new(3.0, 0.0, 48.0));
+        let dev = h.deviation(&d);
+        assert_eq!(h.decide(&d, &dev).0, Decision::Observe);
+        assert_eq!(h.command, h.plan);
     }
 }

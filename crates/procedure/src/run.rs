@@ -9,7 +9,6 @@
 use crate::host::{Decision, Deviation, Host, Line, Policy};
 use crate::scanner::{Anatomy, ScanContents, ScannerSettings, check_scan};
 use crate::sim::{Draw, ErrorModel, NeedleTruth, pushed_target};
-use anyhow::{Context, Result, bail};
 use dicom_node::{NodeConfig, NodeHandle, StorageNode, store_files};
 use imaging::io::dicom::{WriteOptions, write_series};
 use imaging::needle::{NeedleDetection, NeedleOptions, NeedlePrior, locate_needle};
@@ -22,6 +21,63 @@ use nalgebra::{Point3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
+
+/// What can stop a procedure run.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcedureError {
+    /// Reading a scan or a label map.
+    #[error(transparent)]
+    Import(#[from] imaging::ImportError),
+    /// The DICOM node or the transfer.
+    #[error("DICOM: {0}")]
+    Dicom(#[from] dicom_node::NodeError),
+    /// A folder or file.
+    #[error("{what}: {source}")]
+    Io {
+        /// What was being done.
+        what: String,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The node did not hand on the series sent.
+    #[error("series {uid} was not handed on by the node: {detail}")]
+    NotReceived {
+        /// The series.
+        uid: String,
+        /// What the node reported instead.
+        detail: String,
+    },
+    /// The target label is empty.
+    #[error("{path}: no voxel with label {label}")]
+    EmptyTarget {
+        /// The label map.
+        path: PathBuf,
+        /// The label.
+        label: u32,
+    },
+    /// Planning failed or found no path.
+    #[error("planning: {0}")]
+    Plan(String),
+    /// No needle in the check scans of a checkpoint.
+    #[error("seed {seed}: no needle found in two check scans at depth {depth_mm:.0} mm")]
+    NoNeedle {
+        /// The run's seed.
+        seed: u64,
+        /// The commanded depth (mm).
+        depth_mm: f64,
+    },
+    /// The loop took too many check scans.
+    #[error("seed {seed}: the loop did not converge in {scans} check scans")]
+    NotConverged {
+        /// The run's seed.
+        seed: u64,
+        /// Check scans taken.
+        scans: usize,
+    },
+}
+
+/// Results of this module.
+pub type Result<T> = std::result::Result<T, ProcedureError>;
 
 /// Effective dose per DLP for the chest (mSv per mGy cm).
 pub const CHEST_MSV_PER_MGY_CM: f64 = 0.014;
@@ -213,13 +269,13 @@ impl Rig {
         let recv = work.join("received");
         let mut cfg = NodeConfig::new("CTBOT", &recv);
         cfg.allowed_calling = vec![SCANNER_AE.into()];
-        let node = StorageNode::bind("127.0.0.1:0", cfg)
-            .map_err(|e| anyhow::anyhow!("the host's DICOM node: {e}"))?
-            .spawn();
+        let node = StorageNode::bind("127.0.0.1:0", cfg)?.spawn();
         let addr = node.addr().to_string();
         let sim_dir = work.join("scanner");
-        std::fs::create_dir_all(&sim_dir)
-            .with_context(|| format!("creating {}", sim_dir.display()))?;
+        std::fs::create_dir_all(&sim_dir).map_err(|source| ProcedureError::Io {
+            what: format!("creating {}", sim_dir.display()),
+            source,
+        })?;
         Ok(Self {
             node,
             addr,
@@ -238,12 +294,17 @@ impl Rig {
         };
         let files = write_series(vol, &dir, &o)?;
         let t = Instant::now();
-        store_files(&self.addr, SCANNER_AE, "CTBOT", &files)
-            .map_err(|e| anyhow::anyhow!("sending series {uid}: {e}"))?;
+        store_files(&self.addr, SCANNER_AE, "CTBOT", &files)?;
         let (s, other) = self.node.next_series(Duration::from_secs(60));
-        let s = s.with_context(|| format!("series {uid} was not handed on: {other:?}"))?;
+        let s = s.ok_or_else(|| ProcedureError::NotReceived {
+            uid: uid.into(),
+            detail: format!("{other:?}"),
+        })?;
         if s.series_uid != uid {
-            bail!("the node handed on {} instead of {uid}", s.series_uid);
+            return Err(ProcedureError::NotReceived {
+                uid: uid.into(),
+                detail: format!("it handed on {} instead", s.series_uid),
+            });
         }
         let secs = t.elapsed().as_secs_f64();
         if !self.keep {
@@ -285,16 +346,19 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         Patient::Phantom => {
             let synth = SynthCt::default();
             let (ct, _) = mird_ct(&synth);
-            let (c, r) = synth.nodule.context("the phantom has a nodule")?;
+            let (c, r) = synth
+                .nodule
+                .ok_or_else(|| ProcedureError::Plan("the phantom has no nodule".into()))?;
             (ct, Vector3::from(c), r, true)
         }
         Patient::Ct { ct, labels, label } => {
             let v = load_ct(ct, None, &ProgressBar::hidden())?;
             let l = imaging::load_labels(labels)?;
             let m = imaging::segment::label_mask(&l, *label, &v.grid);
-            let c = m
-                .centroid()
-                .with_context(|| format!("{}: no voxel with label {label}", labels.display()))?;
+            let c = m.centroid().ok_or_else(|| ProcedureError::EmptyTarget {
+                path: labels.clone(),
+                label: *label,
+            })?;
             let r = (m.volume_mm3() * 3.0 / (4.0 * std::f64::consts::PI)).cbrt();
             (v, c, r, false)
         }
@@ -322,11 +386,12 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         &scene_cfg,
         &PlanOptions::default(),
         &target,
-    )?;
+    )
+    .map_err(|e| ProcedureError::Plan(format!("{e:#}")))?;
     let best = result
         .plans
         .first()
-        .context("no feasible needle path to the target")?;
+        .ok_or_else(|| ProcedureError::Plan("no feasible needle path to the target".into()))?;
     let plan = Line::new(
         Vector3::from(best.entry_lps_mm),
         Vector3::from(best.direction),
@@ -513,7 +578,10 @@ pub fn run_one(
     };
     loop {
         if scans_taken >= 12 {
-            bail!("seed {seed}: the loop did not converge in 12 check scans");
+            return Err(ProcedureError::NotConverged {
+                seed,
+                scans: scans_taken,
+            });
         }
         let depth = host.next_depths()[0];
         {
@@ -548,7 +616,10 @@ pub fn run_one(
                 ));
             }
             let Some((scan, received, det)) = found else {
-                bail!("seed {seed}: no needle found in two check scans at depth {depth:.0} mm");
+                return Err(ProcedureError::NoNeedle {
+                    seed,
+                    depth_mm: depth,
+                });
             };
             let true_tip = sim.tip();
             let true_ttt = sim.tip_to_target();

@@ -288,16 +288,14 @@ fn paint_nodule(vol: &mut Volume, synth: &SynthCt, c: [f64; 3], r: f64) {
         nodule: Some((c.into(), r)),
         ..synth.clone()
     };
-    let lo = g.to_ijk(&(c - Vector3::repeat(r + 2.0)));
-    let hi = g.to_ijk(&(c + Vector3::repeat(r + 2.0)));
-    let range = |a: usize| {
-        let (l, h) = (lo[a].min(hi[a]).floor(), lo[a].max(hi[a]).ceil());
-        (l.max(0.0) as usize)..((h + 1.0).max(0.0) as usize).min(g.dims[a])
-    };
+    let range = g.index_ranges(
+        &(c - Vector3::repeat(r + 2.0)),
+        &(c + Vector3::repeat(r + 2.0)),
+    );
     let n = 3;
-    for k in range(2) {
-        for j in range(1) {
-            for i in range(0) {
+    for k in range[2].clone() {
+        for j in range[1].clone() {
+            for i in range[0].clone() {
                 let p = g.to_lps(&Vector3::new(i as f64, j as f64, k as f64));
                 let mut acc = 0.0;
                 for a in 0..n {
@@ -343,17 +341,12 @@ fn metal_fraction(g: &Grid, k: usize, segs: &[&MetalSegment], out: &mut [f32]) {
         let (p0, p1) = (a + d * t0, a + d * t1);
         let pad = m.radius_mm + g.spacing[0].max(g.spacing[1]);
         let (lo, hi) = (p0.inf(&p1), p0.sup(&p1));
-        let ijk_lo = g.to_ijk(&Vector3::new(lo.x - pad, lo.y - pad, zc));
-        let ijk_hi = g.to_ijk(&Vector3::new(hi.x + pad, hi.y + pad, zc));
-        let r = |a: usize| {
-            let (l, h) = (
-                ijk_lo[a].min(ijk_hi[a]).floor(),
-                ijk_lo[a].max(ijk_hi[a]).ceil(),
-            );
-            (l.max(0.0) as usize)..((h + 1.0).max(0.0) as usize).min(g.dims[a])
-        };
-        for j in r(1) {
-            for i in r(0) {
+        let r = g.index_ranges(
+            &Vector3::new(lo.x - pad, lo.y - pad, zc),
+            &Vector3::new(hi.x + pad, hi.y + pad, zc),
+        );
+        for j in r[1].clone() {
+            for i in r[0].clone() {
                 let c = g.to_lps(&Vector3::new(i as f64, j as f64, k as f64));
                 // Pixels whose centre is far from the axis are skipped.
                 if m.dist(&c)

@@ -1,0 +1,123 @@
+"""`ctbot procedure` and `ctbot locate-needle` from the command line: the report files and
+their keys, the check scans kept as DICOM (read by pydicom), the needle found in them and
+not in the planning scan, a procedure on a CT with a label map written by pynrrd, and
+bad flags refused before any work."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import nrrd
+import numpy as np
+import pydicom
+import pytest
+
+import ctbot
+from test_sim_session import REPO, ctbot_binary
+
+KEYS = {"tip_to_target_mm", "check_scans", "dlp_mgy_cm", "effective_dose_msv", "duration_s", "checkpoints"}
+
+
+def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [str(ctbot_binary()), *args], cwd=REPO, capture_output=True, text=True, timeout=900, check=check
+    )
+
+
+@pytest.fixture(scope="module")
+def one_run(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("proc")
+    r = run("procedure", "--seed", "3", "--keep-scans", "--report", str(d))
+    assert "tip-to-target" in r.stdout, r.stdout + r.stderr
+    return d
+
+
+def test_one_procedure_writes_its_record(one_run):
+    rec = json.loads((one_run / "procedure.json").read_text())
+    assert KEYS <= set(rec)
+    assert rec["check_scans"] >= 2 and len(rec["checkpoints"]) == rec["check_scans"]
+    # Dose: the planning scan's DLP plus every check scan's, and the chest factor.
+    planning = 6.0 * 157 * 0.25
+    assert rec["dlp_mgy_cm"] == pytest.approx(planning + sum(c["scan"]["dlp_mgy_cm"] for c in rec["checkpoints"]))
+    assert rec["effective_dose_msv"] == pytest.approx(rec["dlp_mgy_cm"] * 0.014)
+    last = rec["checkpoints"][-1]
+    assert last["confirmation"] and last["decision"]["action"] == "done"
+    for c in rec["checkpoints"]:
+        assert c["detection"]["found"]
+        assert {"lateral_offset_mm", "angle_deg", "predicted_miss_mm", "remaining_mm"} <= set(c["deviation"])
+        # The localisation against the simulator's truth.
+        assert c["true_localisation_error_mm"] < 1.0
+    assert rec["tip_to_target_mm"] < 2.7
+
+
+def test_check_scans_are_dicom_and_locate_needle_finds_the_needle(one_run, tmp_path):
+    rec = json.loads((one_run / "procedure.json").read_text())
+    c = rec["checkpoints"][0]
+    d = one_run / "scans" / "received" / c["scan"]["series_uid"]
+    files = sorted(d.glob("*.dcm"))
+    assert len(files) == c["scan"]["slices"]
+    ds = pydicom.dcmread(files[0])
+    assert ds.Modality == "CT" and ds.Rows == 512 and float(ds.SliceThickness) == 1.25
+    out = tmp_path / "needle.json"
+    run("locate-needle", "--ct", str(d), "--json", str(out))
+    n = json.loads(out.read_text())
+    assert {"found", "tip_lps_mm", "axis", "entry_lps_mm", "confidence", "elapsed_s"} <= set(n)
+    assert n["found"] and abs(np.linalg.norm(n["axis"]) - 1.0) < 1e-9
+    # The same tip as the procedure's own localisation (which had the plan as prior).
+    np.testing.assert_allclose(n["tip_lps_mm"], c["detection"]["tip_lps_mm"], atol=1e-6)
+    # The axis points from the entry toward the tip.
+    v = np.subtract(n["tip_lps_mm"], n["entry_lps_mm"])
+    assert np.dot(v, n["axis"]) > 0
+    # The planning scan (bone, couch, no needle): nothing found.
+    planning = one_run / "scans" / "received" / "1.2.826.0.1.3680043.10.1291.3.1"
+    run("locate-needle", "--ct", str(planning), "--json", str(out))
+    assert json.loads(out.read_text())["found"] is False
+
+
+def test_runs_and_comparison(tmp_path):
+    run("procedure", "--runs", "3", "--compare", "--quiet", "--report", str(tmp_path))
+    r = json.loads((tmp_path / "runs.json").read_text())
+    for key in ("", "_without_correction"):
+        runs = r["runs" + key]
+        assert len(runs) == 3 and all(KEYS <= set(x) for x in runs)
+        s = r["summary" + key]
+        tt = sorted(x["tip_to_target_mm"] for x in runs)
+        assert s["tip_to_target_mm"]["median"] == pytest.approx(tt[1])
+        assert s["tip_to_target_mm"]["p90"] == pytest.approx(tt[2])
+        assert s["check_scans"]["median"] >= 2
+    # Without correction nothing is re-aimed or re-inserted.
+    assert all(x["reinsertions"] == 0 and x["adjustments"] == 0 for x in r["runs_without_correction"])
+    assert all(c["decision"]["action"] in ("observe", "done") for x in r["runs_without_correction"] for c in x["checkpoints"])
+    # The same seeds give the same runs.
+    run("procedure", "--runs", "1", "--seed", "2", "--quiet", "--report", str(tmp_path / "again"))
+    again = json.loads((tmp_path / "again" / "procedure.json").read_text())
+    assert again["tip_to_target_mm"] == pytest.approx(r["runs"][1]["tip_to_target_mm"], abs=1e-9)
+
+
+def test_procedure_on_a_ct_with_a_target_label(tmp_path):
+    ctbot.write_synthetic_ct(tmp_path, spacing_mm=2.5)
+    data, header = nrrd.read(str(tmp_path / "ct.nrrd"))
+    origin = np.asarray(header["space origin"])
+    dirs = np.asarray(header["space directions"])
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in data.shape], indexing="ij"), -1)
+    lps = origin + ijk @ dirs
+    labels = (np.linalg.norm(lps - [-85.0, -30.0, 570.0], axis=-1) <= 5.0).astype(np.uint8) * 2
+    hdr = {k: header[k] for k in ("space", "space directions", "space origin")}
+    nrrd.write(str(tmp_path / "labels.nrrd"), labels, hdr)
+    r = run("procedure", "--ct", str(tmp_path / "ct.nrrd"), "--target-label", str(tmp_path / "labels.nrrd"),
+            "--label", "2", "--quiet", "--report", str(tmp_path / "out"))
+    rec = json.loads((tmp_path / "out" / "procedure.json").read_text())
+    np.testing.assert_allclose(rec["planned_target_lps_mm"], [-85.0, -30.0, 570.0], atol=0.6)
+    assert rec["checkpoints"][-1]["detection"]["found"], r.stderr
+
+
+def test_bad_flags_are_refused(tmp_path):
+    for args, msg in [
+        (["procedure", "--runs", "0", "--report", str(tmp_path / "a")], "--runs"),
+        (["procedure", "--target-label", "x.nrrd", "--report", str(tmp_path / "b")], "--ct"),
+        (["procedure", "--slice-mm", "20", "--report", str(tmp_path / "c")], "--slice-mm"),
+        (["locate-needle", "--ct", str(tmp_path / "missing.nrrd"), "--json", str(tmp_path / "n.json")], "missing"),
+    ]:
+        r = run(*args, check=False)
+        assert r.returncode != 0 and msg in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "n.json").exists()
