@@ -75,13 +75,42 @@ def reencoded_implicit(src: Path, dst: Path) -> list[Path]:
 
 
 def pynetdicom_store(port: int, files: list[Path], calling: str = "PYNET") -> list[int]:
-    ae = AE(ae_title=calling)
-    ae.add_requested_context(CTImageStorage, [ExplicitVRLittleEndian, ImplicitVRLittleEndian])
-    assoc = ae.associate("127.0.0.1", port, ae_title="CTBOT")
-    assert assoc.is_established
-    codes = [assoc.send_c_store(pydicom.dcmread(f)).Status for f in files]
-    assoc.release()
-    return codes
+    """The C-STORE statuses of `files` in one association. pynetdicom's association
+    reactor can take a fast response off the queue before `send_c_store` waits for it (it
+    logs "Received unexpected C-STORE service message" and the call times out with no
+    status, aborting); on a loaded machine that happens, so the association is tried again
+    (at most three times), as a scanner's operator would."""
+    for _ in range(3):
+        ae = AE(ae_title=calling)
+        ae.dimse_timeout = 10
+        ae.add_requested_context(CTImageStorage, [ExplicitVRLittleEndian, ImplicitVRLittleEndian])
+        assoc = ae.associate("127.0.0.1", port, ae_title="CTBOT")
+        assert assoc.is_established
+        codes = []
+        for f in files:
+            rsp = assoc.send_c_store(pydicom.dcmread(f))
+            if "Status" not in rsp:
+                break
+            codes.append(rsp.Status)
+        else:
+            assoc.release()
+            return codes
+    pytest.fail("no C-STORE response in three associations")
+
+
+def store_one(port: int, ds) -> int:
+    """The C-STORE status of one data set (retried as in `pynetdicom_store`)."""
+    for _ in range(3):
+        ae = AE(ae_title="PYNET")
+        ae.dimse_timeout = 10
+        ae.add_requested_context(CTImageStorage, [ExplicitVRLittleEndian])
+        a = ae.associate("127.0.0.1", port, ae_title="CTBOT")
+        assert a.is_established
+        rsp = a.send_c_store(ds)
+        if "Status" in rsp:
+            a.release()
+            return rsp.Status
+    pytest.fail("no C-STORE response in three associations")
 
 
 def plans(ct: Path, out: Path) -> list[dict]:
@@ -160,18 +189,13 @@ def test_bad_input_is_refused_and_the_node_lives_on(series, tmp_path):
     if a.is_established:
         a.release()
     # Malformed data sets get failure statuses: no pixel data; no series UID.
-    ae = AE(ae_title="PYNET")
-    ae.add_requested_context(CTImageStorage, [ExplicitVRLittleEndian])
-    a = ae.associate("127.0.0.1", node.port, ae_title="CTBOT")
-    assert a.is_established
     no_pixels = pydicom.dcmread(src[0])
     del no_pixels.PixelData
     no_series = pydicom.dcmread(src[1])
     del no_series.SeriesInstanceUID
     for ds in (no_pixels, no_series):
-        status = a.send_c_store(ds).Status
+        status = store_one(node.port, ds)
         assert status >= 0xA000, hex(status)
-    a.release()
     # dcmtk's storescu of a truncated file: it refuses to send it or the node refuses it.
     cut = tmp_path / "cut.dcm"
     data = src[2].read_bytes()
