@@ -5,6 +5,7 @@ bad flags refused before any work."""
 
 import json
 import subprocess
+import time
 from pathlib import Path
 
 import nrrd
@@ -121,3 +122,55 @@ def test_bad_flags_are_refused(tmp_path):
         r = run(*args, check=False)
         assert r.returncode != 0 and msg in r.stderr, (args, r.stderr)
     assert not (tmp_path / "n.json").exists()
+
+
+def test_replay_reproduces_the_detections_and_decisions(one_run, tmp_path):
+    r = run("replay", str(one_run / "procedure.json"))
+    assert "0 decision(s) and 0 depth(s) differing" in r.stdout
+    # A record whose decision was changed is caught.
+    rec = json.loads((one_run / "procedure.json").read_text())
+    rec["checkpoints"][0]["decision"] = {"action": "observe"}
+    bad = one_run / "tampered.json"
+    bad.write_text(json.dumps(rec))
+    r = run("replay", str(bad), check=False)
+    assert r.returncode != 0 and "differs" in r.stderr
+    # Without the scans beside it, the replay says what is missing.
+    alone = tmp_path / "procedure.json"
+    alone.write_text((one_run / "procedure.json").read_text())
+    r = run("replay", str(alone), check=False)
+    assert r.returncode != 0 and "--keep-scans" in r.stderr
+
+
+def test_3d_slicer_sees_each_checkpoint(tmp_path):
+    """pyigtl as 3D Slicer (`ctbot procedure --igtl`): the check scan as IMAGE, the needle as TRANSFORM, the path as
+    POINT and the decision as STRING; the last ones match the record's confirmation."""
+    import pyigtl
+    from test_slicer_igtl import free_port, start_ctbot, wait_listening
+
+    port = free_port()
+    proc = start_ctbot("procedure", "--seed", "4", "--igtl", f"127.0.0.1:{port}", "--igtl-wait", "120",
+                       "--quiet", "--report", str(tmp_path))
+    wait_listening(proc, port)
+    client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
+    got = {}
+    try:
+        while "done" not in getattr(got.get("Decision"), "string", ""):
+            for m in client.get_latest_messages():
+                got[m.device_name] = m
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            time.sleep(0.05)
+    finally:
+        client.stop()
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    rec = json.loads((tmp_path / "procedure.json").read_text())
+    last = rec["checkpoints"][-1]
+    needle = got["Needle"].matrix
+    np.testing.assert_allclose(needle[:3, 3], last["detection"]["tip_lps_mm"], atol=1e-3)
+    np.testing.assert_allclose(needle[:3, 2], last["detection"]["axis"], atol=1e-5)
+    pts = dict(zip(got["Path"].names, np.asarray(got["Path"].positions)))
+    np.testing.assert_allclose(pts["target"], last["target_lps_mm"], atol=1e-3)
+    np.testing.assert_allclose(pts["tip"], last["detection"]["tip_lps_mm"], atol=1e-3)
+    img = got["CheckScan"]
+    assert img.image.shape == (last["scan"]["slices"], 512, 512)
+    assert img.ijk_to_world_matrix[2, 3] == pytest.approx(last["scan"]["z_range_mm"][0], abs=1e-3)

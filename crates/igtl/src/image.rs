@@ -67,6 +67,31 @@ impl Image {
         }
     }
 
+    /// An image of CT numbers (HU, `i` fastest) on a grid of `dims` voxels with the
+    /// IJK-to-world matrix `m`: HU rounded to `int16` (clamped to its range). A grid of more
+    /// than 65535 voxels along an axis does not fit the message.
+    pub fn from_hu(
+        dims: [usize; 3],
+        lps: bool,
+        m: &[[f64; 4]; 3],
+        hu: &[f32],
+    ) -> Result<Self, String> {
+        let mut size = [0u16; 3];
+        for (s, &n) in size.iter_mut().zip(&dims) {
+            *s = u16::try_from(n).map_err(|_| {
+                format!("{n} voxels along an axis do not fit an IMAGE (at most 65535)")
+            })?;
+        }
+        if hu.len() != Self::voxel_count(size) {
+            return Err(format!("{} values for {dims:?} voxels", hu.len()));
+        }
+        let voxels = hu
+            .iter()
+            .map(|&v| v.round().clamp(i16::MIN as f32, i16::MAX as f32) as i16)
+            .collect();
+        Ok(Self::from_ijk_to_world(size, lps, m, voxels))
+    }
+
     /// The IJK-to-world matrix (rows x, y, z; the last column the world position of
     /// voxel (0, 0, 0), mm).
     pub fn ijk_to_world(&self) -> [[f64; 4]; 3] {

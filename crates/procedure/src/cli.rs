@@ -196,6 +196,43 @@ pub fn locate(a: &LocateArgs) -> Result<()> {
     Ok(())
 }
 
+/// `ctbot replay` of a procedure: its record (`procedure.json`) and the check scans kept
+/// beside it (`--keep-scans`: `scans/received/<SeriesInstanceUID>/`); the host's side is
+/// run again on them and must give the recorded detections and decisions.
+pub fn replay_procedure(record: &Path) -> Result<()> {
+    let text =
+        std::fs::read_to_string(record).with_context(|| format!("reading {}", record.display()))?;
+    let rec: ProcedureRecord = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a procedure record", record.display()))?;
+    let scans = record
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join("scans")
+        .join("received");
+    if !scans.is_dir() {
+        bail!(
+            "{}: no check scans beside the record (run ctbot procedure with --keep-scans)",
+            scans.display()
+        );
+    }
+    let r = crate::run::replay(&rec, &scans)?;
+    println!(
+        "replayed {} checkpoint(s) of seed {}: largest tip difference {:.3e} mm, {} decision(s) and {} depth(s) differing",
+        r.checkpoints,
+        rec.seed,
+        r.max_tip_difference_mm,
+        r.decisions_differing.len(),
+        r.depths_differing.len()
+    );
+    if !r.decisions_differing.is_empty()
+        || !r.depths_differing.is_empty()
+        || r.max_tip_difference_mm > 1e-6
+    {
+        bail!("the replay differs from the record: {r:?}");
+    }
+    Ok(())
+}
+
 /// Flags of `ctbot procedure`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct ProcedureArgs {
@@ -229,6 +266,14 @@ pub struct ProcedureArgs {
     /// Slice thickness of the check scans (mm).
     #[arg(long, default_value_t = 1.25)]
     pub slice_mm: f64,
+    /// Show each checkpoint in 3D Slicer: an OpenIGTLink server on this address
+    /// (e.g. 127.0.0.1:18944) sending the check scan, the needle and the path.
+    #[arg(long, value_name = "ADDR")]
+    pub igtl: Option<String>,
+    /// With --igtl: wait up to this many seconds for a client before starting, and for
+    /// the clients to disconnect at the end (so that they get everything sent).
+    #[arg(long, default_value_t = 0.0, requires = "igtl")]
+    pub igtl_wait: f64,
     /// Less output.
     #[arg(long)]
     pub quiet: bool,
@@ -316,6 +361,22 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
     }
     let _scratch = Scratch((!a.keep_scans).then(|| work.clone()));
     let rig = Rig::start(&work, a.keep_scans)?;
+    let display = match &a.igtl {
+        Some(addr) => {
+            if !(0.0..=3600.0).contains(&a.igtl_wait) {
+                bail!("--igtl-wait {} outside 0..=3600 s", a.igtl_wait);
+            }
+            eprintln!("OpenIGTLink server for 3D Slicer on {addr}");
+            let d = crate::display::IgtlDisplay::start(
+                addr,
+                (a.igtl_wait > 0.0).then(|| Duration::from_secs_f64(a.igtl_wait)),
+            )
+            .with_context(|| format!("--igtl {addr}"))?;
+            eprintln!("listening on {} ({} client(s))", d.addr(), d.clients());
+            Some(d)
+        }
+        None => None,
+    };
     let bar = if a.quiet {
         ProgressBar::hidden()
     } else {
@@ -362,7 +423,7 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         let mut runs = Vec::with_capacity(a.runs);
         for i in 0..a.runs {
             let seed = a.seed + i as u64;
-            let r = run_one(&setup, &oo, &rig, seed, &log)?;
+            let r = run_one(&setup, &oo, &rig, seed, &log, display.as_ref())?;
             bar.set_message(format!("seed {seed}: {:.2} mm", r.tip_to_target_mm));
             bar.inc(1);
             runs.push(r);
@@ -370,6 +431,11 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         results.push((correct, runs));
     }
     bar.finish_and_clear();
+    if let Some(d) = &display
+        && d.clients() > 0
+    {
+        d.linger(Duration::from_secs_f64(a.igtl_wait));
+    }
     for (correct, runs) in &results {
         let s = summary(runs);
         println!(

@@ -6,10 +6,12 @@
 //! - [`sim`]: the simulated patient and robot, with seeded error sources.
 //! - [`host`]: the host's side: deviation, registration update, decisions.
 //! - [`run`]: one procedure end to end, the two sides meeting over DICOM.
+//! - [`display`]: the loop shown in 3D Slicer over OpenIGTLink.
 //! - [`eval`]: localisation against known truth (tests, benchmarks).
 //! - [`cli`]: `ctbot receive`, `ctbot locate-needle` and `ctbot procedure`.
 
 pub mod cli;
+pub mod display;
 pub mod eval;
 pub mod host;
 pub mod run;

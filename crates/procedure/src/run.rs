@@ -217,6 +217,10 @@ pub struct ProcedureRecord {
     pub planned_target_lps_mm: [f64; 3],
     /// Planned depth (mm).
     pub planned_depth_mm: f64,
+    /// Nodule radius the host searched with (mm).
+    pub target_radius_mm: f64,
+    /// The host's rules.
+    pub policy: Policy,
     /// Every checkpoint.
     pub checkpoints: Vec<Checkpoint>,
 }
@@ -548,13 +552,15 @@ impl<'a> Simulator<'a> {
     }
 }
 
-/// Runs one procedure with the errors of `seed`.
+/// Runs one procedure with the errors of `seed`; each checkpoint is logged with `log`
+/// and shown on `display` when there is one.
 pub fn run_one(
     setup: &Setup,
     o: &Options,
     rig: &Rig,
     seed: u64,
     log: &dyn Fn(String),
+    display: Option<&crate::display::IgtlDisplay>,
 ) -> Result<ProcedureRecord> {
     let t0 = Instant::now();
     let mut sim = Simulator::new(setup, o, seed);
@@ -626,6 +632,9 @@ pub fn run_one(
             host.relocate_target(&received);
             let dev = host.deviation(&det);
             let (decision, guide) = host.decide(&det, &dev);
+            if let Some(d) = display {
+                d.show(&received, &det, &host, &dev, &decision);
+            }
             log(format!(
                 "seed {seed} {} at {:.0} mm: tip {:.2} mm off the line, {:.1} deg, predicted miss {:.2} mm, remaining {:.1} mm -> {decision}",
                 if confirmation {
@@ -682,6 +691,8 @@ pub fn run_one(
         plan: setup.plan,
         planned_target_lps_mm: setup.target.into(),
         planned_depth_mm: planned_depth,
+        target_radius_mm: setup.target_radius_mm,
+        policy: o.policy.clone(),
         checkpoints,
     })
 }
@@ -695,4 +706,65 @@ pub fn median_p90(v: &[f64]) -> (f64, f64) {
     }
     let rank = |q: f64| s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
     (rank(0.5), rank(0.9))
+}
+
+/// What a replay of a procedure found.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ReplayReport {
+    /// Checkpoints replayed.
+    pub checkpoints: usize,
+    /// Largest distance between a recorded and a replayed tip (mm).
+    pub max_tip_difference_mm: f64,
+    /// Checkpoints whose replayed decision differs from the recorded one (indices).
+    pub decisions_differing: Vec<usize>,
+    /// Checkpoints whose replayed depth differs from the recorded one (indices).
+    pub depths_differing: Vec<usize>,
+}
+
+/// Replays a procedure from its record and its check scans as the host's node stored
+/// them (`scans/<SeriesInstanceUID>/`): the host's side again (localisation, target,
+/// deviation, decision) on the same scans, with the differences to the record.
+pub fn replay(rec: &ProcedureRecord, scans: &Path) -> Result<ReplayReport> {
+    let mut host = Host::new(
+        rec.plan,
+        Vector3::from(rec.planned_target_lps_mm),
+        rec.target_radius_mm,
+        rec.policy.clone(),
+    );
+    let prior = NeedlePrior {
+        entry_lps_mm: rec.plan.entry,
+        target_lps_mm: rec.planned_target_lps_mm,
+    };
+    let mut report = ReplayReport {
+        checkpoints: 0,
+        max_tip_difference_mm: 0.0,
+        decisions_differing: Vec::new(),
+        depths_differing: Vec::new(),
+    };
+    for (i, c) in rec.checkpoints.iter().enumerate() {
+        let depth = host.next_depths()[0];
+        if (depth - c.commanded_depth_mm).abs() > 1e-6 {
+            report.depths_differing.push(i);
+        }
+        host.depth_mm = c.commanded_depth_mm;
+        let dir = scans.join(&c.scan.series_uid);
+        let scan = load_ct(&dir, None, &ProgressBar::hidden())?;
+        let det = locate_needle(&scan, Some(&prior), &NeedleOptions::default());
+        if !det.found {
+            return Err(ProcedureError::NoNeedle {
+                seed: rec.seed,
+                depth_mm: c.commanded_depth_mm,
+            });
+        }
+        host.relocate_target(&scan);
+        let dev = host.deviation(&det);
+        let (decision, _) = host.decide(&det, &dev);
+        let d = (Vector3::from(det.tip_lps_mm) - Vector3::from(c.detection.tip_lps_mm)).norm();
+        report.max_tip_difference_mm = report.max_tip_difference_mm.max(d);
+        if decision != c.decision {
+            report.decisions_differing.push(i);
+        }
+        report.checkpoints += 1;
+    }
+    Ok(report)
 }

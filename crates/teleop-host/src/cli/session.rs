@@ -148,7 +148,9 @@ pub struct TeleopArgs {
 /// Flags of `ctbot replay`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct ReplayArgs {
-    /// The session's MCAP file.
+    /// The session's MCAP file, or a procedure's record (`procedure.json` of `ctbot
+    /// procedure --keep-scans`: its check scans are read again and the host's detections
+    /// and decisions must come out as recorded).
     pub file: PathBuf,
     /// Then stream the recording to Foxglove at its recorded pace, once a client
     /// connected (default address 127.0.0.1:8765).
@@ -453,6 +455,9 @@ pub fn teleop(g: &Global, a: &TeleopArgs) -> Result<()> {
 
 /// `ctbot replay`: re-runs a recording's cycles through the loop law and compares.
 pub fn replay(g: &Global, a: &ReplayArgs) -> Result<()> {
+    if a.file.extension().is_some_and(|e| e == "json") {
+        return procedure::cli::replay_procedure(&a.file);
+    }
     let cfg = g.load()?;
     a.json.prepare()?;
     let mut w = a.json.human();

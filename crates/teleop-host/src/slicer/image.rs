@@ -11,23 +11,14 @@ pub const IMAGE_DEVICE: &str = "CT";
 /// its range), the grid's IJK-to-LPS matrix. A grid of more than 65535 voxels along an
 /// axis does not fit the message.
 pub fn volume_message(v: &Volume) -> Result<Message, String> {
-    let mut size = [0u16; 3];
-    for (s, &n) in size.iter_mut().zip(&v.grid.dims) {
-        *s = u16::try_from(n).map_err(|_| {
-            format!("the scan's {n} voxels along an axis do not fit an IMAGE (at most 65535)")
-        })?;
-    }
     let a = v.grid.affine();
     let ijk_to_world = std::array::from_fn(|r| std::array::from_fn(|c| a[(r, c)]));
-    let voxels = v
-        .data
-        .iter()
-        .map(|&hu| hu.round().clamp(i16::MIN as f32, i16::MAX as f32) as i16)
-        .collect();
+    let img = Image::from_hu(v.grid.dims, true, &ijk_to_world, &v.data)
+        .map_err(|e| format!("the scan: {e}"))?;
     Ok(Message {
         device: DeviceName::new(IMAGE_DEVICE),
         timestamp: Timestamp::default(),
-        body: Body::Image(Image::from_ijk_to_world(size, true, &ijk_to_world, voxels)),
+        body: Body::Image(img),
     })
 }
 
