@@ -231,3 +231,39 @@ def test_bad_configuration_is_an_error(tmp_path):
     )
     assert r.returncode != 0 and "AE title" in r.stderr
     assert not os.listdir(tmp_path)
+
+
+def test_a_teleop_session_runs_the_node_of_its_config(series, tmp_path):
+    """`[dicom] enabled = true`: the session's node takes the scanner's series while the
+    session runs, and announces it."""
+    from test_sim_session import SCRIPT
+    from test_slicer_igtl import free_port
+
+    script = tmp_path / "input.txt"
+    script.write_text(SCRIPT)
+    port = free_port()
+    proc = subprocess.Popen(
+        [str(ctbot_binary()), "--set", "dicom.enabled=true", "--set", f'dicom.address="127.0.0.1:{port}"',
+         "--set", f'dicom.directory="{tmp_path / "recv"}"', "--set", 'dicom.allowed_calling=["PYNET"]',
+         "teleop", "--mode", "sim", "--input", f"script:{script}", "--no-record"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    seen = []
+    while not any("DICOM storage node" in x for x in seen):
+        seen.append(proc.stderr.readline())
+        assert seen[-1] and len(seen) < 50, seen
+    assert f"DICOM storage node CTBOT on 127.0.0.1:{port}" in seen[-1], seen
+    src = sorted(series.glob("*.dcm"))
+    assert pynetdicom_store(port, src) == [0] * len(src)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+    uid = pydicom.dcmread(src[0]).SeriesInstanceUID
+    assert f"DICOM: series {uid} from PYNET: {len(src)} instance(s)" in err
+    assert len(list((tmp_path / "recv" / uid).glob("*.dcm"))) == len(src)
+    # A bad [dicom] section is refused before the session starts.
+    r = subprocess.run(
+        [str(ctbot_binary()), "--set", 'dicom.ae_title="WAY_TOO_LONG_AE_TITLE"', "teleop", "--mode", "sim",
+         "--input", f"script:{script}", "--no-record"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode != 0 and "dicom.ae_title" in r.stderr

@@ -20,6 +20,75 @@ pub struct Serve {
     pub live: Option<String>,
 }
 
+/// The session's DICOM storage node (`[dicom] enabled = true`): it runs, and its events
+/// are printed on standard error, until this is dropped.
+pub struct DicomNode {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    addr: std::net::SocketAddr,
+}
+
+impl DicomNode {
+    /// The node's address.
+    pub fn addr(&self) -> std::net::SocketAddr {
+        self.addr
+    }
+}
+
+impl Drop for DicomNode {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Starts the DICOM storage node of `[dicom]` when it is enabled, and prints its address.
+pub fn start_dicom(cfg: &host_data::config::Dicom) -> Result<Option<DicomNode>, AppError> {
+    if !cfg.enabled {
+        return Ok(None);
+    }
+    let mut nc = dicom_node::NodeConfig::new(&cfg.ae_title, &cfg.directory);
+    nc.allowed_calling = cfg.allowed_calling.clone();
+    let node = dicom_node::StorageNode::bind(cfg.address.as_str(), nc)
+        .map_err(|e| AppError::Serve(format!("DICOM node at {}: {e}", cfg.address)))?;
+    let addr = node.local_addr();
+    let h = node.spawn();
+    eprintln!(
+        "DICOM storage node {} on {addr}, writing under {}",
+        cfg.ae_title,
+        cfg.directory.display()
+    );
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s = stop.clone();
+    let thread = std::thread::Builder::new()
+        .name("dicom-events".into())
+        .spawn(move || {
+            while !s.load(std::sync::atomic::Ordering::SeqCst) {
+                match h.events.recv_timeout(std::time::Duration::from_millis(200)) {
+                    Ok(dicom_node::NodeEvent::Series(x)) => eprintln!(
+                        "DICOM: series {} from {}: {} instance(s) in {}",
+                        x.series_uid,
+                        x.calling_ae,
+                        x.instances,
+                        x.dir.display()
+                    ),
+                    Ok(e) => eprintln!("DICOM: {e:?}"),
+                    Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                    Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                }
+            }
+            h.stop();
+        })
+        .map_err(|e| AppError::Serve(format!("DICOM event thread: {e}")))?;
+    Ok(Some(DicomNode {
+        stop,
+        thread: Some(thread),
+        addr,
+    }))
+}
+
 /// The default address of the live Foxglove view (Foxglove's own default port).
 pub const DEFAULT_LIVE_ADDRESS: &str = "127.0.0.1:8765";
 

@@ -241,6 +241,26 @@ const COMMENTS: &[(&str, &str)] = &[
     ("recording.flush_period_s", ""),
     ("recording.compression", "\"zstd\", \"lz4\" or \"none\"."),
     (
+        "dicom",
+        "The DICOM storage node a `ctbot teleop` session runs (when enabled) for the scanner's\n\
+         series: C-ECHO and C-STORE of CT images; each series is written owner-only under\n\
+         directory/<SeriesInstanceUID>/ and announced when its association is released.",
+    ),
+    ("dicom.enabled", ""),
+    (
+        "dicom.address",
+        "IP:PORT to listen on (11112 is DICOM's registered port).",
+    ),
+    (
+        "dicom.ae_title",
+        "The node's AE title: the scanner's called AE title.",
+    ),
+    (
+        "dicom.allowed_calling",
+        "Calling AE titles allowed to send; empty: any.",
+    ),
+    ("dicom.directory", ""),
+    (
         "robot",
         "The robot model: modified-DH rows (Craig), joint kinds and limits (m, rad), the fixed\n\
          tool row, the actuator-to-joint mixing matrix q = M m (rows = joints, lower-triangular)\n\

@@ -40,6 +40,39 @@ pub struct Config {
     /// The loop's step: solver, command frame, pivot, the QP's weights.
     #[serde(default)]
     pub motion: Motion,
+    /// The DICOM storage node a session runs for the scanner's check scans.
+    #[serde(default)]
+    pub dicom: Dicom,
+}
+
+/// The DICOM storage node of a session (`[dicom]`): the scanner sends its series here
+/// (C-STORE); each is written under `directory/<SeriesInstanceUID>/` (owner-only) and
+/// announced when its association is released (docs/PROCEDURE.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Dicom {
+    /// Run the node during `ctbot teleop` sessions.
+    pub enabled: bool,
+    /// Address and port to listen on (`host:port`).
+    pub address: String,
+    /// The node's AE title (the scanner's "called AE title").
+    pub ae_title: String,
+    /// Calling AE titles allowed to send; empty: any.
+    pub allowed_calling: Vec<String>,
+    /// Where the series are written.
+    pub directory: PathBuf,
+}
+
+impl Default for Dicom {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            address: "0.0.0.0:11112".into(),
+            ae_title: "CTBOT".into(),
+            allowed_calling: Vec::new(),
+            directory: PathBuf::from("received"),
+        }
+    }
 }
 
 /// The loop's step (`[motion]`).

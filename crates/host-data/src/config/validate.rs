@@ -52,8 +52,30 @@ impl Config {
         self.motion.validate()?;
         devices(&self.devices)?;
         link(&self.link)?;
-        recording(&self.recording)
+        recording(&self.recording)?;
+        dicom(&self.dicom)
     }
+}
+
+/// `[dicom]`: the address, the AE titles (1-16 printable characters, no backslash) and
+/// the directory.
+fn dicom(d: &super::types::Dicom) -> Result<(), ConfigError> {
+    if d.address.parse::<std::net::SocketAddr>().is_err() {
+        return Err(invalid(
+            "dicom.address",
+            format!("must be IP:PORT, got {:?}", d.address),
+        ));
+    }
+    dicom_node::check_ae_title(&d.ae_title)
+        .map_err(|e| invalid("dicom.ae_title", e.to_string()))?;
+    for t in &d.allowed_calling {
+        dicom_node::check_ae_title(t)
+            .map_err(|e| invalid("dicom.allowed_calling", e.to_string()))?;
+    }
+    if d.directory.as_os_str().is_empty() {
+        return Err(invalid("dicom.directory", "must not be empty"));
+    }
+    Ok(())
 }
 
 /// `[limits]`: speeds, gamma, the insertion step and the subsections.
@@ -550,6 +572,22 @@ mod tests {
                 &["recording.flush_period_s=0"],
                 "recording.flush_period_s",
                 "must be in (0, 1]",
+            ),
+            (&["dicom.address=\"localhost\""], "dicom.address", "IP:PORT"),
+            (
+                &["dicom.ae_title=\"A_TITLE_LONGER_THAN_16\""],
+                "dicom.ae_title",
+                "1-16 printable",
+            ),
+            (
+                &["dicom.allowed_calling=[\"BAD\\\\TITLE\"]"],
+                "dicom.allowed_calling",
+                "backslash",
+            ),
+            (
+                &["dicom.directory=\"\""],
+                "dicom.directory",
+                "must not be empty",
             ),
         ];
         for (ov, key, msg) in cases {

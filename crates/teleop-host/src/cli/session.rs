@@ -381,6 +381,8 @@ pub fn teleop(g: &Global, a: &TeleopArgs) -> Result<()> {
         output_dir("--out", &dir)?;
         Some(app::recording_path(&dir, "session"))
     };
+    // The scanner's series arrive here during the session.
+    let _dicom = crate::serve::start_dicom(&cfg.dicom)?;
     eprintln!("ctbot teleop: building the collision scene ...");
     let app::SessionScene {
         scene,
