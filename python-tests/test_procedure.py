@@ -148,7 +148,7 @@ def test_3d_slicer_sees_each_checkpoint(tmp_path):
     from test_slicer_igtl import free_port, start_ctbot, wait_listening
 
     port = free_port()
-    proc = start_ctbot("procedure", "--seed", "4", "--igtl", f"127.0.0.1:{port}", "--igtl-wait", "120",
+    proc = start_ctbot("procedure", "--seed", "4", "--igtl", f"127.0.0.1:{port}", "--wait", "120",
                        "--quiet", "--report", str(tmp_path))
     wait_listening(proc, port)
     client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
@@ -174,3 +174,38 @@ def test_3d_slicer_sees_each_checkpoint(tmp_path):
     img = got["CheckScan"]
     assert img.image.shape == (last["scan"]["slices"], 512, 512)
     assert img.ijk_to_world_matrix[2, 3] == pytest.approx(last["scan"]["z_range_mm"][0], abs=1e-3)
+
+
+def test_foxglove_sees_each_checkpoint(tmp_path):
+    """A Foxglove WebSocket client (`ctbot procedure --live`): the scene (needle, plan,
+    target, corrected path) as foxglove.SceneUpdate in the frame `ct` (LPS, m), and every
+    checkpoint's record, equal to procedure.json's."""
+    from test_foxglove_live import listen
+    from test_slicer_igtl import free_port, start_ctbot, wait_listening
+
+    port = free_port()
+    proc = start_ctbot("procedure", "--seed", "6", "--live", f"127.0.0.1:{port}", "--wait", "120",
+                       "--quiet", "--report", str(tmp_path))
+    wait_listening(proc, port)
+    channels, got = listen(port, "foxglove.sdk.v1")
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert {c["topic"] for c in channels.values()} == {"/procedure/scene", "/procedure/checkpoint"}
+    rec = json.loads((tmp_path / "procedure.json").read_text())
+    cps = [m for _, m in got["/procedure/checkpoint"]]
+    assert cps == rec["checkpoints"]
+    scenes = [m for _, m in got["/procedure/scene"]]
+    assert len(scenes) == len(cps)
+    ents = {e["id"]: e for e in scenes[-1]["entities"]}
+    assert set(ents) == {"needle", "plan", "corrected_path", "target"}
+    assert all(e["frame_id"] == "ct" for e in ents.values())
+    # The needle's inner cylinder ends at the tip found (mm -> m).
+    cyl = ents["needle"]["cylinders"][1]
+    q = cyl["pose"]["orientation"]
+    x, y, z, w = q["x"], q["y"], q["z"], q["w"]
+    zaxis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+    c = np.array([cyl["pose"]["position"][k] for k in "xyz"])
+    end = c + zaxis * cyl["size"]["z"] / 2
+    np.testing.assert_allclose(end * 1e3, cps[-1]["detection"]["tip_lps_mm"], atol=1e-3)
+    t = ents["target"]["cubes"][0]["pose"]["position"]
+    np.testing.assert_allclose([t[k] * 1e3 for k in "xyz"], cps[-1]["target_lps_mm"], atol=1e-6)

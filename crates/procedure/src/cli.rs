@@ -270,10 +270,16 @@ pub struct ProcedureArgs {
     /// (e.g. 127.0.0.1:18944) sending the check scan, the needle and the path.
     #[arg(long, value_name = "ADDR")]
     pub igtl: Option<String>,
-    /// With --igtl: wait up to this many seconds for a client before starting, and for
-    /// the clients to disconnect at the end (so that they get everything sent).
-    #[arg(long, default_value_t = 0.0, requires = "igtl")]
-    pub igtl_wait: f64,
+    /// Show each checkpoint in Foxglove: a live view (Foxglove WebSocket) on this address
+    /// (e.g. 127.0.0.1:8765): the scene (needle, plan, target, corrected path) and the
+    /// checkpoint records.
+    #[arg(long, value_name = "ADDR")]
+    pub live: Option<String>,
+    /// With --igtl or --live: wait up to this many seconds for a client of each before
+    /// starting, and for the clients to disconnect at the end (so that they get
+    /// everything sent).
+    #[arg(long, default_value_t = 0.0)]
+    pub wait: f64,
     /// Less output.
     #[arg(long)]
     pub quiet: bool,
@@ -361,22 +367,31 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
     }
     let _scratch = Scratch((!a.keep_scans).then(|| work.clone()));
     let rig = Rig::start(&work, a.keep_scans)?;
-    let display = match &a.igtl {
-        Some(addr) => {
-            if !(0.0..=3600.0).contains(&a.igtl_wait) {
-                bail!("--igtl-wait {} outside 0..=3600 s", a.igtl_wait);
-            }
-            eprintln!("OpenIGTLink server for 3D Slicer on {addr}");
-            let d = crate::display::IgtlDisplay::start(
-                addr,
-                (a.igtl_wait > 0.0).then(|| Duration::from_secs_f64(a.igtl_wait)),
-            )
+    if !(0.0..=3600.0).contains(&a.wait) {
+        bail!("--wait {} outside 0..=3600 s", a.wait);
+    }
+    let wait = (a.wait > 0.0).then(|| Duration::from_secs_f64(a.wait));
+    let mut displays = crate::display::Displays::default();
+    if let Some(addr) = &a.igtl {
+        let d = crate::display::IgtlDisplay::start(addr, wait)
             .with_context(|| format!("--igtl {addr}"))?;
-            eprintln!("listening on {} ({} client(s))", d.addr(), d.clients());
-            Some(d)
-        }
-        None => None,
-    };
+        eprintln!(
+            "OpenIGTLink server for 3D Slicer on {} ({} client(s))",
+            d.addr(),
+            d.clients()
+        );
+        displays.igtl = Some(d);
+    }
+    if let Some(addr) = &a.live {
+        let d = crate::display::LiveDisplay::start(addr, wait)
+            .with_context(|| format!("--live {addr}"))?;
+        eprintln!(
+            "Foxglove live view on ws://{} ({} client(s))",
+            d.addr(),
+            d.clients()
+        );
+        displays.live = Some(d);
+    }
     let bar = if a.quiet {
         ProgressBar::hidden()
     } else {
@@ -423,7 +438,7 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         let mut runs = Vec::with_capacity(a.runs);
         for i in 0..a.runs {
             let seed = a.seed + i as u64;
-            let r = run_one(&setup, &oo, &rig, seed, &log, display.as_ref())?;
+            let r = run_one(&setup, &oo, &rig, seed, &log, &displays)?;
             bar.set_message(format!("seed {seed}: {:.2} mm", r.tip_to_target_mm));
             bar.inc(1);
             runs.push(r);
@@ -431,11 +446,7 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         results.push((correct, runs));
     }
     bar.finish_and_clear();
-    if let Some(d) = &display
-        && d.clients() > 0
-    {
-        d.linger(Duration::from_secs_f64(a.igtl_wait));
-    }
+    displays.linger(Duration::from_secs_f64(a.wait));
     for (correct, runs) in &results {
         let s = summary(runs);
         println!(

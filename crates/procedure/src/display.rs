@@ -1,5 +1,7 @@
-//! What the operator sees of the loop in 3D Slicer, over OpenIGTLink (`ctbot procedure
-//! --igtl ADDR`), after each check scan, in the scan's LPS millimetres:
+//! What the operator sees of the loop: in 3D Slicer over OpenIGTLink ([`IgtlDisplay`],
+//! `ctbot procedure --igtl ADDR`) and in Foxglove ([`LiveDisplay`], `--live ADDR`).
+//!
+//! To 3D Slicer, after each check scan, in the scan's LPS millimetres:
 //!
 //! | device | message | what |
 //! |---|---|---|
@@ -10,6 +12,10 @@
 
 use crate::host::{Decision, Deviation, Host};
 use crate::sim::perpendiculars;
+use host_data::recording::{
+    Color, CubePrimitive, CylinderPrimitive, FoxPose, JsonSchema, Message as _,
+    Quaternion as FoxQuaternion, SceneEntity, SceneUpdate, Time, Vector3 as FoxVector3,
+};
 use igtl::{
     Body, DeviceName, Image, Message, Name, Point, Server, ServerOptions, Target, Timestamp,
 };
@@ -17,6 +23,32 @@ use imaging::needle::NeedleDetection;
 use imaging::volume::Volume;
 use nalgebra::Vector3;
 use std::time::{Duration, Instant};
+
+/// The displays a procedure shows its checkpoints on (none, one or both).
+#[derive(Default)]
+pub struct Displays {
+    /// 3D Slicer over OpenIGTLink.
+    pub igtl: Option<IgtlDisplay>,
+    /// The Foxglove live view.
+    pub live: Option<LiveDisplay>,
+}
+
+impl Displays {
+    /// Waits up to `wait` for the clients of every display to disconnect, so that they
+    /// get everything sent (dropping a server closes its sockets at once).
+    pub fn linger(&self, wait: Duration) {
+        if let Some(d) = &self.igtl
+            && d.clients() > 0
+        {
+            d.linger(wait);
+        }
+        if let Some(d) = &self.live
+            && d.clients() > 0
+        {
+            d.linger(wait);
+        }
+    }
+}
 
 /// An OpenIGTLink server showing the loop to 3D Slicer.
 pub struct IgtlDisplay {
@@ -127,5 +159,196 @@ impl IgtlDisplay {
         );
         self.server
             .send(Target::All, message("Decision", Body::string(text)));
+    }
+}
+
+/// Topic of the procedure's scene (needle, plan, target, corrected path) in the live view.
+pub const LIVE_SCENE: &str = "/procedure/scene";
+/// Topic of each checkpoint (deviation, decision, detection) in the live view.
+pub const LIVE_CHECKPOINT: &str = "/procedure/checkpoint";
+
+/// A Foxglove live view of the loop (`ctbot procedure --live ADDR`): after each check
+/// scan, a `foxglove.SceneUpdate` on [`LIVE_SCENE`] in the frame `ct` (the scan's LPS, in
+/// metres) with the needle found (red), the planned path (green), the target as found
+/// (yellow) and the corrected path from the tip (blue), and the checkpoint as JSON on
+/// [`LIVE_CHECKPOINT`].
+pub struct LiveDisplay {
+    server: live::LiveServer,
+    published: std::sync::atomic::AtomicU64,
+}
+
+fn cylinder(
+    a: &Vector3<f64>,
+    b: &Vector3<f64>,
+    diameter_m: f64,
+    rgba: [f64; 4],
+) -> CylinderPrimitive {
+    let (a, b) = (a * 1e-3, b * 1e-3);
+    let d = b - a;
+    let len = d.norm().max(1e-6);
+    let q = nalgebra::UnitQuaternion::rotation_between(&Vector3::z(), &(d / len)).unwrap_or_else(
+        || nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+    );
+    let c = (a + b) / 2.0;
+    CylinderPrimitive {
+        pose: FoxPose {
+            position: FoxVector3 {
+                x: c.x,
+                y: c.y,
+                z: c.z,
+            },
+            orientation: FoxQuaternion {
+                x: q.i,
+                y: q.j,
+                z: q.k,
+                w: q.w,
+            },
+        },
+        size: FoxVector3 {
+            x: diameter_m,
+            y: diameter_m,
+            z: len,
+        },
+        bottom_scale: 1.0,
+        top_scale: 1.0,
+        color: Color {
+            r: rgba[0],
+            g: rgba[1],
+            b: rgba[2],
+            a: rgba[3],
+        },
+    }
+}
+
+impl LiveDisplay {
+    /// Listens on `addr`; with `wait`, waits up to that long for a first client.
+    pub fn start(addr: &str, wait: Option<Duration>) -> std::io::Result<Self> {
+        let channels = vec![
+            live::Channel {
+                topic: LIVE_SCENE.into(),
+                schema_name: SceneUpdate::SCHEMA_NAME.into(),
+                schema: SceneUpdate::schema().to_string(),
+            },
+            live::Channel {
+                topic: LIVE_CHECKPOINT.into(),
+                schema_name: "ctbot.ProcedureCheckpoint".into(),
+                schema: serde_json::json!({
+                    "title": "ctbot.ProcedureCheckpoint",
+                    "description": "A check scan of a procedure: its geometry and dose, the needle found, the deviation and the decision (docs/PROCEDURE.md)",
+                    "type": "object"
+                })
+                .to_string(),
+            },
+        ];
+        let server = live::LiveServer::start(
+            addr,
+            channels,
+            live::LiveOptions {
+                latched: vec![0, 1],
+                ..live::LiveOptions::default()
+            },
+        )?;
+        if let Some(w) = wait {
+            let end = Instant::now() + w;
+            while server.stats().clients == 0 && Instant::now() < end {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        Ok(Self {
+            server,
+            published: std::sync::atomic::AtomicU64::new(0),
+        })
+    }
+
+    /// The address listened on.
+    pub fn addr(&self) -> std::net::SocketAddr {
+        self.server.local_addr()
+    }
+
+    /// Clients connected.
+    pub fn clients(&self) -> u64 {
+        self.server.stats().clients
+    }
+
+    /// Waits up to `wait` until every message published has gone to every client (or
+    /// the clients left): a Foxglove client stays until the server closes.
+    pub fn linger(&self, wait: Duration) {
+        let end = Instant::now() + wait;
+        let n = self.published.load(std::sync::atomic::Ordering::Relaxed);
+        loop {
+            let st = self.server.stats();
+            if st.clients == 0 || st.sent >= n * st.clients || Instant::now() >= end {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Publishes one checkpoint (`checkpoint`: its record as JSON).
+    pub fn show(&self, d: &NeedleDetection, host: &Host, checkpoint: &serde_json::Value) {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0);
+        let t = Time::from_ns(now);
+        let (tip, entry) = (Vector3::from(d.tip_lps_mm), Vector3::from(d.entry_lps_mm));
+        let outside = entry - Vector3::from(d.shaft_axis) * 40.0;
+        let aim = host.anchor + host.anchor_dir * (host.final_depth_mm - host.anchor_depth_mm);
+        let plan_end = host.plan.e()
+            + host.plan.d() * (host.planned_target - host.plan.e()).dot(&host.plan.d());
+        let mut needle = SceneEntity::new(t, "ct", "needle");
+        needle.cylinders = vec![
+            cylinder(&outside, &entry, 0.0013, [1.0, 0.2, 0.2, 1.0]),
+            cylinder(&entry, &tip, 0.0013, [1.0, 0.0, 0.0, 1.0]),
+        ];
+        let mut plan = SceneEntity::new(t, "ct", "plan");
+        plan.cylinders = vec![cylinder(
+            &host.plan.e(),
+            &plan_end,
+            0.0008,
+            [0.0, 0.8, 0.0, 0.5],
+        )];
+        let mut path = SceneEntity::new(t, "ct", "corrected_path");
+        path.cylinders = vec![cylinder(&tip, &aim, 0.0008, [0.2, 0.5, 1.0, 0.8])];
+        let mut target = SceneEntity::new(t, "ct", "target");
+        let g = host.target * 1e-3;
+        let s = 2.0 * host.target_radius_mm * 1e-3;
+        target.cubes = vec![CubePrimitive {
+            pose: FoxPose {
+                position: FoxVector3 {
+                    x: g.x,
+                    y: g.y,
+                    z: g.z,
+                },
+                orientation: FoxQuaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                },
+            },
+            size: FoxVector3 { x: s, y: s, z: s },
+            color: Color {
+                r: 1.0,
+                g: 0.9,
+                b: 0.0,
+                a: 0.6,
+            },
+        }];
+        let update = SceneUpdate {
+            deletions: Vec::new(),
+            entities: vec![needle, plan, path, target],
+        };
+        for (ch, b) in [
+            (0, serde_json::to_vec(&update)),
+            (1, serde_json::to_vec(checkpoint)),
+        ] {
+            if let Ok(b) = b
+                && self.server.publish(ch, now, &b)
+            {
+                self.published
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        }
     }
 }

@@ -553,14 +553,14 @@ impl<'a> Simulator<'a> {
 }
 
 /// Runs one procedure with the errors of `seed`; each checkpoint is logged with `log`
-/// and shown on `display` when there is one.
+/// and shown on the displays there are.
 pub fn run_one(
     setup: &Setup,
     o: &Options,
     rig: &Rig,
     seed: u64,
     log: &dyn Fn(String),
-    display: Option<&crate::display::IgtlDisplay>,
+    displays: &crate::display::Displays,
 ) -> Result<ProcedureRecord> {
     let t0 = Instant::now();
     let mut sim = Simulator::new(setup, o, seed);
@@ -632,7 +632,7 @@ pub fn run_one(
             host.relocate_target(&received);
             let dev = host.deviation(&det);
             let (decision, guide) = host.decide(&det, &dev);
-            if let Some(d) = display {
+            if let Some(d) = &displays.igtl {
                 d.show(&received, &det, &host, &dev, &decision);
             }
             log(format!(
@@ -659,6 +659,10 @@ pub fn run_one(
                 decision: decision.clone(),
                 true_tip_to_target_mm: true_ttt,
             });
+            if let (Some(d), Some(c)) = (&displays.live, checkpoints.last()) {
+                let json = serde_json::to_value(c).unwrap_or_default();
+                d.show(&c.detection, &host, &json);
+            }
             match decision {
                 Decision::Continue | Decision::Observe => {}
                 Decision::Adjust { .. } => {
