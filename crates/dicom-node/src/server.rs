@@ -133,6 +133,41 @@ pub struct NodeHandle {
     thread: Option<JoinHandle<()>>,
 }
 
+impl std::fmt::Display for NodeEvent {
+    /// One line for people: `series <UID> from <AE>: <n> instance(s) in <dir>`, or what
+    /// was refused and why.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NodeEvent::Series(s) => write!(
+                f,
+                "series {} from {}: {} instance(s) in {}",
+                s.series_uid,
+                s.calling_ae,
+                s.instances,
+                s.dir.display()
+            ),
+            NodeEvent::Rejected { peer, reason } => write!(f, "refused {peer}: {reason}"),
+            NodeEvent::InstanceFailed {
+                peer,
+                sop_instance,
+                status,
+                reason,
+            } => write!(
+                f,
+                "{peer}: instance {sop_instance} refused (status {status:#06x}): {reason}"
+            ),
+            NodeEvent::Aborted {
+                peer,
+                stored,
+                reason,
+            } => write!(
+                f,
+                "{peer}: association ended without release after {stored} instance(s): {reason}"
+            ),
+        }
+    }
+}
+
 impl StorageNode {
     /// Validates `config` and binds `addr` (port 0: any free port).
     pub fn bind(addr: impl ToSocketAddrs, config: NodeConfig) -> Result<Self, NodeError> {

@@ -50,19 +50,13 @@ pub fn receive(a: &ReceiveArgs, stop: Arc<AtomicBool>) -> Result<()> {
     );
     while !stop.load(Ordering::SeqCst) {
         match h.events.recv_timeout(Duration::from_millis(200)) {
-            Ok(NodeEvent::Series(s)) => {
-                println!(
-                    "series {} from {}: {} instance(s) in {}",
-                    s.series_uid,
-                    s.calling_ae,
-                    s.instances,
-                    s.dir.display()
-                );
+            Ok(e @ NodeEvent::Series(_)) => {
+                println!("{e}");
                 if a.once {
                     break;
                 }
             }
-            Ok(e) => eprintln!("{}", describe(&e)),
+            Ok(e) => eprintln!("{e}"),
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
                 bail!("the DICOM node stopped")
@@ -71,26 +65,6 @@ pub fn receive(a: &ReceiveArgs, stop: Arc<AtomicBool>) -> Result<()> {
     }
     h.stop();
     Ok(())
-}
-
-fn describe(e: &NodeEvent) -> String {
-    match e {
-        NodeEvent::Series(s) => format!("series {}", s.series_uid),
-        NodeEvent::Rejected { peer, reason } => format!("refused {peer}: {reason}"),
-        NodeEvent::InstanceFailed {
-            peer,
-            sop_instance,
-            status,
-            reason,
-        } => format!("{peer}: instance {sop_instance} refused (status {status:#06x}): {reason}"),
-        NodeEvent::Aborted {
-            peer,
-            stored,
-            reason,
-        } => format!(
-            "{peer}: association ended without release after {stored} instance(s): {reason}"
-        ),
-    }
 }
 
 /// Flags of `ctbot locate-needle`.

@@ -67,14 +67,7 @@ pub fn start_dicom(cfg: &host_data::config::Dicom) -> Result<Option<DicomNode>, 
         .spawn(move || {
             while !s.load(std::sync::atomic::Ordering::SeqCst) {
                 match h.events.recv_timeout(std::time::Duration::from_millis(200)) {
-                    Ok(dicom_node::NodeEvent::Series(x)) => eprintln!(
-                        "DICOM: series {} from {}: {} instance(s) in {}",
-                        x.series_uid,
-                        x.calling_ae,
-                        x.instances,
-                        x.dir.display()
-                    ),
-                    Ok(e) => eprintln!("DICOM: {e:?}"),
+                    Ok(e) => eprintln!("DICOM: {e}"),
                     Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
                     Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
                 }
