@@ -209,3 +209,46 @@ def test_foxglove_sees_each_checkpoint(tmp_path):
     np.testing.assert_allclose(end * 1e3, cps[-1]["detection"]["tip_lps_mm"], atol=1e-3)
     t = ents["target"]["cubes"][0]["pose"]["position"]
     np.testing.assert_allclose([t[k] * 1e3 for k in "xyz"], cps[-1]["target_lps_mm"], atol=1e-6)
+
+
+def untimed(x):
+    """`x` without the fields that measure the computer's time."""
+    if isinstance(x, dict):
+        return {k: untimed(v) for k, v in x.items() if k not in ("elapsed_s", "transfer_s", "compute_s")}
+    if isinstance(x, list):
+        return [untimed(v) for v in x]
+    return x
+
+
+def test_procedure_batches_as_a_sweep_locally_and_on_ray(tmp_path):
+    """`ctbot sweep` of a [procedure] spec: seed chunks as tasks on local processes and on
+    a local Ray cluster give the runs `ctbot procedure --runs` gives for the same seeds."""
+    import sys
+
+    spec = tmp_path / "proc.toml"
+    spec.write_text("[procedure]\nruns = 3\nseed = 7\nchunk = 2\n")
+    env = {**__import__("os").environ, "CTBOT_BIN": str(ctbot_binary())}
+    direct = tmp_path / "direct"
+    run("procedure", "--runs", "3", "--seed", "7", "--quiet", "--report", str(direct))
+    want = json.loads((direct / "runs.json").read_text())
+    for mode in (["--local", "--workers", "2"], ["--ray", "local"]):
+        out = tmp_path / mode[1]
+        r = subprocess.run([sys.executable, "-m", "ctbot.sweep", str(spec), "--out", str(out), "--quiet", *mode],
+                           cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
+        got = json.loads((out / "runs.json").read_text())
+        assert set(got) == set(want)
+        for key in want:
+            if key.startswith("runs"):
+                assert [x["seed"] for x in got[key]] == [7, 8, 9]
+                for a, b in zip(got[key], want[key]):
+                    assert a["tip_to_target_mm"] == b["tip_to_target_mm"]
+                    assert untimed(a["checkpoints"]) == untimed(b["checkpoints"])
+            else:
+                assert got[key] == want[key]
+    # A bad spec is refused with the key named, before any work.
+    spec.write_text("[procedure]\nruns = 0\n")
+    r = subprocess.run([sys.executable, "-m", "ctbot.sweep", str(spec), "--out", str(tmp_path / "bad")],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "runs must be an integer >= 1" in r.stderr
+    assert not (tmp_path / "bad").exists()

@@ -240,7 +240,14 @@ pub fn sweep(_g: &Global, a: &SweepArgs) -> Result<()> {
             py.to_string_lossy()
         );
     }
-    let status = Proc::new(&py)
+    let mut cmd = Proc::new(&py);
+    // A [procedure] spec runs this binary's `procedure` (ctbot.sweep.procedure).
+    if std::env::var_os("CTBOT_BIN").is_none()
+        && let Ok(exe) = std::env::current_exe()
+    {
+        cmd.env("CTBOT_BIN", exe);
+    }
+    let status = cmd
         .args(["-m", "ctbot.sweep"])
         .args(a.python_argv())
         .status()

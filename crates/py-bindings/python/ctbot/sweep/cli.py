@@ -20,7 +20,8 @@ The benchmark of the executors: ctbot-sweep bench --help."""
 def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ctbot-sweep",
-        description="Design and placement sweep: one workspace analysis per design point of SPEC.",
+        description="Design and placement sweep: one workspace analysis per design point of SPEC "
+        "(or, for a spec with a [procedure] table, seeded batches of simulated procedures).",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -96,12 +97,45 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 130
 
 
+def _procedures(a: argparse.Namespace, table: object) -> int:
+    """A `[procedure]` spec: seeded `ctbot procedure` batches (ctbot.sweep.procedure)."""
+    from . import ray_address
+    from .procedure import parse, run
+
+    spec = parse(table, str(a.spec))
+    if a.dry_run:
+        for s, n, c in spec.chunks():
+            print(f"seeds {s}..{s + n - 1} {'with' if c else 'without'} correction")
+        return 0
+    out = a.out or a.spec.with_name(a.spec.stem + "-sweep")
+    address = None if a.local else ray_address(a.ray)
+    doc = run(spec, out, ray=address, workers=a.workers, progress=not a.quiet)
+    for key in ("summary", "summary_without_correction"):
+        if key in doc:
+            t = doc[key]["tip_to_target_mm"]
+            print(f"{key}: tip-to-target median {t['median']:.2f} mm, p90 {t['p90']:.2f} mm, "
+                  f"check scans median {doc[key]['check_scans']['median']:.0f}")
+    print(f"{spec.runs} seeds -> {out / 'runs.json'}")
+    return 0
+
+
 def _sweep(a: argparse.Namespace) -> int:
+    import tomllib
+
     from . import load_spec, ray_address, report, run
 
     for name in ("workers", "limit"):
         if getattr(a, name) is not None and getattr(a, name) < 1:
             raise ValueError(f"--{name} must be at least 1")
+    try:
+        doc = tomllib.loads(a.spec.read_text())
+    except tomllib.TOMLDecodeError:
+        doc = {}  # load_spec reports it with its position
+    if "procedure" in doc:
+        others = sorted(set(doc) - {"procedure"})
+        if others:
+            raise ValueError(f"{a.spec}: a [procedure] spec has no other sections, found {others}")
+        return _procedures(a, doc["procedure"])
     spec = load_spec(a.spec)
     design = spec.design()
     if a.dry_run:
