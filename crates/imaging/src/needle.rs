@@ -508,6 +508,37 @@ fn fit_points(g: &crate::volume::Grid, pts: &[(Vector3<f64>, f64)]) -> Option<(C
     Some((line, (ss / wsum).sqrt()))
 }
 
+/// The axis at the tip (toward the tip): the fitted curve's tangent when it is curved;
+/// for a straight fit on slices of 2.5 mm or thinner, the principal axis of the deepest
+/// 40 mm of the piece when they span 20 mm or more (a slight bend, or metal near the skin
+/// that joined the piece, does not tilt it); on thicker slices the whole piece's axis
+/// (40 mm hold too few slices).
+fn tip_axis(
+    g: &crate::volume::Grid,
+    pts: &[(Vector3<f64>, f64)],
+    line: &CentreLine,
+    t_end: f64,
+    sign: f64,
+) -> Vector3<f64> {
+    let global = line.tangent(t_end) * sign;
+    let coarse = g.spacing.iter().cloned().fold(0.0, f64::max);
+    if line.k1[2] != 0.0 || line.k2[2] != 0.0 || coarse > 2.5 {
+        return global;
+    }
+    let deep: Vec<(Vector3<f64>, f64)> = pts
+        .iter()
+        .filter(|(p, _)| (t_end - (p - line.c).dot(&line.a)) * sign <= 40.0)
+        .copied()
+        .collect();
+    match fit_points(g, &deep) {
+        Some((l, _)) if l.t_max - l.t_min >= 20.0 => {
+            let a = l.a;
+            if a.dot(&global) < 0.0 { -a } else { a }
+        }
+        _ => global,
+    }
+}
+
 /// Tip position along the centre line: the half-maximum of the intensity profile, searched
 /// from `t_end - 8 mm` to `t_end + 8 mm` in the direction `sign`.
 ///
@@ -633,7 +664,7 @@ pub fn locate_needle(
         } else {
             line.at(t_tip)
         };
-        let axis = line.tangent(t_end) * sign;
+        let axis = tip_axis(&ct.grid, pts, &line, t_end, sign);
         // Entry: from the tip outward, the last point still in the body.
         let t_out = if tip_at_max { line.t_min } else { line.t_max };
         let inside = |t: f64| body_depth_mm(ct, &line.at(t)) > 0.5;
