@@ -320,10 +320,7 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         (None, None) => Patient::Phantom,
         _ => bail!("--ct and --target-label go together"),
     };
-    let mut o = Options {
-        keep_scans: a.keep_scans,
-        ..Options::default()
-    };
+    let mut o = Options::default();
     o.scanner.slice_mm = a.slice_mm;
     let work = if a.keep_scans {
         a.report.join("scans")

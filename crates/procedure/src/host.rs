@@ -57,7 +57,7 @@ impl Default for Policy {
             retract_depth_mm: 15.0,
             max_reinsertions: 2,
             steering_estimate: 0.65,
-            max_reaim_deg: 12.0,
+            max_reaim_deg: 7.8,
             correct: true,
         }
     }
@@ -442,8 +442,8 @@ impl Host {
             let want = (aim - tip).normalize();
             let turn = rotation_between(&axis, &want);
             let angle = turn.angle().to_degrees();
-            let cmd_angle = (angle / p.steering_estimate).min(p.max_reaim_deg);
-            if cmd_angle / p.steering_estimate <= p.max_reaim_deg {
+            let cmd_angle = angle / p.steering_estimate;
+            if cmd_angle <= p.max_reaim_deg {
                 let guide = Rotation3::from_axis_angle(
                     &turn.axis().unwrap_or(nalgebra::Vector3::x_axis()),
                     cmd_angle.to_radians(),

@@ -127,8 +127,6 @@ pub struct Options {
     pub timing: Timing,
     /// Margin of a check scan beyond the needle's expected extent in z (mm).
     pub scan_margin_mm: f64,
-    /// Keep the check scans on disk (they are removed once read otherwise).
-    pub keep_scans: bool,
 }
 
 impl Default for Options {
@@ -139,7 +137,6 @@ impl Default for Options {
             policy: Policy::default(),
             timing: Timing::default(),
             scan_margin_mm: 8.0,
-            keep_scans: false,
         }
     }
 }
@@ -454,8 +451,7 @@ impl<'a> Simulator<'a> {
     /// Aligns the guide to `cmd` with the needle tip at the skin.
     pub fn align(&mut self, cmd: &Line) {
         let (e, d) = self.real(cmd);
-        // The needle meets the skin where the real line crosses the commanded entry's
-        // depth (the entries differ by the registration error only).
+        // The needle meets the skin at the real guide line's entry point.
         self.needle = Some(NeedleTruth::at_skin(e, d, self.draw.bevel_angle));
     }
 
