@@ -4,17 +4,21 @@
 //! ctbot plan --ct scan/ --target -85,-30,570 --json plans.json --report out/
 //! ctbot plan --ct ct.nrrd --target-label nodule.nii.gz --registration fiducials.json
 //! ctbot plan --ct ct.nrrd --target -85,-30,570 --organ-at-risk vessels.nii.gz:2
+//! ctbot plan --ct scan/ --target-label seg.dcm:Nodule --organ-at-risk rt.dcm:Aorta --mrk plan.mrk.json
 //! ```
+//!
+//! Structures are `FILE[:NAME]` ([`crate::labels`]): a label map and its label number, a
+//! DICOM SEG and a segment label, an RTSTRUCT and an ROI name, a Slicer `.seg.nrrd` and a
+//! segment name; every segment when NAME is omitted.
 //!
 //! The registration file is JSON: `{"robot_m": [[x, y, z], ...], "image_lps_mm": [[x,
 //! y, z], ...]}` (needle-tip positions from FK in the robot base frame, and the same
 //! fiducials in the image).
 
-use crate::io::load_labels;
-use crate::patient::{CtPatientConfig, OrganAtRisk, patient_from_volume};
+use crate::labels::{StructureSpec, target_point};
+use crate::patient::{CtPatientConfig, OrganAtRisk, PatientPosition, patient_from_volume};
 use crate::plan::{PlanImage, PlanOptions, plan};
 use crate::register::register_fiducials;
-use crate::segment::label_mask;
 use anyhow::{Context, bail};
 use clap::Parser;
 use collision::scene::{Scene, SceneConfig};
@@ -36,16 +40,28 @@ pub struct Args {
     /// The target in LPS mm: X,Y,Z.
     #[arg(long, value_parser = parse_point, conflicts_with = "target_label", required_unless_present = "target_label", allow_hyphen_values = true)]
     pub target: Option<[f64; 3]>,
-    /// A label map (.nrrd/.nii); the target is the centroid of label --label.
+    /// The target as a structure, FILE[:NAME] (a label map and label number, a DICOM SEG
+    /// or RTSTRUCT and segment/ROI name, a Slicer .seg.nrrd and segment name): its
+    /// centroid by physical extent.
+    #[arg(long, value_name = "FILE[:NAME]")]
+    pub target_label: Option<StructureSpec>,
+    /// The label number of the target in a label map given as --target-label FILE.
     #[arg(long)]
-    pub target_label: Option<PathBuf>,
-    /// The label id of the target in --target-label.
-    #[arg(long, default_value_t = 1)]
-    pub label: u32,
-    /// An organ-at-risk label map the needle must not cross, FILE or FILE:LABEL (label
-    /// default 1; repeatable).
-    #[arg(long = "organ-at-risk", value_name = "FILE[:LABEL]", value_parser = parse_organ)]
+    pub label: Option<u32>,
+    /// An organ at risk the needle's tube must not meet, FILE[:NAME] as for
+    /// --target-label (every segment when NAME is omitted; repeatable).
+    #[arg(long = "organ-at-risk", value_name = "FILE[:NAME]", value_parser = parse_organ)]
     pub organs_at_risk: Vec<OrganAtRisk>,
+    /// How the patient lies: supine, prone, left-decubitus (left side down) or
+    /// right-decubitus.
+    #[arg(long, default_value = "supine")]
+    pub position: PatientPosition,
+    /// No automatic thoracic structures (airways, mediastinum, vessels, fissures, ...).
+    #[arg(long)]
+    pub no_anatomy: bool,
+    /// Write the best plan as a 3D Slicer markups line (.mrk.json).
+    #[arg(long, value_name = "FILE")]
+    pub mrk: Option<PathBuf>,
     /// DICOM SeriesInstanceUID (default: the series with the most slices).
     #[arg(long)]
     pub series: Option<String>,
@@ -82,22 +98,18 @@ pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
     Ok([v[0], v[1], v[2]])
 }
 
-/// Parses `FILE` or `FILE:LABEL` into an organ at risk.
+/// Parses `FILE` or `FILE:NAME` into an organ at risk.
 fn parse_organ(s: &str) -> Result<OrganAtRisk, String> {
-    let (path, label) = match s.rsplit_once(':') {
-        Some((p, l)) if l.chars().all(|c| c.is_ascii_digit()) && !l.is_empty() => (
-            p,
-            l.parse::<u32>().map_err(|e| format!("{s:?}: label: {e}"))?,
-        ),
-        _ => (s, 1),
-    };
-    if label == 0 {
+    let spec: StructureSpec = s.parse()?;
+    if spec.segment.as_deref() == Some("0") {
         return Err(format!("{s:?}: label 0 is the background"));
     }
     Ok(OrganAtRisk {
-        path: PathBuf::from(path),
-        label,
+        path: spec.path,
+        segment: spec.segment,
+        label: None,
         name: None,
+        clearance_mm: None,
     })
 }
 
@@ -130,7 +142,17 @@ pub fn plan_volume(
     let scene = Scene::from_structures(scene_cfg, patient.structures.clone())?;
     let model = kinematics::RobotModel::new(scene_cfg.robot.model)
         .map_err(|e| anyhow::anyhow!("robot model: {e:?}"))?;
-    let result = plan(&PlanImage::of(&patient), &scene, &model, target, o)?;
+    let g = &scene_cfg.robot;
+    let od_m = if g.needle_outer_diameter > 0.0 {
+        g.needle_outer_diameter
+    } else {
+        collision::robot::gauge_outer_diameter(g.needle_gauge)
+    };
+    let o = PlanOptions {
+        needle_radius_mm: od_m * 1e3 / 2.0,
+        ..*o
+    };
+    let result = plan(&PlanImage::of(&patient), &scene, &model, target, &o)?;
     Ok((patient, scene, result))
 }
 
@@ -139,7 +161,12 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
     // The output folders first: a missing one is found before minutes of work, and the
     // error names it.
     let json_dir = a.json.as_deref().and_then(std::path::Path::parent);
-    for (flag, dir) in [("--json", json_dir), ("--report", a.report.as_deref())] {
+    let mrk_dir = a.mrk.as_deref().and_then(std::path::Path::parent);
+    for (flag, dir) in [
+        ("--json", json_dir),
+        ("--mrk", mrk_dir),
+        ("--report", a.report.as_deref()),
+    ] {
         if let Some(d) = dir.filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(d)
                 .with_context(|| format!("{flag}: cannot create the folder {}", d.display()))?;
@@ -154,17 +181,22 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         )
     };
     bar.set_message("reading the CT");
-    let volume = crate::io::load_ct(&a.ct, a.series.as_deref(), &bar)?;
+    let (volume, frame) = crate::io::load_ct_frame(&a.ct, a.series.as_deref(), &bar)?;
     bar.finish_and_clear();
     let target = match (&a.target, &a.target_label) {
         (Some(t), _) => Vector3::from(*t),
-        (None, Some(f)) => {
-            let labels = load_labels(f)?;
-            label_mask(&labels, a.label, &volume.grid)
-                .centroid()
-                .with_context(|| format!("{}: no voxel with label {}", f.display(), a.label))?
+        (None, Some(spec)) => {
+            let mut spec = spec.clone();
+            if spec.segment.is_none() {
+                spec.segment = a.label.map(|l| l.to_string());
+            }
+            let t = target_point(&spec, &volume.grid, frame.as_deref())?;
+            for n in &t.notes {
+                println!("target {spec}: {n}");
+            }
+            t.centroid
         }
-        (None, None) => bail!("give --target X,Y,Z or --target-label FILE"),
+        (None, None) => bail!("give --target X,Y,Z or --target-label FILE[:NAME]"),
     };
     let mut scene_cfg = match &a.scene {
         Some(p) => toml::from_str::<SceneConfig>(
@@ -195,12 +227,15 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         None => None,
     };
     let sp = spinner(a.quiet, "segmenting, meshing and planning");
-    let cfg = CtPatientConfig {
+    let mut cfg = CtPatientConfig {
         target_lps_mm: Some([target.x, target.y, target.z]),
         registration,
         organs_at_risk: a.organs_at_risk.clone(),
+        frame_of_reference: frame,
+        position: a.position,
         ..CtPatientConfig::default()
     };
+    cfg.anatomy.enabled = !a.no_anatomy;
     let o = PlanOptions {
         k: a.k,
         ..PlanOptions::default()
@@ -208,6 +243,12 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
     let (patient, scene, result) = plan_volume(volume, &cfg, &scene_cfg, &o, &target)?;
     sp.finish_and_clear();
     println!("{}", patient.segmentation.fov.summary());
+    if !patient.anatomy.structures.is_empty() {
+        println!("structures found in the CT: {}", patient.anatomy.summary());
+    }
+    for n in &patient.notes {
+        println!("note: {n}");
+    }
     if result.nominal {
         println!(
             "NOMINAL placement (no registration): supine, centred in the bore, target at scene z = {} m",
@@ -223,16 +264,24 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         result.cone.directions,
         result.rejected
     );
-    for (i, p) in result.plans.iter().enumerate() {
+    print!("{}", crate::report::plan_table(&result));
+    if let Some(op) = &result.other_position {
         println!(
-            "#{i}: entry {:?} mm, depth {:.1} mm, bone clearance {:.1} mm, robot clearance {:.1} mm, lung {:.1} mm, cost {:.1}",
-            p.entry_lps_mm.map(|v| (v * 10.0).round() / 10.0),
-            p.depth_mm,
-            p.bone_clearance_mm,
-            p.robot_clearance_mm,
-            p.lung_mm,
-            p.cost
+            "a better path needs the patient {}: entry {:?} mm, depth {:.1} mm, image cost {:.1} (best here {:.1})",
+            op.position,
+            op.entry_lps_mm.map(|v| (v * 10.0).round() / 10.0),
+            op.depth_mm,
+            op.cost,
+            result.plans[0].cost
         );
+    }
+    if let Some(m) = &a.mrk {
+        std::fs::write(
+            m,
+            serde_json::to_string_pretty(&crate::report::markups_line(&result.plans[0]))?,
+        )
+        .with_context(|| format!("writing the markups line to {}", m.display()))?;
+        println!("wrote {}", m.display());
     }
     if let Some(j) = &a.json {
         std::fs::write(j, serde_json::to_string_pretty(&result)?)

@@ -13,9 +13,12 @@
 //! `z = NOMINAL_TARGET_Z_M`, the level where the default robot base reaches the chest.
 //! Every plan made on a nominal placement says so.
 
-use crate::io::{ImportError, load_ct, load_labels};
+use crate::anatomy::{Anatomy, AnatomyOptions, thoracic_structures};
+use crate::io::{ImportError, load_ct_frame};
+use crate::labels::{LabelError, StructureSpec, load_structures};
 use crate::register::Registration;
-use crate::segment::{SegmentError, SegmentOptions, Segmentation, label_mask, segment};
+use crate::risk::{RiskStructure, Rule, StructureRules, anatomy_structures};
+use crate::segment::{SegmentError, SegmentOptions, Segmentation, segment};
 use crate::surface::mask_surface;
 use crate::volume::{Mask, Volume};
 use collision::mesh::{MeshError, RepairReport};
@@ -30,6 +33,35 @@ use std::path::PathBuf;
 /// Scene z (m) of the target at the nominal placement: the level of the MIRD phantom's
 /// right upper lobe target of the demo, well inside the default robot's reach.
 pub const NOMINAL_TARGET_Z_M: f64 = 0.570;
+
+/// How the patient lies on the table (the side facing up is the side the robot,
+/// above, can enter from).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PatientPosition {
+    /// On the back: anterior up.
+    #[default]
+    Supine,
+    /// On the front: posterior up.
+    Prone,
+    /// On the left side: the right side up.
+    LeftDecubitus,
+    /// On the right side: the left side up.
+    RightDecubitus,
+}
+
+impl PatientPosition {
+    /// The rotation about the bore axis from LPS to the scene (deg): supine 0.
+    fn angle_deg(self) -> f64 {
+        match self {
+            PatientPosition::Supine => 0.0,
+            PatientPosition::Prone => 180.0,
+            // Right side up: Rz(+90) takes LPS -x (right) to scene -y (up).
+            PatientPosition::LeftDecubitus => 90.0,
+            PatientPosition::RightDecubitus => -90.0,
+        }
+    }
+}
 
 /// Where the scan is in the scene.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -63,11 +95,23 @@ impl Placement {
     }
 
     /// The nominal placement (see the module documentation) for `anchor_lps_mm` (the
-    /// target; `None`: the lungs' centroid, else the body's).
+    /// target; `None`: the lungs' centroid, else the body's), the patient supine.
     pub fn nominal(
         seg: &Segmentation,
         anchor_lps_mm: Option<&Vector3<f64>>,
         table: &TableConfig,
+    ) -> Placement {
+        Self::nominal_in(seg, anchor_lps_mm, table, PatientPosition::Supine)
+    }
+
+    /// [`Placement::nominal`] for a patient lying in `position`: the scan turned about
+    /// the bore axis so that the side facing up is up, then centred and laid on the
+    /// table.
+    pub fn nominal_in(
+        seg: &Segmentation,
+        anchor_lps_mm: Option<&Vector3<f64>>,
+        table: &TableConfig,
+        position: PatientPosition,
     ) -> Placement {
         let (lo, hi) = mask_bounds(&seg.body);
         let anchor = anchor_lps_mm
@@ -75,12 +119,34 @@ impl Placement {
             .or_else(|| seg.lungs.centroid())
             .or_else(|| seg.body.centroid())
             .unwrap_or((lo + hi) / 2.0);
+        let r = *nalgebra::Rotation3::from_axis_angle(
+            &Vector3::z_axis(),
+            position.angle_deg().to_radians(),
+        )
+        .matrix();
+        let (mut slo, mut shi) = (
+            Vector3::repeat(f64::INFINITY),
+            Vector3::repeat(f64::NEG_INFINITY),
+        );
+        for c in 0..8 {
+            let q = Vector3::new(
+                if c & 1 == 0 { lo.x } else { hi.x },
+                if c & 2 == 0 { lo.y } else { hi.y },
+                if c & 4 == 0 { lo.z } else { hi.z },
+            );
+            let s = r * q;
+            slo = slo.inf(&s);
+            shi = shi.sup(&s);
+        }
+        let az = (r * anchor).z;
         Placement {
-            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            rotation: std::array::from_fn(|i| {
+                std::array::from_fn(|j| (r[(i, j)] * 1e12).round() / 1e12)
+            }),
             translation: [
-                -(lo.x + hi.x) / 2.0 * 1e-3,
-                table.y_top - hi.y * 1e-3,
-                NOMINAL_TARGET_Z_M - anchor.z * 1e-3,
+                -(slo.x + shi.x) / 2.0 * 1e-3,
+                table.y_top - shi.y * 1e-3,
+                NOMINAL_TARGET_Z_M - az * 1e-3,
             ],
             nominal: true,
         }
@@ -159,8 +225,9 @@ impl Default for SurfaceOptions {
 }
 
 /// The patient structures of the scene from a segmentation: "skin" (the body surface,
-/// closed across the field-of-view cut), "lungs", "bone" and each organ at risk (kind
-/// `Other`: the needle may not enter them). Each is validated like a user's mesh; the
+/// closed across the field-of-view cut), "lungs", "bone" and each user's organ at risk
+/// large enough for a mesh (kind `Other`: the needle may not enter them; smaller ones
+/// and the automatic structures are the planner's). Each is validated like a user's mesh; the
 /// repair reports follow the structures.
 pub fn ct_structures(
     seg: &Segmentation,
@@ -170,8 +237,10 @@ pub fn ct_structures(
     let to_scene = |p: &Vector3<f64>| placement.to_scene(p);
     let mut jobs: Vec<(&str, StructureKind, &Mask, f64)> =
         vec![("skin", StructureKind::Skin, &seg.body, o.body_step_mm)];
-    for (name, m) in &seg.organs_at_risk {
-        jobs.push((name, StructureKind::Other, m, o.organ_step_mm));
+    for r in seg.organs_at_risk.iter().filter(|r| !r.automatic) {
+        if meshable(&r.mask) {
+            jobs.push((&r.name, StructureKind::Other, &r.mask, o.organ_step_mm));
+        }
     }
     if o.lungs && seg.lungs.data.contains(&1) {
         jobs.push(("lungs", StructureKind::Lung, &seg.lungs, o.lung_step_mm));
@@ -199,60 +268,86 @@ pub fn ct_structures(
 
 type TriMeshOut = collision::mesh::TriMesh;
 
-/// An organ at risk given as a label map (`.nrrd`/`.nhdr` or `.nii`/`.nii.gz`, on any grid
-/// overlapping the CT): the voxels of `label` become a structure the needle must not
-/// enter, in the planner and in the teleoperation gate.
+/// An organ at risk in a file: a label map (`.nrrd`/`.nhdr`, `.nii`/`.nii.gz`), a DICOM
+/// SEG or RTSTRUCT, or a Slicer `.seg.nrrd`, on any grid overlapping the CT (see
+/// [`crate::labels`]): the needle's tube keeps `clearance_mm` from it in the planner;
+/// organs large enough for the scene's meshes ([`MIN_ORGAN_MM`]) also join the
+/// teleoperation gate.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OrganAtRisk {
-    /// The label map.
+    /// The file.
     pub path: PathBuf,
-    /// The label id of the organ. Default 1.
-    #[serde(default = "first_label")]
-    pub label: u32,
-    /// The structure's name (default: `organ_at_risk_<index>`).
+    /// The segment: its name (SEG SegmentLabel, RTSTRUCT ROIName, Slicer segment name)
+    /// or a label map's number; `None` (and no `label`): every segment.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segment: Option<String>,
+    /// A label map's label id (the older spelling of `segment = "N"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub label: Option<u32>,
+    /// The structure's name (default: the segment's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
+    /// The clearance the needle's surface keeps (mm; default
+    /// [`StructureRules::organ_at_risk_mm`], 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clearance_mm: Option<f64>,
 }
 
-fn first_label() -> u32 {
-    1
+impl OrganAtRisk {
+    /// The file and segment it names.
+    pub fn spec(&self) -> StructureSpec {
+        StructureSpec {
+            path: self.path.clone(),
+            segment: self.segment.clone().or(self.label.map(|l| l.to_string())),
+        }
+    }
 }
 
-/// Smallest bounding-box diagonal of an organ at risk (mm): the collision scene's mesh
-/// check takes patient structures of 5 cm to 5 m.
+/// Smallest bounding-box diagonal of an organ at risk in the collision scene (mm): the
+/// scene's mesh check takes patient structures of 5 cm to 5 m. Smaller ones (a vessel)
+/// are the planner's only.
 pub const MIN_ORGAN_MM: f64 = 50.0;
 
-/// Loads the organs at risk onto the CT grid: their names and masks.
+/// Loads the organs at risk onto the CT grid (`ct_frame`: the CT's FrameOfReferenceUID,
+/// which a SEG or RTSTRUCT must match), with the notes the loader made.
 pub fn organ_masks(
     organs: &[OrganAtRisk],
     grid: &crate::volume::Grid,
-) -> Result<Vec<(String, Mask)>, CtError> {
-    organs
-        .iter()
-        .enumerate()
-        .map(|(i, o)| {
-            let labels = load_labels(&o.path)?;
-            let m = label_mask(&labels, o.label, grid);
-            if !m.data.contains(&1) {
-                return Err(CtError::EmptyLabel {
-                    path: o.path.display().to_string(),
-                    label: o.label,
-                });
+    ct_frame: Option<&str>,
+    rules: &StructureRules,
+) -> Result<(Vec<RiskStructure>, Vec<String>), CtError> {
+    let mut out = Vec::new();
+    let mut notes = Vec::new();
+    for o in organs {
+        let spec = o.spec();
+        let loaded = load_structures(&spec, grid, ct_frame)?;
+        let several = loaded.len() > 1;
+        for l in loaded {
+            let name = match (&o.name, several) {
+                (Some(n), false) => n.clone(),
+                (Some(n), true) => format!("{n}: {}", l.name),
+                (None, _) => l.name.clone(),
+            };
+            for n in &l.notes {
+                notes.push(format!("{spec} ({name}): {n}"));
             }
-            let (lo, hi) = mask_bounds(&m);
-            let size_mm = (hi - lo).norm() + grid.spacing.iter().sum::<f64>() / 3.0;
-            if size_mm < MIN_ORGAN_MM {
-                return Err(CtError::OrganTooSmall {
-                    path: o.path.display().to_string(),
-                    label: o.label,
-                    size_mm,
-                });
-            }
-            let name = o.name.clone().unwrap_or(format!("organ_at_risk_{i}"));
-            Ok((name, m))
-        })
-        .collect()
+            out.push(RiskStructure {
+                name,
+                mask: l.mask,
+                clearance_mm: o.clearance_mm.unwrap_or(rules.organ_at_risk_mm),
+                rule: Rule::Hard,
+                automatic: false,
+            });
+        }
+    }
+    Ok((out, notes))
+}
+
+/// Whether a mask is large enough for the scene's meshes (see [`MIN_ORGAN_MM`]).
+fn meshable(m: &Mask) -> bool {
+    let (lo, hi) = mask_bounds(m);
+    (hi - lo).norm() + m.grid.spacing.iter().sum::<f64>() / 3.0 >= MIN_ORGAN_MM
 }
 
 /// The `[scene.patient] kind = "ct"` settings: where the scan is and how it becomes the
@@ -272,8 +367,17 @@ pub struct CtPatientConfig {
     pub registration: Option<Registration>,
     /// The target (LPS mm) the nominal placement brings into reach.
     pub target_lps_mm: Option<[f64; 3]>,
-    /// Organ-at-risk label maps.
+    /// How the patient lies (the nominal placement turns the scan accordingly).
+    pub position: PatientPosition,
+    /// Organs at risk in files.
     pub organs_at_risk: Vec<OrganAtRisk>,
+    /// The automatic thoracic structures.
+    pub anatomy: AnatomyOptions,
+    /// Clearances of the automatic structures.
+    pub structures: StructureRules,
+    /// The scan's FrameOfReferenceUID (set by the loader, not configured).
+    #[serde(skip)]
+    pub frame_of_reference: Option<String>,
 }
 
 /// Why a CT patient could not be built.
@@ -291,26 +395,9 @@ pub enum CtError {
     /// The scene configuration is invalid.
     #[error(transparent)]
     Scene(#[from] SceneError),
-    /// An organ at risk is smaller than the scene's meshes can be.
-    #[error(
-        "{path}: label {label} is {size_mm:.0} mm across; organs at risk must be at least {MIN_ORGAN_MM} mm (bounding-box diagonal): dilate the label"
-    )]
-    OrganTooSmall {
-        /// The label map.
-        path: String,
-        /// The label id.
-        label: u32,
-        /// Its bounding-box diagonal (mm).
-        size_mm: f64,
-    },
-    /// An organ-at-risk label map has no voxel of its label inside the CT.
-    #[error("{path}: no voxel with label {label} inside the CT")]
-    EmptyLabel {
-        /// The label map.
-        path: String,
-        /// The label id.
-        label: u32,
-    },
+    /// An organ at risk could not be loaded.
+    #[error(transparent)]
+    Label(#[from] LabelError),
 }
 
 /// A CT ready for the scene: the volume, its segmentation, its placement and the patient
@@ -330,6 +417,11 @@ pub struct CtPatient {
     /// HU below which a voxel is padding (the segmentation's
     /// `SegmentOptions::padding_below_hu`): the planner's skin is real only above it.
     pub padding_below_hu: f32,
+    /// The automatic thoracic structures.
+    pub anatomy: Anatomy,
+    /// What the user should know about the structures (coarse grids, organs too small
+    /// for the scene's meshes, structures not found).
+    pub notes: Vec<String>,
 }
 
 /// Loads, segments and places a CT and builds its patient structures: what the host
@@ -340,8 +432,12 @@ pub fn scene_patient_from_ct(
     scene: &SceneConfig,
     progress: &ProgressBar,
 ) -> Result<CtPatient, CtError> {
-    let volume = load_ct(&cfg.path, cfg.series.as_deref(), progress)?;
-    patient_from_volume(volume, cfg, scene)
+    let (volume, frame) = load_ct_frame(&cfg.path, cfg.series.as_deref(), progress)?;
+    let cfg = CtPatientConfig {
+        frame_of_reference: frame,
+        ..cfg.clone()
+    };
+    patient_from_volume(volume, &cfg, scene)
 }
 
 /// [`scene_patient_from_ct`] for a volume already in memory (`cfg.path` is unused).
@@ -351,13 +447,31 @@ pub fn patient_from_volume(
     scene: &SceneConfig,
 ) -> Result<CtPatient, CtError> {
     let mut segmentation = segment(&volume, &cfg.segment)?;
-    segmentation.organs_at_risk = organ_masks(&cfg.organs_at_risk, &volume.grid)?;
+    let (mut organs, mut notes) = organ_masks(
+        &cfg.organs_at_risk,
+        &volume.grid,
+        cfg.frame_of_reference.as_deref(),
+        &cfg.structures,
+    )?;
+    for o in &organs {
+        if !meshable(&o.mask) {
+            notes.push(format!(
+                "{}: smaller than {MIN_ORGAN_MM} mm across, checked by the planner only (not in the teleoperation gate)",
+                o.name
+            ));
+        }
+    }
+    let anatomy = thoracic_structures(&volume, &segmentation, &cfg.anatomy);
+    notes.extend(anatomy.notes.iter().cloned());
+    organs.extend(anatomy_structures(&anatomy, &cfg.structures));
+    segmentation.organs_at_risk = organs;
     let placement = match &cfg.registration {
         Some(r) => Placement::registered(r, scene)?,
-        None => Placement::nominal(
+        None => Placement::nominal_in(
             &segmentation,
             cfg.target_lps_mm.map(Vector3::from).as_ref(),
             &scene.table,
+            cfg.position,
         ),
     };
     let (structures, repairs) = ct_structures(&segmentation, &placement, &cfg.surfaces)?;
@@ -368,5 +482,7 @@ pub fn patient_from_volume(
         structures,
         repairs,
         padding_below_hu: cfg.segment.padding_below_hu,
+        anatomy,
+        notes,
     })
 }

@@ -3,43 +3,65 @@
 //! For a target (LPS mm) the planner tries needle directions `d` (entry -> target) on
 //! a Fibonacci sphere of about `direction_step_deg` spacing. For each it walks from the
 //! target back along `-d` through the segmented body (steps of half the planning grid)
-//! to the skin, and keeps the path when:
+//! to the skin, measuring on the way every structure of [`crate::risk`], and keeps the
+//! path when:
 //!
-//! 1. **angle**: `d` is within `max_tilt_deg` of the scene's posterior axis (the patient
-//!    lies on the table; the robot comes from above) and within `max_incidence_deg` of
-//!    the inward skin normal at the entry;
+//! 1. **position**: `d` is within `max_tilt_deg` (90) of the scene's downward (posterior
+//!    in the scene) axis: the robot comes from above the patient as positioned.
+//!    Directions that pass every image constraint but need another patient position
+//!    are counted, and the best of them is reported ([`PlanResult::other_position`]);
 //! 2. **depth**: the skin is reached within the needle's travel
 //!    ([`crate::reach::max_depth`]);
 //! 3. **visible skin**: the first point outside the body is inside the image and is
 //!    not padding (the skin there is real, not the field-of-view cut);
 //! 4. **bone**: the path crosses no bone and keeps `min_bone_clearance_mm` from it
 //!    (exact Euclidean distance transform of the bone mask on a grid of
-//!    `grid_step_mm` around the target);
-//! 5. **organs at risk**: the path crosses no organ-at-risk label
-//!    ([`Segmentation::organs_at_risk`]);
+//!    `grid_step_mm` around the target). Distances run to voxel centres; a mask's
+//!    surface may lie up to half a voxel nearer, which every clearance check adds
+//!    (half the largest voxel spacing);
+//! 5. **structures**: the needle's tube (`needle_radius_mm` plus each structure's
+//!    clearance) meets no hard structure (mediastinum, airways, vessels >= 3 mm,
+//!    bullae, ITA corridor, intercostal bundles, spinal canal, the user's organs at
+//!    risk of any size). Distances come from an exact distance transform of each
+//!    structure on its own grid (the CT's, or every `grid_step_mm` when finer),
+//!    sampled trilinearly (accurate to a few tenths of a mm away from the surface).
+//!    The automatic structures are not checked over the last `target_free_mm` before
+//!    the target (the lesion itself, which the vessel filter may touch). A path that
+//!    crosses only fissures is kept aside and used, flagged, when no path avoids every
+//!    fissure;
 //! 6. **robot**: the robot places the needle on it, collision-free, through the whole
 //!    insertion ([`crate::reach::needle_configuration`]), checked for the best
-//!    `max_robot_checks` candidates of steps 1-5.
+//!    `max_robot_checks` candidates of steps 1-5. The entry is where the line meets the
+//!    scene's skin mesh, the skin the session measures its depth against: planned and
+//!    reached depths agree.
 //!
 //! Ranking (lower is better):
 //! `cost = 20 * max(0, pleural crossings - 1) + 0.5 * aerated lung crossed (mm)
-//!        + 0.1 * depth (mm) + 0.2 * incidence (deg) + 2 * max(0, 10 - bone clearance (mm))
-//!        + 1 * max(0, 20 - robot clearance (mm))`.
-//! The best `k` are returned with their joint configuration, and the cone of all
-//! feasible directions (axis = their normalised mean, half-angle = the largest angle
-//! from it). When none is feasible the error counts what ruled out the candidates.
+//!        + 0.1 * depth (mm) + 0.2 * skin incidence (deg) + 2 * max(0, 10 - bone
+//!        clearance (mm)) + 1 * max(0, 20 - robot clearance (mm))
+//!        + 30 * pneumothorax index + 30 * haemorrhage index + 20 * fissure crossed`
+//! (the indices of [`crate::risk::RiskScore`]). The fixed angle limits of earlier
+//! versions gave way to these factors: skin incidence is priced, not limited
+//! (`max_incidence_deg` 90 by default). The best `k` are returned with their joint
+//! configuration, every factor, and the cone of all feasible directions (axis = their
+//! normalised mean, half-angle = the largest angle from it). When none is feasible the
+//! error counts what ruled out the candidates, per constraint and per structure.
 
+use crate::anatomy::names;
 use crate::morph::distance_transform;
 use crate::patient::Placement;
 use crate::reach::{ReachFailure, ReachOptions, max_depth, needle_configuration};
+use crate::risk::{RiskFactors, RiskScore, Rule};
 use crate::segment::Segmentation;
 use crate::volume::{Grid, Mask, Volume, trilinear};
+use collision::phantom::StructureKind;
 use collision::robot::PartId;
 use collision::scene::Scene;
 use kinematics::RobotModel;
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Settings of [`plan`].
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -50,10 +72,20 @@ pub struct PlanOptions {
     /// Spacing of the candidate directions (deg). Default 2.5 (an intercostal space of
     /// 14 mm seen from 6 cm is about 6 deg wide after the clearances).
     pub direction_step_deg: f64,
-    /// Largest angle between the needle and the posterior axis (deg). Default 70.
+    /// Largest angle between the needle and the scene's downward axis (deg). Default
+    /// 90: any direction from above the patient as positioned.
     pub max_tilt_deg: f64,
-    /// Largest angle between the needle and the inward skin normal (deg). Default 60.
+    /// Largest angle between the needle and the inward skin normal (deg). Default 90
+    /// (no limit: the incidence is priced in the cost).
     pub max_incidence_deg: f64,
+    /// The needle's outer radius (mm). Default 0.635 (18G); `ctbot plan` takes it from
+    /// the scene's robot geometry (its gauge).
+    pub needle_radius_mm: f64,
+    /// Length before the target where the automatic structures are not checked (mm):
+    /// at least this, and the lesion's radius (see [`lesion_radius_mm`]) plus 3 mm,
+    /// within which their voxels are left out too (the vessel filter answers at a
+    /// nodule's edge). Default 5.
+    pub target_free_mm: f64,
     /// Smallest distance between the path and bone (mm). Default 2.
     pub min_bone_clearance_mm: f64,
     /// Step of the bone distance grid (mm; at least the finest voxel spacing). Default 1.
@@ -69,8 +101,10 @@ impl Default for PlanOptions {
         Self {
             k: 5,
             direction_step_deg: 2.5,
-            max_tilt_deg: 70.0,
-            max_incidence_deg: 60.0,
+            max_tilt_deg: 90.0,
+            max_incidence_deg: 90.0,
+            needle_radius_mm: 0.635,
+            target_free_mm: 5.0,
             min_bone_clearance_mm: 2.0,
             grid_step_mm: 1.0,
             max_robot_checks: 400,
@@ -111,6 +145,23 @@ pub struct Plan {
     pub cost: f64,
     /// Whether the scan is at the nominal placement (no registration).
     pub nominal: bool,
+    /// Angle between the needle and the pleural normal where it enters the lung (deg; 0
+    /// = perpendicular; 0 without lung on the path).
+    #[serde(default)]
+    pub pleural_incidence_deg: f64,
+    /// Path length within 10 mm of emphysema (mm).
+    #[serde(default)]
+    pub emphysema_mm: f64,
+    /// Whether the path crosses a fissure (only when no path avoids every fissure).
+    #[serde(default)]
+    pub crosses_fissure: bool,
+    /// Smallest distance between the needle's centre line and the voxel centres of each
+    /// structure that comes within about 12 mm of the path (mm; 0 when it crosses).
+    #[serde(default)]
+    pub clearances_mm: BTreeMap<String, f64>,
+    /// The risk indices.
+    #[serde(default)]
+    pub risk: RiskScore,
 }
 
 /// The cone of feasible directions at the target.
@@ -128,7 +179,7 @@ pub struct DirectionCone {
 /// first constraint it failed, in this order).
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Rejections {
-    /// Outside the angle limits (tilt or skin incidence).
+    /// From below the patient as positioned (tilt), or beyond the skin incidence limit.
     pub angle: usize,
     /// Skin farther than the needle's travel.
     pub too_deep: usize,
@@ -138,9 +189,16 @@ pub struct Rejections {
     pub bone_in_the_way: usize,
     /// The path passes closer to bone than the clearance.
     pub bone_too_close: usize,
-    /// The path crosses an organ at risk.
+    /// The needle's tube meets a structure (any of `structures`).
     #[serde(default)]
     pub organ_at_risk: usize,
+    /// Per structure: how many paths its tube check ruled out (the first structure the
+    /// path meets from the skin in).
+    #[serde(default)]
+    pub structures: BTreeMap<String, usize>,
+    /// Paths that cross only a fissure (kept aside; used when nothing else is left).
+    #[serde(default)]
+    pub fissure_only: usize,
     /// No IK solution for the pre-insertion pose.
     pub out_of_reach: usize,
     /// Every configuration found collides.
@@ -153,13 +211,26 @@ impl std::fmt::Display for Rejections {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "angle limits {}, too deep {}, entry not on visible skin {}, bone in the way {}, bone closer than the clearance {}, organ at risk in the way {}, out of reach {}, robot collides {}, not checked {}",
+            "from below / angle {}, too deep {}, entry not on visible skin {}, bone in the way {}, bone closer than the clearance {}, structures in the way {}{}, crossing only a fissure {}, out of reach {}, robot collides {}, not checked {}",
             self.angle,
             self.too_deep,
             self.entry_not_visible,
             self.bone_in_the_way,
             self.bone_too_close,
             self.organ_at_risk,
+            if self.structures.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " ({})",
+                    self.structures
+                        .iter()
+                        .map(|(k, v)| format!("{k} {v}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            },
+            self.fissure_only,
             self.out_of_reach,
             self.robot_collides,
             self.not_checked
@@ -182,6 +253,46 @@ pub struct PlanResult {
     pub rejected: Rejections,
     /// Whether the scan is at the nominal placement.
     pub nominal: bool,
+    /// The needle's outer radius the tube checks used (mm).
+    #[serde(default)]
+    pub needle_radius_mm: f64,
+    /// The structures checked: name, rule, clearance, voxels.
+    #[serde(default)]
+    pub organs_at_risk: Vec<StructureInfo>,
+    /// When a better image path exists from another side than the patient's position
+    /// allows (e.g. posterior, for a supine patient): where it enters and which
+    /// position it needs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub other_position: Option<OtherPosition>,
+}
+
+/// A structure the planner checked.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StructureInfo {
+    /// Its name.
+    pub name: String,
+    /// Its rule.
+    pub rule: Rule,
+    /// The clearance of the needle's surface (mm).
+    pub clearance_mm: f64,
+    /// Its voxels on the CT grid.
+    pub voxels: usize,
+    /// Whether it was found in the CT (not given as a file).
+    pub automatic: bool,
+}
+
+/// A better path the patient's position does not allow.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OtherPosition {
+    /// The position it needs: "prone", "supine", "left lateral decubitus" (left side
+    /// down) or "right lateral decubitus".
+    pub position: String,
+    /// Its image cost (without the robot terms).
+    pub cost: f64,
+    /// Its skin entry (LPS mm).
+    pub entry_lps_mm: [f64; 3],
+    /// Its depth (mm).
+    pub depth_mm: f64,
 }
 
 /// Why planning failed.
@@ -254,7 +365,115 @@ impl BoneField {
     }
 }
 
-#[derive(Clone, Copy)]
+/// The distance (mm) to one structure on a box around it, within reach of the target.
+struct StructureField {
+    name: String,
+    rule: Rule,
+    clearance: f64,
+    automatic: bool,
+    grid: Grid,
+    dist: Vec<f32>,
+}
+
+impl StructureField {
+    /// The field of `mask` on a box: the mask's voxels within `reach` (mm) of `centre`,
+    /// grown by `margin`; `None` when no voxel is within reach. The box's grid is the
+    /// CT's, every `f` voxels along an axis where the CT is finer than `step`; a box
+    /// cell is set when any CT voxel in it is (conservative).
+    fn new(
+        mask: &Mask,
+        centre: &Vector3<f64>,
+        reach: f64,
+        margin: f64,
+        step: f64,
+        exclude_mm: f64,
+    ) -> Option<(Grid, Vec<f32>)> {
+        let excluded = |i: usize, j: usize, k: usize| {
+            exclude_mm > 0.0
+                && (mask
+                    .grid
+                    .to_lps(&Vector3::new(i as f64, j as f64, k as f64))
+                    - centre)
+                    .norm()
+                    < exclude_mm
+        };
+        let g = &mask.grid;
+        let [lo, hi] = {
+            let r = g.index_ranges(
+                &(centre - Vector3::repeat(reach)),
+                &(centre + Vector3::repeat(reach)),
+            );
+            [
+                [r[0].start, r[1].start, r[2].start],
+                [r[0].end, r[1].end, r[2].end],
+            ]
+        };
+        // The set voxels' box inside the reach.
+        let (mut blo, mut bhi) = ([usize::MAX; 3], [0usize; 3]);
+        for k in lo[2]..hi[2] {
+            for j in lo[1]..hi[1] {
+                let row = g.index(0, j, k);
+                for i in lo[0]..hi[0] {
+                    if mask.data[row + i] != 0 && !excluded(i, j, k) {
+                        for (a, v) in [i, j, k].into_iter().enumerate() {
+                            blo[a] = blo[a].min(v);
+                            bhi[a] = bhi[a].max(v);
+                        }
+                    }
+                }
+            }
+        }
+        if blo[0] == usize::MAX {
+            return None;
+        }
+        let f: [usize; 3] =
+            std::array::from_fn(|a| ((step / g.spacing[a]).floor() as usize).max(1));
+        let grow: [usize; 3] =
+            std::array::from_fn(|a| (margin / g.spacing[a]).ceil() as usize + f[a]);
+        let s0: [usize; 3] = std::array::from_fn(|a| blo[a].saturating_sub(grow[a]).max(lo[a]));
+        let s1: [usize; 3] = std::array::from_fn(|a| (bhi[a] + grow[a] + 1).min(hi[a]));
+        let dims: [usize; 3] = std::array::from_fn(|a| (s1[a] - s0[a]).div_ceil(f[a]).max(1));
+        let sp: [f64; 3] = std::array::from_fn(|a| g.spacing[a] * f[a] as f64);
+        // Cell c covers CT voxels s0 + c f .. s0 + c f + f - 1; its centre:
+        let first = Vector3::from_fn(|a, _| s0[a] as f64 + (f[a] as f64 - 1.0) / 2.0);
+        let grid = Grid {
+            dims,
+            spacing: sp,
+            origin: g.to_lps(&first),
+            direction: g.direction,
+        };
+        let mut m = vec![0u8; grid.len()];
+        m.par_chunks_mut(dims[0] * dims[1])
+            .enumerate()
+            .for_each(|(ck, plane)| {
+                for cj in 0..dims[1] {
+                    for ci in 0..dims[0] {
+                        let mut any = false;
+                        'cell: for k in s0[2] + ck * f[2]..(s0[2] + (ck + 1) * f[2]).min(s1[2]) {
+                            for j in s0[1] + cj * f[1]..(s0[1] + (cj + 1) * f[1]).min(s1[1]) {
+                                let row = g.index(0, j, k);
+                                for i in s0[0] + ci * f[0]..(s0[0] + (ci + 1) * f[0]).min(s1[0]) {
+                                    if mask.data[row + i] != 0 && !excluded(i, j, k) {
+                                        any = true;
+                                        break 'cell;
+                                    }
+                                }
+                            }
+                        }
+                        plane[cj * dims[0] + ci] = any as u8;
+                    }
+                }
+            });
+        let dist = distance_transform(&m, grid.dims, grid.spacing);
+        Some((grid, dist))
+    }
+
+    fn at(&self, p: &Vector3<f64>) -> f64 {
+        trilinear(&self.grid, &self.dist, &self.grid.to_ijk(p), f32::INFINITY) as f64
+    }
+}
+
+#[derive(Clone)]
 struct Candidate {
     d: Vector3<f64>,
     entry: Vector3<f64>,
@@ -265,16 +484,23 @@ struct Candidate {
     incidence: f64,
     tilt: f64,
     cost: f64,
+    pleural_incidence: f64,
+    emphysema_mm: f64,
+    fissure: bool,
+    clearances: BTreeMap<String, f64>,
+    risk: RiskScore,
 }
 
 enum ImageCheck {
     Ok(Candidate),
+    /// Image-feasible, but from below the patient as positioned.
+    OtherSide(Candidate),
     Angle,
     TooDeep,
     NotVisible,
     BoneInTheWay,
     BoneTooClose,
-    OrganAtRisk,
+    Structure(String),
 }
 
 /// Outward normal of the body at `p` from the mask's occupancy around it.
@@ -330,6 +556,12 @@ struct Walk<'a> {
     /// Walking step (mm).
     ds: f64,
     depth_max_mm: f64,
+    fields: Vec<StructureField>,
+    /// Length before the target where the automatic structures are not checked (mm).
+    target_free: f64,
+    /// Half the CT's largest voxel spacing (mm): how far a mask's surface may lie
+    /// beyond its voxel centres.
+    half_voxel: f64,
 }
 
 impl Walk<'_> {
@@ -342,12 +574,11 @@ impl Walk<'_> {
             .dir_to_scene(d)
             .angle(&Vector3::y())
             .to_degrees();
-        if tilt > o.max_tilt_deg {
-            return ImageCheck::Angle;
-        }
         let (mut bone, mut lung_mm, mut crossings) = (f64::INFINITY, 0.0, 0usize);
-        let mut organ = false;
+        let mut near = vec![f64::INFINITY; self.fields.len()];
+        let mut emphysema_mm = 0.0;
         let mut in_lung = seg.lungs.contains(&t);
+        let mut pleura = None;
         let mut s = 0.0;
         let exit = loop {
             let p = t - d * s;
@@ -355,7 +586,16 @@ impl Walk<'_> {
                 break p;
             }
             bone = bone.min(self.field.at(&p));
-            organ = organ || seg.organs_at_risk.iter().any(|(_, m)| m.contains(&p));
+            for (f, n) in self.fields.iter().zip(near.iter_mut()) {
+                if f.automatic && s < self.target_free {
+                    continue;
+                }
+                let v = f.at(&p);
+                *n = n.min(v);
+                if f.name == names::EMPHYSEMA && v < 10.0 {
+                    emphysema_mm += ds;
+                }
+            }
             let l = seg.lungs.contains(&p);
             if l {
                 lung_mm += ds;
@@ -364,6 +604,7 @@ impl Walk<'_> {
             // on the way in.
             if in_lung && !l {
                 crossings += 1;
+                pleura = Some(p);
             }
             in_lung = l;
             s += ds;
@@ -373,6 +614,7 @@ impl Walk<'_> {
         };
         if in_lung {
             crossings += 1;
+            pleura = Some(exit);
         }
         let depth = (s - ds / 2.0).max(0.0);
         let ct = self.image.ct;
@@ -391,18 +633,70 @@ impl Walk<'_> {
         if bone < h * 0.5 || seg.bone.contains(&entry) {
             return ImageCheck::BoneInTheWay;
         }
-        if bone < o.min_bone_clearance_mm {
+        if bone < o.min_bone_clearance_mm + self.half_voxel {
             return ImageCheck::BoneTooClose;
         }
-        if organ {
-            return ImageCheck::OrganAtRisk;
+        // The tube: radius plus clearance. Of several structures met, the one met
+        // first from the skin in is named (the walk ran outward; rank by the closest
+        // approach instead, which is what the count needs: one name per path).
+        // Distances run to voxel centres; a structure's surface lies up to half a voxel
+        // nearer.
+        let r = o.needle_radius_mm + self.half_voxel;
+        let mut fissure = false;
+        let mut blocked: Option<(f64, &str)> = None;
+        for (f, &n) in self.fields.iter().zip(&near) {
+            if f.rule == Rule::Soft || n >= r + f.clearance {
+                continue;
+            }
+            if f.rule == Rule::Fissure {
+                fissure = true;
+                continue;
+            }
+            let depth_in = n - r - f.clearance;
+            if blocked.is_none_or(|(b, _)| depth_in < b) {
+                blocked = Some((depth_in, &f.name));
+            }
         }
+        if let Some((_, name)) = blocked {
+            return ImageCheck::Structure(name.to_string());
+        }
+        let pleural_incidence = pleura
+            .and_then(|p| body_normal(&seg.lungs, &p, h))
+            .map(|n| (-d).angle(&n).to_degrees())
+            .unwrap_or(0.0);
+        let dist_of = |name: &str| {
+            self.fields
+                .iter()
+                .zip(&near)
+                .find(|(f, _)| f.name == name)
+                .map(|(f, n)| (n - r - f.clearance).max(0.0))
+                .unwrap_or(f64::INFINITY)
+        };
+        let risk = RiskScore::of(&RiskFactors {
+            lung_mm,
+            pleural_crossings: crossings,
+            fissures_crossed: fissure as usize,
+            pleural_incidence_deg: pleural_incidence,
+            emphysema_mm,
+            small_vessel_mm: dist_of(names::VESSELS_SMALL),
+            large_vessel_mm: dist_of(names::VESSELS_LARGE),
+        });
         let cost = 20.0 * crossings.saturating_sub(1) as f64
             + 0.5 * lung_mm
             + 0.1 * depth
             + 0.2 * incidence
-            + 2.0 * (10.0 - bone).max(0.0);
-        ImageCheck::Ok(Candidate {
+            + 2.0 * (10.0 - bone).max(0.0)
+            + 30.0 * risk.pneumothorax
+            + 30.0 * risk.haemorrhage
+            + if fissure { 20.0 } else { 0.0 };
+        let clearances = self
+            .fields
+            .iter()
+            .zip(&near)
+            .filter(|(_, n)| n.is_finite())
+            .map(|(f, n)| (f.name.clone(), *n))
+            .collect();
+        let c = Candidate {
             d: *d,
             entry,
             depth,
@@ -412,7 +706,16 @@ impl Walk<'_> {
             incidence,
             tilt,
             cost,
-        })
+            pleural_incidence,
+            emphysema_mm,
+            fissure,
+            clearances,
+            risk,
+        };
+        if tilt > o.max_tilt_deg {
+            return ImageCheck::OtherSide(c);
+        }
+        ImageCheck::Ok(c)
     }
 }
 
@@ -437,8 +740,12 @@ fn check_request(image: &PlanImage, t: &Vector3<f64>, o: &PlanOptions) -> Result
     if seg.bone.contains(t) {
         return Err(PlanError::TargetInBone(ta));
     }
-    if let Some((name, _)) = seg.organs_at_risk.iter().find(|(_, m)| m.contains(t)) {
-        return Err(PlanError::TargetInOrganAtRisk(ta, name.clone()));
+    if let Some(r) = seg
+        .organs_at_risk
+        .iter()
+        .find(|r| !r.automatic && r.mask.contains(t))
+    {
+        return Err(PlanError::TargetInOrganAtRisk(ta, r.name.clone()));
     }
     Ok(())
 }
@@ -451,9 +758,23 @@ fn robot_check(
     c: &Candidate,
 ) -> Result<Plan, ReachFailure> {
     let (placement, o, t) = (walk.image.placement, walk.o, walk.target);
-    let entry_s = placement.to_scene(&c.entry);
     let dir_s = placement.dir_to_scene(&c.d);
-    let nc = needle_configuration(scene, model, &entry_s, &dir_s, c.depth * 1e-3, &o.reach)?;
+    // The entry on the scene's skin mesh (the skin the session measures against).
+    let t_s = placement.to_scene(&t);
+    let back = (c.depth + 30.0) * 1e-3;
+    let start = t_s - dir_s * back;
+    let (entry_s, depth_m) = match scene
+        .path_hits(&start, &dir_s, back)
+        .iter()
+        .find(|h| h.kind == StructureKind::Skin)
+        .and_then(|h| h.first_hit)
+    {
+        Some(s) => (start + dir_s * s, back - s),
+        None => (placement.to_scene(&c.entry), c.depth * 1e-3),
+    };
+    let entry = placement.to_lps(&entry_s);
+    let depth = depth_m * 1e3;
+    let nc = needle_configuration(scene, model, &entry_s, &dir_s, depth_m, &o.reach)?;
     let q = nc.q_target();
     let clearance = [nc.q_pre, q]
         .iter()
@@ -470,10 +791,10 @@ fn robot_check(
         * 1e3;
     let arr = |v: &kinematics::JointVector| std::array::from_fn(|i| v[i]);
     Ok(Plan {
-        entry_lps_mm: [c.entry.x, c.entry.y, c.entry.z],
+        entry_lps_mm: [entry.x, entry.y, entry.z],
         target_lps_mm: [t.x, t.y, t.z],
         direction: [c.d.x, c.d.y, c.d.z],
-        depth_mm: c.depth,
+        depth_mm: depth,
         bone_clearance_mm: c.bone,
         robot_clearance_mm: clearance,
         q: arr(&q),
@@ -484,6 +805,11 @@ fn robot_check(
         tilt_deg: c.tilt,
         cost: c.cost + (20.0 - clearance).max(0.0),
         nominal: placement.nominal,
+        pleural_incidence_deg: c.pleural_incidence,
+        emphysema_mm: c.emphysema_mm,
+        crosses_fissure: c.fissure,
+        clearances_mm: c.clearances.clone(),
+        risk: c.risk.clone(),
     })
 }
 
@@ -525,6 +851,7 @@ pub fn plan(
         .fold(f64::INFINITY, f64::min);
     let h = o.grid_step_mm.max(min_sp);
     let depth_max_mm = max_depth(model, &o.reach) * 1e3;
+    let lesion = lesion_radius_mm(image.ct, &t);
     let walk = Walk {
         image: *image,
         o,
@@ -538,23 +865,41 @@ pub fn plan(
         h,
         ds: h.min(min_sp) / 2.0,
         depth_max_mm,
+        fields: structure_fields(image.seg, &t, depth_max_mm, o, h, lesion + 3.0),
+        target_free: o.target_free_mm.max(lesion + 3.0),
+        half_voxel: image.ct.grid.spacing.iter().cloned().fold(0.0, f64::max) / 2.0,
     };
     let dirs = sphere_directions(o.direction_step_deg);
     let checks: Vec<ImageCheck> = dirs.par_iter().map(|d| walk.check(d)).collect();
     let mut rej = Rejections::default();
-    let mut cands = Vec::new();
+    let (mut cands, mut fissure_only, mut other_side) = (Vec::new(), Vec::new(), Vec::new());
     for c in checks {
         match c {
+            ImageCheck::Ok(c) if c.fissure => fissure_only.push(c),
             ImageCheck::Ok(c) => cands.push(c),
+            ImageCheck::OtherSide(c) => {
+                rej.angle += 1;
+                other_side.push(c);
+            }
             ImageCheck::Angle => rej.angle += 1,
             ImageCheck::TooDeep => rej.too_deep += 1,
             ImageCheck::NotVisible => rej.entry_not_visible += 1,
             ImageCheck::BoneInTheWay => rej.bone_in_the_way += 1,
             ImageCheck::BoneTooClose => rej.bone_too_close += 1,
-            ImageCheck::OrganAtRisk => rej.organ_at_risk += 1,
+            ImageCheck::Structure(name) => {
+                rej.organ_at_risk += 1;
+                *rej.structures.entry(name).or_default() += 1;
+            }
         }
     }
+    // A fissure is crossed only when no path avoids every fissure.
+    if cands.is_empty() {
+        cands = fissure_only;
+    } else {
+        rej.fissure_only = fissure_only.len();
+    }
     cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+    let best_here = cands.first().map(|c| c.cost);
     if cands.len() > o.max_robot_checks {
         rej.not_checked = cands.len() - o.max_robot_checks;
         cands.truncate(o.max_robot_checks);
@@ -581,6 +926,17 @@ pub fn plan(
     let cone = direction_cone(&plans);
     plans.sort_by(|a, b| a.cost.total_cmp(&b.cost));
     plans.truncate(o.k);
+    let other_position = other_side
+        .iter()
+        .filter(|c| !c.fissure)
+        .min_by(|a, b| a.cost.total_cmp(&b.cost))
+        .filter(|c| best_here.is_none_or(|b| c.cost < b - 5.0))
+        .map(|c| OtherPosition {
+            position: position_for(&c.d).to_string(),
+            cost: c.cost,
+            entry_lps_mm: [c.entry.x, c.entry.y, c.entry.z],
+            depth_mm: c.depth,
+        });
     Ok(PlanResult {
         target_lps_mm: [t.x, t.y, t.z],
         plans,
@@ -588,5 +944,86 @@ pub fn plan(
         candidates: dirs.len(),
         rejected: rej,
         nominal: image.placement.nominal,
+        needle_radius_mm: o.needle_radius_mm,
+        organs_at_risk: image
+            .seg
+            .organs_at_risk
+            .iter()
+            .map(|r| StructureInfo {
+                name: r.name.clone(),
+                rule: r.rule,
+                clearance_mm: r.clearance_mm,
+                voxels: r.mask.count(),
+                automatic: r.automatic,
+            })
+            .collect(),
+        other_position,
     })
+}
+
+/// The position whose upward side is the side a needle direction (LPS, into the
+/// patient) enters from.
+fn position_for(d: &Vector3<f64>) -> &'static str {
+    let side = -d;
+    let sides = [
+        (-Vector3::y(), "supine"),
+        (Vector3::y(), "prone"),
+        (Vector3::x(), "right-decubitus (left side up)"),
+        (-Vector3::x(), "left-decubitus (right side up)"),
+    ];
+    sides
+        .iter()
+        .max_by(|a, b| side.dot(&a.0).total_cmp(&side.dot(&b.0)))
+        .map(|s| s.1)
+        .unwrap_or("supine")
+}
+
+/// The radius (mm) of the soft-tissue lesion around a target: the smallest radius at
+/// which less than half of a sphere about the target (200 directions, steps of 0.5 mm,
+/// up to 30 mm) is brighter than -400 HU; 0 when the target is not in soft tissue.
+/// Vessels that leave the lesion cover a small part of each sphere and do not count.
+pub fn lesion_radius_mm(ct: &Volume, t: &Vector3<f64>) -> f64 {
+    let dirs = sphere_directions(14.0);
+    let mut r = 0.0;
+    while r < 30.0 {
+        let next = r + 0.5;
+        let bright = dirs
+            .iter()
+            .filter(|d| ct.sample(&(t + *d * next), -1000.0) > -400.0)
+            .count();
+        if 2 * bright < dirs.len() {
+            break;
+        }
+        r = next;
+    }
+    r
+}
+
+/// The distance fields of the structures within reach of the target.
+fn structure_fields(
+    seg: &Segmentation,
+    t: &Vector3<f64>,
+    depth_max_mm: f64,
+    o: &PlanOptions,
+    h: f64,
+    lesion_mm: f64,
+) -> Vec<StructureField> {
+    seg.organs_at_risk
+        .par_iter()
+        .filter_map(|r| {
+            let margin = o.needle_radius_mm + r.clearance_mm + 12.0;
+            // The automatic structures' voxels in the lesion are the lesion.
+            let exclude = if r.automatic { lesion_mm } else { 0.0 };
+            let (grid, dist) =
+                StructureField::new(&r.mask, t, depth_max_mm + margin, margin, h, exclude)?;
+            Some(StructureField {
+                name: r.name.clone(),
+                rule: r.rule,
+                clearance: r.clearance_mm,
+                automatic: r.automatic,
+                grid,
+                dist,
+            })
+        })
+        .collect()
 }

@@ -1,7 +1,9 @@
 //! The report of a plan: axial, sagittal and coronal PNG slices through the target with
-//! the bone, the needle path, the entry and the target drawn over the CT (lung window
-//! L -500 / W 1500), and a PLY scene (scene frame, m) of the body, bone, path and the
-//! robot at the target configuration.
+//! the bone, the structures the planner avoided (each in its colour, blended), the needle
+//! path, the entry and the target drawn over the CT (lung window L -500 / W 1500), and
+//! a PLY scene (scene frame, m) of the body, bone, path and the robot at the target
+//! configuration. [`plan_table`] is the table of alternatives `ctbot plan` prints;
+//! [`markups_line`] the plan as a 3D Slicer markups line.
 
 use crate::patient::{CtPatient, Placement};
 use crate::plan::Plan;
@@ -71,6 +73,12 @@ pub fn render_slice(p: &CtPatient, plan: &Plan, plane: SlicePlane) -> Image {
             if p.segmentation.bone.contains(&q) {
                 c = [255, (g as u16 / 3) as u8, (g as u16 / 3) as u8];
             }
+            for (n, r) in p.segmentation.organs_at_risk.iter().enumerate() {
+                if r.mask.contains(&q) {
+                    let k = structure_colour(n);
+                    c = std::array::from_fn(|i| ((c[i] as u16 + k[i] as u16) / 2) as u8);
+                }
+            }
             img.put(px as i64, py as i64, c);
         }
     }
@@ -106,6 +114,104 @@ pub fn render_slice(p: &CtPatient, plan: &Plan, plane: SlicePlane) -> Image {
     );
     draw_text(&mut img, 4, 4, &label, 1, [255, 255, 255]);
     img
+}
+
+/// The overlay colour of the planner's `n`-th structure.
+pub fn structure_colour(n: usize) -> [u8; 3] {
+    const C: [[u8; 3]; 10] = [
+        [230, 25, 75],
+        [60, 180, 75],
+        [255, 225, 25],
+        [0, 130, 200],
+        [245, 130, 48],
+        [145, 30, 180],
+        [70, 240, 240],
+        [240, 50, 230],
+        [210, 245, 60],
+        [250, 190, 212],
+    ];
+    C[n % C.len()]
+}
+
+/// The alternatives of a plan result, one row each with every factor.
+pub fn plan_table(r: &crate::plan::PlanResult) -> String {
+    let mut out = String::from(
+        " # | entry (LPS mm)          | depth | lung | pleura | pl.inc | skin inc | bone | robot | vessel>=3 | vessel<3 | emph | fissure | PTX  | bleed | cost\n",
+    );
+    let near = |p: &Plan, name: &str| {
+        p.clearances_mm
+            .get(name)
+            .map(|d| format!("{:.1}", (d - r.needle_radius_mm).max(0.0)))
+            .unwrap_or("-".into())
+    };
+    for (i, p) in r.plans.iter().enumerate() {
+        out.push_str(&format!(
+            "{i:>2} | {:>7.1} {:>7.1} {:>7.1} | {:>5.1} | {:>4.1} | {:>6} | {:>6.0} | {:>8.0} | {:>4.1} | {:>5.1} | {:>9} | {:>8} | {:>4.0} | {:>7} | {:.2} | {:.2}  | {:.1}\n",
+            p.entry_lps_mm[0],
+            p.entry_lps_mm[1],
+            p.entry_lps_mm[2],
+            p.depth_mm,
+            p.lung_mm,
+            p.pleural_crossings,
+            p.pleural_incidence_deg,
+            p.incidence_deg,
+            p.bone_clearance_mm,
+            p.robot_clearance_mm,
+            near(p, crate::anatomy::names::VESSELS_LARGE),
+            near(p, crate::anatomy::names::VESSELS_SMALL),
+            p.emphysema_mm,
+            if p.crosses_fissure { "CROSSES" } else { "no" },
+            p.risk.pneumothorax,
+            p.risk.haemorrhage,
+            p.cost
+        ));
+    }
+    out.push_str(
+        "(depth, lung mm; angles deg; bone, robot and vessel columns: clearance of the needle's surface, mm; emph: path mm within 10 mm of emphysema; PTX, bleed: risk indices 0..1)\n",
+    );
+    out
+}
+
+/// The plan as a 3D Slicer markups line (`.mrk.json`, schema 1.0.3): entry and target
+/// in LPS mm, with its length.
+pub fn markups_line(p: &Plan) -> serde_json::Value {
+    let point = |id: &str, label: &str, v: &[f64; 3]| {
+        serde_json::json!({
+            "id": id,
+            "label": label,
+            "description": "",
+            "associatedNodeID": "",
+            "position": v,
+            "orientation": [-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0],
+            "selected": true,
+            "locked": true,
+            "visibility": true,
+            "positionStatus": "defined"
+        })
+    };
+    serde_json::json!({
+        "@schema": "https://raw.githubusercontent.com/slicer/slicer/main/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#",
+        "markups": [{
+            "type": "Line",
+            "coordinateSystem": "LPS",
+            "coordinateUnits": "mm",
+            "locked": true,
+            "fixedNumberOfControlPoints": true,
+            "labelFormat": "needle path",
+            "lastUsedControlPointNumber": 2,
+            "controlPoints": [
+                point("1", "entry", &p.entry_lps_mm),
+                point("2", "target", &p.target_lps_mm)
+            ],
+            "measurements": [{
+                "name": "length",
+                "enabled": true,
+                "value": p.depth_mm,
+                "units": "mm",
+                "printFormat": "%-#4.4g%s"
+            }]
+        }]
+    })
 }
 
 fn prism(a: &Vector3<f64>, b: &Vector3<f64>, r: f64, sides: usize) -> TriMesh {

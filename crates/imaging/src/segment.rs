@@ -107,10 +107,10 @@ pub struct Segmentation {
     pub visible_skin: Mask,
     /// The field-of-view report.
     pub fov: FovReport,
-    /// Organs at risk from user label maps (name, mask on the CT grid; see
-    /// [`crate::patient::organ_masks`]): the needle may not cross them. Empty after
-    /// [`segment`].
-    pub organs_at_risk: Vec<(String, Mask)>,
+    /// The structures the planner keeps the needle from: the user's organs at risk
+    /// ([`crate::patient::organ_masks`]) and the automatic thoracic structures
+    /// ([`crate::anatomy`], [`crate::risk`]). Empty after [`segment`].
+    pub organs_at_risk: Vec<crate::risk::RiskStructure>,
 }
 
 /// Why a segmentation failed.
@@ -232,18 +232,4 @@ fn skin(ct: &Volume, body: &[u8], o: &SegmentOptions) -> (Vec<u8>, FovReport) {
         cut_skin_voxels: per_slice.iter().map(|s| s.1).sum(),
     };
     (visible, fov)
-}
-
-/// Masks of the labels of a label map (value = label id, 0 = background), each
-/// resampled (nearest neighbour) onto `onto`'s grid.
-pub fn label_mask(labels: &Volume, id: u32, onto: &crate::volume::Grid) -> Mask {
-    let mut m = Mask::empty(onto.clone());
-    m.data.par_iter_mut().enumerate().for_each(|(idx, v)| {
-        let [i, j, k] = onto.ijk(idx);
-        let p = onto.to_lps(&nalgebra::Vector3::new(i as f64, j as f64, k as f64));
-        if let Some([a, b, c]) = labels.grid.nearest(&p) {
-            *v = (labels.at(a, b, c).round() as i64 == id as i64) as u8;
-        }
-    });
-    m
 }

@@ -9,6 +9,7 @@
 //! reconstruction field of view (diameter `fov_diameter_mm`, centred on the bore axis)
 //! hold the padding value -3024 HU, as scanners write them.
 
+use crate::thorax_phantom::Thorax;
 use crate::volume::{Grid, Volume};
 use collision::phantom::{inside_lung, inside_rib, inside_trunk};
 use kinematics::rng::SplitMix64;
@@ -39,6 +40,9 @@ pub struct SynthCt {
     pub supersample: usize,
     /// Noise seed.
     pub seed: u64,
+    /// Thoracic detail: airways, a vessel tree, a fissure and a bulla
+    /// ([`crate::thorax_phantom`]); `None` (the default): the plain MIRD phantom.
+    pub thorax: Option<std::sync::Arc<Thorax>>,
 }
 
 impl Default for SynthCt {
@@ -53,6 +57,7 @@ impl Default for SynthCt {
             nodule: Some(([-85.0, -30.0, 570.0], 5.0)),
             supersample: 2,
             seed: 7,
+            thorax: None,
         }
     }
 }
@@ -79,9 +84,12 @@ pub fn phantom_hu(p: &Vector3<f64>, o: &SynthCt) -> f32 {
         return 30.0;
     }
     if inside_trunk(&m) {
+        let lung = inside_lung(&m, true) || inside_lung(&m, false);
         if inside_bone_mm(p) {
             700.0
-        } else if inside_lung(&m, true) || inside_lung(&m, false) {
+        } else if let Some(hu) = o.thorax.as_ref().and_then(|t| t.hu(p, lung)) {
+            hu
+        } else if lung {
             -850.0
         } else {
             // Soft tissue and the heart (blood) have the same CT number.

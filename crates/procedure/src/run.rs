@@ -354,14 +354,22 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         }
         Patient::Ct { ct, labels, label } => {
             let v = load_ct(ct, None, &ProgressBar::hidden())?;
-            let l = imaging::load_labels(labels)?;
-            let m = imaging::segment::label_mask(&l, *label, &v.grid);
-            let c = m.centroid().ok_or_else(|| ProcedureError::EmptyTarget {
+            let spec = imaging::labels::StructureSpec {
                 path: labels.clone(),
-                label: *label,
+                segment: Some(label.to_string()),
+            };
+            let t = imaging::labels::target_point(&spec, &v.grid, None).map_err(|e| match e {
+                imaging::labels::LabelError::Empty { .. }
+                | imaging::labels::LabelError::UnknownSegment { .. } => {
+                    ProcedureError::EmptyTarget {
+                        path: labels.clone(),
+                        label: *label,
+                    }
+                }
+                other => ProcedureError::Plan(other.to_string()),
             })?;
-            let r = (m.volume_mm3() * 3.0 / (4.0 * std::f64::consts::PI)).cbrt();
-            (v, c, r, false)
+            let r = (t.volume_ml * 1e3 * 3.0 / (4.0 * std::f64::consts::PI)).cbrt();
+            (v, t.centroid, r, false)
         }
     };
     let uid = "1.2.826.0.1.3680043.10.1291.3.1".to_string();

@@ -140,6 +140,7 @@ impl Anatomy {
             nodule: None,
             supersample: 1,
             seed: 0,
+            thorax: None,
         };
         let (volume, _) = mird_ct(&synth);
         Self { volume, synth }
@@ -190,6 +191,7 @@ impl Anatomy {
             nodule: None,
             supersample: 1,
             seed: 0,
+            thorax: None,
         };
         Self { volume, synth }
     }

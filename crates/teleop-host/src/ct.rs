@@ -11,7 +11,6 @@ use crate::slicer::planner::{CtPlanning, ct_plan_options};
 use collision::scene::Scene;
 use imaging::patient::{CtPatient, Placement, scene_patient_from_ct};
 use imaging::register::{Registration, register_fiducials};
-use imaging::segment::label_mask;
 use indicatif::ProgressBar;
 use kinematics::{Pose, Vector3};
 use std::path::{Path, PathBuf};
@@ -124,9 +123,13 @@ impl CtTarget {
             CtTarget::Point(p) => Ok(*p),
             CtTarget::Label { path, label } => {
                 let labels = imaging::load_labels(path).map_err(|e| ct_error(path, e))?;
-                let c = label_mask(&labels, *label, &labels.grid)
-                    .centroid()
-                    .ok_or_else(|| ct_error(path, format!("no voxel with label {label}")))?;
+                let spec = imaging::labels::StructureSpec {
+                    path: path.clone(),
+                    segment: Some(label.to_string()),
+                };
+                let c = imaging::labels::target_point(&spec, &labels.grid, None)
+                    .map_err(|e| ct_error(path, e))?
+                    .centroid;
                 Ok([c.x, c.y, c.z])
             }
         }

@@ -11,10 +11,19 @@
 //! kind = "ct"
 //! path = "scan/"                 # DICOM folder, .nrrd/.nhdr or .nii/.nii.gz
 //! target_lps_mm = [-85.0, -30.0, 570.0]
+//! position = "supine"           # prone, left-decubitus, right-decubitus
 //! [[scene.patient.organs_at_risk]]
 //! path = "heart.nii.gz"
 //! label = 1
 //! name = "heart"
+//! [[scene.patient.organs_at_risk]]
+//! path = "totalsegmentator.dcm"  # DICOM SEG, RTSTRUCT, .seg.nrrd or a label map
+//! segment = "aorta"              # segment label / ROI name; every segment if omitted
+//! clearance_mm = 3.0
+//! [scene.patient.anatomy]        # the automatic thoracic structures
+//! enabled = true
+//! [scene.patient.structures]     # their clearances (mm)
+//! mediastinum_mm = 3.0
 //!
 //! [registration]                 # written by `ctbot register`
 //! rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -26,8 +35,10 @@
 
 use super::{ConfigError, invalid};
 use collision::scene::{PatientConfig, SceneConfig};
-use imaging::patient::{CtPatientConfig, OrganAtRisk, SurfaceOptions};
+use imaging::anatomy::AnatomyOptions;
+use imaging::patient::{CtPatientConfig, OrganAtRisk, PatientPosition, SurfaceOptions};
 use imaging::register::Registration;
+use imaging::risk::StructureRules;
 use imaging::segment::SegmentOptions;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -48,13 +59,21 @@ pub struct CtScan {
     /// The target (LPS mm) the nominal placement brings into the robot's reach.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_lps_mm: Option<[f64; 3]>,
-    /// Organ-at-risk label maps: collision structures the needle must not enter.
+    /// Organs at risk in files (label maps, DICOM SEG, RTSTRUCT, Slicer .seg.nrrd): the
+    /// planner keeps the needle's tube from them; those of 5 cm or more also join the
+    /// teleoperation gate.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub organs_at_risk: Vec<OrganAtRisk>,
+    /// How the patient lies.
+    pub position: PatientPosition,
     /// Segmentation thresholds and sizes.
     pub segment: SegmentOptions,
     /// Mesh resolutions and which structures go into the scene.
     pub surfaces: SurfaceOptions,
+    /// The automatic thoracic structures.
+    pub anatomy: AnatomyOptions,
+    /// Their clearances.
+    pub structures: StructureRules,
 }
 
 impl CtScan {
@@ -68,6 +87,10 @@ impl CtScan {
             registration: registration.map(RegistrationSection::to_registration),
             target_lps_mm: self.target_lps_mm,
             organs_at_risk: self.organs_at_risk.clone(),
+            position: self.position,
+            anatomy: self.anatomy.clone(),
+            structures: self.structures.clone(),
+            frame_of_reference: None,
         }
     }
 }
@@ -272,10 +295,10 @@ pub(super) fn validate(
             if o.path.as_os_str().is_empty() {
                 return Err(invalid(
                     &format!("scene.patient.organs_at_risk[{i}].path"),
-                    "must name a label map (.nrrd/.nhdr or .nii/.nii.gz)",
+                    "must name a label map (.nrrd/.nhdr, .nii/.nii.gz), a DICOM SEG or RTSTRUCT, or a .seg.nrrd",
                 ));
             }
-            if o.label == 0 {
+            if o.label == Some(0) || o.segment.as_deref() == Some("0") {
                 return Err(invalid(
                     &format!("scene.patient.organs_at_risk[{i}].label"),
                     "must be > 0 (0 is the background)",
@@ -329,7 +352,7 @@ mod tests {
             .expect("full ct patient");
         let ct = cfg.scene.ct.as_ref().expect("scan");
         assert_eq!(ct.target_lps_mm, Some([-85.0, -30.0, 570.0]));
-        assert_eq!(ct.organs_at_risk[0].label, 2);
+        assert_eq!(ct.organs_at_risk[0].label, Some(2));
         assert!(ct.surfaces.bone);
         assert_eq!(ct.segment.body_hu, -300.0);
         let r = cfg.registration.as_ref().expect("registration");

@@ -42,6 +42,8 @@ pub struct Series {
     pub skipped: usize,
     /// Other series in the folder (UID, number of slices).
     pub other_series: Vec<(String, usize)>,
+    /// The series' FrameOfReferenceUID (of its first slice), when present.
+    pub frame_of_reference: Option<String>,
 }
 
 #[derive(Clone, Debug)]
@@ -55,9 +57,10 @@ struct SliceHeader {
     spacing: [f64; 2],
     iop: [f64; 6],
     ipp: Vector3<f64>,
+    frame: Option<String>,
 }
 
-fn floats(
+pub(crate) fn floats(
     obj: &InMemDicomObject,
     tag: Tag,
     path: &Path,
@@ -75,7 +78,7 @@ fn floats(
     })
 }
 
-fn text(obj: &InMemDicomObject, tag: Tag) -> Option<String> {
+pub(crate) fn text(obj: &InMemDicomObject, tag: Tag) -> Option<String> {
     obj.element(tag)
         .ok()
         .and_then(|e| e.to_str().ok())
@@ -138,6 +141,7 @@ fn read_header(path: &Path) -> Result<Option<SliceHeader>, ImportError> {
         spacing: [ps[0], ps[1]],
         iop: [iop[0], iop[1], iop[2], iop[3], iop[4], iop[5]],
         ipp: Vector3::new(ipp[0], ipp[1], ipp[2]),
+        frame: text(&obj, tags::FRAME_OF_REFERENCE_UID),
     }))
 }
 
@@ -210,7 +214,9 @@ pub fn read_series(
             r
         })?;
     progress.set_position(progress.length().unwrap_or(0));
+    let frame_of_reference = slices.first().and_then(|h| h.frame.clone());
     Ok(Series {
+        frame_of_reference,
         volume: Volume { grid, data },
         series_uid: uid,
         files: slices.into_iter().map(|h| h.path).collect(),

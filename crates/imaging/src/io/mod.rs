@@ -160,13 +160,23 @@ pub fn load_ct(
     series: Option<&str>,
     progress: &ProgressBar,
 ) -> Result<Volume, ImportError> {
+    load_ct_frame(path, series, progress).map(|(v, _)| v)
+}
+
+/// [`load_ct`] with the scan's DICOM FrameOfReferenceUID (`None` for NRRD and NIfTI,
+/// which carry none): what a DICOM SEG or RTSTRUCT must refer to.
+pub fn load_ct_frame(
+    path: &Path,
+    series: Option<&str>,
+    progress: &ProgressBar,
+) -> Result<(Volume, Option<String>), ImportError> {
     let name = path.to_string_lossy().to_ascii_lowercase();
     if path.is_dir() {
-        dicom::read_series(path, series, progress).map(|s| s.volume)
+        dicom::read_series(path, series, progress).map(|s| (s.volume, s.frame_of_reference))
     } else if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
-        nrrd::read_nrrd(path)
+        nrrd::read_nrrd(path).map(|v| (v, None))
     } else if name.ends_with(".nii") || name.ends_with(".nii.gz") {
-        nifti::read_nifti(path)
+        nifti::read_nifti(path).map(|v| (v, None))
     } else if !path.exists() {
         Err(ImportError::Io {
             path: path.to_path_buf(),

@@ -2,6 +2,11 @@
 //! 3D scalar, encodings raw, gzip and ascii, any endianness, the integer and floating
 //! types. Geometry from `space` (LPS or RAS, converted to LPS), `space directions` and
 //! `space origin`, or from `spacings` alone (axis-aligned, origin 0).
+//!
+//! [`read_nrrd_layers`] also reads 4D files whose first axis is a list (space direction
+//! `none`), as 3D Slicer writes segmentations with overlapping segments (one layer per
+//! slice of that axis), and keeps the header's `key:=value` pairs (Slicer's
+//! `Segment<N>_Name` and friends).
 
 use super::{ImportError, io_err};
 use crate::volume::{Grid, Volume};
@@ -19,8 +24,32 @@ fn parse_vec(s: &str) -> Option<Vector3<f64>> {
     (v.len() == 3 && v.iter().all(|x| x.is_finite())).then(|| Vector3::new(v[0], v[1], v[2]))
 }
 
-/// Reads an NRRD volume (values as stored, e.g. HU or label ids).
+/// An NRRD file: its layers (one for a 3D file) and its `key:=value` pairs.
+#[derive(Clone, Debug)]
+pub struct NrrdFile {
+    /// The 3D volumes: one, or one per entry of a 4D file's list axis.
+    pub layers: Vec<Volume>,
+    /// The header's `key:=value` pairs, keys as written.
+    pub key_values: std::collections::BTreeMap<String, String>,
+}
+
+/// Reads an NRRD volume (values as stored, e.g. HU or label ids); a 4D file is refused.
 pub fn read_nrrd(path: &Path) -> Result<Volume, ImportError> {
+    let mut f = read_nrrd_layers(path)?;
+    if f.layers.len() != 1 {
+        return Err(ImportError::Format {
+            path: path.to_path_buf(),
+            message: format!(
+                "NRRD: {} layers (a 4D file): a 3D scalar volume is expected",
+                f.layers.len()
+            ),
+        });
+    }
+    Ok(f.layers.remove(0))
+}
+
+/// Reads an NRRD file with its layers and key/value pairs (see the module documentation).
+pub fn read_nrrd_layers(path: &Path) -> Result<NrrdFile, ImportError> {
     let bytes = std::fs::read(path).map_err(io_err(path))?;
     let bad = |m: String| ImportError::Format {
         path: path.to_path_buf(),
@@ -31,6 +60,7 @@ pub fn read_nrrd(path: &Path) -> Result<Volume, ImportError> {
     }
     // The header ends at the first empty line.
     let mut fields = std::collections::HashMap::new();
+    let mut key_values = std::collections::BTreeMap::new();
     let mut pos = 0usize;
     let mut header_done = false;
     let mut first = true;
@@ -55,9 +85,11 @@ pub fn read_nrrd(path: &Path) -> Result<Volume, ImportError> {
         if line.starts_with('#') {
             continue;
         }
-        if let Some((k, v)) = line.split_once(": ") {
+        if let Some((k, v)) = line.split_once(":=") {
+            key_values.insert(k.trim().to_string(), v.trim().to_string());
+        } else if let Some((k, v)) = line.split_once(": ") {
             fields.insert(k.trim().to_ascii_lowercase(), v.trim().to_string());
-        } else if !line.contains(":=") {
+        } else {
             return Err(bad(format!("malformed header line {line:?}")));
         }
     }
@@ -65,18 +97,24 @@ pub fn read_nrrd(path: &Path) -> Result<Volume, ImportError> {
     let dim: usize = get("dimension")
         .and_then(|d| d.parse().ok())
         .ok_or_else(|| bad("no dimension".into()))?;
-    if dim != 3 {
+    if dim != 3 && dim != 4 {
         return Err(bad(format!(
-            "dimension {dim}: a 3D scalar volume is expected"
+            "dimension {dim}: a 3D scalar volume (or a 4D list of them) is expected"
         )));
     }
-    let sizes: Vec<usize> = get("sizes")
+    let all_sizes: Vec<usize> = get("sizes")
         .ok_or_else(|| bad("no sizes".into()))?
         .split_whitespace()
         .map(|s| s.parse().ok())
         .collect::<Option<_>>()
-        .filter(|v: &Vec<usize>| v.len() == 3 && !v.contains(&0))
-        .ok_or_else(|| bad("sizes must be three positive integers".into()))?;
+        .filter(|v: &Vec<usize>| v.len() == dim && !v.contains(&0))
+        .ok_or_else(|| bad(format!("sizes must be {dim} positive integers")))?;
+    // A 4D file: the first axis is the list of layers (space direction "none").
+    let (n_layers, sizes) = if dim == 4 {
+        (all_sizes[0], all_sizes[1..].to_vec())
+    } else {
+        (1, all_sizes)
+    };
     let ty = get("type")
         .ok_or_else(|| bad("no type".into()))?
         .to_ascii_lowercase();
@@ -108,6 +146,18 @@ pub fn read_nrrd(path: &Path) -> Result<Volume, ImportError> {
         }
     };
     let (spacing, direction) = if let Some(d) = get("space directions") {
+        let d = if dim == 4 {
+            d.trim()
+                .strip_prefix("none")
+                .ok_or_else(|| {
+                    bad(format!(
+                        "space directions {d:?}: a 4D file's first axis must be \"none\" (a list of layers)"
+                    ))
+                })?
+                .trim()
+        } else {
+            d
+        };
         let parts: Vec<&str> = d
             .split(')')
             .filter(|s| !s.trim().is_empty())
@@ -156,7 +206,7 @@ pub fn read_nrrd(path: &Path) -> Result<Volume, ImportError> {
         None if header_done => bytes[pos.min(bytes.len())..].to_vec(),
         None => return Err(bad("no data after the header".into())),
     };
-    let n = grid.len();
+    let n = grid.len() * n_layers;
     let enc = get("encoding").unwrap_or("raw").to_ascii_lowercase();
     let data: Vec<f32> = match enc.as_str() {
         "raw" | "gzip" | "gz" => {
@@ -195,7 +245,18 @@ pub fn read_nrrd(path: &Path) -> Result<Volume, ImportError> {
         }
         other => return Err(bad(format!("encoding {other:?} is not supported"))),
     };
-    Ok(Volume { grid, data })
+    let layers = if n_layers == 1 {
+        vec![Volume { grid, data }]
+    } else {
+        // The list axis is the fastest: layer l of voxel v is data[v * n_layers + l].
+        (0..n_layers)
+            .map(|l| Volume {
+                grid: grid.clone(),
+                data: data.iter().skip(l).step_by(n_layers).copied().collect(),
+            })
+            .collect()
+    };
+    Ok(NrrdFile { layers, key_values })
 }
 
 fn decode(c: &[u8], width: usize, kind: char, big: bool) -> f32 {

@@ -121,10 +121,10 @@ fn plan_command_writes_json_and_report() {
         ])
     };
     let a = with_organ("/nonexistent/aorta.nii.gz:2").expect("args");
-    assert_eq!(a.organs_at_risk[0].label, 2);
+    assert_eq!(a.organs_at_risk[0].segment.as_deref(), Some("2"));
     assert_eq!(
-        with_organ("aorta.nrrd").expect("args").organs_at_risk[0].label,
-        1
+        with_organ("aorta.nrrd").expect("args").organs_at_risk[0].segment,
+        None
     );
     assert!(
         with_organ("aorta.nrrd:0").is_err(),

@@ -237,6 +237,8 @@ fn infeasible_targets_say_why() {
 #[test]
 fn organs_at_risk_are_avoided_by_the_planner_and_refused_by_the_gate() {
     use imaging::patient::{OrganAtRisk, SurfaceOptions, ct_structures, organ_masks};
+    use imaging::risk::StructureRules;
+    let rules = StructureRules::default();
     let w = world();
     let run = |seg: &imaging::Segmentation, scene: &Scene| {
         plan(
@@ -282,11 +284,15 @@ fn organs_at_risk_are_avoided_by_the_planner_and_refused_by_the_gate() {
     imaging::io::nrrd::write_nrrd(&imaging::Volume { grid, data }, &path, true).expect("label map");
     let organs = [OrganAtRisk {
         path: path.clone(),
-        label: 3,
+        label: Some(3),
+        segment: None,
         name: Some("vessel".into()),
+        clearance_mm: None,
     }];
     let mut seg = w.patient.segmentation.clone();
-    seg.organs_at_risk = organ_masks(&organs, &w.patient.volume.grid).expect("organ mask");
+    seg.organs_at_risk = organ_masks(&organs, &w.patient.volume.grid, None, &rules)
+        .expect("organ mask")
+        .0;
     let (structures, _) =
         ct_structures(&seg, &w.patient.placement, &SurfaceOptions::default()).expect("structures");
     let scene = Scene::from_structures(&SceneConfig::default(), structures).expect("scene");
@@ -319,20 +325,28 @@ fn organs_at_risk_are_avoided_by_the_planner_and_refused_by_the_gate() {
     // A label that is not in the map is an error naming the file.
     let e = organ_masks(
         &[OrganAtRisk {
-            label: 4,
+            label: Some(4),
             ..organs[0].clone()
         }],
         &w.patient.volume.grid,
+        None,
+        &rules,
     )
     .expect_err("no label 4");
     assert!(
-        e.to_string().contains("vessel.nrrd") && e.to_string().contains("label 4"),
+        e.to_string().contains("vessel.nrrd")
+            && e.to_string().contains("\"4\"")
+            && e.to_string().contains("the file has: 3"),
         "{e}"
     );
-    // An organ smaller than the scene's meshes can be is refused, naming the file.
+    // An organ smaller than the scene's meshes can be (one 2 mm voxel on the old
+    // path) is the planner's only: not in the scene, but avoided by the needle's tube.
     let small: Vec<f32> = (0..grid_len)
         .map(|idx| if idx == grid_len / 2 { 3.0 } else { 0.0 })
         .collect();
+    let dot = label_grid.to_lps(&Vector3::from(
+        label_grid.ijk(grid_len / 2).map(|v| v as f64),
+    ));
     let small_path = dir.join("dot.nrrd");
     imaging::io::nrrd::write_nrrd(
         &imaging::Volume {
@@ -343,18 +357,43 @@ fn organs_at_risk_are_avoided_by_the_planner_and_refused_by_the_gate() {
         false,
     )
     .expect("small label map");
-    let e = organ_masks(
+    let (small_organs, _) = organ_masks(
         &[OrganAtRisk {
             path: small_path,
-            label: 3,
-            name: None,
+            label: Some(3),
+            segment: None,
+            name: Some("dot".into()),
+            clearance_mm: None,
         }],
         &w.patient.volume.grid,
+        None,
+        &rules,
     )
-    .expect_err("too small");
-    assert!(
-        e.to_string().contains("dot.nrrd") && e.to_string().contains("at least"),
-        "{e}"
-    );
+    .expect("a small organ loads");
+    let mut seg = w.patient.segmentation.clone();
+    seg.organs_at_risk = small_organs;
+    let (structures, _) =
+        ct_structures(&seg, &w.patient.placement, &SurfaceOptions::default()).expect("structures");
+    assert!(structures.iter().all(|s| s.name != "dot"));
+    let around = run(&seg, &w.scene);
+    let tube = around.needle_radius_mm + rules.organ_at_risk_mm;
+    for p in &around.plans {
+        let (e, d) = (Vector3::from(p.entry_lps_mm), Vector3::from(p.direction));
+        let s = (dot - e).dot(&d).clamp(0.0, p.depth_mm);
+        let miss = (e + d * s - dot).norm();
+        // The tube keeps from the CT voxels the 2 mm organ touches (2.5 mm grid), whose
+        // centres are within half a CT voxel diagonal of the organ's.
+        let half_diag = 0.5 * 2.5 * 3f64.sqrt();
+        assert!(
+            miss >= tube - half_diag,
+            "{miss} mm from the 2 mm organ, tube {tube} mm"
+        );
+        // Listed when within 12 mm of the path.
+        assert!(
+            p.clearances_mm.get("dot").is_none_or(|&d| d >= tube - 1e-6),
+            "{:?}",
+            p.clearances_mm
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
