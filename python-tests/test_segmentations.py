@@ -36,8 +36,11 @@ NODULE_R = 5.0
 VESSEL_R = 4.0
 WALL_R = 6.0
 DECOY_R = 6.0
-# The opposite (left) lung, mirrored from the nodule: no path to a right-lung target comes near.
-DECOY = np.array([85.0, -30.0, 570.0])
+# The organ-at-risk plans aim at a point of the right lung with a wide cone of feasible
+# directions (the nodule's is 6 deg wide: a 4 mm vessel on its best path blocks them all).
+PLAN_TARGET = np.array([-95.0, -45.0, 600.0])
+# The opposite (left) lung, mirrored from the target: no path to a right-lung target comes near.
+DECOY = np.array([95.0, -45.0, 600.0])
 
 SEG_STORAGE = "1.2.840.10008.5.1.4.1.1.66.4"
 RTSTRUCT_STORAGE = "1.2.840.10008.5.1.4.1.1.481.3"
@@ -548,6 +551,11 @@ def plan_json(ct: Ct, out: Path, *args: str) -> dict:
     return res
 
 
+def user_organs(res: dict) -> list[str]:
+    """The organs at risk that came from files (the planner adds the ones it finds in the CT)."""
+    return [o["name"] for o in res["organs_at_risk"] if not o["automatic"]]
+
+
 def target_arg(p) -> str:
     return "--target=" + ",".join(f"{v:.6f}" for v in p)
 
@@ -585,8 +593,8 @@ def static_masks(ct) -> dict:
 
 @pytest.fixture(scope="module")
 def free_plan(ct, tmp_path_factory) -> dict:
-    """The plans to the nodule without organs at risk."""
-    return plan_json(ct, tmp_path_factory.mktemp("free") / "plan.json", target_arg(NODULE))
+    """The plans to PLAN_TARGET without organs at risk."""
+    return plan_json(ct, tmp_path_factory.mktemp("free") / "plan.json", target_arg(PLAN_TARGET))
 
 
 @pytest.fixture(scope="module")
@@ -710,7 +718,11 @@ def assert_tube_keeps_out(res: dict, name: str, mask: np.ndarray, affine: np.nda
         a, b = p["entry_lps_mm"], p["target_lps_mm"]
         vox = segment_distance(a, b, pts).min()
         assert vox >= need - VOXEL_TOL, (p["entry_lps_mm"], vox, need)
-        assert p["clearances_mm"][name] == pytest.approx(vox, abs=VOXEL_TOL)
+        # Listed for the structures that come within about 12 mm of the path.
+        if name in p["clearances_mm"]:
+            assert p["clearances_mm"][name] == pytest.approx(vox, abs=VOXEL_TOL)
+        else:
+            assert vox > 12.0, (name, vox)
         if centre is not None:
             gap = segment_distance(a, b, centre)[0] - radius
             assert gap >= need - SPHERE_TOL, (p["entry_lps_mm"], gap, need)
@@ -718,8 +730,8 @@ def assert_tube_keeps_out(res: dict, name: str, mask: np.ndarray, affine: np.nda
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_vessel_by_name_moves_the_plan(fmt, ct, free_plan, vessel_centre, plan_masks, oar_files, tmp_path):
-    res = plan_json(ct, tmp_path / "plan.json", target_arg(NODULE), "--organ-at-risk", f"{oar_files[fmt]}:Vessel")
-    assert [o["name"] for o in res["organs_at_risk"]] == ["Vessel"]
+    res = plan_json(ct, tmp_path / "plan.json", target_arg(PLAN_TARGET), "--organ-at-risk", f"{oar_files[fmt]}:Vessel")
+    assert user_organs(res) == ["Vessel"]
     before, after = free_plan["plans"][0], res["plans"][0]
     assert np.linalg.norm(np.subtract(after["entry_lps_mm"], before["entry_lps_mm"])) > 1.0
     # The free best plan runs through the vessel's centre.
@@ -730,8 +742,8 @@ def test_vessel_by_name_moves_the_plan(fmt, ct, free_plan, vessel_centre, plan_m
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_decoy_by_name_keeps_the_plan(fmt, ct, free_plan, plan_masks, oar_files, tmp_path):
-    res = plan_json(ct, tmp_path / "plan.json", target_arg(NODULE), "--organ-at-risk", f"{oar_files[fmt]}:Decoy")
-    assert [o["name"] for o in res["organs_at_risk"]] == ["Decoy"]
+    res = plan_json(ct, tmp_path / "plan.json", target_arg(PLAN_TARGET), "--organ-at-risk", f"{oar_files[fmt]}:Decoy")
+    assert user_organs(res) == ["Decoy"]
     np.testing.assert_allclose(res["plans"][0]["entry_lps_mm"], free_plan["plans"][0]["entry_lps_mm"], atol=1.0)
     assert_tube_keeps_out(res, "Decoy", plan_masks["Decoy"], ct.affine, DECOY, DECOY_R,
                           exact_voxels=fmt != "rtstruct")
@@ -740,8 +752,8 @@ def test_decoy_by_name_keeps_the_plan(fmt, ct, free_plan, plan_masks, oar_files,
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_without_a_name_every_segment_is_an_organ_at_risk(fmt, ct, free_plan, plan_masks, oar_files, tmp_path):
     masks = format_masks(fmt, ct, plan_masks)
-    res = plan_json(ct, tmp_path / "plan.json", target_arg(NODULE), "--organ-at-risk", str(oar_files[fmt]))
-    assert sorted(o["name"] for o in res["organs_at_risk"]) == sorted(masks)
+    res = plan_json(ct, tmp_path / "plan.json", target_arg(PLAN_TARGET), "--organ-at-risk", str(oar_files[fmt]))
+    assert sorted(user_organs(res)) == sorted(masks)
     assert np.linalg.norm(np.subtract(res["plans"][0]["entry_lps_mm"], free_plan["plans"][0]["entry_lps_mm"])) > 1.0
     for name, m in masks.items():
         assert_tube_keeps_out(res, name, m, ct.affine, exact_voxels=fmt != "rtstruct")
@@ -749,7 +761,7 @@ def test_without_a_name_every_segment_is_an_organ_at_risk(fmt, ct, free_plan, pl
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_an_unknown_name_is_refused_with_the_names_there_are(fmt, ct, oar_files, tmp_path):
-    r = run_plan("--ct", str(ct.series), target_arg(NODULE), "--organ-at-risk", f"{oar_files[fmt]}:Artery",
+    r = run_plan("--ct", str(ct.series), target_arg(PLAN_TARGET), "--organ-at-risk", f"{oar_files[fmt]}:Artery",
                  "--json", str(tmp_path / "plan.json"), "--quiet")
     assert r.returncode != 0
     assert error_line(r.stderr, "Artery", "Decoy", "Vessel"), r.stderr
@@ -763,7 +775,7 @@ def test_another_frame_of_reference_is_refused(fmt, ct, plan_masks, tmp_path):
         path = write_dicom_seg(tmp_path / "seg.dcm", ct.datasets, plan_masks, frame_of_reference_uid=other)
     else:
         path = write_rtstruct(tmp_path / "rt.dcm", ct.datasets, ct.affine, plan_masks, frame_of_reference_uid=other)
-    r = run_plan("--ct", str(ct.series), target_arg(NODULE), "--organ-at-risk", f"{path}:Vessel",
+    r = run_plan("--ct", str(ct.series), target_arg(PLAN_TARGET), "--organ-at-risk", f"{path}:Vessel",
                  "--json", str(tmp_path / "plan.json"), "--quiet")
     assert r.returncode != 0
     assert error_line(r.stderr.lower(), "frame of reference"), r.stderr
@@ -784,7 +796,7 @@ def test_target_from_a_segment(fmt, ct, tmp_path):
 
 def test_markups_file_holds_the_best_plan(ct, oar_files, tmp_path):
     mrk = tmp_path / "plan.mrk.json"
-    res = plan_json(ct, tmp_path / "plan.json", target_arg(NODULE),
+    res = plan_json(ct, tmp_path / "plan.json", target_arg(PLAN_TARGET),
                     "--organ-at-risk", f"{oar_files['seg-binary']}:Vessel", "--mrk", str(mrk))
     doc = json.loads(mrk.read_text())
     assert doc["@schema"].endswith("/markups-schema-v1.0.3.json#")

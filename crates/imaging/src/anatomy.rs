@@ -299,7 +299,8 @@ pub fn thoracic_structures(ct: &Volume, seg: &Segmentation, o: &AnatomyOptions) 
         (names::SPINAL_CANAL, canal),
         (names::INTERCOSTAL, bundles),
     ] {
-        if !data.contains(&1) && name != names::EMPHYSEMA && name != names::BULLAE {
+        let explained = a.notes.iter().any(|n| n.starts_with(name));
+        if !data.contains(&1) && name != names::EMPHYSEMA && name != names::BULLAE && !explained {
             a.notes.push(format!("{name}: none found"));
         }
         a.structures.push(Found {

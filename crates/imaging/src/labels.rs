@@ -11,8 +11,9 @@
 //!
 //! **Mapping by physical extent.** Every source is first an occupancy on its own grid
 //! (0..=255: binary segments and label maps 0 or 255, a fractional SEG 255 where its
-//! fraction is at least 0.5 (a voxel mostly inside), an RTSTRUCT the fraction of each in-plane voxel inside its contours,
-//! from 4 x 4 sub-samples). The CT voxel's *coverage* is the occupancy averaged over the
+//! fraction is at least 0.5 (a voxel mostly inside); an RTSTRUCT is drawn on the CT
+//! grid directly: a voxel is inside where its centre is inside the contours, over the
+//! slab of each contour plane). The CT voxel's *coverage* is the occupancy averaged over the
 //! CT voxel's box: for grids with the same axes (up to order and sign, the usual case)
 //! exactly, from the 1D overlaps of the boxes along each axis; otherwise from 4 x 4 x 4
 //! point samples. The organ-at-risk mask is every CT voxel with coverage above 10^-3 (a
@@ -824,9 +825,9 @@ fn sampled_cover(o: &Occupancy, ct: &Grid, ijk: [usize; 3]) -> f32 {
 }
 
 /// An RTSTRUCT ROI's coverage of the CT: each contour plane is a slab as thick as the
-/// spacing between the ROI's planes (the CT's slice spacing for a single plane); the
-/// in-plane fraction comes from 4 x 4 sub-samples per voxel, even-odd over the plane's
-/// contours (so a contour inside another is a hole).
+/// spacing between the ROI's planes (the CT's slice spacing for a single plane); in the
+/// plane a voxel is inside when its centre is, even-odd over the plane's contours (so a
+/// contour inside another is a hole), the usual rasterisation of contours.
 fn contour_coverage(
     contours: &[Vec<Vector3<f64>>],
     ct: &Grid,
@@ -873,7 +874,7 @@ fn contour_coverage(
     }
     let [nx, ny, nz] = ct.dims;
     for (kc, polys) in &planes {
-        let inplane = polygon_fraction(polys, nx, ny);
+        let inplane = polygon_fraction(polys, nx, ny, 1);
         for (k, wk) in weights_1d(*kc, thick / 2.0, nz) {
             // weights_1d normalises by the slab; the CT voxel's share is the overlap
             // over its own unit length.
@@ -889,8 +890,9 @@ fn contour_coverage(
     Ok((out, notes))
 }
 
-/// Fraction of each in-plane voxel inside the polygons (even-odd), from 4 x 4 samples.
-fn polygon_fraction(polys: &[Vec<[f64; 2]>], nx: usize, ny: usize) -> Vec<f32> {
+/// Fraction of each in-plane voxel inside the polygons (even-odd), from `n x n`
+/// samples (`n = 1`: whether the voxel's centre is inside).
+fn polygon_fraction(polys: &[Vec<[f64; 2]>], nx: usize, ny: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; nx * ny];
     let ymin = polys
         .iter()
@@ -904,9 +906,11 @@ fn polygon_fraction(polys: &[Vec<[f64; 2]>], nx: usize, ny: usize) -> Vec<f32> {
         .fold(f64::NEG_INFINITY, f64::max);
     let j0 = (ymin - 1.0).floor().max(0.0) as usize;
     let j1 = ((ymax + 1.0).ceil().max(0.0) as usize).min(ny.saturating_sub(1));
+    let nf = n as f64;
+    let w = 1.0 / (n * n) as f32;
     for j in j0..=j1 {
-        for sy in 0..4 {
-            let y = j as f64 + (sy as f64 + 0.5) / 4.0 - 0.5;
+        for sy in 0..n {
+            let y = j as f64 + (sy as f64 + 0.5) / nf - 0.5;
             let mut xs: Vec<f64> = Vec::new();
             for poly in polys {
                 let n = poly.len();
@@ -919,11 +923,11 @@ fn polygon_fraction(polys: &[Vec<[f64; 2]>], nx: usize, ny: usize) -> Vec<f32> {
             }
             xs.sort_by(f64::total_cmp);
             for pair in xs.chunks_exact(2) {
-                // Sub-samples at x = i + (sx + 0.5) / 4 - 0.5 inside [pair[0], pair[1]).
-                let s0 = ((pair[0] + 0.5) * 4.0 - 0.5).ceil().max(0.0) as i64;
-                let s1 = ((pair[1] + 0.5) * 4.0 - 0.5).ceil() as i64;
-                for s in s0..s1.min(4 * nx as i64) {
-                    out[j * nx + (s / 4) as usize] += 1.0 / 16.0;
+                // Sub-samples at x = i + (sx + 0.5) / n - 0.5 inside [pair[0], pair[1]).
+                let s0 = ((pair[0] + 0.5) * nf - 0.5).ceil().max(0.0) as i64;
+                let s1 = ((pair[1] + 0.5) * nf - 0.5).ceil() as i64;
+                for s in s0..s1.min((n * nx) as i64) {
+                    out[j * nx + (s / n as i64) as usize] += w;
                 }
             }
         }
@@ -1004,7 +1008,7 @@ mod tests {
     fn polygons_fill_with_holes() {
         let outer = vec![[1.5, 1.5], [8.5, 1.5], [8.5, 8.5], [1.5, 8.5]];
         let inner = vec![[3.5, 3.5], [6.5, 3.5], [6.5, 6.5], [3.5, 6.5]];
-        let f = polygon_fraction(&[outer, inner], 10, 10);
+        let f = polygon_fraction(&[outer, inner], 10, 10, 4);
         assert!((f[5 * 10 + 2] - 1.0).abs() < 1e-6);
         assert_eq!(f[5 * 10 + 5], 0.0);
         assert_eq!(f[0], 0.0);

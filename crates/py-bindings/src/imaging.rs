@@ -178,21 +178,51 @@ pub fn plan<'py>(
 }
 
 /// Writes the synthetic MIRD CT (voxels of `spacing_mm`) as a DICOM series in
-/// `dir/series` and as `dir/ct.nrrd` (gzip); returns the volume's affine.
+/// `dir/series` and as `dir/ct.nrrd` (gzip); returns the volume's affine. With
+/// `thorax`, the phantom has airways, a vessel tree, a fissure and a bulla
+/// (`imaging::thorax_phantom`), and `dir/vessels.json` lists the vessel branches
+/// (`a`, `b` LPS mm, `diameter_mm`).
 #[pyfunction]
-#[pyo3(signature = (dir, spacing_mm=5.0))]
+#[pyo3(signature = (dir, spacing_mm=5.0, thorax=false))]
 pub fn write_synthetic_ct<'py>(
     py: Python<'py>,
     dir: PathBuf,
     spacing_mm: f64,
+    thorax: bool,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     if !(1.0..=20.0).contains(&spacing_mm) {
         return Err(invalid("spacing_mm must be in [1, 20]"));
     }
     let g = py.detach(|| -> PyResult<Grid> {
+        let detail = thorax.then(|| {
+            std::sync::Arc::new(imaging::thorax_phantom::Thorax::new(
+                7,
+                SynthCt::default().nodule,
+            ))
+        });
+        if let Some(t) = &detail {
+            std::fs::create_dir_all(&dir).map_err(err)?;
+            let branches: Vec<serde_json::Value> = t
+                .vessels
+                .iter()
+                .map(|b| {
+                    serde_json::json!({
+                        "a": [b.a.x, b.a.y, b.a.z],
+                        "b": [b.b.x, b.b.y, b.b.z],
+                        "diameter_mm": b.diameter_mm,
+                    })
+                })
+                .collect();
+            std::fs::write(
+                dir.join("vessels.json"),
+                serde_json::to_string(&branches).map_err(err)?,
+            )
+            .map_err(err)?;
+        }
         let (v, _) = mird_ct(&SynthCt {
             spacing_mm: [spacing_mm; 3],
             supersample: 1,
+            thorax: detail,
             ..Default::default()
         });
         write_series(&v, &dir.join("series"), &WriteOptions::default()).map_err(err)?;
