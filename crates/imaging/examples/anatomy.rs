@@ -79,6 +79,17 @@ fn main() {
             .filter(|b| b.diameter_mm >= lo && b.diameter_mm < hi)
             .collect();
         let found = v.iter().filter(|b| branch_found(b, &any) >= 0.7).count();
+        if std::env::var_os("SHOW_MISSED").is_some() {
+            for b in v.iter().filter(|b| branch_found(b, &any) < 0.7) {
+                println!(
+                    "  missed d {:.1} mm, {:?} -> {:?}, found {:.2}",
+                    b.diameter_mm,
+                    b.a.map(|v| v.round()),
+                    b.b.map(|v| v.round()),
+                    branch_found(b, &any)
+                );
+            }
+        }
         let in_class = v
             .iter()
             .filter(|b| branch_found(b, if lo >= 3.0 { large } else { small }) >= 0.5)

@@ -15,7 +15,8 @@
 //!   fields, extended forward to the chest wall (`chest_wall_mm` from the skin) or bone
 //!   and back to bone; and the soft tissue within `peritracheal_mm` of the airways (the
 //!   superior mediastinum and the root of the neck, where no lung bounds it).
-//! - **vessels** in the lung fields (the lungs with their holes filled):
+//! - **vessels** in the lung fields (the lungs closed by 6 mm, which closes the channels
+//!   hilar vessels cut into them, with their holes filled):
 //!   multi-scale Hessian vesselness (Frangi: `alpha = beta = 0.5`, `c` = `vessel_c`
 //!   HU, scale-normalised by sigma^2; no scale below 0.6 x the coarsest voxel spacing,
 //!   where the sampling itself looks tubular) on the voxels brighter than
@@ -39,7 +40,7 @@
 //! - **spinal canal**: soft tissue enclosed in-plane by the bone within 30 mm of the
 //!   posterior midline (holes of that bone, at least 0.3 cm^2).
 //! - **intercostal bundles**: the soft tissue up to `intercostal_mm` (4 mm) below (toward
-//!   the feet) each rib voxel; ribs are the bone within 15 mm (in-plane box) of a lung
+//!   the feet) each rib voxel; ribs are the bone within 35 mm (in-plane box) of a lung
 //!   field, more than 30 mm from the midline, not scapula or sternum.
 //!
 //! Limits: thresholds assume unenhanced or enhanced CT in HU with lung windows of
@@ -270,7 +271,22 @@ pub fn thoracic_structures(ct: &Volume, seg: &Segmentation, o: &AnatomyOptions) 
         clock = std::time::Instant::now();
     };
     let dims = ct.grid.dims;
-    let mut field = seg.lungs.data.clone();
+    // The lung fields: the lungs closed by 6 mm (vessels that enter from the hilum cut
+    // channels into the lung mask that no slice encloses) with their holes filled.
+    let r6: [usize; 3] = std::array::from_fn(|a| (6.0 / ax.sp[a]).round() as usize);
+    let pad: [usize; 3] = std::array::from_fn(|a| r6[a] + 1);
+    let closed = match bbox(&seg.lungs.data, dims, pad) {
+        Some(b) => in_box(&seg.lungs.data, dims, &b, |m, d| {
+            box_filter(&box_filter(m, d, r6, false), d, r6, true)
+        }),
+        None => vec![0u8; seg.lungs.data.len()],
+    };
+    let mut field: Vec<u8> = closed
+        .iter()
+        .zip(&seg.lungs.data)
+        .zip(&seg.body.data)
+        .map(|((c, l), b)| (c | l) & b)
+        .collect();
     fill_holes_2d(&mut field, dims);
     let mid = midlines(&ax, &seg.body.data);
     lap(&mut a, "lung fields");
@@ -282,9 +298,11 @@ pub fn thoracic_structures(ct: &Volume, seg: &Segmentation, o: &AnatomyOptions) 
     let (large, small, fissures) = vessels_and_fissures(ct, &ax, &field, &airways, o);
     lap(&mut a, "vessels and fissures");
     let (emph, bullae) = emphysema(ct, &ax, &field, &airways, o);
+    lap(&mut a, "emphysema and bullae");
     let (sternum, ita) = sternum_and_ita(&ax, seg, &field, &mid, o);
+    lap(&mut a, "sternum and ITA corridor");
     let (scap, canal, bundles) = bones(&ax, seg, &field, &sternum, &mid, o);
-    lap(&mut a, "chest wall and bones");
+    lap(&mut a, "scapulae, canal, intercostal");
     for (name, data) in [
         (names::AIRWAYS, airways),
         (names::MEDIASTINUM, mediastinum),
@@ -609,6 +627,27 @@ fn eigen_sym(a: [f64; 6]) -> [f64; 3] {
     e
 }
 
+/// The scale-normalised Hessian eigenvalues of a smoothed volume `s` (dims `d`, spacing
+/// `sp` mm) at interior voxel `q`, by central differences.
+fn hessian_at(s: &[f32], d: [usize; 3], sp: [f64; 3], q: [usize; 3], sigma: f64) -> [f64; 3] {
+    let at = |a: i64, b: i64, c: i64| {
+        let i = (q[0] as i64 + a).clamp(0, d[0] as i64 - 1) as usize;
+        let j = (q[1] as i64 + b).clamp(0, d[1] as i64 - 1) as usize;
+        let k = (q[2] as i64 + c).clamp(0, d[2] as i64 - 1) as usize;
+        s[(k * d[1] + j) * d[0] + i] as f64
+    };
+    let [hx, hy, hz] = sp;
+    let c0 = at(0, 0, 0);
+    let xx = (at(1, 0, 0) - 2.0 * c0 + at(-1, 0, 0)) / (hx * hx);
+    let yy = (at(0, 1, 0) - 2.0 * c0 + at(0, -1, 0)) / (hy * hy);
+    let zz = (at(0, 0, 1) - 2.0 * c0 + at(0, 0, -1)) / (hz * hz);
+    let xy = (at(1, 1, 0) - at(1, -1, 0) - at(-1, 1, 0) + at(-1, -1, 0)) / (4.0 * hx * hy);
+    let xz = (at(1, 0, 1) - at(1, 0, -1) - at(-1, 0, 1) + at(-1, 0, -1)) / (4.0 * hx * hz);
+    let yz = (at(0, 1, 1) - at(0, 1, -1) - at(0, -1, 1) + at(0, -1, -1)) / (4.0 * hy * hz);
+    let s2 = sigma * sigma;
+    eigen_sym([xx * s2, yy * s2, zz * s2, xy * s2, xz * s2, yz * s2])
+}
+
 /// Frangi's vesselness of bright tubes and a plate-ness of bright sheets.
 fn tube_and_plate(l: [f64; 3], c_tube: f64, c_plate: f64) -> (f64, f64) {
     let [l1, l2, l3] = l;
@@ -629,6 +668,41 @@ fn tube_and_plate(l: [f64; 3], c_tube: f64, c_plate: f64) -> (f64, f64) {
         0.0
     };
     (tube, plate)
+}
+
+/// `f` applied to the part of `mask` inside the box `b` (the rest stays 0): morphology and
+/// components on the lungs' box instead of the whole scan.
+fn in_box(
+    mask: &[u8],
+    dims: [usize; 3],
+    b: &[std::ops::Range<usize>; 3],
+    f: impl Fn(&[u8], [usize; 3]) -> Vec<u8>,
+) -> Vec<u8> {
+    let sd = [b[0].len(), b[1].len(), b[2].len()];
+    let plane = dims[0] * dims[1];
+    let mut sub = vec![0u8; sd[0] * sd[1] * sd[2]];
+    sub.par_chunks_mut(sd[0] * sd[1])
+        .enumerate()
+        .for_each(|(k, pl)| {
+            for j in 0..sd[1] {
+                let src = (k + b[2].start) * plane + (j + b[1].start) * dims[0] + b[0].start;
+                pl[j * sd[0]..(j + 1) * sd[0]].copy_from_slice(&mask[src..src + sd[0]]);
+            }
+        });
+    let r = f(&sub, sd);
+    let mut out = vec![0u8; mask.len()];
+    out.par_chunks_mut(plane).enumerate().for_each(|(k, pl)| {
+        if !b[2].contains(&k) {
+            return;
+        }
+        let kk = k - b[2].start;
+        for j in 0..sd[1] {
+            let dst = (j + b[1].start) * dims[0] + b[0].start;
+            let src = (kk * sd[1] + j) * sd[0];
+            pl[dst..dst + sd[0]].copy_from_slice(&r[src..src + sd[0]]);
+        }
+    });
+    out
 }
 
 /// The bounding box (voxel ranges) of a mask, grown by `pad` voxels per axis.
@@ -733,23 +807,7 @@ fn vessels_and_fissures(
         })
         .collect();
     let hessian = |s: &[f32], i: usize, j: usize, k: usize, sigma: f64| -> [f64; 3] {
-        let at = |a: i64, bb: i64, c: i64| {
-            s[sub_index(
-                (i as i64 + a) as usize,
-                (j as i64 + bb) as usize,
-                (k as i64 + c) as usize,
-            )] as f64
-        };
-        let [hx, hy, hz] = ax.sp;
-        let c0 = at(0, 0, 0);
-        let xx = (at(1, 0, 0) - 2.0 * c0 + at(-1, 0, 0)) / (hx * hx);
-        let yy = (at(0, 1, 0) - 2.0 * c0 + at(0, -1, 0)) / (hy * hy);
-        let zz = (at(0, 0, 1) - 2.0 * c0 + at(0, 0, -1)) / (hz * hz);
-        let xy = (at(1, 1, 0) - at(1, -1, 0) - at(-1, 1, 0) + at(-1, -1, 0)) / (4.0 * hx * hy);
-        let xz = (at(1, 0, 1) - at(1, 0, -1) - at(-1, 0, 1) + at(-1, 0, -1)) / (4.0 * hx * hz);
-        let yz = (at(0, 1, 1) - at(0, 1, -1) - at(0, -1, 1) + at(0, -1, -1)) / (4.0 * hy * hz);
-        let s2 = sigma * sigma;
-        eigen_sym([xx * s2, yy * s2, zz * s2, xy * s2, xz * s2, yz * s2])
+        hessian_at(s, sd, ax.sp, [i, j, k], sigma)
     };
     // Best vesselness and its scale per candidate.
     // A scale finer than the voxels sees the sampling (a sheet cut by thick slices is a
@@ -758,18 +816,54 @@ fn vessels_and_fissures(
     let mut scales: Vec<f64> = o.vessel_scales_mm.iter().map(|s| s.max(finest)).collect();
     scales.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
     let mut best = vec![(0f32, 0f32); cand.len()];
+    let fissure_sigma = o.fissure_sigma_mm.max(finest);
+    let mut reuse: Option<Vec<f32>> = None;
+    // Scales of 2 voxels or more along an axis run on the volume halved along it (2-voxel
+    // block means): a quarter to an eighth of the work, the same response.
+    let halved = |f: [usize; 3]| -> (Vec<f32>, [usize; 3]) {
+        let hd: [usize; 3] = std::array::from_fn(|a| sd[a].div_ceil(f[a]));
+        let mut out = vec![0f32; hd[0] * hd[1] * hd[2]];
+        out.par_chunks_mut(hd[0] * hd[1])
+            .enumerate()
+            .for_each(|(k, pl)| {
+                for j in 0..hd[1] {
+                    for i in 0..hd[0] {
+                        let (mut acc, mut n) = (0.0f32, 0.0f32);
+                        for c in k * f[2]..((k + 1) * f[2]).min(sd[2]) {
+                            for b in j * f[1]..((j + 1) * f[1]).min(sd[1]) {
+                                for a in i * f[0]..((i + 1) * f[0]).min(sd[0]) {
+                                    acc += sub[sub_index(a, b, c)];
+                                    n += 1.0;
+                                }
+                            }
+                        }
+                        pl[j * hd[0] + i] = acc / n;
+                    }
+                }
+            });
+        (out, hd)
+    };
     for &sigma in &scales {
-        let s = gaussian(
-            &sub,
-            sd,
-            [sigma / ax.sp[0], sigma / ax.sp[1], sigma / ax.sp[2]],
-        );
+        let f: [usize; 3] = std::array::from_fn(|a| if sigma >= 2.0 * ax.sp[a] { 2 } else { 1 });
+        let (vol, vd) = if f == [1, 1, 1] {
+            (sub.clone(), sd)
+        } else {
+            halved(f)
+        };
+        let vsp: [f64; 3] = std::array::from_fn(|a| ax.sp[a] * f[a] as f64);
+        let s = gaussian(&vol, vd, [sigma / vsp[0], sigma / vsp[1], sigma / vsp[2]]);
+        if f == [1, 1, 1] && (sigma - fissure_sigma).abs() < 1e-9 {
+            reuse = Some(s.clone());
+        }
         best.par_iter_mut()
             .zip(&cand)
             .for_each(|(bst, &(i, j, k, vessel))| {
                 if vessel {
+                    let q: [usize; 3] = std::array::from_fn(|a| {
+                        ([i, j, k][a] / f[a]).clamp(1, vd[a].saturating_sub(2).max(1))
+                    });
                     let (t, p) = tube_and_plate(
-                        hessian(&s, i, j, k, sigma),
+                        hessian_at(&s, vd, vsp, q, sigma),
                         o.vessel_c as f64,
                         o.vessel_c as f64,
                     );
@@ -791,31 +885,22 @@ fn vessels_and_fissures(
             }
         }
     }
-    // A vessel's voxels keep one class: the small ones touching a large one join it.
+    // Specks of fewer than 4 voxels are noise (on the lungs' box).
     let min_vox = 4;
-    large = keep_components(&large, ax.dims, min_vox);
-    small = keep_components(&small, ax.dims, min_vox);
+    large = in_box(&large, ax.dims, &b, |m, d| keep_components(m, d, min_vox));
+    small = in_box(&small, ax.dims, &b, |m, d| keep_components(m, d, min_vox));
     // Fissures: bright sheets away from the vessels.
-    let vessels_near = box_filter(
-        &large
-            .iter()
-            .zip(&small)
-            .map(|(a, b)| a | b)
-            .collect::<Vec<u8>>(),
-        ax.dims,
-        [
-            (2.0 / ax.sp[0]).ceil() as usize,
-            (2.0 / ax.sp[1]).ceil() as usize,
-            (2.0 / ax.sp[2]).ceil() as usize,
-        ],
-        false,
-    );
-    let sigma = o.fissure_sigma_mm.max(finest);
-    let s = gaussian(
-        &sub,
-        sd,
-        [sigma / ax.sp[0], sigma / ax.sp[1], sigma / ax.sp[2]],
-    );
+    let r2: [usize; 3] = std::array::from_fn(|a| (2.0 / ax.sp[a]).ceil() as usize);
+    let both: Vec<u8> = large.iter().zip(&small).map(|(a, b)| a | b).collect();
+    let vessels_near = in_box(&both, ax.dims, &b, |m, d| box_filter(m, d, r2, false));
+    let sigma = fissure_sigma;
+    let s = reuse.unwrap_or_else(|| {
+        gaussian(
+            &sub,
+            sd,
+            [sigma / ax.sp[0], sigma / ax.sp[1], sigma / ax.sp[2]],
+        )
+    });
     let plates: Vec<bool> = cand
         .par_iter()
         .map(|&(i, j, k, _)| {
@@ -836,8 +921,9 @@ fn vessels_and_fissures(
     let min_fiss = (o.fissure_min_ml / ax.vox_ml()).ceil() as usize;
     // Sheets are thin: join 26-neighbours by one dilation before sizing, keep the
     // original voxels of the large sheets.
-    let joined = box_filter(&fiss, ax.dims, [1, 1, 1], false);
-    let keep = keep_components(&joined, ax.dims, min_fiss * 3);
+    let keep = in_box(&fiss, ax.dims, &b, |m, d| {
+        keep_components(&box_filter(m, d, [1, 1, 1], false), d, min_fiss * 3)
+    });
     let fiss = fiss.iter().zip(&keep).map(|(a, b)| a & b).collect();
     (large, small, fiss)
 }
@@ -849,7 +935,12 @@ fn emphysema(
     airways: &[u8],
     o: &AnatomyOptions,
 ) -> (Vec<u8>, Vec<u8>) {
-    let near_airway = box_filter(airways, ax.dims, [2, 2, 1], false);
+    let near_airway = match bbox(airways, ax.dims, [3, 3, 2]) {
+        Some(b) => in_box(airways, ax.dims, &b, |m, d| {
+            box_filter(m, d, [2, 2, 1], false)
+        }),
+        None => vec![0u8; airways.len()],
+    };
     let emph: Vec<u8> = ct
         .data
         .par_iter()
@@ -859,7 +950,10 @@ fn emphysema(
         })
         .collect();
     let min = (o.bulla_min_ml / ax.vox_ml()).ceil() as usize;
-    let bullae = keep_components(&emph, ax.dims, min);
+    let bullae = match bbox(field, ax.dims, [1, 1, 1]) {
+        Some(b) => in_box(&emph, ax.dims, &b, |m, d| keep_components(m, d, min)),
+        None => vec![0u8; emph.len()],
+    };
     (emph, bullae)
 }
 
@@ -877,6 +971,12 @@ fn sternum_and_ita(
     let ant = |j: usize| ax.y(j);
     let mut sternum = vec![0u8; body.len()];
     let mut ita = vec![0u8; body.len()];
+    // Rows from the front (smallest LPS y) back.
+    let front_to_back: Vec<usize> = if ax.dy > 0.0 {
+        (0..ny).collect()
+    } else {
+        (0..ny).rev().collect()
+    };
     sternum
         .par_chunks_mut(plane)
         .zip(ita.par_chunks_mut(plane))
@@ -907,13 +1007,8 @@ fn sternum_and_ita(
                     continue;
                 }
                 // From the skin inward to the lung field, at most 40 mm.
-                let rows: Vec<usize> = {
-                    let mut r: Vec<usize> = (0..ny).collect();
-                    r.sort_by(|a, b| ant(*a).total_cmp(&ant(*b)));
-                    r
-                };
                 let mut skin_y = None;
-                for j in rows {
+                for &j in &front_to_back {
                     let p = j * nx + i;
                     if body[off + p] == 0 {
                         continue;
@@ -943,8 +1038,16 @@ fn bones(
     let [nx, ny, nz] = ax.dims;
     let plane = ax.plane();
     let (body, bone) = (&seg.body.data, &seg.bone.data);
-    let near12 = box_filter(field, ax.dims, ax.r(12.0), false);
-    let near15 = box_filter(field, ax.dims, ax.r(15.0), false);
+    let r35 = ax.r(35.0);
+    let (near12, near35) = match bbox(field, ax.dims, [r35[0] + 1, r35[1] + 1, 0]) {
+        Some(b) => (
+            in_box(field, ax.dims, &b, |m, d| {
+                box_filter(m, d, ax.r(12.0), false)
+            }),
+            in_box(field, ax.dims, &b, |m, d| box_filter(m, d, r35, false)),
+        ),
+        None => (vec![0u8; field.len()], vec![0u8; field.len()]),
+    };
     // The lungs' centre y per slice.
     let centre: Vec<f64> = field
         .par_chunks(plane)
@@ -978,7 +1081,7 @@ fn bones(
                 1
             } else if c.is_finite() && y > c && dx < 30.0 {
                 2
-            } else if near15[p] == 1 && dx > 30.0 && sternum[p] == 0 {
+            } else if near35[p] == 1 && dx > 30.0 && sternum[p] == 0 {
                 3
             } else {
                 0
