@@ -51,6 +51,7 @@
 //! a band, not the artery; a spinal canal whose arch is open on every slice is not found.
 
 use crate::morph::{box_filter, components, fill_holes_2d, keep_components};
+use crate::risk::{RiskStructure, Rule, StructureRules};
 use crate::segment::Segmentation;
 use crate::volume::{Grid, Mask, Volume};
 use rayon::prelude::*;
@@ -183,6 +184,39 @@ impl Anatomy {
             .collect::<Vec<_>>()
             .join(", ")
     }
+}
+
+/// The planner's structures from the anatomy (structures without a voxel are left out).
+pub fn anatomy_structures(a: &Anatomy, r: &StructureRules) -> Vec<RiskStructure> {
+    let rule = |name: &str| -> Option<(Rule, f64)> {
+        Some(match name {
+            names::MEDIASTINUM => (Rule::Hard, r.mediastinum_mm),
+            names::AIRWAYS => (Rule::Hard, r.airways_mm),
+            names::VESSELS_LARGE => (Rule::Hard, r.vessels_mm),
+            names::VESSELS_SMALL => (Rule::Soft, 0.0),
+            names::FISSURES => (Rule::Fissure, r.fissures_mm),
+            names::BULLAE => (Rule::Hard, r.bullae_mm),
+            names::EMPHYSEMA => (Rule::Soft, 0.0),
+            names::ITA_CORRIDOR | names::INTERCOSTAL => (Rule::Hard, 0.0),
+            names::SPINAL_CANAL => (Rule::Hard, r.spinal_canal_mm),
+            // Bone: the planner's bone clearance covers them.
+            _ => return None,
+        })
+    };
+    a.structures
+        .iter()
+        .filter(|s| s.mask.data.contains(&1))
+        .filter_map(|s| {
+            let (rule, clearance_mm) = rule(s.name)?;
+            Some(RiskStructure {
+                name: s.name.to_string(),
+                mask: s.mask.clone(),
+                clearance_mm,
+                rule,
+                automatic: true,
+            })
+        })
+        .collect()
 }
 
 /// Voxel geometry of an axial scan: LPS x of column i, y of row j, z of slice k.

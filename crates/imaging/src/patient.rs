@@ -13,11 +13,11 @@
 //! `z = NOMINAL_TARGET_Z_M`, the level where the default robot base reaches the chest.
 //! Every plan made on a nominal placement says so.
 
-use crate::anatomy::{Anatomy, AnatomyOptions, thoracic_structures};
+use crate::anatomy::{Anatomy, AnatomyOptions, anatomy_structures, thoracic_structures};
 use crate::io::{ImportError, load_ct_frame};
 use crate::labels::{LabelError, StructureSpec, load_structures};
 use crate::register::Registration;
-use crate::risk::{RiskStructure, Rule, StructureRules, anatomy_structures};
+use crate::risk::{RiskStructure, Rule, StructureRules};
 use crate::segment::{SegmentError, SegmentOptions, Segmentation, segment};
 use crate::surface::mask_surface;
 use crate::volume::{Mask, Volume};

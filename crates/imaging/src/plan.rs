@@ -314,13 +314,30 @@ pub enum PlanError {
     #[error("plan option {0}")]
     Option(&'static str),
     /// Nothing feasible.
-    #[error("no feasible needle path among {candidates} directions: {rejected}")]
+    #[error(
+        "no feasible needle path among {candidates} directions: {rejected}{}",
+        advice(other_position)
+    )]
     NoFeasiblePath {
         /// Directions tried.
         candidates: usize,
         /// What ruled them out.
         rejected: Rejections,
+        /// A path that passes every image check with the patient in another position.
+        other_position: Option<OtherPosition>,
     },
+}
+
+fn advice(o: &Option<OtherPosition>) -> String {
+    match o {
+        Some(o) => format!(
+            "; with the patient {} a path passes every image check (entry {:?} LPS mm, depth {:.1} mm): plan again with --position",
+            o.position,
+            o.entry_lps_mm.map(|v| (v * 10.0).round() / 10.0),
+            o.depth_mm
+        ),
+        None => String::new(),
+    }
 }
 
 /// Unit directions on a Fibonacci sphere with about `step_deg` spacing.
@@ -917,26 +934,27 @@ pub fn plan(
             Err(ReachFailure::Collides) => rej.robot_collides += 1,
         }
     }
-    if plans.is_empty() {
-        return Err(PlanError::NoFeasiblePath {
-            candidates: dirs.len(),
-            rejected: rej,
-        });
-    }
-    let cone = direction_cone(&plans);
-    plans.sort_by(|a, b| a.cost.total_cmp(&b.cost));
-    plans.truncate(o.k);
     let other_position = other_side
         .iter()
         .filter(|c| !c.fissure)
         .min_by(|a, b| a.cost.total_cmp(&b.cost))
-        .filter(|c| best_here.is_none_or(|b| c.cost < b - 5.0))
+        .filter(|c| plans.is_empty() || best_here.is_none_or(|b| c.cost < b - 5.0))
         .map(|c| OtherPosition {
             position: position_for(&c.d).to_string(),
             cost: c.cost,
             entry_lps_mm: [c.entry.x, c.entry.y, c.entry.z],
             depth_mm: c.depth,
         });
+    if plans.is_empty() {
+        return Err(PlanError::NoFeasiblePath {
+            candidates: dirs.len(),
+            rejected: rej,
+            other_position,
+        });
+    }
+    let cone = direction_cone(&plans);
+    plans.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+    plans.truncate(o.k);
     Ok(PlanResult {
         target_lps_mm: [t.x, t.y, t.z],
         plans,

@@ -39,7 +39,6 @@
 //!   distance `d` (mm) of the path to a 1.5-3 mm vessel, `0.3 x max(0, 5 - d)` for a >= 3
 //!   mm vessel beyond its clearance.
 
-use crate::anatomy::{Anatomy, names};
 use crate::volume::Mask;
 use serde::{Deserialize, Serialize};
 
@@ -102,39 +101,6 @@ impl Default for StructureRules {
             organ_at_risk_mm: 2.0,
         }
     }
-}
-
-/// The planner's structures from the anatomy (structures without a voxel are left out).
-pub fn anatomy_structures(a: &Anatomy, r: &StructureRules) -> Vec<RiskStructure> {
-    let rule = |name: &str| -> Option<(Rule, f64)> {
-        Some(match name {
-            names::MEDIASTINUM => (Rule::Hard, r.mediastinum_mm),
-            names::AIRWAYS => (Rule::Hard, r.airways_mm),
-            names::VESSELS_LARGE => (Rule::Hard, r.vessels_mm),
-            names::VESSELS_SMALL => (Rule::Soft, 0.0),
-            names::FISSURES => (Rule::Fissure, r.fissures_mm),
-            names::BULLAE => (Rule::Hard, r.bullae_mm),
-            names::EMPHYSEMA => (Rule::Soft, 0.0),
-            names::ITA_CORRIDOR | names::INTERCOSTAL => (Rule::Hard, 0.0),
-            names::SPINAL_CANAL => (Rule::Hard, r.spinal_canal_mm),
-            // Bone: the planner's bone clearance covers them.
-            _ => return None,
-        })
-    };
-    a.structures
-        .iter()
-        .filter(|s| s.mask.data.contains(&1))
-        .filter_map(|s| {
-            let (rule, clearance_mm) = rule(s.name)?;
-            Some(RiskStructure {
-                name: s.name.to_string(),
-                mask: s.mask.clone(),
-                clearance_mm,
-                rule,
-                automatic: true,
-            })
-        })
-        .collect()
 }
 
 /// The risk factors of one path and the two indices built from them.

@@ -201,6 +201,7 @@ fn infeasible_targets_say_why() {
         Err(PlanError::NoFeasiblePath {
             rejected,
             candidates,
+            ..
         }) => {
             assert!(rejected.too_deep > 0, "{rejected}");
             assert_eq!(

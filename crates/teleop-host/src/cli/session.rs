@@ -193,8 +193,13 @@ pub fn demo(g: &Global, a: &DemoArgs) -> Result<()> {
         for line in &lines {
             say!(w, "{line}");
         }
-        let plan =
-            serde_json::json!({ "summary": lines.iter().map(|l| l.trim()).collect::<Vec<_>>() });
+        let best = &o.plans.plans[0];
+        let plan = serde_json::json!({
+            "summary": lines.iter().map(|l| l.trim()).collect::<Vec<_>>(),
+            "entry_lps_mm": best.entry_lps_mm,
+            "target_lps_mm": best.target_lps_mm,
+            "depth_m": best.depth_mm * 1e-3,
+        });
         return demo_result(&mut w, &o.demo, plan, &a.json);
     }
     eprintln!(

@@ -119,12 +119,13 @@ fn registered_ct_session_reaches_the_planned_target_and_records_the_registration
         .tip_error
         .expect("the operator reached the dwell");
     assert!(err < 0.5e-3, "tip error {err} m");
-    // The session measures the depth below the scene's skin mesh (8 mm mesh step), the
-    // plan below the image's skin voxels (2.5 mm).
+    // One skin model: the plan's entry is on the scene's skin mesh, which the session
+    // measures the depth below.
     let depth = o.demo.pilot.depth.expect("needle in the patient");
     assert!(
-        (depth - best.depth_mm * 1e-3).abs() < 2.5e-3,
-        "depth {depth} m"
+        (depth - best.depth_mm * 1e-3).abs() < 1e-3,
+        "depth {depth} m, planned {} mm",
+        best.depth_mm
     );
     assert_eq!(o.demo.session.board_fault, Some(protocol::FaultCode::None));
     assert!(
@@ -210,6 +211,13 @@ fn ctbot_demo_ct_runs_on_the_nominal_placement_and_names_a_bad_scan() {
         j["plan"]["summary"]
             .as_array()
             .is_some_and(|l| !l.is_empty())
+    );
+    // One skin model: the planned depth is the depth the session reaches (to 1 mm).
+    let planned = j["plan"]["depth_m"].as_f64().expect("planned depth");
+    let reached = j["pilot"]["depth_m"].as_f64().expect("depth reached");
+    assert!(
+        (planned - reached).abs() < 1e-3,
+        "planned {planned} m, reached {reached} m"
     );
     let session = &j["session"];
     assert!(
