@@ -10,23 +10,9 @@ use imaging::patient::{CtPatientConfig, PatientPosition, patient_from_volume};
 use imaging::plan::{Plan, PlanImage, PlanOptions, plan};
 use imaging::synth::{SynthCt, mird_ct};
 use imaging::thorax_phantom::Thorax;
-use imaging::volume::Mask;
 use nalgebra::Vector3;
 use std::sync::Arc;
 use std::time::Instant;
-
-fn distance_to(m: &Mask, a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
-    let ab = b - a;
-    (0..m.data.len())
-        .filter(|&i| m.data[i] == 1)
-        .map(|i| {
-            let [x, y, z] = m.grid.ijk(i);
-            let p = m.grid.to_lps(&Vector3::new(x as f64, y as f64, z as f64));
-            let s = ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
-            (p - (a + ab * s)).norm()
-        })
-        .fold(f64::INFINITY, f64::min)
-}
 
 fn main() {
     let sp: f64 = std::env::args()
@@ -108,7 +94,7 @@ fn main() {
                 .segmentation
                 .organs_at_risk
                 .iter()
-                .map(|s| format!("{} {:.1}", s.name, distance_to(&s.mask, &e, &stop)))
+                .map(|s| format!("{} {:.1}", s.name, s.mask.distance_to_segment(&e, &stop)))
                 .collect();
             println!(
                 "  {label}: entry {:?}, depth {:.1} mm, lung {:.1} mm, PTX {:.2}, bleed {:.2}, cost {:.1} ({secs:.1} s)\n    centre line to each structure (mm, up to 8 mm before the target): {}",

@@ -529,11 +529,11 @@ fn mediastinum(
                 continue;
             };
             let (lo, hi) = if r < l { (r, l) } else { (l, r) };
-            for i in lo + 1..hi {
+            for (i, col) in cols.iter_mut().enumerate().take(hi).skip(lo + 1) {
                 let p = j * nx + i;
                 if body[off + p] == 1 && field[off + p] == 0 && bone[off + p] == 0 {
                     s[p] = 1;
-                    cols[i] = true;
+                    *col = true;
                 }
             }
         }

@@ -403,7 +403,7 @@ fn slicer_segments(
     Ok(out)
 }
 
-fn seq<'a>(obj: &'a InMemDicomObject, tag: Tag) -> &'a [InMemDicomObject] {
+fn seq(obj: &InMemDicomObject, tag: Tag) -> &[InMemDicomObject] {
     obj.element(tag).ok().and_then(|e| e.items()).unwrap_or(&[])
 }
 

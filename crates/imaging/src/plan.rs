@@ -322,13 +322,13 @@ pub enum PlanError {
         /// Directions tried.
         candidates: usize,
         /// What ruled them out.
-        rejected: Rejections,
+        rejected: Box<Rejections>,
         /// A path that passes every image check with the patient in another position.
-        other_position: Option<OtherPosition>,
+        other_position: Option<Box<OtherPosition>>,
     },
 }
 
-fn advice(o: &Option<OtherPosition>) -> String {
+fn advice(o: &Option<Box<OtherPosition>>) -> String {
     match o {
         Some(o) => format!(
             "; with the patient {} a path passes every image check (entry {:?} LPS mm, depth {:.1} mm): plan again with --position",
@@ -397,7 +397,7 @@ impl StructureField {
     /// grown by `margin`; `None` when no voxel is within reach. The box's grid is the
     /// CT's, every `f` voxels along an axis where the CT is finer than `step`; a box
     /// cell is set when any CT voxel in it is (conservative).
-    fn new(
+    fn distances(
         mask: &Mask,
         centre: &Vector3<f64>,
         reach: f64,
@@ -948,8 +948,8 @@ pub fn plan(
     if plans.is_empty() {
         return Err(PlanError::NoFeasiblePath {
             candidates: dirs.len(),
-            rejected: rej,
-            other_position,
+            rejected: Box::new(rej),
+            other_position: other_position.map(Box::new),
         });
     }
     let cone = direction_cone(&plans);
@@ -1033,7 +1033,7 @@ fn structure_fields(
             // The automatic structures' voxels in the lesion are the lesion.
             let exclude = if r.automatic { lesion_mm } else { 0.0 };
             let (grid, dist) =
-                StructureField::new(&r.mask, t, depth_max_mm + margin, margin, h, exclude)?;
+                StructureField::distances(&r.mask, t, depth_max_mm + margin, margin, h, exclude)?;
             Some(StructureField {
                 name: r.name.clone(),
                 rule: r.rule,

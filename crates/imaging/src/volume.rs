@@ -267,6 +267,25 @@ impl Mask {
             .is_some_and(|[i, j, k]| self.data[self.grid.index(i, j, k)] != 0)
     }
 
+    /// The smallest distance (mm) from the segment `a`-`b` (LPS mm) to the set voxels'
+    /// centres, by visiting every set voxel (infinite for an empty mask): the reference
+    /// the planner's distance fields are checked against.
+    pub fn distance_to_segment(&self, a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+        let ab = b - a;
+        let len2 = ab.norm_squared().max(1e-300);
+        (0..self.data.len())
+            .filter(|&i| self.data[i] != 0)
+            .map(|i| {
+                let [x, y, z] = self.grid.ijk(i);
+                let p = self
+                    .grid
+                    .to_lps(&Vector3::new(x as f64, y as f64, z as f64));
+                let s = ((p - a).dot(&ab) / len2).clamp(0.0, 1.0);
+                (p - (a + ab * s)).norm()
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Centroid of the set voxels (LPS mm), if any.
     pub fn centroid(&self) -> Option<Vector3<f64>> {
         let mut s = Vector3::zeros();

@@ -143,20 +143,6 @@ fn airways_fissure_bulla_mediastinum_and_chest_wall_are_where_the_phantom_has_th
     assert!(scap.count() > 0 && scap.data.iter().zip(&seg.bone.data).all(|(s, b)| *s <= *b));
 }
 
-/// The smallest distance from the segment a-b to a mask's voxel centres (mm).
-fn distance_to(m: &Mask, a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
-    let ab = b - a;
-    (0..m.data.len())
-        .filter(|&i| m.data[i] == 1)
-        .map(|i| {
-            let [x, y, z] = m.grid.ijk(i);
-            let p = m.grid.to_lps(&Vector3::new(x as f64, y as f64, z as f64));
-            let s = ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
-            (p - (a + ab * s)).norm()
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-
 #[test]
 fn the_plan_keeps_its_tube_out_of_every_hard_structure() {
     let (_, ct, _, a) = thorax();
@@ -189,12 +175,12 @@ fn the_plan_keeps_its_tube_out_of_every_hard_structure() {
             if s.rule != imaging::risk::Rule::Hard {
                 continue;
             }
-            let dist = distance_to(&s.mask, &e, &stop);
+            let dist = s.mask.distance_to_segment(&e, &stop);
             let need = o.needle_radius_mm + s.clearance_mm + half_voxel;
             // The field is trilinear between voxel centres: a few tenths of a mm.
             assert!(dist >= need - 0.5, "{}: {dist} mm, tube {need} mm", s.name);
         }
         assert!(!p.crosses_fissure);
-        assert!(distance_to(mask(a, names::FISSURES), &e, &stop) >= o.needle_radius_mm);
+        assert!(mask(a, names::FISSURES).distance_to_segment(&e, &stop) >= o.needle_radius_mm);
     }
 }
