@@ -40,7 +40,7 @@ pub struct Args {
     /// The target in LPS mm: X,Y,Z.
     #[arg(long, value_parser = parse_point, conflicts_with = "target_label", required_unless_present = "target_label", allow_hyphen_values = true)]
     pub target: Option<[f64; 3]>,
-    /// The target as a structure, FILE[:NAME] (a label map and label number, a DICOM SEG
+    /// The target as a structure, `FILE[:NAME]` (a label map and label number, a DICOM SEG
     /// or RTSTRUCT and segment/ROI name, a Slicer .seg.nrrd and segment name): its
     /// centroid by physical extent.
     #[arg(long, value_name = "FILE[:NAME]")]
@@ -48,7 +48,7 @@ pub struct Args {
     /// The label number of the target in a label map given as --target-label FILE.
     #[arg(long)]
     pub label: Option<u32>,
-    /// An organ at risk the needle's tube must not meet, FILE[:NAME] as for
+    /// An organ at risk the needle's tube must not meet, `FILE[:NAME]` as for
     /// --target-label (every segment when NAME is omitted; repeatable).
     #[arg(long = "organ-at-risk", value_name = "FILE[:NAME]", value_parser = parse_organ)]
     pub organs_at_risk: Vec<OrganAtRisk>,

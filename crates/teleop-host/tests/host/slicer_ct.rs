@@ -333,13 +333,15 @@ fn an_organ_at_risk_in_the_way_makes_targeting_refuse() {
         text.starts_with("planner=ct; no feasible needle path among"),
         "{text}"
     );
+    // The count names the organ ("structures in the way N (..., vessel M)").
     let blocked: usize = text
-        .split("organ at risk in the way ")
+        .split("vessel ")
         .nth(1)
-        .and_then(|s| s.split(',').next())
+        .and_then(|s| s.split([',', ')']).next())
         .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no organ-at-risk count in {text}"));
+        .unwrap_or_else(|| panic!("no count for the organ at risk in {text}"));
     assert!(blocked > 0, "{text}");
+    assert!(text.contains("structures in the way "), "{text}");
     assert!(matches!(targeted, Some(Targeted::Unreachable(_))));
     let _ = std::fs::remove_dir_all(&dir);
 }
