@@ -13,6 +13,7 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(a) => cli::replay(&g, a),
         Command::Plan(a) => imaging::cli::run(a),
         Command::Register(a) => cli::register(&g, a),
+        Command::Calibrate(a) => cli::calibrate(&g, a),
         Command::Workspace(a) => collision::cli::run(a),
         Command::Experiments(a) => experiments::cli::run(a),
         Command::Sweep(a) => cli::sweep(&g, a),

@@ -14,8 +14,8 @@ use std::io::Write as _;
 
 pub use session::{DemoArgs, ReplayArgs, TeleopArgs, demo, replay, teleop};
 pub use tools::{
-    ConfigArgs, RecordDevice, RecordInputArgs, RegisterArgs, SweepArgs, SweepCommand, UrdfArgs,
-    config, record_input, register, sweep, urdf,
+    CalibrateArgs, ConfigArgs, RecordDevice, RecordInputArgs, RegisterArgs, SweepArgs,
+    SweepCommand, UrdfArgs, calibrate, config, record_input, register, sweep, urdf,
 };
 
 use crate::config::{Config, load_config};
@@ -78,6 +78,11 @@ pub enum Command {
     /// FRE, leave-one-out TRE and outliers and writes the `[registration]` section of the
     /// session configuration (refused when a fiducial is an outlier).
     Register(RegisterArgs),
+    /// Kinematic calibration from measured tip positions (an optical tracker's CSV: one
+    /// sample a line, q1..q7 in m and rad, then the tip x,y,z in m in the tracker's
+    /// frame): fits the DH rows, joint offsets, tool and tracker frame by
+    /// Levenberg-Marquardt and writes the corrected `[robot]` section.
+    Calibrate(CalibrateArgs),
     /// The collision-free workspace analysis (the paper's experiment 1).
     Workspace(collision::cli::Args),
     /// The paper's experiments on the dynamic twin (repeatability, accuracy, loads,

@@ -1,4 +1,4 @@
-//! `ctbot register`, `urdf`, `config`, `sweep` and `record-input`.
+//! `ctbot register`, `calibrate`, `urdf`, `config`, `sweep` and `record-input`.
 
 use super::{Global, positive_seconds, write_text};
 use crate::config::{Config, default_toml};
@@ -21,6 +21,22 @@ pub struct RegisterArgs {
     /// Write the `[registration]` TOML snippet here ("-" or omitted: standard output).
     #[arg(long, short = 'o')]
     pub out: Option<PathBuf>,
+}
+
+/// Flags of `ctbot calibrate`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct CalibrateArgs {
+    /// The measurements: a CSV with one sample a line, q1..q7 (m, rad; the robot's
+    /// encoders) then the needle tip x, y, z (m, in the tracker's frame).
+    #[arg(long)]
+    pub samples: PathBuf,
+    /// Write the corrected `[robot]` section here ("-" or omitted: standard output).
+    #[arg(long, short = 'o')]
+    pub out: Option<PathBuf>,
+    /// Also write the fit as JSON: every parameter's correction, held or identified, the
+    /// tracker transform and the residuals.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// Flags of `ctbot urdf`.
@@ -197,6 +213,96 @@ pub fn register(_g: &Global, a: &RegisterArgs) -> Result<()> {
         a.out.as_deref(),
         &section.to_toml_snippet(),
         " (add it to the session configuration)",
+    )
+}
+
+/// `ctbot calibrate`: the configured robot model fitted to measured tip positions
+/// (`calibration`); writes the corrected `[robot]` section.
+pub fn calibrate(g: &Global, a: &CalibrateArgs) -> Result<()> {
+    let cfg = g.load()?;
+    let samples = calibration::read_samples(&a.samples)?;
+    let o = calibration::CalibrationOptions::default();
+    let c = calibration::calibrate(&cfg.robot, &samples, &o)
+        .with_context(|| a.samples.display().to_string())?;
+    let identified = c.parameters.iter().filter(|p| p.identified).count();
+    eprintln!(
+        "calibration of {} samples: tip RMS {:.3} mm with the configured model (best tracker frame), {:.3} mm after (max {:.3} mm); {identified} of {} parameters identified",
+        samples.len(),
+        c.rms_before_mm,
+        c.rms_after_mm,
+        c.max_after_mm,
+        c.parameters.len()
+    );
+    let mut dh: Vec<&calibration::Parameter> = c
+        .parameters
+        .iter()
+        .filter(|p| p.identified && !p.name.starts_with("tracker"))
+        .collect();
+    dh.sort_by(|x, y| {
+        calibration::as_mm(y, o.lever_m)
+            .abs()
+            .total_cmp(&calibration::as_mm(x, o.lever_m).abs())
+    });
+    let show = |p: &calibration::Parameter| {
+        if p.name.ends_with("alpha") || p.name.ends_with("theta") {
+            format!("{} {:+.4} deg", p.name, p.correction.to_degrees())
+        } else {
+            format!("{} {:+.4} mm", p.name, p.correction * 1e3)
+        }
+    };
+    eprintln!(
+        "largest corrections: {}",
+        dh.iter()
+            .take(8)
+            .map(|p| show(p))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let held: Vec<&str> = c
+        .parameters
+        .iter()
+        .filter(|p| !p.identified)
+        .map(|p| p.name.as_str())
+        .collect();
+    eprintln!(
+        "held at the configured values (tip positions cannot tell them apart from the others): {}",
+        held.join(", ")
+    );
+    if let Some(j) = &a.json {
+        let doc = serde_json::json!({
+            "samples": samples.len(),
+            "rms_before_mm": c.rms_before_mm,
+            "rms_after_mm": c.rms_after_mm,
+            "max_after_mm": c.max_after_mm,
+            "evaluations": c.evaluations,
+            "tracker_rotation_vector": c.tracker_rotation.scaled_axis().as_slice(),
+            "tracker_translation_m": c.tracker_translation.as_slice(),
+            "parameters": c.parameters,
+        });
+        write_text(
+            "--json",
+            Some(j.as_path()),
+            &serde_json::to_string_pretty(&doc)?,
+            "",
+        )?;
+    }
+    #[derive(serde::Serialize)]
+    struct Robot {
+        robot: kinematics::ModelParams,
+    }
+    let text = format!(
+        "# ctbot calibrate: {} samples of {}, tip RMS {:.3} mm -> {:.3} mm\n{}",
+        samples.len(),
+        a.samples.display(),
+        c.rms_before_mm,
+        c.rms_after_mm,
+        toml::to_string(&Robot { robot: c.params })?
+    );
+    write_text(
+        "--out",
+        a.out.as_deref(),
+        &text,
+        " (replace the configuration's [robot] section with it)",
     )
 }
 

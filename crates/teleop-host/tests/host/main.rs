@@ -1,5 +1,6 @@
 //! Integration tests of teleop-host (one binary, one module per area).
 
+mod calibrate;
 mod common;
 mod config_cli;
 mod ct;
