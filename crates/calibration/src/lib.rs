@@ -343,7 +343,11 @@ pub fn calibrate(
         .iter()
         .map(|s| fk_tip(&model, &s.q).translation.vector)
         .collect();
-    let (r0, t0) = rigid_fit(&fk, &samples.iter().map(|s| s.tip_m).collect::<Vec<_>>());
+    let (r0, t0) =
+        kinematics::math::rigid_fit(&fk, &samples.iter().map(|s| s.tip_m).collect::<Vec<_>>())
+            .ok_or_else(|| {
+                CalibrationError::Model("the tracker frame's fit did not converge".into())
+            })?;
     let rv = r0.scaled_axis();
     x[..3].copy_from_slice(rv.as_slice());
     x[3..6].copy_from_slice(t0.as_slice());
@@ -401,25 +405,6 @@ pub fn calibrate(
         max_after_mm,
         evaluations: report.number_of_evaluations,
     })
-}
-
-/// Rigid transform `b ~ R a + t` (Horn/Umeyama by SVD, no reflection).
-fn rigid_fit(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> (Rotation3<f64>, Vector3<f64>) {
-    let n = a.len() as f64;
-    let ca = a.iter().sum::<Vector3<f64>>() / n;
-    let cb = b.iter().sum::<Vector3<f64>>() / n;
-    let mut h = nalgebra::Matrix3::zeros();
-    for (p, q) in a.iter().zip(b) {
-        h += (p - ca) * (q - cb).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (u, vt) = (svd.u.unwrap_or_default(), svd.v_t.unwrap_or_default());
-    let mut d = nalgebra::Matrix3::identity();
-    if (vt.transpose() * u.transpose()).determinant() < 0.0 {
-        d[(2, 2)] = -1.0;
-    }
-    let r = Rotation3::from_matrix_unchecked(vt.transpose() * d * u.transpose());
-    (r, cb - r * ca)
 }
 
 /// Reads measurements from CSV: one sample a line, `q1..q7` (m, rad) then the tip

@@ -123,24 +123,8 @@ fn fit(
     base_m: &[Vector3<f64>],
     lps_mm: &[Vector3<f64>],
 ) -> Result<(Rotation3<f64>, Vector3<f64>), RegistrationError> {
-    let n = base_m.len() as f64;
     let a: Vec<Vector3<f64>> = lps_mm.iter().map(|p| p * 1e-3).collect();
-    let ca = a.iter().sum::<Vector3<f64>>() / n;
-    let cb = base_m.iter().sum::<Vector3<f64>>() / n;
-    let mut h = Matrix3::zeros();
-    for (p, q) in a.iter().zip(base_m) {
-        h += (q - cb) * (p - ca).transpose();
-    }
-    let svd =
-        nalgebra::linalg::SVD::try_new(h, true, true, 1e-15, 200).ok_or(RegistrationError::Svd)?;
-    let (u, vt) = (
-        svd.u.ok_or(RegistrationError::Svd)?,
-        svd.v_t.ok_or(RegistrationError::Svd)?,
-    );
-    let d = (u * vt).determinant().signum();
-    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
-    let rot = Rotation3::from_matrix_unchecked(r);
-    Ok((rot, cb - rot * ca))
+    kinematics::math::rigid_fit(&a, base_m).ok_or(RegistrationError::Svd)
 }
 
 /// Registers image points (LPS mm) to robot points (base frame m), pair by pair.

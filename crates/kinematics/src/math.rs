@@ -124,3 +124,48 @@ mod tests {
         assert!(rotation_vector(&m).iter().all(|x| x.is_finite()));
     }
 }
+
+/// The rigid transform `b ~ R a + t` of paired points in the least-squares sense
+/// (Horn/Umeyama: SVD of the cross-covariance, no reflection); `None` for no points or
+/// when the SVD does not converge. Shared by the robot-to-CT registration and the
+/// kinematic calibration's tracker frame.
+pub fn rigid_fit(a: &[Vector3], b: &[Vector3]) -> Option<(Rotation3, Vector3)> {
+    if a.is_empty() || a.len() != b.len() {
+        return None;
+    }
+    let n = a.len() as Real;
+    let ca = a.iter().fold(Vector3::zeros(), |s, p| s + p) / n;
+    let cb = b.iter().fold(Vector3::zeros(), |s, p| s + p) / n;
+    let mut h = Matrix3::zeros();
+    for (p, q) in a.iter().zip(b) {
+        h += (q - cb) * (p - ca).transpose();
+    }
+    let svd = nalgebra::linalg::SVD::try_new(h, true, true, 1e-15, 200)?;
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let d = (u * vt).determinant().signum();
+    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
+    let rot = Rotation3::from_matrix_unchecked(r);
+    Some((rot, cb - rot * ca))
+}
+
+#[cfg(test)]
+mod rigid_fit_tests {
+    use super::*;
+
+    #[test]
+    fn rigid_fit_recovers_a_transform() {
+        let r = Rotation3::from_euler_angles(0.3, -0.7, 1.9);
+        let t = Vector3::new(0.1, -2.0, 0.5);
+        let a = [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(1.0, 0.0, 0.2),
+            Vector3::new(0.0, 1.0, -0.3),
+            Vector3::new(0.4, 0.2, 1.0),
+        ];
+        let b = a.map(|p| r * p + t);
+        let (fr, ft) = rigid_fit(&a, &b).expect("fit");
+        assert!((fr.matrix() - r.matrix()).amax() < 1e-12);
+        assert!((ft - t).norm() < 1e-12);
+        assert!(rigid_fit(&[], &[]).is_none());
+    }
+}

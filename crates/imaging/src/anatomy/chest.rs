@@ -402,6 +402,5 @@ pub(super) fn bones(
                 }
             }
         });
-    let _ = ny;
     (scap, canal, bundles)
 }

@@ -242,15 +242,13 @@ fn read_segments(path: &Path, ct_frame: Option<&str>) -> Result<Vec<(String, Sou
 
 /// A label map's segments: every non-zero integer value, named by its number.
 fn label_segments(v: &Volume) -> Vec<(String, Source)> {
-    let mut ids: Vec<i64> = v
+    // A BTreeSet: the distinct ids, in order.
+    let ids: std::collections::BTreeSet<i64> = v
         .data
         .par_iter()
         .filter(|x| x.round() != 0.0)
         .map(|x| x.round() as i64)
-        .collect::<std::collections::BTreeSet<i64>>()
-        .into_iter()
         .collect();
-    ids.sort_unstable();
     ids.into_iter()
         .map(|id| {
             let data = v

@@ -98,7 +98,6 @@ fn airways_fissure_bulla_mediastinum_and_chest_wall_are_where_the_phantom_has_th
         (found as f64 - truth as f64).abs() < 0.3 * truth as f64,
         "airways {found} voxels, the phantom's {truth}"
     );
-    let _ = seg;
     // The fissure: most of what is found lies on the phantom's plane.
     let (c, n) = t.fissure.expect("fissure");
     let f = mask(a, names::FISSURES);
