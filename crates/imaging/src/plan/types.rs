@@ -24,7 +24,7 @@ pub struct PlanOptions {
     /// the scene's robot geometry (its gauge).
     pub needle_radius_mm: f64,
     /// Length before the target where the automatic structures are not checked (mm):
-    /// at least this, and the lesion's radius (see [`lesion_radius_mm`]) plus 3 mm,
+    /// at least this, and the lesion's radius (see [`super::lesion_radius_mm`]) plus 3 mm,
     /// within which their voxels are left out too (the vessel filter answers at a
     /// nodule's edge). Default 5.
     pub target_free_mm: f64,
