@@ -240,7 +240,11 @@ def test_a_teleop_session_runs_the_node_of_its_config(series, tmp_path):
     from test_slicer_igtl import free_port
 
     script = tmp_path / "input.txt"
-    script.write_text(SCRIPT)
+    # The node lives as long as the session: 15 s of script leave room for a retried
+    # association on a loaded machine (3.2 s did not, once).
+    long_script = SCRIPT.replace("3.2   end", "15.0  end")
+    assert long_script != SCRIPT
+    script.write_text(long_script)
     port = free_port()
     proc = subprocess.Popen(
         [str(ctbot_binary()), "--set", "dicom.enabled=true", "--set", f'dicom.address="127.0.0.1:{port}"',
