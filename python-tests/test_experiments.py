@@ -32,15 +32,29 @@ def test_rigid_robot_repeats_to_the_tracker_noise(tmp_path):
     for key in ("sd_mm", "sd_deg"):
         pooled = sum(p[key] ** 2 for p in rigid["per_pose"]) / 4
         assert rigid[key] ** 2 == pytest.approx(pooled, rel=1e-9)
-    # Rigid: no compliance, friction has nothing to act on; what is left is the tracker's
-    # noise, 0.2 mm and 0.1 deg per axis, so an expected sd of sqrt(3) x that. With 4 x 3
-    # degrees of freedom the 99.9 % band of the sd is 0.51 .. 1.66 of it.
-    for key, per_axis in (("sd_mm", 0.2), ("sd_deg", 0.1)):
+    # Rigid: no compliance, friction and play have nothing to act on; what is left is the
+    # tracker's noise per axis (the fitted OptiTrack's, in the report), so an expected sd of
+    # sqrt(3) x that. With 4 x 3 degrees of freedom the 99.9 % band of the sd is 0.51 ..
+    # 1.66 of it.
+    noise = {"sd_mm": rigid["tracker_position_sd_mm"], "sd_deg": rigid["tracker_rotation_sd_deg"]}
+    assert noise["sd_mm"] > 0 and noise["sd_deg"] > 0
+    for key, per_axis in noise.items():
         floor = 3**0.5 * per_axis
         assert 0.51 * floor < rigid[key] < 1.66 * floor, (key, rigid[key])
     # Seeded: the same run gives the same numbers.
     again = ctbot.experiment("repeatability", tmp_path / "b", size=4, reps=2, compliance=0.0)
     assert again["sd_mm"] == rigid["sd_mm"] and again["per_pose"] == rigid["per_pose"]
+    # The error budget: one row per source; without the tracker's noise a rigid robot
+    # repeats to its encoder counts (a few micrometres), so the two tracker rows carry
+    # the variance.
+    rows = {r["source"]: r for r in rigid["budget"]["rows"]}
+    assert rows["tracker position noise"]["without"][0] < 0.01
+    assert rows["tracker position noise"]["share"][0] == pytest.approx(1.0, abs=1e-3)
+    assert rows["tracker rotation noise"]["without"][1] < 0.01
+    assert rows["tracker rotation noise"]["share"][1] == pytest.approx(1.0, abs=1e-3)
+    assert (tmp_path / "a" / "repeatability" / "budget.png").read_bytes()[:8] == PNG
+    skipped = ctbot.experiment("repeatability", tmp_path / "c", size=4, reps=2, budget=False)
+    assert "budget" not in skipped
 
 
 def test_unknown_experiment_is_refused(tmp_path):

@@ -9,7 +9,11 @@
 //! - the tracker-from-base transform (6 parameters: a rotation vector and a translation),
 //! - per joint `i` the errors `da_i`, `dalpha_i`, `dd_i`, `dtheta_i` of its DH row (the
 //!   joint offset is `dtheta_i` for a revolute joint, `dd_i` for a prismatic one),
-//! - the tool row's `a`, `alpha`, `d`, `theta`.
+//! - the tool row's `a`, `alpha`, `d`, `theta`,
+//! - with the joints' efforts measured (the motor currents through the mixing's
+//!   transpose), each joint's transmission compliance `c_i` (m/N or rad/Nm): the encoders
+//!   sit on the motors, so a loaded joint stands at `q_i - c_i tau_i` (elastostatic
+//!   calibration; without efforts these are held at zero).
 //!
 //! Not all of these can be told apart from tip positions alone (e.g. a translation along
 //! the base z is the first joint's `d` or the tracker's offset). Before fitting, the
@@ -38,6 +42,9 @@ pub struct Sample {
     pub q: JointVector,
     /// The measured tip position (m, tracker frame).
     pub tip_m: Vector3<f64>,
+    /// The transmission's effort on each joint (N, Nm; from the motor currents), if
+    /// measured: `q - c tau` is where the loaded joint stands.
+    pub effort: Option<JointVector>,
 }
 
 /// Settings of [`calibrate`].
@@ -79,7 +86,7 @@ pub enum CalibrationError {
         needed: usize,
     },
     /// A sample holds a non-finite number.
-    #[error("sample {0}: a joint position or a coordinate is not a finite number")]
+    #[error("sample {0}: a joint position, a coordinate or an effort is not a finite number")]
     NonFinite(usize),
     /// The corrected model is refused by the kinematics.
     #[error("the corrected model is invalid: {0}")]
@@ -114,6 +121,8 @@ pub struct Calibration {
     pub tracker_rotation: Rotation3<f64>,
     /// Translation tracker <- base (m).
     pub tracker_translation: Vector3<f64>,
+    /// The joints' transmission compliances (m/N or rad/Nm; 0 where held).
+    pub compliance: [f64; N_JOINTS],
     /// Every parameter, in the order of the fit.
     pub parameters: Vec<Parameter>,
     /// RMS tip residual with the nominal model and the best tracker transform (mm).
@@ -124,6 +133,23 @@ pub struct Calibration {
     pub max_after_mm: f64,
     /// Residual evaluations of the fit.
     pub evaluations: usize,
+}
+
+impl Calibration {
+    /// The tip the calibrated model predicts for `sample`'s joints (and efforts), in the
+    /// tracker's frame (m).
+    pub fn predict(&self, sample: &Sample) -> Result<Vector3<f64>, CalibrationError> {
+        let model =
+            RobotModel::new(self.params).map_err(|e| CalibrationError::Model(format!("{e:?}")))?;
+        let q = match &sample.effort {
+            Some(e) => JointVector::from_fn(|j, _| sample.q[j] - self.compliance[j] * e[j]),
+            None => sample.q,
+        };
+        Ok(
+            self.tracker_rotation * fk_tip(&model, &q).translation.vector
+                + self.tracker_translation,
+        )
+    }
 }
 
 /// Parameter names in fit order: 6 tracker, 4 per joint, 4 tool.
@@ -140,14 +166,32 @@ pub fn parameter_names() -> Vec<String> {
     for p in ["a", "alpha", "d", "theta"] {
         v.push(format!("tool.{p}"));
     }
+    for j in 1..=N_JOINTS {
+        v.push(format!("j{j}.compliance"));
+    }
     v
 }
 
-const N_PARAMS: usize = 6 + 4 * N_JOINTS + 4;
+/// The first compliance parameter.
+const COMPLIANCE: usize = 6 + 4 * N_JOINTS + 4;
+const N_PARAMS: usize = COMPLIANCE + N_JOINTS;
 
 /// Whether parameter `k` is an angle.
 fn is_angle(k: usize) -> bool {
-    k < 3 || (k >= 6 && matches!((k - 6) % 4, 1 | 3))
+    k < 3 || ((6..COMPLIANCE).contains(&k) && matches!((k - 6) % 4, 1 | 3))
+}
+
+/// The largest effort on each joint over the samples (N, Nm; 0 without efforts).
+fn max_efforts(samples: &[Sample]) -> [f64; N_JOINTS] {
+    let mut m = [0.0f64; N_JOINTS];
+    for s in samples {
+        if let Some(e) = &s.effort {
+            for (j, v) in m.iter_mut().enumerate() {
+                *v = v.max(e[j].abs());
+            }
+        }
+    }
+    m
 }
 
 /// The model with corrections `x[6..]` added to the nominal rows.
@@ -180,8 +224,13 @@ fn residuals(nominal: &ModelParams, samples: &[Sample], x: &[f64]) -> Option<Vec
     let model = RobotModel::new(corrected(nominal, x)).ok()?;
     let (r, t) = tracker(x);
     let mut out = Vec::with_capacity(3 * samples.len());
+    let c = &x[COMPLIANCE..];
     for s in samples {
-        let tip = fk_tip(&model, &s.q).translation.vector;
+        let q = match &s.effort {
+            Some(e) => JointVector::from_fn(|j, _| s.q[j] - c[j] * e[j]),
+            None => s.q,
+        };
+        let tip = fk_tip(&model, &q).translation.vector;
         let pred = r * tip + t;
         out.extend((pred - s.tip_m).iter());
     }
@@ -197,8 +246,16 @@ fn jacobian(
 ) -> Option<DMatrix<f64>> {
     let m = 3 * samples.len();
     let mut j = DMatrix::zeros(m, cols.len());
+    let effort = max_efforts(samples);
     for (c, &k) in cols.iter().enumerate() {
-        let h = if is_angle(k) { 1e-7 } else { 1e-8 };
+        let h = if k >= COMPLIANCE {
+            // A step that moves the most loaded sample's joint by about 1e-7.
+            1e-7 / effort[k - COMPLIANCE].max(1e-9)
+        } else if is_angle(k) {
+            1e-7
+        } else {
+            1e-8
+        };
         let mut xp = x.to_vec();
         let mut xm = x.to_vec();
         xp[k] += h;
@@ -323,7 +380,11 @@ pub fn calibrate(
     o: &CalibrationOptions,
 ) -> Result<Calibration, CalibrationError> {
     for (i, s) in samples.iter().enumerate() {
-        if !(s.q.iter().all(|v| v.is_finite()) && s.tip_m.iter().all(|v| v.is_finite())) {
+        let effort_ok = s.effort.is_none_or(|e| e.iter().all(|v| v.is_finite()));
+        if !(s.q.iter().all(|v| v.is_finite())
+            && s.tip_m.iter().all(|v| v.is_finite())
+            && effort_ok)
+        {
             return Err(CalibrationError::NonFinite(i));
         }
     }
@@ -366,8 +427,23 @@ pub fn calibrate(
     let all: Vec<usize> = (0..N_PARAMS).collect();
     let j0 = jacobian(nominal, samples, &x, &all)
         .ok_or_else(|| CalibrationError::Model("jacobian".into()))?;
+    let effort = max_efforts(samples);
     let scale: Vec<f64> = (0..N_PARAMS)
-        .map(|k| if is_angle(k) { 1.0 / o.lever_m } else { 1.0 })
+        .map(|k| {
+            if k >= COMPLIANCE {
+                // A compliance as the largest joint displacement it explains.
+                let j = k - COMPLIANCE;
+                let lever = match nominal.joints[j].kind {
+                    kinematics::JointKind::Revolute => o.lever_m,
+                    kinematics::JointKind::Prismatic => 1.0,
+                };
+                effort[j] * lever
+            } else if is_angle(k) {
+                1.0 / o.lever_m
+            } else {
+                1.0
+            }
+        })
         .collect();
     let cols = identifiable(&j0, &scale, o.identifiability, 6);
     if 3 * samples.len() < 2 * cols.len() {
@@ -395,8 +471,11 @@ pub fn calibrate(
             identified: cols.contains(&k),
         })
         .collect();
+    let mut compliance = [0.0; N_JOINTS];
+    compliance.copy_from_slice(&x[COMPLIANCE..]);
     Ok(Calibration {
         params,
+        compliance,
         tracker_rotation,
         tracker_translation,
         parameters,
@@ -408,8 +487,8 @@ pub fn calibrate(
 }
 
 /// Reads measurements from CSV: one sample a line, `q1..q7` (m, rad) then the tip
-/// `x, y, z` (m, tracker frame); blank lines, `#` comments and a header line are
-/// skipped.
+/// `x, y, z` (m, tracker frame), optionally followed by the joints' efforts
+/// `tau1..tau7` (N, Nm); blank lines, `#` comments and a header line are skipped.
 pub fn read_samples(path: &Path) -> Result<Vec<Sample>, CalibrationError> {
     let bad = |m: String| CalibrationError::File {
         path: path.display().to_string(),
@@ -428,9 +507,9 @@ pub fn read_samples(path: &Path) -> Result<Vec<Sample>, CalibrationError> {
             Err(_) if out.is_empty() && n == 0 => continue,
             Err(e) => return Err(bad(format!("line {}: {e}", n + 1))),
         };
-        if v.len() != N_JOINTS + 3 {
+        if v.len() != N_JOINTS + 3 && v.len() != 2 * N_JOINTS + 3 {
             return Err(bad(format!(
-                "line {}: expected 10 numbers (q1..q7 in m and rad, then the tip x, y, z in m), got {}",
+                "line {}: expected 10 numbers (q1..q7 in m and rad, then the tip x, y, z in m) or 17 (then the efforts tau1..tau7 in N and Nm), got {}",
                 n + 1,
                 v.len()
             )));
@@ -438,19 +517,23 @@ pub fn read_samples(path: &Path) -> Result<Vec<Sample>, CalibrationError> {
         out.push(Sample {
             q: JointVector::from_column_slice(&v[..N_JOINTS]),
             tip_m: Vector3::new(v[7], v[8], v[9]),
+            effort: (v.len() == 2 * N_JOINTS + 3)
+                .then(|| JointVector::from_column_slice(&v[N_JOINTS + 3..])),
         });
     }
     Ok(out)
 }
 
 /// The length (mm) a parameter's correction moves the tip by, about: lengths as they
-/// are, angles times the lever.
+/// are, angles times the lever; a compliance is not a length (0).
 pub fn as_mm(p: &Parameter, lever_m: f64) -> f64 {
     let k = parameter_names()
         .iter()
         .position(|n| *n == p.name)
         .unwrap_or(3);
-    if is_angle(k) {
+    if k >= COMPLIANCE {
+        0.0
+    } else if is_angle(k) {
         p.correction * lever_m * 1e3
     } else {
         p.correction * 1e3

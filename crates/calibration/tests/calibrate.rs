@@ -40,6 +40,7 @@ fn measure(
             Sample {
                 q: *q,
                 tip_m: r * tip + t + n,
+                effort: None,
             }
         })
         .collect()

@@ -1,13 +1,15 @@
-//! The paper's teleoperated accuracy test in the twin: 16 targets on a 4 x 4 grid (10 mm
-//! pitch, in the plane across the needle at a mid-range pose). A scripted operator
-//! closes the loop on the tracker, not on the encoders: it commands the IK solution for
-//! its aim, reads the tracked tip, moves its aim by the remaining error and repeats
-//! until the tracker shows less than `tolerance` or `max_corrections` are used. The
-//! error is the true tip's distance to the target.
+//! The paper's teleoperated accuracy test in the twin: 16 bull's-eyes on a 4 x 4 grid
+//! (10 mm pitch, in the plane across the needle at a mid-range pose). A scripted
+//! operator closes the loop through the endoscope view, not on the encoders: it commands
+//! the IK solution (nominal model) for its aim, sees the tip's offset from the bull's-eye
+//! in the target plane with the view's noise (`view_sd` per axis, Gaussian), moves its
+//! aim by what it sees and repeats until it sees less than `tolerance` or
+//! `max_corrections` are used. The error is the true tip's distance from the bull's-eye
+//! centre in the target plane (where the needle punctures it).
 
 use super::bench::{Bench, ErrorSources, MoveTiming};
 use kinematics::ik::{SolveOptions, Target, solve};
-use kinematics::{JointVector, RobotModel, Vector3};
+use kinematics::{JointVector, RobotModel, Vector3, rng::SplitMix64};
 use serde::Serialize;
 use twin::{TwinError, TwinParams};
 
@@ -15,6 +17,10 @@ use twin::{TwinError, TwinParams};
 pub const PAPER_MEAN_MM: f64 = 0.73;
 /// The paper's sd (mm).
 pub const PAPER_SD_MM: f64 = 0.30;
+
+/// The operator's view noise per axis (mm) fitted to the paper's accuracy
+/// (`ctbot experiments fit`, docs/TWIN.md "The fit").
+pub const FITTED_VIEW_SD_MM: f64 = 0.67;
 
 /// Settings of a run.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -27,8 +33,11 @@ pub struct AccuracyConfig {
     pub sources: ErrorSources,
     /// Move timing.
     pub timing: MoveTiming,
-    /// Stop correcting below this tracked error (m).
+    /// Stop correcting below this seen error (m).
     pub tolerance: f64,
+    /// The operator's view noise per in-plane axis (m, sd): how well the tip's offset from
+    /// the bull's-eye is judged through the endoscope.
+    pub view_sd: f64,
     /// Corrections after the first move.
     pub max_corrections: usize,
     /// Seed.
@@ -43,6 +52,7 @@ impl Default for AccuracyConfig {
             sources: ErrorSources::ALL,
             timing: MoveTiming::default(),
             tolerance: 0.3e-3,
+            view_sd: FITTED_VIEW_SD_MM * 1e-3,
             max_corrections: 5,
             seed: 0x5EED_0016,
         }
@@ -54,11 +64,11 @@ impl Default for AccuracyConfig {
 pub struct TargetResult {
     /// Target (m, base frame).
     pub target: [f64; 3],
-    /// True error at the end (mm).
+    /// True error at the end, in the target plane (mm).
     pub error_mm: f64,
-    /// Tracked error at the end (mm).
-    pub tracked_error_mm: f64,
-    /// Error after the first move, before any correction (mm).
+    /// The error the operator saw at the end (mm).
+    pub seen_error_mm: f64,
+    /// In-plane error after the first move, before any correction (mm).
     pub first_error_mm: f64,
     /// Corrections used.
     pub corrections: usize,
@@ -97,9 +107,14 @@ pub fn reference(model: &RobotModel) -> JointVector {
 
 /// Runs the test.
 pub fn run(params: &TwinParams, cfg: &AccuracyConfig) -> Result<AccuracyResult, TwinError> {
-    if cfg.side == 0 || !(cfg.pitch > 0.0 && cfg.tolerance > 0.0) {
+    if cfg.side == 0
+        || !(cfg.pitch > 0.0
+            && cfg.tolerance > 0.0
+            && cfg.view_sd.is_finite()
+            && cfg.view_sd >= 0.0)
+    {
         return Err(TwinError::Param(
-            "accuracy: side >= 1, pitch > 0 and tolerance > 0 required".into(),
+            "accuracy: side >= 1, pitch > 0, tolerance > 0 and view sd >= 0 required".into(),
         ));
     }
     let model = RobotModel::new(params.model).map_err(|e| TwinError::Model(format!("{e:?}")))?;
@@ -116,6 +131,9 @@ pub fn run(params: &TwinParams, cfg: &AccuracyConfig) -> Result<AccuracyResult, 
         ..SolveOptions::default()
     };
     let half = (cfg.side as f64 - 1.0) * 0.5;
+    let mut view = SplitMix64::new(cfg.seed ^ 0x0E7E_5C0E);
+    // The in-plane part of an offset.
+    let in_plane = |e: Vector3| e - axis * e.dot(&axis);
     let mut q = q_ref;
     let mut out = Vec::new();
     for r in 0..cfg.side {
@@ -125,26 +143,28 @@ pub fn run(params: &TwinParams, cfg: &AccuracyConfig) -> Result<AccuracyResult, 
             let mut aim = target;
             let mut first = None;
             let mut used = 0;
-            let mut tracked;
+            let mut seen_norm;
             loop {
                 let sol = solve(&model, &q, &Target::Needle { tip: aim, axis }, &opts)
                     .map_err(|e| TwinError::Param(format!("accuracy: IK for a target: {e}")))?;
                 q = sol.q;
                 bench.move_to(&q);
-                let m = bench.measure().translation.vector;
-                let e = target - m;
-                tracked = e.norm();
-                first.get_or_insert((bench.tip().translation.vector - target).norm());
-                if tracked < cfg.tolerance || used == cfg.max_corrections {
+                let true_err = in_plane(target - bench.tip().translation.vector);
+                let noise = (u * view.normal() + v * view.normal()) * cfg.view_sd;
+                let seen = true_err + noise;
+                seen_norm = seen.norm();
+                first.get_or_insert(true_err.norm());
+                if seen_norm < cfg.tolerance || used == cfg.max_corrections {
                     break;
                 }
-                aim += e;
+                aim += seen;
                 used += 1;
             }
+            let error = in_plane(bench.tip().translation.vector - target).norm();
             out.push(TargetResult {
                 target: [target.x, target.y, target.z],
-                error_mm: (bench.tip().translation.vector - target).norm() * 1e3,
-                tracked_error_mm: tracked * 1e3,
+                error_mm: error * 1e3,
+                seen_error_mm: seen_norm * 1e3,
                 first_error_mm: first.unwrap_or(0.0) * 1e3,
                 corrections: used,
             });

@@ -4,12 +4,29 @@
 //! The drives are modelled at the encoder: the board's PID holds a motor within its
 //! commanded count (the closed loop behind the mock FPGA is covered by
 //! `hps-controller --plant rapier`), so with quantisation on, a motor lands uniformly
-//! anywhere within the count it was sent to. The joints follow through the compliant
-//! transmission with friction and gravity; a rigid transmission (`compliance = 0`) puts
-//! the joints exactly at `M m`.
+//! anywhere within the count it was sent to. The commands come from the nominal model;
+//! the joints follow through the gearboxes' backlash, the cables' slack and the compliant
+//! transmission with friction and gravity, and the tip is the physical model's (DH
+//! errors, tube bending). A rigid transmission (`compliance = 0`) skips the physics: the
+//! joints sit exactly at `M m` and only the DH errors remain.
+//!
+//! Sensing: the real robot's encoders are on the motor shafts ([`Sensing::Motor`]), so
+//! nothing after the gearbox is seen by its loops. [`Sensing::Joint`] is the what-if of
+//! encoders at the joints: the drive then corrects the motors until the joint encoders
+//! read the target (three passes).
 
-use kinematics::{ActuatorVector, JointVector, Pose, Vector3, rng::SplitMix64};
-use twin::{Twin, TwinError, TwinParams};
+use kinematics::{ActuatorVector, JointVector, Pose, RobotModel, Vector3, rng::SplitMix64};
+use twin::{Imperfections, Twin, TwinError, TwinParams};
+
+/// Where the drives measure position.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sensing {
+    /// Encoders on the motor shafts (the robot as built).
+    Motor,
+    /// Encoders at the joints, with the motor-side resolution mapped through the mixing's
+    /// diagonal (a what-if).
+    Joint,
+}
 
 /// Which error sources are modelled.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -23,6 +40,10 @@ pub struct ErrorSources {
     pub quantisation: bool,
     /// Tracker noise.
     pub tracker: TrackerNoise,
+    /// The twin's mechanical error sources ([`TwinParams::errors`]) on; off: none.
+    pub mechanics: bool,
+    /// Where the drives measure.
+    pub sensing: Sensing,
 }
 
 impl ErrorSources {
@@ -32,6 +53,8 @@ impl ErrorSources {
         friction: false,
         quantisation: false,
         tracker: TrackerNoise::NONE,
+        mechanics: false,
+        sensing: Sensing::Motor,
     };
     /// Every source on with the default numbers.
     pub const ALL: ErrorSources = ErrorSources {
@@ -39,6 +62,8 @@ impl ErrorSources {
         friction: true,
         quantisation: true,
         tracker: TrackerNoise::OPTITRACK,
+        mechanics: true,
+        sensing: Sensing::Motor,
     };
 }
 
@@ -57,13 +82,23 @@ impl TrackerNoise {
         position_sd: 0.0,
         rotation_sd: 0.0,
     };
-    /// OptiTrack class (Flex/Prime cameras on a small rigid body at ~1 m): 0.2 mm and
-    /// 0.1 deg per axis (estimate from the vendor's "sub-millimetre" figure).
+    /// The paper's OptiTrack V120:Trio on the end-effector's rigid body, with the noise
+    /// fitted to the paper's repeatability ([`FITTED_TRACKER_POSITION_MM`],
+    /// [`FITTED_TRACKER_ROTATION_DEG`]): under a repeated sequence the robot's own spread
+    /// is small, so the tracker carries the paper's figures.
     pub const OPTITRACK: TrackerNoise = TrackerNoise {
-        position_sd: 0.2e-3,
-        rotation_sd: 0.1 * core::f64::consts::PI / 180.0,
+        position_sd: FITTED_TRACKER_POSITION_MM * 1e-3,
+        rotation_sd: FITTED_TRACKER_ROTATION_DEG * core::f64::consts::PI / 180.0,
     };
 }
+
+/// The tracker's position noise per axis (mm) fitted to the paper's position spread
+/// (`ctbot experiments fit`, docs/TWIN.md "The fit").
+pub const FITTED_TRACKER_POSITION_MM: f64 = 1.40;
+
+/// The tracker's rotation noise per axis (deg) fitted to the paper's orientation spread
+/// (`ctbot experiments fit`, docs/TWIN.md "The fit").
+pub const FITTED_TRACKER_ROTATION_DEG: f64 = 1.70;
 
 /// Timing of one move.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -90,6 +125,7 @@ pub struct Bench {
     timing: MoveTiming,
     rng: SplitMix64,
     rigid_q: JointVector,
+    nominal: RobotModel,
 }
 
 impl Bench {
@@ -112,17 +148,22 @@ impl Bench {
         } else {
             params
         };
+        if !sources.mechanics {
+            p.errors = Imperfections::none();
+        }
         if !sources.friction {
             p = p.without_friction();
         }
         let mut twin = Twin::new(p)?;
         twin.reset(q0);
+        let nominal = *twin.nominal_model();
         let mut b = Bench {
             twin,
             sources,
             timing,
             rng: SplitMix64::new(seed),
             rigid_q: *q0,
+            nominal,
         };
         if sources.compliance > 0.0 {
             b.twin.run_for(timing.settle_s);
@@ -144,16 +185,52 @@ impl Bench {
         }
     }
 
-    /// The true tip pose now.
+    /// The true tip pose now (the physical model, the tube's bending included).
     pub fn tip(&self) -> Pose {
-        kinematics::fk_tip(self.twin.model(), &self.joints())
+        if self.sources.compliance > 0.0 {
+            self.twin.tip_pose()
+        } else {
+            kinematics::fk_tip(self.twin.model(), &self.rigid_q)
+        }
     }
 
-    /// Sends the drives to joint target `q` (through the mixing inverse and the encoder)
-    /// and waits until settled.
+    /// The nominal model the drives are commanded with.
+    pub fn nominal_model(&self) -> &RobotModel {
+        &self.nominal
+    }
+
+    /// Sends the drives to joint target `q` (through the nominal mixing inverse and the
+    /// encoder) and waits until settled; with [`Sensing::Joint`], corrects the motors
+    /// from the joint encoders.
     pub fn move_to(&mut self, q: &JointVector) {
-        let model = *self.twin.model();
-        let mut m = kinematics::mixing::actuators_from_joints(&model, q);
+        let m = kinematics::mixing::actuators_from_joints(&self.nominal, q);
+        self.drive_to(&m);
+        if self.sources.sensing == Sensing::Joint && self.sources.compliance > 0.0 {
+            let mut m = m;
+            for _ in 0..3 {
+                let read = self.joint_encoders();
+                m += kinematics::mixing::actuators_from_joints(&self.nominal, &(q - read));
+                self.drive_to(&m);
+            }
+        }
+    }
+
+    /// The joints as joint-side encoders of the motor-side resolution would read them.
+    fn joint_encoders(&self) -> JointVector {
+        let q = self.joints();
+        if !self.sources.quantisation {
+            return q;
+        }
+        let mix = self.nominal.params().mixing;
+        JointVector::from_fn(|i, _| {
+            let per = self.nominal.params().drives[i].rad_per_count() * mix[i][i].abs();
+            (q[i] / per).round() * per
+        })
+    }
+
+    fn drive_to(&mut self, m: &ActuatorVector) {
+        let model = self.nominal;
+        let mut m = *m;
         if self.sources.quantisation {
             for i in 0..m.len() {
                 let per = model.params().drives[i].rad_per_count();

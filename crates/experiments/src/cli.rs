@@ -9,7 +9,7 @@ use std::path::PathBuf;
 #[derive(Parser, Debug)]
 #[command(about = "The paper's experiments on the dynamic twin")]
 pub struct Args {
-    /// repeatability, accuracy, loads, workspace or cones.
+    /// repeatability, accuracy, loads, workspace, cones or fit.
     pub name: String,
     /// Report root; the report goes to `OUT/<name>/`.
     #[arg(long, short = 'o', default_value = "experiments")]
@@ -33,6 +33,10 @@ pub struct Args {
     /// Direction bins of the exact map (cones; default all 71).
     #[arg(long)]
     pub bins: Option<usize>,
+    /// Skip the error budget (repeatability, accuracy): the experiment once, not once per
+    /// source.
+    #[arg(long)]
+    pub no_budget: bool,
 }
 
 /// Runs the command.
@@ -44,6 +48,7 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         compliance: a.compliance,
         vertices: a.vertices,
         bins: a.bins,
+        budget: a.no_budget.then_some(false),
     };
     run_experiment(&a.name, &a.out, &opts)?;
     let dir = a.out.join(&a.name);

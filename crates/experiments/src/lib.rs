@@ -8,25 +8,39 @@
 //!   workspace ([`loads`]);
 //! - `workspace`: the sampled workspace over the skin, Halton and grid, by side
 //!   ([`workspace`], [`lung`]);
-//! - `cones`: the exact approach map beside the sampled analysis ([`cones`], [`lung`]).
+//! - `cones`: the exact approach map beside the sampled analysis ([`cones`], [`lung`]);
+//! - `fit`: the twin fitted to the paper's figures, with the residuals ([`fit`]).
+//!
+//! `repeatability` and `accuracy` also give their error budget ([`budget`]): the
+//! experiment again with each source off.
 
 pub mod accuracy;
 pub mod bench;
+pub mod budget;
 pub mod cli;
 pub mod cones;
+pub mod fit;
 pub mod loads;
 pub mod lung;
 pub mod plot;
 pub mod repeatability;
+mod report;
 pub mod workspace;
 
-use plot::{Series, chart, heat_map};
+use plot::heat_map;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use twin::TwinParams;
 
 /// The experiments by name.
-pub const NAMES: [&str; 5] = ["repeatability", "accuracy", "loads", "workspace", "cones"];
+pub const NAMES: [&str; 6] = [
+    "repeatability",
+    "accuracy",
+    "loads",
+    "workspace",
+    "cones",
+    "fit",
+];
 
 /// Sizes and seeds of a run (`None`: the paper's protocol).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -44,14 +58,17 @@ pub struct Options {
     pub vertices: Option<usize>,
     /// Direction bins of the exact map (cones; default all 71).
     pub bins: Option<usize>,
+    /// The error budget (repeatability, accuracy; default on).
+    pub budget: Option<bool>,
 }
 
 impl Options {
     /// The options experiment `name` uses (the others must be `None`).
     fn used_by(name: &str) -> &'static [&'static str] {
         match name {
-            "repeatability" => &["size", "reps", "seed", "compliance"],
-            "accuracy" => &["size", "seed", "compliance"],
+            "repeatability" => &["size", "reps", "seed", "compliance", "budget"],
+            "accuracy" => &["size", "seed", "compliance", "budget"],
+            "fit" => &["size", "reps", "seed"],
             "loads" => &["size", "compliance"],
             "workspace" => &["size"],
             "cones" => &["size", "vertices", "bins"],
@@ -77,6 +94,7 @@ impl Options {
             ("compliance", self.compliance.is_some()),
             ("vertices", self.vertices.is_some()),
             ("bins", self.bins.is_some()),
+            ("budget", self.budget.is_some()),
         ];
         let used = Self::used_by(name);
         if let Some((o, _)) = given.iter().find(|(o, g)| *g && !used.contains(o)) {
@@ -160,186 +178,18 @@ pub fn run(name: &str, out: &Path, opts: &Options) -> Result<serde_json::Value, 
     })?;
     let params = TwinParams::default();
     let (json, md) = match name {
-        "repeatability" => run_repeatability(&params, &dir, opts)?,
-        "accuracy" => run_accuracy(&params, &dir, opts)?,
+        "repeatability" => report::run_repeatability(&params, &dir, opts)?,
+        "accuracy" => report::run_accuracy(&params, &dir, opts)?,
         "loads" => run_loads(&params, &dir, opts)?,
         "workspace" => lung::run_workspace(&dir, opts)?,
         "cones" => lung::run_cones(&dir, opts)?,
+        "fit" => report::run_fit(&params, &dir, opts)?,
         other => return Err(ExperimentError::Unknown(other.into())),
     };
     let text = serde_json::to_string_pretty(&json).unwrap_or_default();
     write(&dir.join("result.json"), &text)?;
     write(&dir.join("report.md"), &md)?;
     Ok(json)
-}
-
-fn sources(opts: &Options) -> bench::ErrorSources {
-    bench::ErrorSources {
-        compliance: opts.compliance.unwrap_or(1.0),
-        ..bench::ErrorSources::ALL
-    }
-}
-
-fn run_repeatability(
-    params: &TwinParams,
-    dir: &Path,
-    opts: &Options,
-) -> Result<(serde_json::Value, String), ExperimentError> {
-    let d = repeatability::RepeatabilityConfig::default();
-    let cfg = repeatability::RepeatabilityConfig {
-        points: opts.size.unwrap_or(d.points),
-        reps: opts.reps.unwrap_or(d.reps),
-        seed: opts.seed.unwrap_or(d.seed),
-        sources: sources(opts),
-        ..d
-    };
-    let r = repeatability::run(params, &cfg)?;
-    let pts: Vec<(f64, f64)> = r
-        .per_pose
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (i as f64, p.sd_mm))
-        .collect();
-    let deg: Vec<(f64, f64)> = r
-        .per_pose
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (i as f64, p.sd_deg))
-        .collect();
-    png(
-        dir.join("sd_position.png"),
-        chart(
-            &dir.join("sd_position.png"),
-            "repeatability: sd per pose",
-            "pose",
-            "mm",
-            &[Series {
-                points: &pts,
-                colour: [200, 40, 40],
-                line: false,
-            }],
-        ),
-    )?;
-    png(
-        dir.join("sd_orientation.png"),
-        chart(
-            &dir.join("sd_orientation.png"),
-            "repeatability: sd per pose",
-            "pose",
-            "deg",
-            &[Series {
-                points: &deg,
-                colour: [40, 40, 200],
-                line: false,
-            }],
-        ),
-    )?;
-    let mut md = String::new();
-    let _ = writeln!(md, "# Repeatability (twin)\n");
-    let _ = writeln!(
-        md,
-        "{} poses equally spaced in joint space x {} visits in shuffled order; error sources: compliance x{}, joint friction, encoder quantisation, tracker noise ({} mm, {} deg per axis).\n",
-        r.points,
-        r.reps,
-        cfg.sources.compliance,
-        cfg.sources.tracker.position_sd * 1e3,
-        cfg.sources.tracker.rotation_sd.to_degrees()
-    );
-    let _ = writeln!(md, "| quantity | paper | twin |\n|---|---|---|");
-    let _ = writeln!(
-        md,
-        "| sd position (mm) | {:.2} | {:.3} |",
-        r.paper_sd_mm, r.sd_mm
-    );
-    let _ = writeln!(
-        md,
-        "| sd orientation (deg) | {:.2} | {:.3} |",
-        r.paper_sd_deg, r.sd_deg
-    );
-    let _ = writeln!(
-        md,
-        "| mean static offset (mm) | - | {:.3} |\n",
-        r.mean_offset_mm
-    );
-    let _ = writeln!(
-        md,
-        "Plots: `sd_position.png` (x: pose index, y: sd in mm), `sd_orientation.png` (x: pose index, y: sd in deg). The static offset (gravity sag and load deflection) is the same on every visit and does not enter the repeatability."
-    );
-    Ok((serde_json::to_value(&r).unwrap_or_default(), md))
-}
-
-fn run_accuracy(
-    params: &TwinParams,
-    dir: &Path,
-    opts: &Options,
-) -> Result<(serde_json::Value, String), ExperimentError> {
-    let d = accuracy::AccuracyConfig::default();
-    let cfg = accuracy::AccuracyConfig {
-        side: opts.size.unwrap_or(d.side),
-        seed: opts.seed.unwrap_or(d.seed),
-        sources: sources(opts),
-        ..d
-    };
-    let r = accuracy::run(params, &cfg)?;
-    let fin: Vec<(f64, f64)> = r
-        .targets
-        .iter()
-        .enumerate()
-        .map(|(i, t)| (i as f64, t.error_mm))
-        .collect();
-    let first: Vec<(f64, f64)> = r
-        .targets
-        .iter()
-        .enumerate()
-        .map(|(i, t)| (i as f64, t.first_error_mm))
-        .collect();
-    png(
-        dir.join("errors.png"),
-        chart(
-            &dir.join("errors.png"),
-            "accuracy: error per target",
-            "target (red: closed loop, grey: first move)",
-            "mm",
-            &[
-                Series {
-                    points: &first,
-                    colour: [150, 150, 150],
-                    line: false,
-                },
-                Series {
-                    points: &fin,
-                    colour: [200, 40, 40],
-                    line: false,
-                },
-            ],
-        ),
-    )?;
-    let mut md = String::new();
-    let _ = writeln!(md, "# Teleoperated accuracy (twin)\n");
-    let _ = writeln!(
-        md,
-        "{0} x {0} targets, {1} mm pitch across the needle at the mid-range pose; the scripted operator reads the tracker and corrects until it shows < {2} mm (at most {3} corrections).\n",
-        cfg.side,
-        cfg.pitch * 1e3,
-        cfg.tolerance * 1e3,
-        cfg.max_corrections
-    );
-    let _ = writeln!(md, "| quantity | paper | twin |\n|---|---|---|");
-    let _ = writeln!(
-        md,
-        "| error mean +- sd (mm) | {:.2} +- {:.2} | {:.3} +- {:.3} |",
-        r.paper_mean_mm, r.paper_sd_mm, r.mean_mm, r.sd_mm
-    );
-    let _ = writeln!(
-        md,
-        "| first move, no correction (mm) | - | {:.3} |\n",
-        r.open_loop_mean_mm
-    );
-    let _ = writeln!(
-        md,
-        "Plot: `errors.png` (x: target index, y: error in mm; grey: after the first move, red: after the corrections)."
-    );
-    Ok((serde_json::to_value(&r).unwrap_or_default(), md))
 }
 
 fn run_loads(

@@ -1,8 +1,14 @@
 //! The paper's repeatability test: 64 tip poses equally spaced in joint space (two
-//! levels, at 1/3 and 2/3 of each range, for each of q1..q6; q7 at 20 mm), each visited
-//! `reps` times in a shuffled order, measured by the tracker; the spread is the pooled
-//! standard deviation of the measurements about each pose's mean (position, mm) and of
-//! their angles to the mean orientation (deg).
+//! levels, at 1/3 and 2/3 of each range, for each of q1..q6; q7 at 20 mm), the sequence
+//! repeated `reps` times ("the robot repeated a sequence of 64 unique end-effector points
+//! five times"), measured by the tracker; the spread is the pooled standard deviation of
+//! the measurements about each pose's mean (position, mm) and of their angles to the mean
+//! orientation (deg).
+//!
+//! A repeated sequence approaches every pose from the same neighbour each time, so the
+//! approach-dependent errors (backlash, slack, friction hysteresis) repeat too and stay
+//! out of the spread. [`Order::Shuffled`] visits the poses in a new order each time,
+//! which shows them.
 
 use super::bench::{Bench, ErrorSources, MoveTiming};
 use kinematics::{JointVector, N_JOINTS, Pose, RobotModel, Vector3, rng::SplitMix64};
@@ -14,9 +20,21 @@ pub const PAPER_SD_MM: f64 = 2.43;
 /// The paper's orientation sd (deg).
 pub const PAPER_SD_DEG: f64 = 2.95;
 
+/// The order of the visits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Order {
+    /// The same sequence each repetition (the paper).
+    Sequence,
+    /// A new shuffled order each repetition.
+    Shuffled,
+}
+
 /// Settings of a run.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RepeatabilityConfig {
+    /// Visiting order.
+    pub order: Order,
     /// Number of poses (at most 64: the first ones of the 2^6 grid).
     pub points: usize,
     /// Visits per pose.
@@ -32,6 +50,7 @@ pub struct RepeatabilityConfig {
 impl Default for RepeatabilityConfig {
     fn default() -> Self {
         RepeatabilityConfig {
+            order: Order::Sequence,
             points: 64,
             reps: 5,
             sources: ErrorSources::ALL,
@@ -58,6 +77,8 @@ pub struct PoseSpread {
 /// The result.
 #[derive(Clone, Debug, Serialize)]
 pub struct RepeatabilityResult {
+    /// Visiting order.
+    pub order: Order,
     /// Poses.
     pub points: usize,
     /// Visits per pose.
@@ -68,6 +89,10 @@ pub struct RepeatabilityResult {
     pub sd_deg: f64,
     /// Mean static offset (mm).
     pub mean_offset_mm: f64,
+    /// The tracker's position noise per axis (mm).
+    pub tracker_position_sd_mm: f64,
+    /// The tracker's rotation noise per axis (deg).
+    pub tracker_rotation_sd_deg: f64,
     /// The paper's position sd (mm).
     pub paper_sd_mm: f64,
     /// The paper's orientation sd (deg).
@@ -152,9 +177,11 @@ pub fn run(
     let mut offsets = vec![0.0; targets.len()];
     for _ in 0..cfg.reps {
         let mut order: Vec<usize> = (0..targets.len()).collect();
-        for i in (1..order.len()).rev() {
-            let j = (rng.next_u64() % (i as u64 + 1)) as usize;
-            order.swap(i, j);
+        if cfg.order == Order::Shuffled {
+            for i in (1..order.len()).rev() {
+                let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+                order.swap(i, j);
+            }
         }
         for &k in &order {
             bench.move_to(&targets[k]);
@@ -178,11 +205,14 @@ pub fn run(
         .collect();
     let mean_offset_mm = per_pose.iter().map(|p| p.offset_mm).sum::<f64>() / per_pose.len() as f64;
     Ok(RepeatabilityResult {
+        order: cfg.order,
         points: targets.len(),
         reps: cfg.reps,
         sd_mm: sd_p * 1e3,
         sd_deg: sd_r.to_degrees(),
         mean_offset_mm,
+        tracker_position_sd_mm: cfg.sources.tracker.position_sd * 1e3,
+        tracker_rotation_sd_deg: cfg.sources.tracker.rotation_sd.to_degrees(),
         paper_sd_mm: PAPER_SD_MM,
         paper_sd_deg: PAPER_SD_DEG,
         per_pose,

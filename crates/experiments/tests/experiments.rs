@@ -2,12 +2,13 @@
 //! compliance scales it, the operator closes the loop, reports are written.
 
 use experiments::bench::{ErrorSources, MoveTiming, TrackerNoise};
-use experiments::repeatability::{RepeatabilityConfig, run};
+use experiments::repeatability::{Order, RepeatabilityConfig, run};
 use experiments::{accuracy, loads};
 use twin::TwinParams;
 
 fn quick(sources: ErrorSources) -> RepeatabilityConfig {
     RepeatabilityConfig {
+        order: Order::Sequence,
         points: 4,
         reps: 3,
         sources,
@@ -43,8 +44,14 @@ fn more_compliance_gives_more_error() {
             friction: true,
             quantisation: false,
             tracker: TrackerNoise::NONE,
+            ..ErrorSources::NONE
         };
-        run(&TwinParams::default(), &quick(s)).expect("run").sd_mm
+        // A shuffled order: the friction hysteresis shows when the approach changes.
+        let cfg = RepeatabilityConfig {
+            order: Order::Shuffled,
+            ..quick(s)
+        };
+        run(&TwinParams::default(), &cfg).expect("run").sd_mm
     };
     let stiff = with(1.0);
     let soft = with(4.0);
@@ -75,9 +82,10 @@ fn tracker_noise_alone_shows_as_its_sd() {
 }
 
 #[test]
-fn the_operator_closes_the_loop_on_the_tracker() {
+fn the_operator_closes_the_loop_on_what_it_sees() {
     let cfg = accuracy::AccuracyConfig {
         side: 2,
+        view_sd: 0.0,
         timing: MoveTiming {
             move_s: 0.15,
             settle_s: 0.25,
@@ -87,6 +95,7 @@ fn the_operator_closes_the_loop_on_the_tracker() {
             friction: true,
             quantisation: true,
             tracker: TrackerNoise::NONE,
+            ..ErrorSources::NONE
         },
         ..accuracy::AccuracyConfig::default()
     };
@@ -114,6 +123,7 @@ fn accuracy_is_exact_without_error_sources_and_compliance_adds_error() {
                 settle_s: 0.25,
             },
             sources,
+            view_sd: 0.0,
             ..accuracy::AccuracyConfig::default()
         };
         accuracy::run(&TwinParams::default(), &cfg).expect("run")

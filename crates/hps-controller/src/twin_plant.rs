@@ -93,8 +93,16 @@ mod tests {
         assert_eq!(sim.state(), (State::Active, FaultCode::None));
         let q = *joints.lock().expect("joints");
         let model = kinematics::RobotModel::paper();
+        // The calibrated twin's gearboxes have play: a motor driven up leaves its output
+        // half the play behind.
+        let errors = twin::Imperfections::calibrated();
         let m = kinematics::ActuatorVector::from_fn(|i, _| {
-            targets[i] as f64 * 2.0 * std::f64::consts::PI / 958_000.0
+            let m = targets[i] as f64 * 2.0 * std::f64::consts::PI / 958_000.0;
+            if targets[i] > 0 {
+                m - 0.5 * errors.backlash(i)
+            } else {
+                m
+            }
         });
         let want = kinematics::mixing::joints_from_actuators(&model, &m);
         for i in 3..7 {

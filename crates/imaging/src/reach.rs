@@ -1,5 +1,7 @@
 //! Whether the robot can place the needle on a straight path: the needle-task IK (q7
 //! held) for the pre-insertion pose (tip `standoff` before the skin on the path's line),
+//! inside the joint limits less a headroom (the corrections of a procedure re-aim the
+//! guide by a few degrees; a pose at a limit could not follow them),
 //! then the collision check of that configuration and of every millimetre of the
 //! insertion to depth, in the scene (bore, table, patient; the needle may be inside the
 //! skin and the lungs, nothing else may).
@@ -21,6 +23,11 @@ pub struct ReachOptions {
     pub margin: Real,
     /// IK attempts from different seeds (each with 20 random restarts). Default 4.
     pub attempts: u64,
+    /// Headroom kept to the limits of the prismatic joints q1, q2 at the pre-insertion
+    /// pose (m). Default 0.01.
+    pub headroom_m: Real,
+    /// Headroom kept to the limits of the revolute joints (rad). Default 0.087 (5 deg).
+    pub headroom_rad: Real,
 }
 
 impl Default for ReachOptions {
@@ -30,6 +37,8 @@ impl Default for ReachOptions {
             q7_start: 0.002,
             margin: 0.002,
             attempts: 4,
+            headroom_m: 0.01,
+            headroom_rad: 0.087,
         }
     }
 }
@@ -63,6 +72,24 @@ impl NeedleConfiguration {
     }
 }
 
+/// The model with its limits of q1..q6 drawn in by the headroom (q7 keeps its range: the
+/// insertion's depth is checked on its own). A range narrower than twice the headroom
+/// keeps its middle.
+pub fn with_headroom(model: &RobotModel, o: &ReachOptions) -> RobotModel {
+    let mut p = *model.params();
+    for j in p.joints.iter_mut().take(6) {
+        let h = match j.kind {
+            kinematics::JointKind::Prismatic => o.headroom_m,
+            kinematics::JointKind::Revolute => o.headroom_rad,
+        }
+        .max(0.0)
+        .min(0.5 * (j.upper - j.lower));
+        j.lower += h;
+        j.upper -= h;
+    }
+    RobotModel::new(p).unwrap_or(*model)
+}
+
 /// The deepest insertion the model allows from the pre-insertion pose (m of tissue).
 pub fn max_depth(model: &RobotModel, o: &ReachOptions) -> Real {
     model.joint(6).upper - o.q7_start - o.standoff
@@ -83,6 +110,8 @@ pub fn needle_configuration(
     if q7_target > model.joint(6).upper {
         return Err(ReachFailure::TooDeep);
     }
+    let shrunk = with_headroom(model, o);
+    let model = &shrunk;
     let inv = scene.base_pose().inverse();
     let pre = entry - dir * o.standoff;
     let t = Target::Needle {

@@ -4,6 +4,7 @@
 //! - [`scanner`]: the simulated CT scanner (anatomy, metal with partial volume, beam
 //!   hardening streaks, noise, the 12-bit scale).
 //! - [`sim`]: the simulated patient and robot, with seeded error sources.
+//! - [`robot`]: the calibrated twin placing the needle guide.
 //! - [`host`]: the host's side: deviation, registration update, decisions.
 //! - [`run`]: one procedure end to end, the two sides meeting over DICOM.
 //! - [`display`]: the loop shown in 3D Slicer over OpenIGTLink.
@@ -14,6 +15,7 @@ pub mod cli;
 pub mod display;
 pub mod eval;
 pub mod host;
+pub mod robot;
 pub mod run;
 pub mod scanner;
 pub mod sim;

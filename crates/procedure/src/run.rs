@@ -7,8 +7,9 @@
 //! to score the run (tip-to-target).
 
 use crate::host::{Decision, Deviation, Host, Line, Policy};
+use crate::robot::{GuideRobot, RobotFrame};
 use crate::scanner::{Anatomy, ScanContents, ScannerSettings, check_scan};
-use crate::sim::{Draw, ErrorModel, NeedleTruth, pushed_target};
+use crate::sim::{Draw, ErrorModel, NeedleTruth, pushed_target, rotation_between};
 use dicom_node::{NodeConfig, NodeHandle, StorageNode, store_files};
 use imaging::io::dicom::{WriteOptions, write_series};
 use imaging::needle::{NeedleDetection, NeedleOptions, NeedlePrior, locate_needle};
@@ -17,6 +18,7 @@ use imaging::synth::{SynthCt, mird_ct};
 use imaging::volume::Volume;
 use imaging::{CtPatientConfig, load_ct};
 use indicatif::ProgressBar;
+use kinematics::JointVector;
 use nalgebra::{Point3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -208,6 +210,10 @@ pub struct ProcedureRecord {
     pub reinsertions: usize,
     /// Re-aims made.
     pub adjustments: usize,
+    /// Guide moves the robot could only make up to a joint limit (the planned pose is at
+    /// the edge of its reach).
+    #[serde(default)]
+    pub moves_at_limit: usize,
     /// The planned line.
     pub plan: Line,
     /// Planned target (LPS mm).
@@ -237,6 +243,8 @@ pub struct Setup {
     pub rendered_nodule: bool,
     /// The planning scan.
     pub planning: ScanRecord,
+    /// Where the simulated robot stands (the twin places the guide from it).
+    pub robot: RobotFrame,
 }
 
 /// Where the planning CT comes from.
@@ -389,14 +397,10 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         target_lps_mm: Some(target.into()),
         ..CtPatientConfig::default()
     };
-    let (_, _, result) = imaging::cli::plan_volume(
-        received.clone(),
-        &cfg,
-        &scene_cfg,
-        &PlanOptions::default(),
-        &target,
-    )
-    .map_err(|e| ProcedureError::Plan(format!("{e:#}")))?;
+    let plan_options = PlanOptions::default();
+    let (patient_model, scene, result) =
+        imaging::cli::plan_volume(received.clone(), &cfg, &scene_cfg, &plan_options, &target)
+            .map_err(|e| ProcedureError::Plan(format!("{e:#}")))?;
     let best = result
         .plans
         .first()
@@ -405,6 +409,13 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         Vector3::from(best.entry_lps_mm),
         Vector3::from(best.direction),
     );
+    let robot = RobotFrame {
+        placement: patient_model.placement.clone(),
+        base: *scene.base_pose(),
+        q_pre: JointVector::from_column_slice(&best.q_pre),
+        standoff: plan_options.reach.standoff,
+    };
+    drop((patient_model, scene));
     progress.set_message("sampling the anatomy for the check scans");
     let e = plan.e();
     let z = [e.z.min(target.z) - 35.0, e.z.max(target.z) + 35.0];
@@ -420,6 +431,7 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         target_radius_mm: radius,
         rendered_nodule: rendered,
         planning,
+        robot,
     })
 }
 
@@ -428,6 +440,11 @@ pub struct Simulator<'a> {
     setup: &'a Setup,
     o: &'a Options,
     draw: Draw,
+    robot: Option<GuideRobot>,
+    /// The guide's last commanded line.
+    command: Option<Line>,
+    /// The line the guide really holds (true frame).
+    held: Option<(Vector3<f64>, Vector3<f64>)>,
     needle: Option<NeedleTruth>,
     target: Vector3<f64>,
     scans: usize,
@@ -435,24 +452,44 @@ pub struct Simulator<'a> {
 }
 
 impl<'a> Simulator<'a> {
-    /// A patient and robot with the errors of `seed`.
-    pub fn new(setup: &'a Setup, o: &'a Options, seed: u64) -> Self {
-        Self {
+    /// A patient and robot with the errors of `seed`: the twin places the guide unless
+    /// the error model draws its errors instead ([`ErrorModel::twin`]).
+    pub fn new(setup: &'a Setup, o: &'a Options, seed: u64) -> Result<Self> {
+        let robot = if o.errors.twin {
+            Some(GuideRobot::new(setup.robot.clone(), seed).map_err(ProcedureError::Plan)?)
+        } else {
+            None
+        };
+        Ok(Self {
             setup,
             o,
             draw: Draw::new(&o.errors, seed, &setup.plan.e(), &setup.plan.d()),
+            robot,
+            command: None,
+            held: None,
             needle: None,
             target: setup.target,
             scans: 0,
             seed,
-        }
+        })
     }
 
-    /// The guide's real line for a commanded one.
+    /// Sends the guide to a commanded line and returns the line it really holds in the
+    /// patient: the twin's (or the drawn compliance's) line, through the registration
+    /// error.
     fn real(&mut self, cmd: &Line) -> (Vector3<f64>, Vector3<f64>) {
         let iso = self.draw.registration;
-        let e = (iso * Point3::from(cmd.e())).coords + self.draw.compliance_offset;
-        let d = (iso.rotation * (self.draw.compliance_tilt * cmd.d())).normalize();
+        let (e, d) = match &mut self.robot {
+            Some(r) => r.place(&cmd.e(), &cmd.d()),
+            None => (
+                cmd.e() + self.draw.compliance_offset,
+                self.draw.compliance_tilt * cmd.d(),
+            ),
+        };
+        let e = (iso * Point3::from(e)).coords;
+        let d = (iso.rotation * d).normalize();
+        self.command = Some(*cmd);
+        self.held = Some((e, d));
         (e, d)
     }
 
@@ -488,6 +525,19 @@ impl<'a> Simulator<'a> {
     /// Re-aims the guide by `r` with the needle in tissue.
     pub fn steer(&mut self, r: &Rotation3<f64>) {
         let eff = self.draw.steering;
+        if self.robot.is_some()
+            && let (Some(cmd), Some((_, d0))) = (self.command, self.held)
+        {
+            // The twin turns the guide about the skin hole; the tip turns by the share
+            // the tissue lets through of the turn the guide really made.
+            let (_, d1) = self.real(&Line::new(cmd.e(), r * cmd.d()));
+            let turned = rotation_between(&d0, &d1);
+            let part = Rotation3::from_scaled_axis(turned.scaled_axis() * eff);
+            if let Some(n) = &mut self.needle {
+                n.steer(&part, &turned);
+            }
+            return;
+        }
         let part = Rotation3::from_scaled_axis(r.scaled_axis() * eff);
         let dir = self
             .needle
@@ -506,8 +556,12 @@ impl<'a> Simulator<'a> {
     pub fn retract_and_realign(&mut self, depth_mm: f64, cmd: &Line) {
         let real = (depth_mm - self.o.errors.depth_shortfall_mm).max(0.0);
         let (_, d) = self.real(cmd);
-        let bl = self.draw.backlash(&self.o.errors, &d);
-        let d = (d + bl / 100.0).normalize();
+        let d = if self.robot.is_some() {
+            d
+        } else {
+            let bl = self.draw.backlash(&self.o.errors, &d);
+            (d + bl / 100.0).normalize()
+        };
         if let Some(n) = &mut self.needle {
             n.retract_to(real);
             n.realign(d);
@@ -550,6 +604,14 @@ impl<'a> Simulator<'a> {
             .unwrap_or(f64::INFINITY)
     }
 
+    /// Guide moves that stopped at a joint limit (the twin's robot; 0 for the drawn one).
+    pub fn moves_at_limit(&self) -> usize {
+        self.robot
+            .as_ref()
+            .map(|r| r.limited_moves().0)
+            .unwrap_or(0)
+    }
+
     /// Truth: the tip.
     pub fn tip(&self) -> Vector3<f64> {
         self.needle.as_ref().map(|n| n.tip()).unwrap_or_default()
@@ -567,7 +629,7 @@ pub fn run_one(
     displays: &crate::display::Displays,
 ) -> Result<ProcedureRecord> {
     let t0 = Instant::now();
-    let mut sim = Simulator::new(setup, o, seed);
+    let mut sim = Simulator::new(setup, o, seed)?;
     let mut host = Host::new(
         setup.plan,
         setup.target,
@@ -696,6 +758,7 @@ pub fn run_one(
         compute_s: t0.elapsed().as_secs_f64(),
         reinsertions: host.reinsertions,
         adjustments,
+        moves_at_limit: sim.moves_at_limit(),
         plan: setup.plan,
         planned_target_lps_mm: setup.target.into(),
         planned_depth_mm: planned_depth,

@@ -6,9 +6,12 @@
 //! - **Registration error**: the robot-to-CT registration the host uses is off by a rigid
 //!   transform (rotation about the planned entry, translation), so a commanded guide pose
 //!   lands elsewhere in the patient.
-//! - **Compliance and backlash**: the needle guide yields under the insertion load (a
-//!   constant lateral offset and tilt for a procedure, and a depth shortfall), and each
-//!   re-aim adds a backlash offset drawn anew.
+//! - **The robot**: by default the calibrated twin places the guide ([`crate::robot`]:
+//!   DH errors, backlash, pretension, friction, sag, tube bending, quantisation); with
+//!   [`ErrorModel::twin`] off, drawn offsets stand in for it: the guide yields under the
+//!   insertion load (a constant lateral offset and tilt for a procedure) and each re-aim
+//!   adds a backlash offset drawn anew. Either way the insertion load shortens the depth
+//!   (a drawn shortfall).
 //! - **Needle deflection**: a bevel tip bends the needle's path with a constant curvature
 //!   toward the bevel side (a circular arc per insertion).
 //! - **Steering in tissue**: a re-aim of the guide with the needle in the body turns the
@@ -31,17 +34,22 @@ const STEP_MM: f64 = 0.5;
 /// Magnitudes of the error sources (standard deviations unless said).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ErrorModel {
+    /// The calibrated twin places the guide (default); off: the drawn compliance and
+    /// backlash below stand in for it.
+    #[serde(default = "default_twin")]
+    pub twin: bool,
     /// Registration translation, per axis (mm).
     pub registration_mm: f64,
     /// Registration rotation, per axis (deg).
     pub registration_deg: f64,
-    /// Guide compliance: lateral offset, per axis perpendicular to the needle (mm).
+    /// Guide compliance: lateral offset, per axis perpendicular to the needle (mm; drawn
+    /// robot only).
     pub compliance_mm: f64,
-    /// Guide compliance: tilt, per axis (deg).
+    /// Guide compliance: tilt, per axis (deg; drawn robot only).
     pub compliance_deg: f64,
     /// Depth shortfall under the insertion load: mean (mm).
     pub depth_shortfall_mm: f64,
-    /// Backlash after each re-aim, lateral per axis (mm).
+    /// Backlash after each re-aim, lateral per axis (mm; drawn robot only).
     pub backlash_mm: f64,
     /// Needle path curvature: mean of its magnitude (1/m).
     pub curvature_per_m: f64,
@@ -57,9 +65,14 @@ pub struct ErrorModel {
     pub target_push_sd_mm: f64,
 }
 
+fn default_twin() -> bool {
+    true
+}
+
 impl Default for ErrorModel {
     fn default() -> Self {
         Self {
+            twin: true,
             registration_mm: 0.8,
             registration_deg: 0.4,
             compliance_mm: 0.3,

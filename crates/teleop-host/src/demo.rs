@@ -144,6 +144,7 @@ pub fn plan_biopsy(
             q7_start: o.q7_start,
             margin: o.margin,
             attempts: 8,
+            ..Default::default()
         };
         let found = imaging::reach::needle_configuration(scene, model, &entry, &d, depth, &reach)
             .ok()

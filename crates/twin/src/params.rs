@@ -3,6 +3,7 @@
 //! Sources: "paper" (the robot's publication), "data sheet" (Maxon, Dyneema), "estimate"
 //! (our own, with the reasoning in the field's doc).
 
+use crate::imperfections::Imperfections;
 use kinematics::{ModelParams, N_JOINTS};
 
 /// Gravitational acceleration, m/s^2.
@@ -40,19 +41,26 @@ pub mod material {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Transmission {
     /// Stiffness of the belt or cable between the motor-implied joint position
-    /// `(M m)_j` and the joint, N/m or Nm/rad.
+    /// `(M m)_j` and the joint, N/m or Nm/rad. For the cable joints q4..q6 it is one
+    /// cable's: a pretensioned pair is twice as stiff until one cable unloads
+    /// ([`CablePair`](crate::imperfections::CablePair)).
     pub stiffness: f64,
     /// Viscous damping of the joint, N s/m or Nm s/rad.
     pub damping: f64,
-    /// Dry (Coulomb) friction of the joint: the largest friction force or torque, N or Nm.
+    /// Dry (Coulomb) friction of the joint: the kinetic friction force or torque, N or
+    /// Nm (the static level and the load share are [`Imperfections::friction`]).
     pub friction: f64,
 }
 
 /// Everything the twin is built from.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TwinParams {
-    /// The kinematic model (DH, mixing, drives).
+    /// The nominal kinematic model (DH, mixing, drives): what the controller knows. The
+    /// physical robot is this model with [`Imperfections::dh`] added.
     pub model: ModelParams,
+    /// The mechanical error sources (backlash, cable slack, friction, tube bending, DH
+    /// errors).
+    pub errors: Imperfections,
     /// Parts of links 1..7 (link i is DH frame i; the tip frame 8 is fixed on link 7).
     pub links: [Vec<Part>; N_JOINTS],
     /// Extra point masses per link (motors, bearings), kg at a point of the link frame.
@@ -76,7 +84,8 @@ pub const CABLE_LEVERS: [f64; 3] = [0.16, 0.08, 0.0557];
 impl TwinParams {
     /// The transmission stiffness of a cable joint (Nm/rad) such that the three cable
     /// joints in series give the paper's worst-case tip stiffness: each contributes a
-    /// third of the compliance, `k_j = 3 * 1.55 N/mm * L_j^2`.
+    /// third of the compliance, `k_j = 3 * 1.55 N/mm * L_j^2` (one cable: the paper's
+    /// figure comes from one cable's stretch).
     pub fn cable_stiffness(lever: f64) -> f64 {
         3.0 * PAPER_TIP_STIFFNESS * lever * lever
     }
@@ -90,12 +99,21 @@ impl TwinParams {
         self
     }
 
-    /// The same twin without dry friction.
+    /// The same twin without dry friction (Coulomb, Stribeck and load share).
     pub fn without_friction(mut self) -> Self {
         for t in &mut self.transmission {
             t.friction = 0.0;
         }
+        self.errors = self.errors.without(crate::imperfections::Source::Stribeck);
         self
+    }
+
+    /// The ideal twin: the default masses and transmission, no mechanical error source.
+    pub fn ideal() -> Self {
+        TwinParams {
+            errors: Imperfections::none(),
+            ..TwinParams::default()
+        }
     }
 }
 
@@ -117,6 +135,7 @@ impl Default for TwinParams {
         let k6 = Self::cable_stiffness(CABLE_LEVERS[2]);
         TwinParams {
             model: ModelParams::PAPER,
+            errors: Imperfections::calibrated(),
             links: [
                 // Link 1: the x carriage, an aluminium plate 0.20 x 0.10 x 0.02 m as a
                 // capsule of equal mass (estimate).

@@ -1,12 +1,15 @@
 //! The rapier3d multibody of the robot: links with masses and inertias from their parts,
-//! joints from the DH table, transmission compliance as implicit joint springs whose rest
-//! position is the motor-implied joint position `M m`, joint damping and dry friction,
-//! gravity, and the needle-tissue force at the tip.
+//! joints from the physical DH table (the nominal one with its errors), transmission
+//! compliance as implicit joint springs whose rest position is the motor-implied joint
+//! position `M m` after the gearboxes' backlash and the cables' slack, cable pairs that
+//! soften when one cable unloads, joint damping and Stribeck friction with a load share,
+//! gravity, the needle-tissue force at the tip, and the tube's bending in the tip pose.
 //!
 //! Rapier works in `f32` with glam types; the kinematics crate in `f64` with nalgebra.
 //! Conversions happen here only ([`to_pose`], [`from_pose`]); the motor states and every
 //! value this module returns are `f64`.
 
+use crate::imperfections::play;
 use crate::params::{Part, TwinParams};
 use crate::tissue::{Tissue, TissueState};
 use kinematics::{
@@ -35,11 +38,18 @@ pub struct Twin {
     links: [RigidBodyHandle; N_JOINTS],
     joints: [MultibodyJointHandle; N_JOINTS],
     model: RobotModel,
+    nominal: RobotModel,
     params: TwinParams,
     motor: ActuatorVector,
+    /// The gearbox outputs after the backlash.
+    gear: ActuatorVector,
+    /// The cable joints' rest positions after the slack.
+    cable: [f64; 3],
+    efforts: JointVector,
     tissue: Option<Tissue>,
     tissue_state: TissueState,
     needle_force: Vector3,
+    tip_force: Vector3,
     time: f64,
 }
 
@@ -98,9 +108,11 @@ fn axis_index(kind: JointKind) -> usize {
 impl Twin {
     /// Builds the twin at `q = 0` with the motors at rest (springs relaxed).
     pub fn new(params: TwinParams) -> Result<Self, TwinError> {
-        let model =
-            RobotModel::new(params.model).map_err(|e| TwinError::Model(format!("{e:?}")))?;
         check_params(&params)?;
+        let nominal =
+            RobotModel::new(params.model).map_err(|e| TwinError::Model(format!("{e:?}")))?;
+        let model = RobotModel::new(params.errors.true_model(&params.model))
+            .map_err(|e| TwinError::Model(format!("with its DH errors: {e:?}")))?;
         let mut world = PhysicsWorld::new();
         world.gravity = rvec(params.gravity);
         world.integration_parameters.dt = params.dt as f32;
@@ -160,11 +172,16 @@ impl Twin {
             links,
             joints,
             model,
+            nominal,
             params,
             motor: ActuatorVector::zeros(),
+            gear: ActuatorVector::zeros(),
+            cable: [0.0; 3],
+            efforts: JointVector::zeros(),
             tissue: None,
             tissue_state: TissueState::default(),
             needle_force: Vector3::zeros(),
+            tip_force: Vector3::zeros(),
             time: 0.0,
         };
         twin.set_dof_coefficients();
@@ -185,9 +202,15 @@ impl Twin {
         }
     }
 
-    /// The kinematic model the twin was built from.
+    /// The physical robot's kinematic model (the nominal one with its DH errors): the
+    /// twin's links follow it.
     pub fn model(&self) -> &RobotModel {
         &self.model
+    }
+
+    /// The nominal model: what a controller commanding the twin knows.
+    pub fn nominal_model(&self) -> &RobotModel {
+        &self.nominal
     }
 
     /// The parameters.
@@ -223,6 +246,9 @@ impl Twin {
             mb.update_rigid_bodies(&mut self.world.bodies, false);
         }
         self.motor = kinematics::mixing::actuators_from_joints(&self.model, q);
+        self.gear = self.motor;
+        self.cable = [q[3], q[4], q[5]];
+        self.efforts = JointVector::zeros();
         self.tissue_state = TissueState::default();
     }
 
@@ -272,11 +298,47 @@ impl Twin {
         })
     }
 
-    /// The transmission efforts on the joints (N, Nm): `k (M m - q)`.
+    /// The transmission efforts on the joints (N, Nm) of the last step: the springs'
+    /// pull from the rest positions (after backlash and slack) to the joints.
     pub fn transmission_efforts(&self) -> JointVector {
-        let rest = kinematics::mixing::joints_from_actuators(&self.model, &self.motor);
-        let q = self.joints();
-        JointVector::from_fn(|i, _| self.params.transmission[i].stiffness * (rest[i] - q[i]))
+        self.efforts
+    }
+
+    /// The rest positions of the joint springs for the motors now: `M m` through the
+    /// gearboxes' and the cables' play, which this updates (called once per step).
+    fn update_rest(&mut self) -> JointVector {
+        let e = &self.params.errors;
+        for i in 0..N_JOINTS {
+            self.gear[i] = play(self.gear[i], self.motor[i], e.backlash(i));
+        }
+        let mut rest = kinematics::mixing::joints_from_actuators(&self.model, &self.gear);
+        for (c, pair) in e.cables.iter().enumerate() {
+            self.cable[c] = play(self.cable[c], rest[3 + c], pair.play());
+            rest[3 + c] = self.cable[c];
+        }
+        rest
+    }
+
+    /// The linear spring `(stiffness, rest)` equal to joint `i`'s transmission at `q`:
+    /// one stiffness on the belts; on a cable pair twice one cable's while both carry,
+    /// one cable's beyond the unloading torque (none after a slack: one cable only).
+    fn spring(&self, i: usize, rest: f64, q: f64) -> (f64, f64) {
+        let k = self.params.transmission[i].stiffness;
+        if !(3..6).contains(&i) {
+            return (k, rest);
+        }
+        let pair = self.params.errors.cables[i - 3];
+        let tau_u = if pair.slack_mm > 0.0 {
+            0.0
+        } else {
+            pair.unloading_torque()
+        };
+        let x = rest - q;
+        if 2.0 * k * x.abs() <= tau_u {
+            (2.0 * k, rest)
+        } else {
+            (k, rest + x.signum() * tau_u / (2.0 * k))
+        }
     }
 
     /// The load on each actuator (gearbox output, Nm): `M^T` times the transmission
@@ -288,9 +350,42 @@ impl Twin {
         )
     }
 
-    /// The needle tip pose from the joints (the twin's links follow the same DH model).
+    /// The needle tip pose: the physical model's FK at the joints, with the tube's
+    /// bending under the arm's weight and the needle force inserted after frame 3.
     pub fn tip_pose(&self) -> Pose {
-        fk_tip(&self.model, &self.joints())
+        let q = self.joints();
+        let Some(tube) = self.params.errors.tube else {
+            return fk_tip(&self.model, &q);
+        };
+        let frames = kinematics::fk_all(&self.model, &q);
+        let f3 = frames[2];
+        let tip = frames[N_JOINTS];
+        let p3 = f3.translation.vector;
+        // The load on the tube's end: the arm's weight (links 4..7) and the needle force.
+        let g = Vector3::from(self.params.gravity);
+        let (mut force, mut moment) = (
+            self.needle_force,
+            (tip.translation.vector - p3).cross(&self.needle_force),
+        );
+        for &h in &self.links[3..] {
+            if let Some(b) = self.world.bodies.get(h) {
+                let w = g * b.mass() as f64;
+                let c = b.center_of_mass();
+                let c = Vector3::new(c.x as f64, c.y as f64, c.z as f64);
+                force += w;
+                moment += (c - p3).cross(&w);
+            }
+        }
+        let r3 = f3.rotation.inverse();
+        let (f, m) = (r3 * force, r3 * moment);
+        // The tube lies along z3 and is held at z3 = -length.
+        let (dx, ry) = tube.deflection(f.x, m.y);
+        let (dy, rx) = tube.deflection(f.y, -m.x);
+        let bend = Pose::from_parts(
+            nalgebra::Translation3::new(dx, dy, 0.0),
+            nalgebra::Rotation3::new(Vector3::new(-rx, ry, 0.0)),
+        );
+        f3 * bend * (f3.inverse() * tip)
     }
 
     /// The pose of link `i` (0-based: DH frame `i + 1`) as the physics engine holds it.
@@ -301,31 +396,50 @@ impl Twin {
             .map(|b| from_pose(b.position()))
     }
 
-    /// The force the tissue exerts on the needle tip (N, base frame), from the last step.
+    /// The force on the needle tip (N, base frame) from the last step: the tissue's and
+    /// the external one ([`Twin::set_tip_force`]).
     pub fn needle_force(&self) -> Vector3 {
         self.needle_force
     }
 
+    /// A constant external force on the needle tip (N, base frame), e.g. a stiffness
+    /// test's load; added to the tissue's.
+    pub fn set_tip_force(&mut self, f: Vector3) {
+        self.tip_force = f;
+    }
+
     /// One physics step of `params.dt`.
     pub fn step(&mut self) {
-        let rest = kinematics::mixing::joints_from_actuators(&self.model, &self.motor);
+        let rest = self.update_rest();
+        let q = self.joints();
+        let v = self.joint_rates();
         for i in 0..N_JOINTS {
             let axis = axis_index(self.model.joint(i).kind);
-            let k = self.params.transmission[i].stiffness as f32;
-            if let Some((mb, link)) = self.world.multibody_joints.get_mut(self.joints[i])
-                && let Some(l) = mb.link_mut(link)
-            {
-                l.joint.set_spring(axis, k, rest[i] as f32);
+            let (k, r) = self.spring(i, rest[i], q[i]);
+            self.efforts[i] = k * (r - q[i]);
+            let t = self.params.transmission[i];
+            let friction = self.params.errors.friction[i].bound(t.friction, v[i], self.efforts[i]);
+            if let Some((mb, link)) = self.world.multibody_joints.get_mut(self.joints[i]) {
+                if let Some(l) = mb.link_mut(link) {
+                    l.joint.set_spring(axis, k as f32, r as f32);
+                }
+                if let Some(id) = mb.link(link).map(|l| l.assembly_id()) {
+                    mb.frictions_mut()[id] = friction as f32;
+                }
             }
         }
         let tip = self.tip_pose();
         let tip_body = self.links[N_JOINTS - 1];
-        self.needle_force = match &self.tissue {
-            Some(t) => t.force(&tip, &mut self.tissue_state),
-            None => Vector3::zeros(),
-        };
+        self.needle_force = self.tip_force
+            + match &self.tissue {
+                Some(t) => t.force(&tip, &mut self.tissue_state),
+                None => Vector3::zeros(),
+            };
         if let Some(b) = self.world.bodies.get_mut(tip_body) {
+            // The force at the tip point adds a torque about the body's centre: both
+            // are user inputs that persist across steps until reset.
             b.reset_forces(false);
+            b.reset_torques(false);
             if self.needle_force != Vector3::zeros() {
                 let f = self.needle_force;
                 let p = tip.translation.vector;
@@ -385,5 +499,5 @@ fn check_params(p: &TwinParams) -> Result<(), TwinError> {
     if p.gravity.iter().any(|g| !g.is_finite()) {
         return bad("gravity must be finite".into());
     }
-    Ok(())
+    p.errors.check().map_err(TwinError::Param)
 }

@@ -24,7 +24,7 @@ fn links_follow_the_dh_model() {
 
 #[test]
 fn motors_drive_the_joints_through_the_transmission() {
-    let mut t = Twin::new(TwinParams::default().without_friction()).expect("twin");
+    let mut t = Twin::new(TwinParams::ideal().without_friction()).expect("twin");
     let q = q_test();
     let m = kinematics::mixing::actuators_from_joints(t.model(), &q);
     t.set_motors(&m);
@@ -42,7 +42,7 @@ fn motors_drive_the_joints_through_the_transmission() {
 #[test]
 fn more_compliance_more_deflection_under_a_tip_load() {
     let deflect = |scale: f64| {
-        let mut p = TwinParams::default()
+        let mut p = TwinParams::ideal()
             .without_friction()
             .with_compliance_scale(scale);
         p.gravity = [0.0; 3];
@@ -59,5 +59,7 @@ fn more_compliance_more_deflection_under_a_tip_load() {
     let stiff = deflect(1.0);
     let soft = deflect(4.0);
     assert!(stiff > 1e-6, "a load deflects: {stiff}");
-    assert!(soft > 2.0 * stiff, "{soft} vs {stiff}");
+    // The tissue's lateral spring at the entry holds the tip too, so four times the
+    // compliance gives less than four times the deflection.
+    assert!(soft > 1.5 * stiff, "{soft} vs {stiff}");
 }
