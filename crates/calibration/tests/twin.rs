@@ -91,8 +91,8 @@ fn calibrate_twin(gravity: [f64; 3], efforts: bool) -> (f64, f64, f64, f64, f64)
         // The compliances found are the twin's transmissions' (one over the stiffness)
         // on the joints gravity loads.
         let k = TwinParams::ideal().transmission;
-        for j in 2..6 {
-            let want = 1.0 / k[j].stiffness;
+        for (j, t) in k.iter().enumerate().take(6).skip(2) {
+            let want = 1.0 / t.stiffness;
             assert!(
                 (c.compliance[j] - want).abs() < 0.02 * want,
                 "q{}: compliance {} vs {want}",

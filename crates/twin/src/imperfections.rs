@@ -284,10 +284,13 @@ impl Imperfections {
             return Err("backlash must be >= 0 arc-min".into());
         }
         for (i, c) in self.cables.iter().enumerate() {
-            if !(finite(c.pulley_radius) && c.pulley_radius > 0.0)
-                || !(finite(c.pretension) && c.pretension >= 0.0)
-                || !(finite(c.slack_mm) && c.slack_mm >= 0.0)
-            {
+            let ok = finite(c.pulley_radius)
+                && c.pulley_radius > 0.0
+                && finite(c.pretension)
+                && c.pretension >= 0.0
+                && finite(c.slack_mm)
+                && c.slack_mm >= 0.0;
+            if !ok {
                 return Err(format!(
                     "cable of q{}: pulley radius > 0, pretension >= 0 and slack >= 0 required",
                     i + 4
@@ -295,10 +298,13 @@ impl Imperfections {
             }
         }
         for (i, f) in self.friction.iter().enumerate() {
-            if !(finite(f.static_ratio) && f.static_ratio >= 1.0)
-                || !(finite(f.speed) && f.speed >= 0.0)
-                || !(finite(f.load_share) && (0.0..1.0).contains(&f.load_share))
-            {
+            let ok = finite(f.static_ratio)
+                && f.static_ratio >= 1.0
+                && finite(f.speed)
+                && f.speed >= 0.0
+                && finite(f.load_share)
+                && (0.0..1.0).contains(&f.load_share);
+            if !ok {
                 return Err(format!(
                     "friction of q{}: static ratio >= 1, speed >= 0 and 0 <= load share < 1 required",
                     i + 1
@@ -364,7 +370,7 @@ mod tests {
 
     #[test]
     fn the_tube_deflects_as_a_cantilever() {
-        let t = Imperfections::calibrated().tube.unwrap();
+        let t = Imperfections::calibrated().tube.expect("a tube");
         // I = pi/4 (19^4 - 17^4) mm^4 = 36 757 mm^4.
         assert!((t.second_moment() * 1e12 - 36_757.0).abs() < 5.0);
         let (d, _) = t.deflection(1.0, 0.0);
@@ -392,6 +398,6 @@ mod tests {
         assert!(c.check().is_ok() && Imperfections::none().check().is_ok());
         let mut bad = c;
         bad.cables[1].slack_mm = -1.0;
-        assert!(bad.check().unwrap_err().contains("q5"));
+        assert!(bad.check().expect_err("refused").contains("q5"));
     }
 }
