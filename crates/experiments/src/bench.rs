@@ -123,7 +123,11 @@ pub struct Bench {
     twin: Twin,
     sources: ErrorSources,
     timing: MoveTiming,
+    /// The encoders' draws.
     rng: SplitMix64,
+    /// The tracker's draws (a stream of its own: switching another source off leaves
+    /// the tracker's noise as it was, so an error budget compares like with like).
+    tracker_rng: SplitMix64,
     rigid_q: JointVector,
     nominal: RobotModel,
 }
@@ -162,6 +166,7 @@ impl Bench {
             sources,
             timing,
             rng: SplitMix64::new(seed),
+            tracker_rng: SplitMix64::new(seed ^ 0x7AC4_E200_0000_0001),
             rigid_q: *q0,
             nominal,
         };
@@ -260,10 +265,9 @@ impl Bench {
         if n.position_sd == 0.0 && n.rotation_sd == 0.0 {
             return t;
         }
-        let dp =
-            Vector3::new(self.rng.normal(), self.rng.normal(), self.rng.normal()) * n.position_sd;
-        let dr =
-            Vector3::new(self.rng.normal(), self.rng.normal(), self.rng.normal()) * n.rotation_sd;
+        let r = &mut self.tracker_rng;
+        let dp = Vector3::new(r.normal(), r.normal(), r.normal()) * n.position_sd;
+        let dr = Vector3::new(r.normal(), r.normal(), r.normal()) * n.rotation_sd;
         let rot = nalgebra::Rotation3::new(dr) * t.rotation;
         Pose::from_parts((t.translation.vector + dp).into(), rot)
     }

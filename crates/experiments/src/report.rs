@@ -15,6 +15,30 @@ fn sources(opts: &Options) -> bench::ErrorSources {
     }
 }
 
+/// Points of a chart and their colour.
+type Dots<'a> = (&'a [(f64, f64)], [u8; 3]);
+
+/// Writes a chart of point series (no lines) to `dir/file`.
+fn scatter(
+    dir: &Path,
+    file: &str,
+    title: &str,
+    xlabel: &str,
+    ylabel: &str,
+    series: &[Dots<'_>],
+) -> Result<(), ExperimentError> {
+    let path = dir.join(file);
+    let series: Vec<Series<'_>> = series
+        .iter()
+        .map(|&(points, colour)| Series {
+            points,
+            colour,
+            line: false,
+        })
+        .collect();
+    png(path.clone(), chart(&path, title, xlabel, ylabel, &series))
+}
+
 /// Writes the budget's plot (what each source adds to the first figure, bars as points)
 /// and returns its markdown section.
 fn budget_section(
@@ -23,7 +47,6 @@ fn budget_section(
     name: &str,
     what: &str,
 ) -> Result<String, ExperimentError> {
-    let path = dir.join(name);
     let pts: Vec<(f64, f64)> = b
         .rows
         .iter()
@@ -31,19 +54,13 @@ fn budget_section(
         .filter(|(_, r)| !r.what_if)
         .map(|(i, r)| (i as f64 + 1.0, r.contribution[0]))
         .collect();
-    png(
-        path.clone(),
-        chart(
-            &path,
-            &format!("error budget: what each source adds to {}", b.figures[0]),
-            "source (row of the table)",
-            what,
-            &[Series {
-                points: &pts,
-                colour: [200, 40, 40],
-                line: false,
-            }],
-        ),
+    scatter(
+        dir,
+        name,
+        &format!("error budget: what each source adds to {}", b.figures[0]),
+        "source (row of the table)",
+        what,
+        &[(&pts, [200, 40, 40])],
     )?;
     let mut md = String::from("## Error budget\n\n");
     md += "Each row runs the experiment again with that source off (the same seed): `without` is the figure then, `adds` the root of the variance it removes, `share` that variance over the total. Independent sources add in variance; the what-if rows change a property of the robot.\n\n";
@@ -86,19 +103,13 @@ pub(crate) fn run_repeatability(
         ("sd_position.png", "mm", per_pose(|p| p.sd_mm)),
         ("sd_orientation.png", "deg", per_pose(|p| p.sd_deg)),
     ] {
-        png(
-            dir.join(file),
-            chart(
-                &dir.join(file),
-                "repeatability: sd per pose",
-                "pose",
-                unit,
-                &[Series {
-                    points: &pts,
-                    colour: [200, 40, 40],
-                    line: false,
-                }],
-            ),
+        scatter(
+            dir,
+            file,
+            "repeatability: sd per pose",
+            "pose",
+            unit,
+            &[(&pts, [200, 40, 40])],
         )?;
     }
     let mut md = String::new();
@@ -204,26 +215,13 @@ pub(crate) fn run_accuracy(
         .enumerate()
         .map(|(i, t)| (i as f64, t.first_error_mm))
         .collect();
-    png(
-        dir.join("errors.png"),
-        chart(
-            &dir.join("errors.png"),
-            "accuracy: error per target",
-            "target (red: closed loop, grey: first move)",
-            "mm",
-            &[
-                Series {
-                    points: &first,
-                    colour: [150, 150, 150],
-                    line: false,
-                },
-                Series {
-                    points: &fin,
-                    colour: [200, 40, 40],
-                    line: false,
-                },
-            ],
-        ),
+    scatter(
+        dir,
+        "errors.png",
+        "accuracy: error per target",
+        "target (red: closed loop, grey: first move)",
+        "mm",
+        &[(&first, [150, 150, 150]), (&fin, [200, 40, 40])],
     )?;
     let mut md = String::new();
     let _ = writeln!(md, "# Teleoperated accuracy (twin)\n");
@@ -255,8 +253,14 @@ pub(crate) fn run_accuracy(
     if opts.budget.unwrap_or(true) {
         let mut knobs = Knob::ROBOT.to_vec();
         knobs.extend([Knob::View, Knob::JointSensing]);
+        // The closed loop's error follows the view's draws, which any change of the
+        // robot reshuffles: the budget averages over the fit's seeds.
+        let seeds = fit::FitConfig::default().accuracy_seeds as u64;
         let b = budget::run(
-            &["error mean (mm)", "first move (mm)"],
+            &[
+                &format!("error mean over {seeds} seeds (mm)"),
+                &format!("first move over {seeds} seeds (mm)"),
+            ],
             &knobs,
             params,
             &cfg.sources,
@@ -266,15 +270,21 @@ pub(crate) fn run_accuracy(
                 } else {
                     cfg.view_sd
                 };
-                let a = accuracy::run(
-                    p,
-                    &accuracy::AccuracyConfig {
-                        sources: *s,
-                        view_sd,
-                        ..cfg
-                    },
-                )?;
-                Ok(vec![a.mean_mm, a.open_loop_mean_mm])
+                let (mut mean, mut first) = (0.0, 0.0);
+                for i in 0..seeds {
+                    let a = accuracy::run(
+                        p,
+                        &accuracy::AccuracyConfig {
+                            sources: *s,
+                            view_sd,
+                            seed: cfg.seed.wrapping_add(i),
+                            ..cfg
+                        },
+                    )?;
+                    mean += a.mean_mm / seeds as f64;
+                    first += a.open_loop_mean_mm / seeds as f64;
+                }
+                Ok(vec![mean, first])
             },
         )?;
         md += &budget_section(&b, dir, "budget.png", "mm")?;
@@ -309,19 +319,13 @@ pub(crate) fn run_fit(
     let progress = |m: &str| eprintln!("fit: {m}");
     let r = fit::fit(params, &fit::PaperFigures::PAPER, &cfg, &progress)?;
     let pts: Vec<(f64, f64)> = r.view_iterates.clone();
-    png(
-        dir.join("view_fit.png"),
-        chart(
-            &dir.join("view_fit.png"),
-            "accuracy: mean error against the operator's view noise",
-            "view noise per axis (mm)",
-            "mean error (mm)",
-            &[Series {
-                points: &pts,
-                colour: [200, 40, 40],
-                line: false,
-            }],
-        ),
+    scatter(
+        dir,
+        "view_fit.png",
+        "accuracy: mean error against the operator's view noise",
+        "view noise per axis (mm)",
+        "mean error (mm)",
+        &[(&pts, [200, 40, 40])],
     )?;
     let mut md = String::from("# The twin fitted to the paper's figures\n\n");
     let _ = writeln!(

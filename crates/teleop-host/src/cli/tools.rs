@@ -236,7 +236,9 @@ pub fn calibrate(g: &Global, a: &CalibrateArgs) -> Result<()> {
     let mut dh: Vec<&calibration::Parameter> = c
         .parameters
         .iter()
-        .filter(|p| p.identified && !p.name.starts_with("tracker"))
+        .filter(|p| {
+            p.identified && !p.name.starts_with("tracker") && !p.name.ends_with("compliance")
+        })
         .collect();
     dh.sort_by(|x, y| {
         calibration::as_mm(y, o.lever_m)
@@ -261,13 +263,27 @@ pub fn calibrate(g: &Global, a: &CalibrateArgs) -> Result<()> {
     let held: Vec<&str> = c
         .parameters
         .iter()
-        .filter(|p| !p.identified)
+        .filter(|p| !p.identified && !p.name.ends_with("compliance"))
         .map(|p| p.name.as_str())
         .collect();
     eprintln!(
         "held at the configured values (tip positions cannot tell them apart from the others): {}",
         held.join(", ")
     );
+    let compliances: Vec<String> = c
+        .parameters
+        .iter()
+        .filter(|p| p.identified && p.name.ends_with("compliance"))
+        .map(|p| format!("{} {:.4e}", p.name, p.correction))
+        .collect();
+    if compliances.is_empty() {
+        eprintln!("no joint efforts in the samples: the joints' compliances are not fitted");
+    } else {
+        eprintln!(
+            "joint compliances (m/N, rad/Nm; the encoders read q + c tau): {}",
+            compliances.join(", ")
+        );
+    }
     if let Some(j) = &a.json {
         let doc = serde_json::json!({
             "samples": samples.len(),
@@ -277,6 +293,7 @@ pub fn calibrate(g: &Global, a: &CalibrateArgs) -> Result<()> {
             "evaluations": c.evaluations,
             "tracker_rotation_vector": c.tracker_rotation.scaled_axis().as_slice(),
             "tracker_translation_m": c.tracker_translation.as_slice(),
+            "compliance": c.compliance,
             "parameters": c.parameters,
         });
         write_text(

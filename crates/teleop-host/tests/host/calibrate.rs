@@ -95,6 +95,50 @@ fn ctbot_calibrate_writes_a_robot_section_that_predicts_the_tip() {
         let e = (fr * fk_tip(&fm, q).translation.vector + ft - p).norm();
         assert!(e < 0.1e-3, "prediction error {} mm", e * 1e3);
     }
+    // With the joints' efforts (17 numbers a line): the encoders read the loaded joints
+    // off by their compliance times the effort; the fit finds the compliances.
+    let c_true = [0.0, 0.0, 0.0, 0.008, 0.03, 0.07, 0.0];
+    let mut csv = String::from("q1,q2,q3,q4,q5,q6,q7,x,y,z,t1,t2,t3,t4,t5,t6,t7\n");
+    for _ in 0..80 {
+        let q = m
+            .random_config(&mut rng)
+            .zip_zip_map(&lo, &hi, |v, l, h| l + 0.1 * (h - l) + 0.8 * (v - l));
+        let tau: Vec<f64> = (0..7).map(|_| (rng.next_f64() - 0.5) * 0.4).collect();
+        let p = r * fk_tip(&m, &q).translation.vector + t;
+        let read: Vec<f64> = (0..7).map(|j| q[j] + c_true[j] * tau[j]).collect();
+        let row: Vec<String> = read
+            .iter()
+            .chain(p.iter())
+            .chain(tau.iter())
+            .map(|v| format!("{v:.10}"))
+            .collect();
+        csv.push_str(&row.join(","));
+        csv.push('\n');
+    }
+    std::fs::write(&samples, csv).expect("csv with efforts");
+    let o = Command::new(env!("CARGO_BIN_EXE_ctbot"))
+        .args(["calibrate", "--samples"])
+        .arg(&samples)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("ctbot calibrate with efforts");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && err.contains("joint compliances"),
+        "{err}"
+    );
+    let fit: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("JSON");
+    let c: Vec<f64> = serde_json::from_value(fit["compliance"].clone()).expect("compliance");
+    for (j, (got, want)) in c.iter().zip(&c_true).enumerate().take(6).skip(3) {
+        assert!(
+            (got - want).abs() < 0.05 * want,
+            "q{}: {got} vs {want}",
+            j + 1
+        );
+    }
+    assert!(fit["rms_after_mm"].as_f64().expect("rms") < 0.01, "{fit}");
     // A line with too few numbers is refused, naming the line.
     std::fs::write(&samples, "q1,q2\n0,0,0,0,0,0,0,1,2\n").expect("bad csv");
     let o = Command::new(env!("CARGO_BIN_EXE_ctbot"))
@@ -104,7 +148,10 @@ fn ctbot_calibrate_writes_a_robot_section_that_predicts_the_tip() {
         .expect("ctbot calibrate bad");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && err.contains("line 2") && err.contains("expected 10 numbers"),
+        !o.status.success()
+            && err.contains("line 2")
+            && err.contains("expected 10 numbers")
+            && err.contains("or 17"),
         "{err}"
     );
     let _ = std::fs::remove_dir_all(&dir);
