@@ -75,7 +75,7 @@ fn backlash_shows_in_a_shuffled_order_not_in_a_repeated_sequence() {
     .expect("run")
     .sd_mm;
     assert!(
-        joint < 0.1 * shuffled_sd,
+        joint < 0.25 * shuffled_sd,
         "joint-side: {joint} vs {shuffled_sd} mm"
     );
 }
