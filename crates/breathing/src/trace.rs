@@ -264,7 +264,10 @@ impl RecordedTrace {
                 "a recorded trace needs at least 2 samples".into(),
             ));
         }
-        if samples.iter().any(|(t, v)| !(t.is_finite() && v.is_finite())) {
+        if samples
+            .iter()
+            .any(|(t, v)| !(t.is_finite() && v.is_finite()))
+        {
             return Err(TraceError::Param("a sample is not a finite number".into()));
         }
         for (i, w) in samples.windows(2).enumerate() {
