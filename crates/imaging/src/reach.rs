@@ -1,7 +1,9 @@
 //! Whether the robot can place the needle on a straight path: the needle-task IK (q7
 //! held) for the pre-insertion pose (tip `standoff` before the skin on the path's line),
-//! inside the joint limits less a headroom (the corrections of a procedure re-aim the
-//! guide by a few degrees; a pose at a limit could not follow them),
+//! preferably inside the joint limits less a headroom (the corrections of a procedure
+//! re-aim the guide by a few degrees; a pose at a limit cannot follow them: a
+//! configuration without the headroom is kept only when none with it is found, and says
+//! so),
 //! then the collision check of that configuration and of every millimetre of the
 //! insertion to depth, in the scene (bore, table, patient; the needle may be inside the
 //! skin and the lungs, nothing else may).
@@ -61,6 +63,8 @@ pub struct NeedleConfiguration {
     pub q_pre: JointVector,
     /// q7 with the tip at the target.
     pub q7_target: Real,
+    /// Whether `q_pre` keeps the headroom to the joint limits.
+    pub headroom: bool,
 }
 
 impl NeedleConfiguration {
@@ -111,7 +115,6 @@ pub fn needle_configuration(
         return Err(ReachFailure::TooDeep);
     }
     let shrunk = with_headroom(model, o);
-    let model = &shrunk;
     let inv = scene.base_pose().inverse();
     let pre = entry - dir * o.standoff;
     let t = Target::Needle {
@@ -119,6 +122,7 @@ pub fn needle_configuration(
         axis: inv.rotation * dir,
     };
     let mut reached = false;
+    let mut fallback = None;
     for attempt in 0..o.attempts {
         let mut seed = JointVector::zeros();
         seed[6] = o.q7_start;
@@ -135,21 +139,53 @@ pub fn needle_configuration(
             continue;
         };
         reached = true;
-        if scene.check(&sol.q, o.margin).is_err() {
+        let free = |q: &JointVector| {
+            if scene.check(q, o.margin).is_err() {
+                return false;
+            }
+            let n = ((q7_target - o.q7_start) / 0.001).ceil() as usize;
+            (0..=n).all(|i| {
+                let mut q = *q;
+                q[6] = (o.q7_start + i as Real * 0.001).min(q7_target);
+                scene.check(&q, o.margin).is_ok()
+            })
+        };
+        if !free(&sol.q) {
             continue;
         }
-        let n = ((q7_target - o.q7_start) / 0.001).ceil() as usize;
-        let ok = (0..=n).all(|i| {
-            let mut q = sol.q;
-            q[6] = (o.q7_start + i as Real * 0.001).min(q7_target);
-            scene.check(&q, o.margin).is_ok()
-        });
-        if ok {
+        let within = |q: &JointVector| {
+            let (lo, hi) = (shrunk.lower_limits(), shrunk.upper_limits());
+            (0..6).all(|i| q[i] >= lo[i] - 1e-9 && q[i] <= hi[i] + 1e-9)
+        };
+        if within(&sol.q) {
             return Ok(NeedleConfiguration {
                 q_pre: sol.q,
                 q7_target,
+                headroom: true,
             });
         }
+        // Near a limit: the same pose inside the headroom, from this solution.
+        let inner = SolveOptions {
+            max_restarts: 4,
+            ..so
+        };
+        if let Ok(h) = ik::solve(&shrunk, &sol.q, &t, &inner)
+            && free(&h.q)
+        {
+            return Ok(NeedleConfiguration {
+                q_pre: h.q,
+                q7_target,
+                headroom: true,
+            });
+        }
+        fallback.get_or_insert(sol.q);
+    }
+    if let Some(q_pre) = fallback {
+        return Ok(NeedleConfiguration {
+            q_pre,
+            q7_target,
+            headroom: false,
+        });
     }
     Err(if reached {
         ReachFailure::Collides

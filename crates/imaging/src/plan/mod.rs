@@ -51,8 +51,8 @@ mod fields;
 mod types;
 
 pub use types::{
-    DirectionCone, OtherPosition, Plan, PlanError, PlanOptions, PlanResult, Rejections,
-    StructureInfo,
+    DirectionCone, NO_HEADROOM_COST, OtherPosition, Plan, PlanError, PlanOptions, PlanResult,
+    Rejections, StructureInfo,
 };
 
 use crate::anatomy::names;
@@ -417,13 +417,16 @@ fn robot_check(
         pleural_crossings: c.crossings,
         incidence_deg: c.incidence,
         tilt_deg: c.tilt,
-        cost: c.cost + (20.0 - clearance).max(0.0),
+        cost: c.cost
+            + (20.0 - clearance).max(0.0)
+            + if nc.headroom { 0.0 } else { NO_HEADROOM_COST },
         nominal: placement.nominal,
         pleural_incidence_deg: c.pleural_incidence,
         emphysema_mm: c.emphysema_mm,
         crosses_fissure: c.fissure,
         clearances_mm: c.clearances.clone(),
         risk: c.risk.clone(),
+        joint_headroom: nc.headroom,
     })
 }
 

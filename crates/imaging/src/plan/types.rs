@@ -104,7 +104,20 @@ pub struct Plan {
     /// The risk indices.
     #[serde(default)]
     pub risk: RiskScore,
+    /// Whether the pre-insertion configuration keeps the headroom to the joint limits
+    /// that the procedure's corrections need (`ReachOptions::headroom_m`, `headroom_rad`);
+    /// a plan without it costs [`NO_HEADROOM_COST`] more.
+    #[serde(default = "yes")]
+    pub joint_headroom: bool,
 }
+
+fn yes() -> bool {
+    true
+}
+
+/// The ranking cost of a plan whose pre-insertion pose lies within the headroom of a
+/// joint limit.
+pub const NO_HEADROOM_COST: f64 = 15.0;
 
 /// The cone of feasible directions at the target.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
