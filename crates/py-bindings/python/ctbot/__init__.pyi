@@ -274,11 +274,13 @@ def experiment(
     compliance: float | None = None,
     vertices: int | None = None,
     bins: int | None = None,
+    budget: bool | None = None,
 ) -> dict[str, Any]:
-    """Runs "repeatability", "accuracy", "loads", "workspace" or "cones" on the dynamic
-    twin, writes the report (report.md, result.json, PNGs) into ``out/<name>/`` and
-    returns the result dict. An unknown name, or an option the experiment does not use
-    or out of its range, raises :class:`OptionError` (a ``ValueError``)."""
+    """Runs "repeatability", "accuracy", "loads", "workspace", "cones" or "fit" on the
+    dynamic twin, writes the report (report.md, result.json, PNGs) into ``out/<name>/``
+    and returns the result dict; ``budget=False`` skips the error budget of
+    "repeatability" and "accuracy". An unknown name, or an option the experiment does not
+    use or out of its range, raises :class:`OptionError` (a ``ValueError``)."""
     ...
 
 @final
