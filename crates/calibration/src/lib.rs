@@ -47,6 +47,17 @@ pub struct Sample {
     pub effort: Option<JointVector>,
 }
 
+impl Sample {
+    /// Where the joints stand with compliances `c`: `q - c tau` (the encoders' `q` without
+    /// efforts).
+    fn loaded(&self, c: &[f64]) -> JointVector {
+        match &self.effort {
+            Some(e) => JointVector::from_fn(|j, _| self.q[j] - c[j] * e[j]),
+            None => self.q,
+        }
+    }
+}
+
 /// Settings of [`calibrate`].
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -226,10 +237,7 @@ fn residuals(nominal: &ModelParams, samples: &[Sample], x: &[f64]) -> Option<Vec
     let mut out = Vec::with_capacity(3 * samples.len());
     let c = &x[COMPLIANCE..];
     for s in samples {
-        let q = match &s.effort {
-            Some(e) => JointVector::from_fn(|j, _| s.q[j] - c[j] * e[j]),
-            None => s.q,
-        };
+        let q = s.loaded(c);
         let tip = fk_tip(&model, &q).translation.vector;
         let pred = r * tip + t;
         out.extend((pred - s.tip_m).iter());

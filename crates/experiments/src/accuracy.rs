@@ -10,6 +10,7 @@
 use super::bench::{Bench, ErrorSources, MoveTiming};
 use kinematics::ik::{SolveOptions, Target, solve};
 use kinematics::{JointVector, RobotModel, Vector3, rng::SplitMix64};
+use rayon::prelude::*;
 use serde::Serialize;
 use twin::{TwinError, TwinParams};
 
@@ -89,6 +90,52 @@ pub struct AccuracyResult {
     pub paper_sd_mm: f64,
     /// Per target.
     pub targets: Vec<TargetResult>,
+}
+
+/// Seeds the fit and the error budget average the protocol over: 16 targets are a small
+/// sample (one run's mean scatters by about 15 %).
+pub const SEEDS: usize = 8;
+
+/// The protocol's figures averaged over several seeds.
+#[derive(Clone, Debug, Serialize)]
+pub struct SeedAverage {
+    /// Mean of the runs' mean errors (mm).
+    pub mean_mm: f64,
+    /// Mean of the runs' sds (mm).
+    pub sd_mm: f64,
+    /// Mean of the runs' first-move errors (mm).
+    pub open_loop_mean_mm: f64,
+    /// Each run's mean error (mm).
+    pub means_mm: Vec<f64>,
+}
+
+/// Runs the protocol `seeds` times (seeds `cfg.seed`, `cfg.seed + 1`, ..., in parallel)
+/// and averages the figures.
+pub fn over_seeds(
+    params: &TwinParams,
+    cfg: &AccuracyConfig,
+    seeds: usize,
+) -> Result<SeedAverage, TwinError> {
+    let runs = (0..seeds.max(1) as u64)
+        .into_par_iter()
+        .map(|k| {
+            run(
+                params,
+                &AccuracyConfig {
+                    seed: cfg.seed.wrapping_add(k),
+                    ..*cfg
+                },
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let n = runs.len() as f64;
+    let avg = |f: fn(&AccuracyResult) -> f64| runs.iter().map(f).sum::<f64>() / n;
+    Ok(SeedAverage {
+        mean_mm: avg(|r| r.mean_mm),
+        sd_mm: avg(|r| r.sd_mm),
+        open_loop_mean_mm: avg(|r| r.open_loop_mean_mm),
+        means_mm: runs.iter().map(|r| r.mean_mm).collect(),
+    })
 }
 
 /// Mean and sample sd.

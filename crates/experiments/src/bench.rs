@@ -15,7 +15,7 @@
 //! encoders at the joints: the drive then corrects the motors until the joint encoders
 //! read the target (three passes).
 
-use kinematics::{ActuatorVector, JointVector, Pose, RobotModel, Vector3, rng::SplitMix64};
+use kinematics::{ActuatorVector, JointVector, Pose, Vector3, rng::SplitMix64};
 use twin::{Imperfections, Twin, TwinError, TwinParams};
 
 /// Where the drives measure position.
@@ -129,7 +129,6 @@ pub struct Bench {
     /// the tracker's noise as it was, so an error budget compares like with like).
     tracker_rng: SplitMix64,
     rigid_q: JointVector,
-    nominal: RobotModel,
 }
 
 impl Bench {
@@ -160,7 +159,6 @@ impl Bench {
         }
         let mut twin = Twin::new(p)?;
         twin.reset(q0);
-        let nominal = *twin.nominal_model();
         let mut b = Bench {
             twin,
             sources,
@@ -168,7 +166,6 @@ impl Bench {
             rng: SplitMix64::new(seed),
             tracker_rng: SplitMix64::new(seed ^ 0x7AC4_E200_0000_0001),
             rigid_q: *q0,
-            nominal,
         };
         if sources.compliance > 0.0 {
             b.twin.run_for(timing.settle_s);
@@ -199,22 +196,20 @@ impl Bench {
         }
     }
 
-    /// The nominal model the drives are commanded with.
-    pub fn nominal_model(&self) -> &RobotModel {
-        &self.nominal
-    }
-
     /// Sends the drives to joint target `q` (through the nominal mixing inverse and the
     /// encoder) and waits until settled; with [`Sensing::Joint`], corrects the motors
     /// from the joint encoders.
     pub fn move_to(&mut self, q: &JointVector) {
-        let m = kinematics::mixing::actuators_from_joints(&self.nominal, q);
+        let m = kinematics::mixing::actuators_from_joints(self.twin.nominal_model(), q);
         self.drive_to(&m);
         if self.sources.sensing == Sensing::Joint && self.sources.compliance > 0.0 {
             let mut m = m;
             for _ in 0..3 {
                 let read = self.joint_encoders();
-                m += kinematics::mixing::actuators_from_joints(&self.nominal, &(q - read));
+                m += kinematics::mixing::actuators_from_joints(
+                    self.twin.nominal_model(),
+                    &(q - read),
+                );
                 self.drive_to(&m);
             }
         }
@@ -226,15 +221,16 @@ impl Bench {
         if !self.sources.quantisation {
             return q;
         }
-        let mix = self.nominal.params().mixing;
+        let nominal = self.twin.nominal_model();
+        let mix = nominal.params().mixing;
         JointVector::from_fn(|i, _| {
-            let per = self.nominal.params().drives[i].rad_per_count() * mix[i][i].abs();
+            let per = nominal.params().drives[i].rad_per_count() * mix[i][i].abs();
             (q[i] / per).round() * per
         })
     }
 
     fn drive_to(&mut self, m: &ActuatorVector) {
-        let model = self.nominal;
+        let model = *self.twin.nominal_model();
         let mut m = *m;
         if self.sources.quantisation {
             for i in 0..m.len() {

@@ -85,6 +85,8 @@ impl Knob {
                     ..s.tracker
                 }
             }
+            // The operator's view is the accuracy protocol's setting, not the bench's:
+            // the experiment's closure sets it from the knob.
             Knob::View => {}
             Knob::JointSensing => s.sensing = Sensing::Joint,
         }

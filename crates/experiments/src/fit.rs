@@ -20,7 +20,6 @@ use crate::accuracy::{self, AccuracyConfig};
 use crate::bench::{ErrorSources, TrackerNoise};
 use crate::repeatability::{self, RepeatabilityConfig};
 use kinematics::{JointVector, Vector3};
-use rayon::prelude::*;
 use serde::Serialize;
 use twin::{Twin, TwinError, TwinParams};
 
@@ -70,7 +69,7 @@ impl Default for FitConfig {
             repeatability: RepeatabilityConfig::default(),
             accuracy: AccuracyConfig::default(),
             iterations: 8,
-            accuracy_seeds: 8,
+            accuracy_seeds: accuracy::SEEDS,
         }
     }
 }
@@ -180,23 +179,15 @@ pub fn fit(
 
     // 2. Accuracy: the paper's protocol, averaged over seeds.
     let over_seeds = |view_mm: f64| -> Result<(f64, f64, Vec<f64>), TwinError> {
-        let runs = (0..cfg.accuracy_seeds.max(1) as u64)
-            .into_par_iter()
-            .map(|k| {
-                accuracy::run(
-                    params,
-                    &AccuracyConfig {
-                        view_sd: view_mm * 1e-3,
-                        seed: cfg.accuracy.seed.wrapping_add(k),
-                        ..cfg.accuracy
-                    },
-                )
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let n = runs.len() as f64;
-        let mean = runs.iter().map(|r| r.mean_mm).sum::<f64>() / n;
-        let sd = runs.iter().map(|r| r.sd_mm).sum::<f64>() / n;
-        Ok((mean, sd, runs.iter().map(|r| r.mean_mm).collect()))
+        let a = accuracy::over_seeds(
+            params,
+            &AccuracyConfig {
+                view_sd: view_mm * 1e-3,
+                ..cfg.accuracy
+            },
+            cfg.accuracy_seeds,
+        )?;
+        Ok((a.mean_mm, a.sd_mm, a.means_mm))
     };
     // The view noise by regula falsi; at 0 it is the robot alone.
     let target = paper.accuracy_mean_mm;

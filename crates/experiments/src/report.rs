@@ -255,7 +255,7 @@ pub(crate) fn run_accuracy(
         knobs.extend([Knob::View, Knob::JointSensing]);
         // The closed loop's error follows the view's draws, which any change of the
         // robot reshuffles: the budget averages over the fit's seeds.
-        let seeds = fit::FitConfig::default().accuracy_seeds as u64;
+        let seeds = accuracy::SEEDS;
         let b = budget::run(
             &[
                 &format!("error mean over {seeds} seeds (mm)"),
@@ -270,21 +270,16 @@ pub(crate) fn run_accuracy(
                 } else {
                     cfg.view_sd
                 };
-                let (mut mean, mut first) = (0.0, 0.0);
-                for i in 0..seeds {
-                    let a = accuracy::run(
-                        p,
-                        &accuracy::AccuracyConfig {
-                            sources: *s,
-                            view_sd,
-                            seed: cfg.seed.wrapping_add(i),
-                            ..cfg
-                        },
-                    )?;
-                    mean += a.mean_mm / seeds as f64;
-                    first += a.open_loop_mean_mm / seeds as f64;
-                }
-                Ok(vec![mean, first])
+                let a = accuracy::over_seeds(
+                    p,
+                    &accuracy::AccuracyConfig {
+                        sources: *s,
+                        view_sd,
+                        ..cfg
+                    },
+                    seeds,
+                )?;
+                Ok(vec![a.mean_mm, a.open_loop_mean_mm])
             },
         )?;
         md += &budget_section(&b, dir, "budget.png", "mm")?;

@@ -7,7 +7,6 @@ use experiments::budget::{self, Knob};
 use experiments::fit::{FitConfig, PaperFigures, fit};
 use experiments::repeatability::{Order, RepeatabilityConfig};
 use experiments::{accuracy, repeatability};
-use rayon::prelude::*;
 use twin::imperfections::Imperfections;
 use twin::{Source, TwinParams};
 
@@ -160,21 +159,16 @@ fn the_fit_recovers_known_tracker_and_view_noise() {
     )
     .expect("run");
     let view_mm = 0.4;
-    let means: Vec<f64> = (0..small.accuracy_seeds as u64)
-        .map(|k| {
-            accuracy::run(
-                &p,
-                &accuracy::AccuracyConfig {
-                    view_sd: view_mm * 1e-3,
-                    seed: small.accuracy.seed + k,
-                    ..small.accuracy
-                },
-            )
-            .expect("run")
-            .mean_mm
-        })
-        .collect();
-    let mean = means.iter().sum::<f64>() / means.len() as f64;
+    let mean = accuracy::over_seeds(
+        &p,
+        &accuracy::AccuracyConfig {
+            view_sd: view_mm * 1e-3,
+            ..small.accuracy
+        },
+        small.accuracy_seeds,
+    )
+    .expect("run")
+    .mean_mm;
     let paper = PaperFigures {
         repeatability_mm: rep.sd_mm,
         repeatability_deg: rep.sd_deg,
@@ -220,24 +214,12 @@ fn the_calibrated_twin_meets_the_papers_repeatability_and_accuracy() {
         "{} deg",
         rep.sd_deg
     );
-    let d = accuracy::AccuracyConfig::default();
-    let means: Vec<f64> = (0..FitConfig::default().accuracy_seeds as u64)
-        .into_par_iter()
-        .map(|k| {
-            accuracy::run(
-                &p,
-                &accuracy::AccuracyConfig {
-                    seed: d.seed + k,
-                    ..d
-                },
-            )
-            .expect("run")
-            .mean_mm
-        })
-        .collect();
-    let mean = means.iter().sum::<f64>() / means.len() as f64;
+    let a = accuracy::over_seeds(&p, &accuracy::AccuracyConfig::default(), accuracy::SEEDS)
+        .expect("run");
     assert!(
-        within(mean, accuracy::PAPER_MEAN_MM),
-        "{mean} mm ({means:?})"
+        within(a.mean_mm, accuracy::PAPER_MEAN_MM),
+        "{} mm ({:?})",
+        a.mean_mm,
+        a.means_mm
     );
 }

@@ -35,8 +35,7 @@ pub struct GuideRobot {
     frame: RobotFrame,
     model: RobotModel,
     q: JointVector,
-    saturated: usize,
-    refused: usize,
+    at_limit: usize,
 }
 
 impl GuideRobot {
@@ -59,16 +58,16 @@ impl GuideRobot {
             frame,
             model,
             q,
-            saturated: 0,
-            refused: 0,
+            at_limit: 0,
         })
     }
 
     /// Sends the guide to the line `entry + s dir` (LPS mm) and returns the line it really
     /// holds (LPS mm, unit direction): the IK of the nominal model from the last
     /// configuration, the twin's settled tip. A line beyond a joint limit is approached as
-    /// far as the limit allows (the best configuration of the IK, counted as saturated);
-    /// one the IK cannot solve otherwise leaves the robot where it is (counted as refused).
+    /// far as the limit allows (the best configuration of the IK, counted in
+    /// [`GuideRobot::moves_at_limit`]); one the IK cannot solve otherwise leaves the robot
+    /// where it is.
     pub fn place(
         &mut self,
         entry: &Vector3<f64>,
@@ -97,13 +96,10 @@ impl GuideRobot {
             Ok(sol) => sol.q,
             // Against a joint limit the controller goes as far as the limit allows.
             Err(IkError::JointLimit { best, .. }) => {
-                self.saturated += 1;
+                self.at_limit += 1;
                 best
             }
-            Err(_) => {
-                self.refused += 1;
-                self.q
-            }
+            Err(_) => self.q,
         };
         self.bench.move_to(&self.q);
         self.held()
@@ -120,13 +116,8 @@ impl GuideRobot {
         (e, d)
     }
 
-    /// The commanded configuration.
-    pub fn commanded(&self) -> &JointVector {
-        &self.q
-    }
-
-    /// Moves that stopped at a joint limit, and moves refused.
-    pub fn limited_moves(&self) -> (usize, usize) {
-        (self.saturated, self.refused)
+    /// Moves that stopped at a joint limit.
+    pub fn moves_at_limit(&self) -> usize {
+        self.at_limit
     }
 }

@@ -60,6 +60,9 @@ pub enum ProcedureError {
     /// Planning failed or found no path.
     #[error("planning: {0}")]
     Plan(String),
+    /// The simulated robot (the twin) could not be built.
+    #[error("the simulated robot: {0}")]
+    Robot(String),
     /// No needle in the check scans of a checkpoint.
     #[error("seed {seed}: no needle found in two check scans at depth {depth_mm:.0} mm")]
     NoNeedle {
@@ -456,7 +459,7 @@ impl<'a> Simulator<'a> {
     /// the error model draws its errors instead ([`ErrorModel::twin`]).
     pub fn new(setup: &'a Setup, o: &'a Options, seed: u64) -> Result<Self> {
         let robot = if o.errors.twin {
-            Some(GuideRobot::new(setup.robot.clone(), seed).map_err(ProcedureError::Plan)?)
+            Some(GuideRobot::new(setup.robot.clone(), seed).map_err(ProcedureError::Robot)?)
         } else {
             None
         };
@@ -608,7 +611,7 @@ impl<'a> Simulator<'a> {
     pub fn moves_at_limit(&self) -> usize {
         self.robot
             .as_ref()
-            .map(|r| r.limited_moves().0)
+            .map(GuideRobot::moves_at_limit)
             .unwrap_or(0)
     }
 

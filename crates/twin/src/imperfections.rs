@@ -53,9 +53,14 @@ impl CablePair {
         self.slack_mm * 1e-3 / self.pulley_radius
     }
 
-    /// The joint torque at which one cable of the pair goes slack (Nm): `2 T0 r`.
+    /// The joint torque at which one cable of the pair goes slack (Nm): `2 T0 r`; 0 once
+    /// the pair has slack (its pretension is lost: one cable carries from the start).
     pub fn unloading_torque(&self) -> f64 {
-        2.0 * self.pretension * self.pulley_radius
+        if self.slack_mm > 0.0 {
+            0.0
+        } else {
+            2.0 * self.pretension * self.pulley_radius
+        }
     }
 }
 

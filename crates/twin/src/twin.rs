@@ -189,6 +189,7 @@ impl Twin {
         Ok(twin)
     }
 
+    /// The joints' damping (the friction bound is set at every step, [`Twin::step`]).
     fn set_dof_coefficients(&mut self) {
         for i in 0..N_JOINTS {
             let t = self.params.transmission[i];
@@ -196,7 +197,6 @@ impl Twin {
                 let id = mb.link(link).map(|l| l.assembly_id());
                 if let Some(id) = id {
                     mb.damping_mut()[id] = t.damping as f32;
-                    mb.frictions_mut()[id] = t.friction as f32;
                 }
             }
         }
@@ -327,12 +327,7 @@ impl Twin {
         if !(3..6).contains(&i) {
             return (k, rest);
         }
-        let pair = self.params.errors.cables[i - 3];
-        let tau_u = if pair.slack_mm > 0.0 {
-            0.0
-        } else {
-            pair.unloading_torque()
-        };
+        let tau_u = self.params.errors.cables[i - 3].unloading_torque();
         let x = rest - q;
         if 2.0 * k * x.abs() <= tau_u {
             (2.0 * k, rest)
@@ -428,19 +423,23 @@ impl Twin {
                 }
             }
         }
-        let tip = self.tip_pose();
+        // The tip pose only where a force acts on the tip (a tissue, an external load).
+        let tip =
+            (self.tissue.is_some() || self.tip_force != Vector3::zeros()).then(|| self.tip_pose());
+        let tissue_force = match (&self.tissue, &tip) {
+            (Some(t), Some(tip)) => t.force(tip, &mut self.tissue_state),
+            _ => Vector3::zeros(),
+        };
+        self.needle_force = self.tip_force + tissue_force;
         let tip_body = self.links[N_JOINTS - 1];
-        self.needle_force = self.tip_force
-            + match &self.tissue {
-                Some(t) => t.force(&tip, &mut self.tissue_state),
-                None => Vector3::zeros(),
-            };
         if let Some(b) = self.world.bodies.get_mut(tip_body) {
             // The force at the tip point adds a torque about the body's centre: both
             // are user inputs that persist across steps until reset.
             b.reset_forces(false);
             b.reset_torques(false);
-            if self.needle_force != Vector3::zeros() {
+            if let Some(tip) = tip
+                && self.needle_force != Vector3::zeros()
+            {
                 let f = self.needle_force;
                 let p = tip.translation.vector;
                 b.add_force_at_point(rvec([f.x, f.y, f.z]), rvec([p.x, p.y, p.z]), true);
