@@ -231,8 +231,9 @@ pub struct CycleRecord {
     /// The law's output (the commanded configuration, status, clearance, target).
     pub out: CycleOutput,
     /// Where the board side re-started the command before the law ran, while armed (an
-    /// arm acknowledged, a setpoint refused: the command continues from the measured
-    /// configuration). A replay re-seeds there too; the measurement is not in the inputs.
+    /// arm acknowledged: the command continues from the measured configuration; a
+    /// setpoint refused: from the board's target). A replay re-seeds there too; the
+    /// board's status is not in the inputs.
     pub reseed: Option<JointVector>,
     /// A board status that arrived since the previous cycle.
     pub board: Option<BoardSample>,
@@ -333,9 +334,20 @@ pub struct HostCycle {
 }
 
 fn measured_joints(model: &RobotModel, s: &Status) -> JointVector {
+    joints_of(model, &s.position)
+}
+
+/// The joints of the first seven axes' motor counts.
+fn joints_of(model: &RobotModel, counts: &[i64; protocol::N_AXES]) -> JointVector {
     let mut c = [0i64; 7];
-    c.copy_from_slice(&s.position[..7]);
+    c.copy_from_slice(&counts[..7]);
     mixing::joints_from_counts(model, &c)
+}
+
+/// The joints of the board's target (its last accepted setpoint, the reference of the
+/// next step it accepts).
+fn target_joints(model: &RobotModel, s: &Status) -> JointVector {
+    joints_of(model, &s.target)
 }
 
 /// The fault reason a person reads.
@@ -491,16 +503,20 @@ impl HostCycle {
                     self.summary.faults.push(m.clone());
                     out.notes.push(Note::Log(m));
                     // The board holds its last accepted setpoint (a step or joint limit
-                    // refusal): continue from where it measures the robot, so the next
-                    // setpoints start there instead of stepping on from the refused one.
+                    // refusal) and measures the next step from it: continue from the
+                    // board's target, so the next setpoints start there instead of
+                    // stepping on from the refused one. Not from the measured position:
+                    // in motion the robot lags its target, and a restart there would be
+                    // a step back the board refuses again, cycle after cycle.
                     if self.arming.armed()
-                        && let Some(qm) = link
+                        && let Some(qr) = link
                             .status
                             .as_ref()
-                            .map(|s| measured_joints(&model, s))
+                            .or(self.last_status.as_ref())
+                            .map(|s| target_joints(&model, s))
                             .or(self.q_meas)
                     {
-                        self.restart_from(&qm);
+                        self.restart_from(&qr);
                     }
                 }
             }

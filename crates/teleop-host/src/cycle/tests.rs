@@ -79,6 +79,7 @@ fn status_at(model: &RobotModel, q: &JointVector, k: u64) -> Status {
         board_time_ns: k * 1_000_000,
         state: State::Active,
         position,
+        target: position,
         ..Status::default()
     }
 }
@@ -119,7 +120,7 @@ fn last_setpoint(out: &Outbox) -> Option<[i64; protocol::N_AXES]> {
 }
 
 #[test]
-fn a_refused_setpoint_reseeds_the_command_from_the_measured_configuration() {
+fn a_refused_setpoint_reseeds_the_command_from_the_boards_target() {
     let mut h = host();
     let model = RobotModel::paper();
     let mut q0 = JointVector::zeros();
@@ -151,22 +152,31 @@ fn a_refused_setpoint_reseeds_the_command_from_the_measured_configuration() {
     }
     let ahead = (h.q_cmd() - qm).norm();
     assert!(ahead > 1e-4, "the command moved {ahead}");
-    // The board refuses a setpoint (step limit): the host continues from the measured
-    // configuration, and with the puck released it sends exactly that.
+    // The board refuses a setpoint (step limit). Its target (the last setpoint it
+    // accepted) is ahead of where it measures the robot, which lags in motion: the host
+    // continues from the target, the board's reference for the next step, and with the
+    // puck released it sends exactly that.
     puck.axes = [0.0; 6];
     let refused = LinkEvent::SetpointRefused {
         seq: 7,
         reason: "setpoint refused: StepLimit".into(),
     };
-    let (out, rec) = step(&mut h, &mut puck, vec![refused]);
-    assert_eq!(h.q_cmd(), qm);
+    let mut q1 = q0;
+    q1[3] += 0.02;
+    let held = mixing::counts_from_joints(&model, &q1).expect("counts");
+    let mut status = status_at(&model, &q0, 1000);
+    status.target[..7].copy_from_slice(&held);
+    let (out, rec) = scripted_cycle(&mut h, &mut puck, status, 100, t0, vec![refused]);
+    let qt = measured(&model, &q1);
+    assert!((h.q_cmd() - qt).norm() < 1e-12, "{:?} vs {qt:?}", h.q_cmd());
+    assert!((qt - qm).norm() > 0.01, "the target is not the measurement");
     assert_eq!(
         rec.reseed,
-        Some(qm),
+        Some(qt),
         "the record says where the law re-started"
     );
     let sent = last_setpoint(&out).expect("a setpoint");
-    let expected = mixing::counts_from_joints(&model, &q0).expect("counts");
+    let expected = held;
     for (s, e) in sent[..7].iter().zip(&expected) {
         assert!((s - e).abs() <= 1, "sent {sent:?}, measured {expected:?}");
     }
