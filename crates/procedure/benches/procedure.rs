@@ -27,6 +27,7 @@ fn scan_300() -> imaging::Volume {
         &ScanContents {
             nodule: Some(([-85.0, -30.0, 570.0], 5.0)),
             metal: needle,
+            ..ScanContents::default()
         },
         0..300,
         1,

@@ -1,5 +1,6 @@
 //! `ctbot receive`, `ctbot locate-needle` and `ctbot procedure`: their flags and runs.
 
+use crate::breath::BreathingOptions;
 use crate::host::Policy;
 use crate::run::{Options, Patient, ProcedureRecord, Rig, median_p90, prepare, run_one};
 use anyhow::{Context, Result, bail};
@@ -228,9 +229,23 @@ pub struct ProcedureArgs {
     /// Observe the check scans only: no re-aim, no re-insertion.
     #[arg(long)]
     pub no_correction: bool,
-    /// Also run every seed without correction and report both side by side.
+    /// Also run every seed without correction and report both side by side (with
+    /// --breathing: without gating and tracking).
     #[arg(long)]
     pub compare: bool,
+    /// A breathing patient: the target moves with the breath; the needle advances and
+    /// check scans are taken at end-expiration, the driver follows the target's predicted
+    /// motion (docs/PROCEDURE.md, "The breathing patient").
+    #[arg(long)]
+    pub breathing: bool,
+    /// With --breathing: no gating and no tracking (the still patient's loop, for
+    /// comparison).
+    #[arg(long, requires = "breathing")]
+    pub no_gating: bool,
+    /// With --breathing: replay this recorded trace (CSV of `t_s,value`, 0 at
+    /// end-expiration, 1 a normal breath's inhale) instead of the seeded model.
+    #[arg(long, value_name = "CSV", requires = "breathing")]
+    pub trace: Option<PathBuf>,
     /// Output folder: procedure.json (one run) or runs.json.
     #[arg(long, default_value = "procedure-report")]
     pub report: PathBuf,
@@ -267,6 +282,19 @@ struct Summary {
     effective_dose_msv: Stat,
     duration_s: Stat,
     within_2_7_mm: f64,
+    not_converged: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    breathing: Option<BreathingSummary>,
+}
+
+#[derive(Serialize)]
+struct BreathingSummary {
+    gated_duty_cycle: Stat,
+    time_waited_s: Stat,
+    max_lateral_force_n: Stat,
+    lateral_force_p95_n: Stat,
+    compliant_hold_s: Stat,
+    target_motion_mm: Stat,
 }
 
 #[derive(Serialize)]
@@ -298,6 +326,21 @@ fn summary(runs: &[ProcedureRecord]) -> Summary {
         duration_s: stat(&|r| r.duration_s),
         within_2_7_mm: runs.iter().filter(|r| r.tip_to_target_mm <= 2.7).count() as f64
             / runs.len().max(1) as f64,
+        not_converged: runs.iter().filter(|r| !r.converged).count(),
+        breathing: runs.iter().all(|r| r.breathing.is_some()).then(|| {
+            let b = |f: &dyn Fn(&ProcedureRecord) -> Option<f64>| {
+                let (median, p90) = median_p90(&runs.iter().filter_map(f).collect::<Vec<_>>());
+                Stat { median, p90 }
+            };
+            BreathingSummary {
+                gated_duty_cycle: b(&|r| r.gated_duty_cycle),
+                time_waited_s: b(&|r| r.time_waited_s),
+                max_lateral_force_n: b(&|r| r.max_lateral_force_n),
+                lateral_force_p95_n: b(&|r| r.breathing.as_ref().map(|b| b.lateral_force_p95_n)),
+                compliant_hold_s: b(&|r| r.breathing.as_ref().map(|b| b.compliant_hold_s)),
+                target_motion_mm: b(&|r| r.target_motion_mm),
+            }
+        }),
     }
 }
 
@@ -322,6 +365,19 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
     };
     let mut o = Options::default();
     o.scanner.slice_mm = a.slice_mm;
+    if a.breathing {
+        let b = BreathingOptions {
+            gating: !a.no_gating,
+            recorded: a.trace.clone(),
+            ..BreathingOptions::default()
+        };
+        b.check().map_err(|e| anyhow::anyhow!(e))?;
+        if let Some(t) = &a.trace {
+            // Read it now: a bad trace is an error before anything is planned.
+            breathing::RecordedTrace::from_csv(t).map_err(|e| anyhow::anyhow!("--trace: {e}"))?;
+        }
+        o.breathing = Some(b);
+    }
     let work = if a.keep_scans {
         a.report.join("scans")
     } else {
@@ -379,10 +435,12 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         setup.planning.slices,
         setup.planning.dlp_mgy_cm
     );
-    let modes: Vec<bool> = if a.compare {
-        vec![true, false]
-    } else {
-        vec![!a.no_correction]
+    // (correction, gating) of each batch.
+    let gating = !a.no_gating;
+    let modes: Vec<(bool, bool)> = match (a.compare, a.breathing) {
+        (true, true) => vec![(!a.no_correction, true), (!a.no_correction, false)],
+        (true, false) => vec![(true, gating), (false, gating)],
+        (false, _) => vec![(!a.no_correction, gating)],
     };
     let total = (a.runs * modes.len()) as u64;
     let bar = if a.quiet {
@@ -399,13 +457,16 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
             bar.suspend(|| eprintln!("{s}"));
         }
     };
-    let mut results: Vec<(bool, Vec<ProcedureRecord>)> = Vec::new();
-    for &correct in &modes {
+    let mut results: Vec<((bool, bool), Vec<ProcedureRecord>)> = Vec::new();
+    for &(correct, gated) in &modes {
         let mut oo = o.clone();
         oo.policy = Policy {
             correct,
             ..Policy::default()
         };
+        if let Some(b) = &mut oo.breathing {
+            b.gating = gated;
+        }
         let mut runs = Vec::with_capacity(a.runs);
         for i in 0..a.runs {
             let seed = a.seed + i as u64;
@@ -414,19 +475,27 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
             bar.inc(1);
             runs.push(r);
         }
-        results.push((correct, runs));
+        results.push(((correct, gated), runs));
     }
     bar.finish_and_clear();
     displays.linger(Duration::from_secs_f64(a.wait));
-    for (correct, runs) in &results {
+    let name = |(correct, gated): (bool, bool)| {
+        let c = if correct {
+            "with correction"
+        } else {
+            "without correction"
+        };
+        match (a.breathing, gated) {
+            (false, _) => c.to_string(),
+            (true, true) => format!("breathing, gated and tracked, {c}"),
+            (true, false) => format!("breathing, without gating, {c}"),
+        }
+    };
+    for (mode, runs) in &results {
         let s = summary(runs);
         println!(
             "{} ({} run(s)): tip-to-target median {:.2} mm, p90 {:.2} mm, {:.0}% within 2.7 mm; check scans median {:.0} (mean {:.2}); effective dose median {:.2} mSv; time median {:.0} s",
-            if *correct {
-                "with correction"
-            } else {
-                "without correction"
-            },
+            name(*mode),
             runs.len(),
             s.tip_to_target_mm.median,
             s.tip_to_target_mm.p90,
@@ -436,12 +505,46 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
             s.effective_dose_msv.median,
             s.duration_s.median,
         );
+        if s.not_converged > 0 {
+            println!(
+                "  {} run(s) not done after {} check scans (stopped there, counted as they stood)",
+                s.not_converged,
+                crate::run::MAX_CHECK_SCANS
+            );
+        }
+        if let Some(b) = &s.breathing {
+            println!(
+                "  breathing: target motion median {:.1} mm cranio-caudal; gate open {:.0}% of the time; waited median {:.0} s; lateral force on the needle in the lung: 95th percentile median {:.2} N, largest median {:.2} N, compliant hold median {:.1} s",
+                b.target_motion_mm.median,
+                100.0 * b.gated_duty_cycle.median,
+                b.time_waited_s.median,
+                b.lateral_force_p95_n.median,
+                b.max_lateral_force_n.median,
+                b.compliant_hold_s.median,
+            );
+        }
     }
     if a.runs == 1 && results.len() == 1 {
         let r = &results[0].1[0];
         let p = a.report.join("procedure.json");
         std::fs::write(&p, serde_json::to_string_pretty(r)? + "\n")
             .with_context(|| format!("writing {}", p.display()))?;
+        if let Some(b) = &r.breathing {
+            let m = a.report.join("breathing.mcap");
+            crate::breath::write_recording(b, &m).map_err(|e| anyhow::anyhow!(e))?;
+            println!(
+                "breathing: target motion {:.1} mm cranio-caudal, gate open {:.0}%, waited {:.0} s, {} insert(s) held; lateral force in the lung {:.2} N (95th percentile), up to {:.2} N, compliant hold {:.1} s of {:.0} s; recording {}",
+                b.target_motion_mm,
+                100.0 * b.gated_duty_cycle,
+                b.time_waited_s,
+                b.inserts_held,
+                b.lateral_force_p95_n,
+                b.max_lateral_force_n,
+                b.compliant_hold_s,
+                b.in_lung_s,
+                m.display()
+            );
+        }
         println!(
             "tip-to-target {:.2} mm after {} check scan(s), DLP {:.1} mGy cm ({:.2} mSv), {:.0} s; wrote {}",
             r.tip_to_target_mm,
@@ -453,10 +556,13 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         );
     } else {
         let mut v = serde_json::Map::new();
-        for (correct, runs) in &results {
+        let first = results[0].0;
+        for (mode, runs) in &results {
             let key = |k: &str| {
-                if results.len() == 1 || *correct {
+                if results.len() == 1 || *mode == first {
                     k.to_string()
+                } else if a.breathing {
+                    format!("{k}_without_gating")
                 } else {
                     format!("{k}_without_correction")
                 }

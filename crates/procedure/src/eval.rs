@@ -106,6 +106,7 @@ pub fn cases(anatomy: &Anatomy, s: &ScannerSettings, n: usize, seed: u64) -> Vec
             &ScanContents {
                 nodule: None,
                 metal,
+                ..ScanContents::default()
             },
             k(zs[0])..k(zs[1]) + 1,
             seed ^ i as u64,

@@ -257,88 +257,103 @@ impl Host {
     }
 
     /// Finds the nodule again near where it was last seen: the soft-tissue blob around
-    /// the voxel nearest it, within twice its radius; kept unchanged when the blob is
-    /// not a nodule's size (it touches the chest wall, or is not in the scan).
+    /// the voxel nearest it, within its radius; kept unchanged when the blob is not a
+    /// nodule's size (it touches the chest wall, or is not in the scan).
     pub fn relocate_target(&mut self, scan: &Volume) {
+        self.relocate_target_moved(scan, &Vector3::zeros());
+    }
+
+    /// [`Self::relocate_target`] in a scan where the tissue stood displaced by `shift`
+    /// (mm; the breath's predicted displacement): searched at the displaced position,
+    /// kept referred back.
+    pub fn relocate_target_moved(&mut self, scan: &Volume, shift: &Vector3<f64>) {
+        let at = self.target + shift;
+        if let Some(p) = self.find_nodule(scan, &at, self.target_radius_mm) {
+            self.target = p - shift;
+        }
+    }
+
+    /// A needle found in a scan taken with the lung displaced by `shift` and the skin by
+    /// `skin` (mm), referred back to end-expiration: the tip less the lung's shift, the
+    /// skin hole less the skin's, the tip direction turned as the line from the hole to
+    /// the tip turns.
+    pub fn refer_back(
+        &self,
+        d: &NeedleDetection,
+        shift: &Vector3<f64>,
+        skin: &Vector3<f64>,
+    ) -> NeedleDetection {
+        let (tip, entry) = (Vector3::from(d.tip_lps_mm), Vector3::from(d.entry_lps_mm));
+        let (moved, hole) = (tip - shift, entry - skin);
+        let turn = match (
+            (tip - entry).try_normalize(1e-9),
+            (moved - hole).try_normalize(1e-9),
+        ) {
+            (Some(a), Some(b)) => rotation_between(&a, &b),
+            _ => Rotation3::identity(),
+        };
+        NeedleDetection {
+            tip_lps_mm: moved.into(),
+            entry_lps_mm: hole.into(),
+            axis: (turn * Vector3::from(d.axis)).normalize().into(),
+            shaft_axis: (turn * Vector3::from(d.shaft_axis)).into(),
+            curvature_per_mm: (turn * Vector3::from(d.curvature_per_mm)).into(),
+            ..d.clone()
+        }
+    }
+
+    /// Searches `scan` for a blob of the nodule's size whose soft-tissue voxels come
+    /// within `search` mm of `c`, nearest first; its centroid (LPS mm).
+    pub fn find_nodule(
+        &self,
+        scan: &Volume,
+        c: &Vector3<f64>,
+        search: f64,
+    ) -> Option<Vector3<f64>> {
         let g = &scan.grid;
         let r = self.target_radius_mm;
-        let reach = 2.0 * r + 3.0;
-        let c = self.target;
-        if g.nearest(&c).is_none() {
-            return;
-        }
+        g.nearest(c)?;
         let soft = |v: f32| (-400.0..=400.0).contains(&v);
-        // The seed: the soft-tissue voxel nearest the last position.
-        let [ri, rj, rk] =
-            g.index_ranges(&(c - Vector3::repeat(reach)), &(c + Vector3::repeat(reach)));
-        let inside = |i: usize, j: usize, k: usize| {
-            ri.contains(&i)
-                && rj.contains(&j)
-                && rk.contains(&k)
-                && (g.to_lps(&Vector3::new(i as f64, j as f64, k as f64)) - c).norm() <= reach
-        };
-        let mut start = None;
-        let mut best = f64::INFINITY;
+        let [ri, rj, rk] = g.index_ranges(
+            &(c - Vector3::repeat(search)),
+            &(c + Vector3::repeat(search)),
+        );
+        let mut seeds = Vec::new();
         for k in rk.clone() {
             for j in rj.clone() {
                 for i in ri.clone() {
-                    let p = g.to_lps(&Vector3::new(i as f64, j as f64, k as f64));
-                    let d = (p - c).norm();
-                    if d < best && d <= r && soft(scan.at(i, j, k)) {
-                        best = d;
-                        start = Some([i, j, k]);
+                    let d = (g.to_lps(&Vector3::new(i as f64, j as f64, k as f64)) - c).norm();
+                    if d <= search && soft(scan.at(i, j, k)) {
+                        seeds.push((d, [i, j, k]));
                     }
                 }
             }
         }
-        let Some(s) = start else {
-            return;
-        };
-        let mut seen = std::collections::HashSet::new();
-        let mut stack = vec![s];
-        let mut sum = Vector3::zeros();
-        let mut n = 0usize;
-        let mut touches_edge = false;
-        seen.insert(s);
-        while let Some([i, j, k]) = stack.pop() {
-            let p = g.to_lps(&Vector3::new(i as f64, j as f64, k as f64));
-            sum += p;
-            n += 1;
-            for (di, dj, dk) in [
-                (1, 0, 0),
-                (-1, 0, 0),
-                (0, 1, 0),
-                (0, -1, 0),
-                (0, 0, 1),
-                (0, 0, -1),
-            ] {
-                let (a, b, cc) = (i as i64 + di, j as i64 + dj, k as i64 + dk);
-                if a < 0 || b < 0 || cc < 0 {
-                    touches_edge = true;
-                    continue;
-                }
-                let q = [a as usize, b as usize, cc as usize];
-                if !inside(q[0], q[1], q[2]) {
-                    if q[0] < g.dims[0]
-                        && q[1] < g.dims[1]
-                        && q[2] < g.dims[2]
-                        && soft(scan.at(q[0], q[1], q[2]))
-                    {
-                        touches_edge = true;
-                    }
-                    continue;
-                }
-                if soft(scan.at(q[0], q[1], q[2])) && seen.insert(q) {
-                    stack.push(q);
-                }
-            }
-        }
-        let voxel = g.spacing[0] * g.spacing[1] * g.spacing[2];
+        seeds.sort_by(|a, b| a.0.total_cmp(&b.0));
         let expected = 4.0 / 3.0 * std::f64::consts::PI * r.powi(3);
-        let v = n as f64 * voxel;
-        if !touches_edge && v > 0.4 * expected && v < 2.0 * expected {
-            self.target = sum / n as f64;
+        let voxel = g.spacing[0] * g.spacing[1] * g.spacing[2];
+        let mut tried = std::collections::HashSet::new();
+        for (_, s) in seeds {
+            if tried.contains(&s) {
+                continue;
+            }
+            // The blob's region: around the last position for a nearby seed (as the
+            // nodule is expected there), around the seed for a search further out.
+            let centre = if search <= r {
+                *c
+            } else {
+                g.to_lps(&Vector3::new(s[0] as f64, s[1] as f64, s[2] as f64))
+            };
+            let (sum, n, touches_edge) = blob(scan, s, &centre, 2.0 * r + 3.0, &mut tried);
+            let v = n as f64 * voxel;
+            if !touches_edge && v > 0.4 * expected && v < 2.0 * expected {
+                return Some(sum / n as f64);
+            }
+            if tried.len() > 200_000 {
+                break;
+            }
         }
+        None
     }
 
     /// The deviation of the needle `d` found in a check scan.
@@ -496,6 +511,69 @@ impl Host {
             Some(guide),
         )
     }
+}
+
+/// The soft-tissue blob of `scan` flooded from `seed` within `reach` of `centre`: the sum
+/// of its voxels' positions, their count, and whether soft tissue goes on past the region
+/// (the blob is not an isolated nodule). Its voxels are added to `seen`.
+fn blob(
+    scan: &Volume,
+    seed: [usize; 3],
+    centre: &Vector3<f64>,
+    reach: f64,
+    seen: &mut std::collections::HashSet<[usize; 3]>,
+) -> (Vector3<f64>, usize, bool) {
+    let g = &scan.grid;
+    let soft = |v: f32| (-400.0..=400.0).contains(&v);
+    let [ri, rj, rk] = g.index_ranges(
+        &(centre - Vector3::repeat(reach)),
+        &(centre + Vector3::repeat(reach)),
+    );
+    let inside = |i: usize, j: usize, k: usize| {
+        ri.contains(&i)
+            && rj.contains(&j)
+            && rk.contains(&k)
+            && (g.to_lps(&Vector3::new(i as f64, j as f64, k as f64)) - centre).norm() <= reach
+    };
+    let mut stack = vec![seed];
+    let mut sum = Vector3::zeros();
+    let mut n = 0usize;
+    let mut touches_edge = false;
+    seen.insert(seed);
+    while let Some([i, j, k]) = stack.pop() {
+        let p = g.to_lps(&Vector3::new(i as f64, j as f64, k as f64));
+        sum += p;
+        n += 1;
+        for (di, dj, dk) in [
+            (1, 0, 0),
+            (-1, 0, 0),
+            (0, 1, 0),
+            (0, -1, 0),
+            (0, 0, 1),
+            (0, 0, -1),
+        ] {
+            let (a, b, cc) = (i as i64 + di, j as i64 + dj, k as i64 + dk);
+            if a < 0 || b < 0 || cc < 0 {
+                touches_edge = true;
+                continue;
+            }
+            let q = [a as usize, b as usize, cc as usize];
+            if !inside(q[0], q[1], q[2]) {
+                if q[0] < g.dims[0]
+                    && q[1] < g.dims[1]
+                    && q[2] < g.dims[2]
+                    && soft(scan.at(q[0], q[1], q[2]))
+                {
+                    touches_edge = true;
+                }
+                continue;
+            }
+            if soft(scan.at(q[0], q[1], q[2])) && seen.insert(q) {
+                stack.push(q);
+            }
+        }
+    }
+    (sum, n, touches_edge)
 }
 
 #[cfg(test)]

@@ -4,6 +4,8 @@
 //! - [`scanner`]: the simulated CT scanner (anatomy, metal with partial volume, beam
 //!   hardening streaks, noise, the 12-bit scale).
 //! - [`sim`]: the simulated patient and robot, with seeded error sources.
+//! - [`breath`]: the breathing patient in the loop: the gate, the correspondence model,
+//!   the lung's force on the needle.
 //! - [`robot`]: the calibrated twin placing the needle guide.
 //! - [`host`]: the host's side: deviation, registration update, decisions.
 //! - [`run`]: one procedure end to end, the two sides meeting over DICOM.
@@ -11,6 +13,7 @@
 //! - [`eval`]: localisation against known truth (tests, benchmarks).
 //! - [`cli`]: `ctbot receive`, `ctbot locate-needle` and `ctbot procedure`.
 
+pub mod breath;
 pub mod cli;
 pub mod display;
 pub mod eval;

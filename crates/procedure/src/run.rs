@@ -6,6 +6,9 @@
 //! (it reads what the node stored, finds the needle, decides). The truth is read back only
 //! to score the run (tip-to-target).
 
+use crate::breath::{
+    Breath, BreathingOptions, BreathingRecord, Correspondence, Embedded, pleura_depth,
+};
 use crate::host::{Decision, Deviation, Host, Line, Policy};
 use crate::robot::{GuideRobot, RobotFrame};
 use crate::scanner::{Anatomy, ScanContents, ScannerSettings, check_scan};
@@ -71,14 +74,9 @@ pub enum ProcedureError {
         /// The commanded depth (mm).
         depth_mm: f64,
     },
-    /// The loop took too many check scans.
-    #[error("seed {seed}: the loop did not converge in {scans} check scans")]
-    NotConverged {
-        /// The run's seed.
-        seed: u64,
-        /// Check scans taken.
-        scans: usize,
-    },
+    /// The breathing patient: its settings, its trace, or a gate that did not open.
+    #[error("breathing: {0}")]
+    Breathing(String),
 }
 
 /// Results of this module.
@@ -86,6 +84,8 @@ pub type Result<T> = std::result::Result<T, ProcedureError>;
 
 /// Effective dose per DLP for the chest (mSv per mGy cm).
 pub const CHEST_MSV_PER_MGY_CM: f64 = 0.014;
+/// Check scans after which a run that is not done stops (recorded as not converged).
+pub const MAX_CHECK_SCANS: usize = 12;
 /// AE title of the simulated scanner.
 pub const SCANNER_AE: &str = "SIMCT";
 
@@ -132,6 +132,9 @@ pub struct Options {
     pub timing: Timing,
     /// Margin of a check scan beyond the needle's expected extent in z (mm).
     pub scan_margin_mm: f64,
+    /// A breathing patient (none: the patient holds still).
+    #[serde(default)]
+    pub breathing: Option<BreathingOptions>,
 }
 
 impl Default for Options {
@@ -142,6 +145,7 @@ impl Default for Options {
             policy: Policy::default(),
             timing: Timing::default(),
             scan_margin_mm: 8.0,
+            breathing: None,
         }
     }
 }
@@ -188,6 +192,15 @@ pub struct Checkpoint {
     pub true_tip_to_target_mm: f64,
     /// Truth (simulator): the found tip's distance from the real tip (mm).
     pub true_localisation_error_mm: f64,
+    /// With tracking on a breathing patient: the target's predicted displacement at the
+    /// scan (LPS mm) the host took off the tip and the target found (the detection and
+    /// target above are referred back to end-expiration).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub breath_shift_mm: Option<[f64; 3]>,
+    /// With tracking: the skin hole's predicted displacement at the scan (LPS mm), taken
+    /// off the skin hole found.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skin_shift_mm: Option<[f64; 3]>,
 }
 
 /// The result of one procedure (`procedure.json`).
@@ -197,6 +210,10 @@ pub struct ProcedureRecord {
     pub seed: u64,
     /// Whether corrections were made.
     pub correction: bool,
+    /// Whether the loop accepted a confirmation within [`MAX_CHECK_SCANS`] check scans
+    /// (otherwise it stopped there, the needle where it was).
+    #[serde(default = "yes")]
+    pub converged: bool,
     /// Truth: the final tip's distance from the (displaced) target centre (mm).
     pub tip_to_target_mm: f64,
     /// Check scans taken (intermediate and confirmation; the planning scan not counted).
@@ -229,6 +246,21 @@ pub struct ProcedureRecord {
     pub policy: Policy,
     /// Every checkpoint.
     pub checkpoints: Vec<Checkpoint>,
+    /// With breathing: the share of the run's time the gate was open.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gated_duty_cycle: Option<f64>,
+    /// With breathing: time waited for the gate (s).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_waited_s: Option<f64>,
+    /// With breathing: the largest lateral force of the moving lung on the needle (N).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_lateral_force_n: Option<f64>,
+    /// With breathing: the target's cranio-caudal peak-to-peak during the run (mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_motion_mm: Option<f64>,
+    /// With breathing: the rest (model, events, compliant hold).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub breathing: Option<BreathingRecord>,
 }
 
 /// The planning scan, its plan, and the anatomy check scans are rendered from: shared by
@@ -248,6 +280,8 @@ pub struct Setup {
     pub planning: ScanRecord,
     /// Where the simulated robot stands (the twin places the guide from it).
     pub robot: RobotFrame,
+    /// Depth along the plan at which the needle enters the lung (mm), if it does.
+    pub pleura_depth_mm: Option<f64>,
 }
 
 /// Where the planning CT comes from.
@@ -427,6 +461,8 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
     } else {
         Anatomy::from_volume(&received, &o.scanner, z)
     };
+    let depth = (target - plan.e()).dot(&plan.d());
+    let pleura_depth_mm = pleura_depth(&anatomy.volume, &plan.e(), &plan.d(), depth);
     Ok(Setup {
         anatomy,
         plan,
@@ -435,6 +471,7 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         rendered_nodule: rendered,
         planning,
         robot,
+        pleura_depth_mm,
     })
 }
 
@@ -503,14 +540,36 @@ impl<'a> Simulator<'a> {
         self.needle = Some(NeedleTruth::at_skin(e, d, self.draw.bevel_angle));
     }
 
-    /// Inserts to the commanded depth.
-    pub fn insert_to(&mut self, depth_mm: f64) {
+    /// Inserts to the commanded depth. On a breathing patient the part inserted into the
+    /// lung lands where the lung was, relative to the needle driver, when the insertion
+    /// ended: shifted by the driver's follow less the lung's displacement, ramped over
+    /// the part inserted; the tip then sits in the lung ([`Breath::embed`]).
+    pub fn insert_to(&mut self, depth_mm: f64, breath: Option<&mut Breath>) {
         let real = (depth_mm - self.o.errors.depth_shortfall_mm).max(0.0);
         let k = self.draw.curvature;
+        let pleura = self.setup.pleura_depth_mm;
         if let Some(n) = &mut self.needle {
             let now = n.depth();
             if real > now {
                 n.insert(real - now, k);
+            }
+            if let (Some(b), Some(pl)) = (breath, pleura) {
+                let d = n.depth();
+                if d > pl {
+                    let rel = b.relative(&n.tip());
+                    if real > now {
+                        let from = now.max(pl);
+                        n.shift_from(from, &(-rel));
+                    }
+                    b.embed(Some(Embedded {
+                        tip: n.tip(),
+                        dir: n.tip_dir,
+                        lung_mm: d - pl,
+                        rest: b.relative(&n.tip()),
+                    }));
+                } else {
+                    b.embed(None);
+                }
             }
             let (tip, dir) = (n.tip(), n.tip_dir);
             if self.setup.rendered_nodule {
@@ -555,8 +614,14 @@ impl<'a> Simulator<'a> {
         }
     }
 
-    /// Pulls back to the commanded depth and re-aims the guide to `cmd` through the hole.
-    pub fn retract_and_realign(&mut self, depth_mm: f64, cmd: &Line) {
+    /// Pulls back to the commanded depth and re-aims the guide to `cmd` through the hole
+    /// (on a breathing patient the tip leaves the lung when pulled back past the pleura).
+    pub fn retract_and_realign(&mut self, depth_mm: f64, cmd: &Line, breath: Option<&mut Breath>) {
+        if let (Some(b), Some(pl)) = (breath, self.setup.pleura_depth_mm)
+            && depth_mm - self.o.errors.depth_shortfall_mm <= pl
+        {
+            b.embed(None);
+        }
         let real = (depth_mm - self.o.errors.depth_shortfall_mm).max(0.0);
         let (_, d) = self.real(cmd);
         let d = if self.robot.is_some() {
@@ -571,8 +636,11 @@ impl<'a> Simulator<'a> {
         }
     }
 
-    /// A check scan of z range `z` (mm), rendered and written as a series.
-    pub fn scan(&mut self, z: [f64; 2]) -> (Volume, String) {
+    /// A check scan of z range `z` (mm), rendered and written as a series. On a breathing
+    /// patient (`motion`: the breath and its internal values over the X-ray time) the
+    /// nodule is rendered over the positions it passes (blurred) and the needle at the
+    /// mean breath: its part in the lung with the lung, the rest with the chest wall.
+    pub fn scan(&mut self, z: [f64; 2], motion: Option<(&Breath, &[f64])>) -> (Volume, String) {
         self.scans += 1;
         let g = &self.setup.anatomy.volume.grid;
         let k = |z: f64| {
@@ -581,13 +649,47 @@ impl<'a> Simulator<'a> {
                 .clamp(0.0, (g.dims[2] - 1) as f64) as usize
         };
         let (k0, k1) = (k(z[0].min(z[1])), k(z[0].max(z[1])) + 1);
-        let contents = ScanContents {
+        let mut contents = ScanContents {
             nodule: self
                 .setup
                 .rendered_nodule
                 .then(|| (self.target.into(), self.setup.target_radius_mm)),
             metal: self.needle.as_ref().map(|n| n.metal()).unwrap_or_default(),
+            ..ScanContents::default()
         };
+        if let Some((b, svals)) = motion {
+            let mean = svals.iter().sum::<f64>() / svals.len().max(1) as f64;
+            if self.setup.rendered_nodule {
+                contents.nodule_path = svals
+                    .iter()
+                    .map(|&sv| (self.target + b.lung(&self.target, sv)).into())
+                    .collect();
+            }
+            // The needle runs from the skin hole, which moves with the chest wall, to
+            // its tip, which sits in the lung and moves with it once past the pleura:
+            // the displacement ramps linearly between them (the needle stays straight
+            // and turns). The outside shaft moves with the skin hole.
+            let pleura = self.setup.pleura_depth_mm.unwrap_or(f64::INFINITY);
+            let (entry, dir, tip, depth_tip) = match &self.needle {
+                Some(n) => (n.path[0], n.shaft_dir, n.tip(), n.depth()),
+                None => Default::default(),
+            };
+            let wall = b.wall(mean);
+            let at_tip = if depth_tip > pleura {
+                b.lung(&tip, mean)
+            } else {
+                wall
+            };
+            let moved = |p: [f64; 3]| -> [f64; 3] {
+                let p = Vector3::from(p);
+                let u = ((p - entry).dot(&dir) / depth_tip.max(1e-9)).clamp(0.0, 1.0);
+                (p + wall + (at_tip - wall) * u).into()
+            };
+            for m in &mut contents.metal {
+                m.a = moved(m.a);
+                m.b = moved(m.b);
+            }
+        }
         let vol = check_scan(
             &self.setup.anatomy,
             &self.o.scanner,
@@ -597,6 +699,20 @@ impl<'a> Simulator<'a> {
         );
         let uid = format!("1.2.826.0.1.3680043.10.1291.4.{}.{}", self.seed, self.scans);
         (vol, uid)
+    }
+
+    /// The model scan at a breath-hold of internal value `s`: the nodule where the lung
+    /// holds it, no needle yet.
+    pub fn scan_held(
+        &mut self,
+        z: [f64; 2],
+        b: &Breath,
+        s: f64,
+        seed: u64,
+        i: usize,
+    ) -> (Volume, String) {
+        let (vol, _) = self.scan(z, Some((b, &[s])));
+        (vol, format!("1.2.826.0.1.3680043.10.1291.5.{seed}.{i}"))
     }
 
     /// Truth: the tip's distance from the target centre (mm).
@@ -621,6 +737,68 @@ impl<'a> Simulator<'a> {
     }
 }
 
+/// Passes `dt` seconds of the procedure's modelled time; the patient breathes on.
+fn pass(time: &mut f64, breath: &mut Option<Breath>, dt: f64) {
+    *time += dt;
+    if let Some(b) = breath {
+        b.advance_to(*time);
+    }
+}
+
+/// The model scans of a breathing patient with gating: breath-holds at end-expiration
+/// and at inhale, each scanned around the target and the skin hole (the needle's tip at
+/// the skin) and sent to the host, who finds the nodule and the needle in them: the two
+/// points of its correspondence model. Returns the model, the scans' records, and
+/// (truth) the model's error at the target at the inhale.
+fn model_scans(
+    setup: &Setup,
+    o: &Options,
+    rig: &Rig,
+    seed: u64,
+    sim: &mut Simulator,
+    host: &Host,
+    b: &mut Breath,
+) -> Result<(Correspondence, Vec<ScanRecord>, f64)> {
+    let t = setup.target;
+    let e = setup.plan.e();
+    let prior = NeedlePrior {
+        entry_lps_mm: setup.plan.entry,
+        target_lps_mm: setup.target.into(),
+    };
+    let z = [t.z.min(e.z) - 40.0, t.z.max(e.z) + 15.0];
+    let mut seen = Vec::new();
+    let mut scans = Vec::new();
+    for (i, inhale) in [false, true].into_iter().enumerate() {
+        let m = b.hold(inhale).map_err(ProcedureError::Breathing)?;
+        let (vol, uid) = sim.scan_held(z, b, m.internal, seed, i);
+        let (dir, transfer_s) = rig.send(&vol, &uid)?;
+        scans.push(dose(&uid, &vol, o.scanner.check_ctdi_mgy, transfer_s));
+        drop(vol);
+        let received = load_ct(&dir, None, &ProgressBar::hidden())?;
+        rig.done_with(&dir);
+        let found = host.find_nodule(&received, &t, 30.0).ok_or_else(|| {
+            ProcedureError::Breathing(format!(
+                "seed {seed}: no nodule found within 30 mm of the target in the {} scan",
+                if inhale { "inhale" } else { "end-expiration" }
+            ))
+        })?;
+        let det = locate_needle(&received, Some(&prior), &NeedleOptions::default());
+        seen.push((m, found, det.found.then_some(det.tip_lps_mm)));
+    }
+    let (ex, inh) = (&seen[0], &seen[1]);
+    let model = Correspondence {
+        exhale_surrogate: ex.0.surrogate,
+        exhale_target_lps_mm: ex.1.into(),
+        inhale_surrogate: inh.0.surrogate,
+        inhale_target_lps_mm: inh.1.into(),
+        exhale_skin_lps_mm: ex.2,
+        inhale_skin_lps_mm: inh.2,
+    };
+    let s = inh.0.internal;
+    let err = (model.displacement(inh.0.surrogate) - b.lung(&t, s)).norm();
+    Ok((model, scans, err))
+}
+
 /// Runs one procedure with the errors of `seed`; each checkpoint is logged with `log`
 /// and shown on the displays there are.
 pub fn run_one(
@@ -639,29 +817,76 @@ pub fn run_one(
         setup.target_radius_mm,
         o.policy.clone(),
     );
+    let mut breath = o
+        .breathing
+        .as_ref()
+        .map(|b| Breath::new(b, seed, setup.target))
+        .transpose()
+        .map_err(ProcedureError::Breathing)?;
+    let gating = breath.as_ref().is_some_and(Breath::gating);
     let tm = &o.timing;
-    let mut time = tm.align_s;
+    let mut time = 0.0;
+    pass(&mut time, &mut breath, tm.align_s);
     sim.align(&host.command);
     let mut checkpoints = Vec::new();
     let mut adjustments = 0;
     let mut scans_taken = 0usize;
     let mut check_dlp = 0.0;
+    let mut model_error = None;
+    if let Some(b) = breath.as_mut().filter(|b| b.gating()) {
+        // The needle into the chest wall first (the retraction depth, short of the
+        // pleura), so that the model scans see where the skin hole moves.
+        let wall = o
+            .policy
+            .retract_depth_mm
+            .min(setup.pleura_depth_mm.unwrap_or(f64::INFINITY) - 5.0)
+            .max(0.0);
+        b.insert(wall / tm.insert_mm_per_s)
+            .map_err(|e| ProcedureError::Breathing(format!("seed {seed}: {e}")))?;
+        sim.insert_to(wall, Some(b));
+        host.depth_mm = wall;
+        let (m, scans, err) = model_scans(setup, o, rig, seed, &mut sim, &host, b)?;
+        log(format!(
+            "seed {seed}: correspondence model from the inhale scan: the target moves {:.1} mm from end-expiration to surrogate {:.2} (truth: off by {err:.2} mm there)",
+            m.displacement(m.inhale_surrogate).norm(),
+            m.inhale_surrogate
+        ));
+        b.set_model(m);
+        check_dlp += scans.iter().map(|s| s.dlp_mgy_cm).sum::<f64>();
+        model_error = Some(err);
+        time = time.max(b.now());
+        pass(&mut time, &mut breath, 2.0 * tm.scan_s);
+    }
     let planned_depth = host.final_depth_mm;
     let prior = NeedlePrior {
         entry_lps_mm: setup.plan.entry,
         target_lps_mm: setup.target.into(),
     };
+    let breath_err = |e: String| ProcedureError::Breathing(format!("seed {seed}: {e}"));
+    let mut converged = true;
     loop {
-        if scans_taken >= 12 {
-            return Err(ProcedureError::NotConverged {
-                seed,
-                scans: scans_taken,
-            });
+        if scans_taken >= MAX_CHECK_SCANS {
+            // The operator stops: the needle stays where it is, the record says so.
+            log(format!(
+                "seed {seed}: not done after {scans_taken} check scans; stopping there"
+            ));
+            converged = false;
+            break;
         }
         let depth = host.next_depths()[0];
         {
-            time += (depth - host.depth_mm).max(0.0) / tm.insert_mm_per_s;
-            sim.insert_to(depth);
+            let advance = (depth - host.depth_mm).max(0.0) / tm.insert_mm_per_s;
+            match breath.as_mut() {
+                Some(b) => {
+                    b.insert(advance).map_err(breath_err)?;
+                    time = time.max(b.now());
+                }
+                None => time += advance,
+            }
+            sim.insert_to(depth, breath.as_mut());
+            if let Some(b) = breath.as_mut() {
+                b.set_target(sim.target);
+            }
             host.depth_mm = depth;
             let confirmation = depth >= host.final_depth_mm - 0.5;
             // The operator's prescription: the needle's expected extent in z, with margin;
@@ -670,27 +895,58 @@ pub fn run_one(
             for widen in [0.0, 30.0] {
                 let (tip_b, entry_b) = (host.believed_tip(), host.anchor_entry());
                 let m = o.scan_margin_mm + widen;
-                let z = [tip_b.z.min(entry_b.z) - m, tip_b.z.max(entry_b.z) + m];
-                let (vol, uid) = sim.scan(z);
+                let mut z = [tip_b.z.min(entry_b.z) - m, tip_b.z.max(entry_b.z) + m];
+                // With tracking the prescription follows the breath: where the window
+                // puts the needle and the target, and the band's span besides.
+                if let Some(b) = breath.as_ref().filter(|b| b.gating()) {
+                    let (shift, span) = b.window_shift();
+                    z = [
+                        z[0] + shift.z.min(0.0) - span,
+                        z[1] + shift.z.max(0.0) + span,
+                    ];
+                }
+                let acquired = match breath.as_mut() {
+                    Some(b) => {
+                        let a = b.acquire().map_err(breath_err)?;
+                        time = time.max(b.now());
+                        Some(a)
+                    }
+                    None => None,
+                };
+                let (vol, uid) = sim.scan(
+                    z,
+                    breath
+                        .as_ref()
+                        .zip(acquired.as_ref().map(|(s, _)| s.as_slice())),
+                );
                 let (dir, transfer_s) = rig.send(&vol, &uid)?;
                 let scan = dose(&uid, &vol, o.scanner.check_ctdi_mgy, transfer_s);
                 check_dlp += scan.dlp_mgy_cm;
                 drop(vol);
-                time += tm.scan_s + tm.review_s;
+                pass(&mut time, &mut breath, tm.scan_s + tm.review_s);
                 // The host reads what its node stored.
                 let received = load_ct(&dir, None, &ProgressBar::hidden())?;
                 rig.done_with(&dir);
+                // With tracking the host refers what it finds back to end-expiration:
+                // the target's predicted displacement at the scan's surrogate.
+                let shift = match (&breath, &acquired) {
+                    (Some(b), Some((_, at))) if gating => Some((
+                        b.model_displacement(at.surrogate),
+                        b.model_skin_displacement(at.surrogate),
+                    )),
+                    _ => None,
+                };
                 let det = locate_needle(&received, Some(&prior), &NeedleOptions::default());
                 scans_taken += 1;
                 if det.found {
-                    found = Some((scan, received, det));
+                    found = Some((scan, received, det, shift));
                     break;
                 }
                 log(format!(
                     "seed {seed}: no needle in check scan {uid}; scanning a wider range"
                 ));
             }
-            let Some((scan, received, det)) = found else {
+            let Some((scan, received, det, shift)) = found else {
                 return Err(ProcedureError::NoNeedle {
                     seed,
                     depth_mm: depth,
@@ -698,7 +954,11 @@ pub fn run_one(
             };
             let true_tip = sim.tip();
             let true_ttt = sim.tip_to_target();
-            host.relocate_target(&received);
+            let det = match &shift {
+                Some((sh, skin)) => host.refer_back(&det, sh, skin),
+                None => det,
+            };
+            host.relocate_target_moved(&received, &shift.unwrap_or_default().0);
             let dev = host.deviation(&det);
             let (decision, guide) = host.decide(&det, &dev);
             if let Some(d) = &displays.igtl {
@@ -727,6 +987,8 @@ pub fn run_one(
                 deviation: dev,
                 decision: decision.clone(),
                 true_tip_to_target_mm: true_ttt,
+                breath_shift_mm: shift.map(|s| s.0.into()),
+                skin_shift_mm: shift.map(|s| s.1.into()),
             });
             if let (Some(d), Some(c)) = (&displays.live, checkpoints.last()) {
                 let json = serde_json::to_value(c).unwrap_or_default();
@@ -736,23 +998,29 @@ pub fn run_one(
                 Decision::Continue | Decision::Observe => {}
                 Decision::Adjust { .. } => {
                     adjustments += 1;
-                    time += tm.reaim_s;
+                    pass(&mut time, &mut breath, tm.reaim_s);
                     if let Some(r) = guide {
                         sim.steer(&r);
                     }
                 }
                 Decision::RetractReinsert { to_depth_mm, .. } => {
-                    time += (depth - to_depth_mm).max(0.0) / tm.retract_mm_per_s + tm.reaim_s;
-                    sim.retract_and_realign(to_depth_mm, &host.command);
+                    pass(
+                        &mut time,
+                        &mut breath,
+                        (depth - to_depth_mm).max(0.0) / tm.retract_mm_per_s + tm.reaim_s,
+                    );
+                    sim.retract_and_realign(to_depth_mm, &host.command, breath.as_mut());
                 }
                 Decision::Done { .. } => break,
             }
         }
     }
     let dlp = setup.planning.dlp_mgy_cm + check_dlp;
+    let br = breath.as_ref().map(|b| b.record(model_error));
     Ok(ProcedureRecord {
         seed,
         correction: o.policy.correct,
+        converged,
         tip_to_target_mm: sim.tip_to_target(),
         check_scans: scans_taken,
         dlp_mgy_cm: dlp,
@@ -768,7 +1036,16 @@ pub fn run_one(
         target_radius_mm: setup.target_radius_mm,
         policy: o.policy.clone(),
         checkpoints,
+        gated_duty_cycle: br.as_ref().map(|b| b.gated_duty_cycle),
+        time_waited_s: br.as_ref().map(|b| b.time_waited_s),
+        max_lateral_force_n: br.as_ref().map(|b| b.max_lateral_force_n),
+        target_motion_mm: br.as_ref().map(|b| b.target_motion_mm),
+        breathing: br,
     })
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// Median and 90th percentile of `v` (nearest rank).
@@ -830,7 +1107,13 @@ pub fn replay(rec: &ProcedureRecord, scans: &Path) -> Result<ReplayReport> {
                 depth_mm: c.commanded_depth_mm,
             });
         }
-        host.relocate_target(&scan);
+        let shift = c.breath_shift_mm.map(Vector3::from);
+        let skin = c.skin_shift_mm.map(Vector3::from).unwrap_or_default();
+        let det = match &shift {
+            Some(sh) => host.refer_back(&det, sh, &skin),
+            None => det,
+        };
+        host.relocate_target_moved(&scan, &shift.unwrap_or_default());
         let dev = host.deviation(&det);
         let (decision, _) = host.decide(&det, &dev);
         let d = (Vector3::from(det.tip_lps_mm) - Vector3::from(c.detection.tip_lps_mm)).norm();

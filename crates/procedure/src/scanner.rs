@@ -213,6 +213,9 @@ pub struct ScanContents {
     pub nodule: Option<([f64; 3], f64)>,
     /// Metal segments (the needle, clips, wires).
     pub metal: Vec<MetalSegment>,
+    /// The nodule's centres over the X-ray time of a scan across a breath (LPS mm): the
+    /// nodule is rendered as their average (blurred); empty: at `nodule`'s centre.
+    pub nodule_path: Vec<[f64; 3]>,
 }
 
 /// Renders a check scan of slices `k0..k1` of `anatomy`'s grid.
@@ -235,7 +238,12 @@ pub fn check_scan(
         data: anatomy.volume.data[k0 * plane..k1 * plane].to_vec(),
     };
     if let Some((c, r)) = contents.nodule {
-        paint_nodule(&mut out, &anatomy.synth, c, r);
+        let path = if contents.nodule_path.is_empty() {
+            vec![c]
+        } else {
+            contents.nodule_path.clone()
+        };
+        paint_nodule(&mut out, &anatomy.synth, &path, r);
     }
     let steel = s.steel_hu as f32;
     let r_fov = s.fov_mm / 2.0;
@@ -282,17 +290,28 @@ pub fn check_scan(
     out
 }
 
-/// Paints the nodule (supersampled at its boundary) into `vol`.
-fn paint_nodule(vol: &mut Volume, synth: &SynthCt, c: [f64; 3], r: f64) {
+/// Paints the nodule (supersampled at its boundary) into `vol`: the average of the
+/// nodule at each centre of `path` (one centre: a still nodule).
+fn paint_nodule(vol: &mut Volume, synth: &SynthCt, path: &[[f64; 3]], r: f64) {
     let g = vol.grid.clone();
-    let c = Vector3::from(c);
-    let with = SynthCt {
-        nodule: Some((c.into(), r)),
-        ..synth.clone()
+    let Some(first) = path.first() else {
+        return;
     };
+    let (mut lo, mut hi) = (Vector3::from(*first), Vector3::from(*first));
+    for c in path {
+        lo = lo.inf(&Vector3::from(*c));
+        hi = hi.sup(&Vector3::from(*c));
+    }
+    let withs: Vec<SynthCt> = path
+        .iter()
+        .map(|c| SynthCt {
+            nodule: Some((*c, r)),
+            ..synth.clone()
+        })
+        .collect();
     let range = g.index_ranges(
-        &(c - Vector3::repeat(r + 2.0)),
-        &(c + Vector3::repeat(r + 2.0)),
+        &(lo - Vector3::repeat(r + 2.0)),
+        &(hi + Vector3::repeat(r + 2.0)),
     );
     let n = 3;
     for k in range[2].clone() {
@@ -309,11 +328,13 @@ fn paint_nodule(vol: &mut Volume, synth: &SynthCt, c: [f64; 3], r: f64) {
                                 off(b, g.spacing[1]),
                                 off(d, g.spacing[2]),
                             );
-                            acc += phantom_hu(&q, &with);
+                            for with in &withs {
+                                acc += phantom_hu(&q, with);
+                            }
                         }
                     }
                 }
-                vol.data[g.index(i, j, k)] = acc / (n * n * n) as f32;
+                vol.data[g.index(i, j, k)] = acc / (n * n * n * withs.len()) as f32;
             }
         }
     }
@@ -516,6 +537,7 @@ mod tests {
                 ],
                 0.635,
             ),
+            ..ScanContents::default()
         };
         let v = check_scan(&an, &s, &c, 0..an.volume.grid.dims[2], 1);
         let g = &v.grid;

@@ -269,6 +269,20 @@ impl NeedleTruth {
         debug_assert!((self.depth() - d).abs() < 1e-9);
     }
 
+    /// Shifts the path beyond `depth` mm by `offset`, ramped from nothing at `depth` to
+    /// all of it at the tip (the part last inserted, into tissue that stood elsewhere).
+    pub fn shift_from(&mut self, depth: f64, offset: &Vector3<f64>) {
+        let i0 = ((depth / STEP_MM).round().max(0.0) as usize).min(self.path.len() - 1);
+        let n = self.path.len() - 1;
+        if n <= i0 {
+            return;
+        }
+        for (i, p) in self.path.iter_mut().enumerate().skip(i0 + 1) {
+            *p += offset * ((i - i0) as f64 / (n - i0) as f64);
+        }
+        // The tip keeps its direction: the tissue it entered stood aside, it did not turn.
+    }
+
     /// The needle as metal for the scanner: the shaft outside, then the path.
     pub fn metal(&self) -> Vec<MetalSegment> {
         let mut pts = vec![self.path[0] - self.shaft_dir * SHAFT_OUTSIDE_MM];
