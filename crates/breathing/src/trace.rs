@@ -293,6 +293,11 @@ impl RecordedTrace {
         })
     }
 
+    /// The samples `(t, value)`, times from 0.
+    pub fn samples(&self) -> Vec<(f64, f64)> {
+        self.t.iter().copied().zip(self.v.iter().copied()).collect()
+    }
+
     /// Reads a CSV of `t_s,value` lines (a header line, blank lines and `#` comments are
     /// skipped); times start at the first sample.
     pub fn from_csv(path: &Path) -> Result<Self, TraceError> {

@@ -437,6 +437,11 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
     );
     // (correction, gating) of each batch.
     let gating = !a.no_gating;
+    if let Some([ex, inh]) = setup.breath_clearance_mm {
+        eprintln!(
+            "breathing: robot clearance at the pre-insertion pose {ex:.1} mm at end-expiration, {inh:.1} mm at the deepest breath"
+        );
+    }
     let modes: Vec<(bool, bool)> = match (a.compare, a.breathing) {
         (true, true) => vec![(!a.no_correction, true), (!a.no_correction, false)],
         (true, false) => vec![(true, gating), (false, gating)],
@@ -574,6 +579,94 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
         std::fs::write(&p, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// Flags of `ctbot surrogate`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SurrogateArgs {
+    /// The source: `igtl:HOST:PORT` (a tracked marker's TRANSFORM or POSITION from an
+    /// OpenIGTLink server: PLUS, 3D Slicer), `udp:ADDR:PORT` (datagrams of `t_s,value` or
+    /// `value` lines) or `csv:PATH` (`t_s,value` lines).
+    #[arg(long)]
+    pub source: String,
+    /// With igtl: the device to follow (default: every TRANSFORM and POSITION).
+    #[arg(long)]
+    pub device: Option<String>,
+    /// With igtl: the axis the marker's position is projected on (LPS; default anterior).
+    #[arg(long, value_parser = parse_axis, default_value = "0,-1,0")]
+    pub axis: [f64; 3],
+    /// Stop after this many seconds (a file ends by itself).
+    #[arg(long = "for", default_value_t = 60.0)]
+    pub duration_s: f64,
+    /// The end-expiration band (share of the amplitude above the trough).
+    #[arg(long, default_value_t = 0.2)]
+    pub band: f64,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// No line per gate change.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn parse_axis(s: &str) -> std::result::Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| format!("{s:?}: {e}"))?;
+    <[f64; 3]>::try_from(v).map_err(|_| format!("{s:?}: three numbers, x,y,z"))
+}
+
+/// Runs `ctbot surrogate`.
+pub fn surrogate(a: &SurrogateArgs) -> Result<()> {
+    use crate::surrogate::{Source, monitor, open};
+    if !(a.duration_s > 0.0 && a.duration_s <= 86_400.0) {
+        bail!("--for {} outside (0, 86400] s", a.duration_s);
+    }
+    if !(a.band > 0.0 && a.band < 1.0) {
+        bail!("--band {} outside (0, 1)", a.band);
+    }
+    let src = Source::parse(&a.source, a.device.clone(), a.axis)?;
+    let mut s = open(&src)?;
+    eprintln!("surrogate: reading {}", a.source);
+    let est = breathing::EstimatorOptions {
+        band: a.band,
+        ..breathing::EstimatorOptions::default()
+    };
+    let quiet = a.quiet;
+    let r = monitor(
+        s.as_mut(),
+        est,
+        breathing::GateOptions::default(),
+        Duration::from_secs_f64(a.duration_s),
+        &mut |t, open, e| {
+            if !quiet {
+                println!(
+                    "t {t:8.3} s  gate {}  value {:.3}  period {:.2} s  amplitude {:.3}  breaths {}",
+                    if open { "open  " } else { "closed" },
+                    e.value,
+                    e.period_s,
+                    e.amplitude,
+                    e.cycles
+                );
+            }
+        },
+    )?;
+    println!(
+        "surrogate: {} samples, {} breaths, period {:.2} s, amplitude {:.3}, gate opened {} times, open {:.0}% of the time",
+        r.samples,
+        r.cycles,
+        r.period_s,
+        r.amplitude,
+        r.openings.len(),
+        100.0 * r.duty_cycle
+    );
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&r)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
 }

@@ -11,6 +11,7 @@
 //! - [`run`]: one procedure end to end, the two sides meeting over DICOM.
 //! - [`display`]: the loop shown in 3D Slicer over OpenIGTLink.
 //! - [`eval`]: localisation against known truth (tests, benchmarks).
+//! - [`surrogate`]: respiratory surrogates from OpenIGTLink, UDP and CSV, monitored.
 //! - [`cli`]: `ctbot receive`, `ctbot locate-needle` and `ctbot procedure`.
 
 pub mod breath;
@@ -22,3 +23,4 @@ pub mod robot;
 pub mod run;
 pub mod scanner;
 pub mod sim;
+pub mod surrogate;

@@ -7,7 +7,8 @@
 //! to score the run (tip-to-target).
 
 use crate::breath::{
-    Breath, BreathingOptions, BreathingRecord, Correspondence, Embedded, pleura_depth,
+    Breath, BreathingOptions, BreathingRecord, Correspondence, Embedded, breathing_scene,
+    pleura_depth,
 };
 use crate::host::{Decision, Deviation, Host, Line, Policy};
 use crate::robot::{GuideRobot, RobotFrame};
@@ -193,14 +194,26 @@ pub struct Checkpoint {
     /// Truth (simulator): the found tip's distance from the real tip (mm).
     pub true_localisation_error_mm: f64,
     /// With tracking on a breathing patient: the target's predicted displacement at the
-    /// scan (LPS mm) the host took off the tip and the target found (the detection and
-    /// target above are referred back to end-expiration).
+    /// scan (LPS mm) the host took off the target found (the detection and target above
+    /// are referred back to end-expiration).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub breath_shift_mm: Option<[f64; 3]>,
+    /// With tracking: the displacement taken off the tip found (the target's in the
+    /// lung, the skin hole's in the chest wall; LPS mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tip_shift_mm: Option<[f64; 3]>,
     /// With tracking: the skin hole's predicted displacement at the scan (LPS mm), taken
     /// off the skin hole found.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skin_shift_mm: Option<[f64; 3]>,
+}
+
+/// What the host takes off a scan's findings on a breathing patient (mm).
+#[derive(Clone, Copy, Debug)]
+struct Shifts {
+    target: Vector3<f64>,
+    tip: Vector3<f64>,
+    skin: Vector3<f64>,
 }
 
 /// The result of one procedure (`procedure.json`).
@@ -282,6 +295,9 @@ pub struct Setup {
     pub robot: RobotFrame,
     /// Depth along the plan at which the needle enters the lung (mm), if it does.
     pub pleura_depth_mm: Option<f64>,
+    /// With breathing: the robot's clearance at the pre-insertion pose (mm) with the
+    /// patient at end-expiration and at the deepest breath the trace draws.
+    pub breath_clearance_mm: Option<[f64; 2]>,
 }
 
 /// Where the planning CT comes from.
@@ -452,6 +468,19 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         q_pre: JointVector::from_column_slice(&best.q_pre),
         standoff: plan_options.reach.standoff,
     };
+    // On a breathing patient: does the robot at the pre-insertion pose clear the patient
+    // at the deepest breath too (the chest rises toward the needle driver)?
+    let breath_clearance_mm = match &o.breathing {
+        Some(b) => {
+            progress.set_message("the collision scene at a deep inhale");
+            let deep = b.trace.deep_factor.max(1.0) + b.trace.baseline_sd * 3.0;
+            let inhale = breathing_scene(&scene, &patient_model.placement, &b.field, deep)
+                .map_err(|e| ProcedureError::Plan(format!("the scene at inhale: {e}")))?;
+            let at = |sc: &collision::Scene| sc.min_distance(&robot.q_pre).nearest.distance * 1e3;
+            Some([at(&scene), at(&inhale)])
+        }
+        None => None,
+    };
     drop((patient_model, scene));
     progress.set_message("sampling the anatomy for the check scans");
     let e = plan.e();
@@ -472,6 +501,7 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         planning,
         robot,
         pleura_depth_mm,
+        breath_clearance_mm,
     })
 }
 
@@ -929,11 +959,21 @@ pub fn run_one(
                 rig.done_with(&dir);
                 // With tracking the host refers what it finds back to end-expiration:
                 // the target's predicted displacement at the scan's surrogate.
+                // The target is in the lung; the tip too once past the pleura (the
+                // planning scan's depth), before that in the chest wall, with the skin.
                 let shift = match (&breath, &acquired) {
-                    (Some(b), Some((_, at))) if gating => Some((
-                        b.model_displacement(at.surrogate),
-                        b.model_skin_displacement(at.surrogate),
-                    )),
+                    (Some(b), Some((_, at))) if gating => {
+                        let (lung, skin) = (
+                            b.model_displacement(at.surrogate),
+                            b.model_skin_displacement(at.surrogate),
+                        );
+                        let in_lung = setup.pleura_depth_mm.is_some_and(|p| depth > p);
+                        Some(Shifts {
+                            target: lung,
+                            tip: if in_lung { lung } else { skin },
+                            skin,
+                        })
+                    }
                     _ => None,
                 };
                 let det = locate_needle(&received, Some(&prior), &NeedleOptions::default());
@@ -947,18 +987,20 @@ pub fn run_one(
                 ));
             }
             let Some((scan, received, det, shift)) = found else {
-                return Err(ProcedureError::NoNeedle {
-                    seed,
-                    depth_mm: depth,
-                });
+                // The operator stops: the record says where and why.
+                log(format!(
+                    "seed {seed}: no needle found in two check scans at depth {depth:.0} mm; stopping there"
+                ));
+                converged = false;
+                break;
             };
             let true_tip = sim.tip();
             let true_ttt = sim.tip_to_target();
             let det = match &shift {
-                Some((sh, skin)) => host.refer_back(&det, sh, skin),
+                Some(sh) => host.refer_back(&det, &sh.tip, &sh.skin),
                 None => det,
             };
-            host.relocate_target_moved(&received, &shift.unwrap_or_default().0);
+            host.relocate_target_moved(&received, &shift.map(|s| s.target).unwrap_or_default());
             let dev = host.deviation(&det);
             let (decision, guide) = host.decide(&det, &dev);
             if let Some(d) = &displays.igtl {
@@ -987,8 +1029,9 @@ pub fn run_one(
                 deviation: dev,
                 decision: decision.clone(),
                 true_tip_to_target_mm: true_ttt,
-                breath_shift_mm: shift.map(|s| s.0.into()),
-                skin_shift_mm: shift.map(|s| s.1.into()),
+                breath_shift_mm: shift.map(|s| s.target.into()),
+                tip_shift_mm: shift.map(|s| s.tip.into()),
+                skin_shift_mm: shift.map(|s| s.skin.into()),
             });
             if let (Some(d), Some(c)) = (&displays.live, checkpoints.last()) {
                 let json = serde_json::to_value(c).unwrap_or_default();
@@ -1016,7 +1059,10 @@ pub fn run_one(
         }
     }
     let dlp = setup.planning.dlp_mgy_cm + check_dlp;
-    let br = breath.as_ref().map(|b| b.record(model_error));
+    let br = breath.as_ref().map(|b| BreathingRecord {
+        robot_clearance_mm: setup.breath_clearance_mm,
+        ..b.record(model_error)
+    });
     Ok(ProcedureRecord {
         seed,
         correction: o.policy.correct,
@@ -1107,13 +1153,13 @@ pub fn replay(rec: &ProcedureRecord, scans: &Path) -> Result<ReplayReport> {
                 depth_mm: c.commanded_depth_mm,
             });
         }
-        let shift = c.breath_shift_mm.map(Vector3::from);
-        let skin = c.skin_shift_mm.map(Vector3::from).unwrap_or_default();
-        let det = match &shift {
-            Some(sh) => host.refer_back(&det, sh, &skin),
-            None => det,
+        let v = |a: Option<[f64; 3]>| a.map(Vector3::from).unwrap_or_default();
+        let det = if c.breath_shift_mm.is_some() {
+            host.refer_back(&det, &v(c.tip_shift_mm), &v(c.skin_shift_mm))
+        } else {
+            det
         };
-        host.relocate_target_moved(&scan, &shift.unwrap_or_default());
+        host.relocate_target_moved(&scan, &v(c.breath_shift_mm));
         let dev = host.deviation(&det);
         let (decision, _) = host.decide(&det, &dev);
         let d = (Vector3::from(det.tip_lps_mm) - Vector3::from(c.detection.tip_lps_mm)).norm();

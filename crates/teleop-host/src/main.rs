@@ -23,5 +23,6 @@ fn main() -> anyhow::Result<()> {
         Command::Receive(a) => procedure::cli::receive(a, cli::stop_on_signals()?),
         Command::LocateNeedle(a) => procedure::cli::locate(a),
         Command::Procedure(a) => procedure::cli::procedure(a),
+        Command::Surrogate(a) => procedure::cli::surrogate(a),
     }
 }

@@ -105,6 +105,10 @@ pub enum Command {
     /// steps, check scans over DICOM, needle localisation, correction, confirmation
     /// (docs/PROCEDURE.md).
     Procedure(procedure::cli::ProcedureArgs),
+    /// Read a respiratory surrogate (a tracked marker over OpenIGTLink, a UDP stream, a
+    /// CSV file) through the online estimator and the gate: the breath's period and
+    /// amplitude, and the gate opening at end-expiration.
+    Surrogate(procedure::cli::SurrogateArgs),
 }
 
 /// SIGINT and SIGTERM as a flag the session polls (it stops at its next cycle, flushing
