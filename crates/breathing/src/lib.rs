@@ -1,4 +1,4 @@
-//! The breathing patient (docs/BREATHING.md).
+//! The breathing patient (docs/PROCEDURE.md, "The breathing patient").
 //!
 //! - [`trace`]: respiratory traces: the Lujan `cos^2n` model with cycle-to-cycle
 //!   variation of amplitude, period and baseline, irregular deep breaths and coughs,

@@ -223,7 +223,7 @@ pub struct BreathingRecord {
     pub model: Option<Correspondence>,
     /// Truth: the model's error at the inhale scan's breath, at the target (mm).
     pub model_error_mm: Option<f64>,
-    /// The robot's clearance at the pre-insertion pose (mm): the patient at
+    /// The robot's clearance to the patient at the pre-insertion pose (mm): the patient at
     /// end-expiration and at the deepest breath the trace draws (the collision scene
     /// displaced by the field).
     pub robot_clearance_mm: Option<[f64; 2]>,
@@ -732,6 +732,26 @@ pub fn breathing_scene(
     collision::Scene::from_structures(scene.config(), structures)
 }
 
+/// The robot's clearance (m) to the patient's body at `q`: every part but the needle
+/// (which is meant to reach the skin), from the body's distance field sampled along each
+/// capsule's axis less its radius; `None` without a patient.
+pub fn patient_clearance(scene: &collision::Scene, q: &kinematics::JointVector) -> Option<f64> {
+    let body = scene.body_field()?;
+    let (caps, _) = scene.place(q);
+    let needle = collision::PartId::Needle.index();
+    let n = 32;
+    caps.iter()
+        .enumerate()
+        .filter(|(i, _)| *i != needle)
+        .flat_map(|(_, c)| {
+            (0..=n).map(move |k| {
+                let p = c.a + (c.b - c.a) * (k as f64 / n as f64);
+                body.estimate(&p) - c.radius
+            })
+        })
+        .reduce(f64::min)
+}
+
 /// The recording's channels: topic, schema name, JSON schema, description.
 const RECORDING: [(&str, &str, &str, &str); 4] = [
     (
@@ -794,16 +814,12 @@ pub fn write_recording(r: &BreathingRecord, path: &std::path::Path) -> Result<()
         w.write_to_known_channel(&header, v.to_string().as_bytes())
             .map_err(err)
     };
+    let event = |e: &BreathEvent| serde_json::json!({"t": e.t, "kind": e.kind, "detail": e.detail});
     // Messages in time order: the samples, with each event at its time.
     let mut events = r.events.iter().peekable();
     for s in &r.samples {
         while let Some(e) = events.next_if(|e| e.t <= s.t) {
-            put(
-                &mut w,
-                ids[3],
-                e.t,
-                serde_json::json!({"t": e.t, "kind": e.kind, "detail": e.detail}),
-            )?;
+            put(&mut w, ids[3], e.t, event(e))?;
         }
         put(
             &mut w,
@@ -826,12 +842,7 @@ pub fn write_recording(r: &BreathingRecord, path: &std::path::Path) -> Result<()
         )?;
     }
     for e in events {
-        put(
-            &mut w,
-            ids[3],
-            e.t,
-            serde_json::json!({"t": e.t, "kind": e.kind, "detail": e.detail}),
-        )?;
+        put(&mut w, ids[3], e.t, event(e))?;
     }
     w.finish().map_err(err)?;
     Ok(())
@@ -1070,6 +1081,16 @@ mod tests {
                 assert!((placement.to_lps(q) - lps - want).norm() < 1e-9);
             }
         }
+        // The robot's clearance to the body moves by at most the body's motion.
+        let q = kinematics::JointVector::zeros();
+        let (c0, c1) = (
+            patient_clearance(&scene, &q).expect("a body"),
+            patient_clearance(&moved, &q).expect("a body"),
+        );
+        assert!(
+            c0.is_finite() && (c0 - c1).abs() <= 0.0065,
+            "{c0} -> {c1} m"
+        );
         // The skin rose 6 mm anteriorly (-y).
         let skin = &moved.structures()[0].mesh.vertices[0];
         assert!(

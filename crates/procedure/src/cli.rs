@@ -439,7 +439,7 @@ pub fn procedure(a: &ProcedureArgs) -> Result<()> {
     let gating = !a.no_gating;
     if let Some([ex, inh]) = setup.breath_clearance_mm {
         eprintln!(
-            "breathing: robot clearance at the pre-insertion pose {ex:.1} mm at end-expiration, {inh:.1} mm at the deepest breath"
+            "breathing: the robot's clearance to the patient at the pre-insertion pose {ex:.1} mm at end-expiration, {inh:.1} mm at the deepest breath"
         );
     }
     let modes: Vec<(bool, bool)> = match (a.compare, a.breathing) {

@@ -8,7 +8,7 @@
 
 use crate::breath::{
     Breath, BreathingOptions, BreathingRecord, Correspondence, Embedded, breathing_scene,
-    pleura_depth,
+    patient_clearance, pleura_depth,
 };
 use crate::host::{Decision, Deviation, Host, Line, Policy};
 use crate::robot::{GuideRobot, RobotFrame};
@@ -295,8 +295,8 @@ pub struct Setup {
     pub robot: RobotFrame,
     /// Depth along the plan at which the needle enters the lung (mm), if it does.
     pub pleura_depth_mm: Option<f64>,
-    /// With breathing: the robot's clearance at the pre-insertion pose (mm) with the
-    /// patient at end-expiration and at the deepest breath the trace draws.
+    /// With breathing: the robot's clearance to the patient at the pre-insertion pose (mm)
+    /// at end-expiration and at the deepest breath the trace draws.
     pub breath_clearance_mm: Option<[f64; 2]>,
 }
 
@@ -474,10 +474,12 @@ pub fn prepare(patient: &Patient, o: &Options, rig: &Rig, progress: &ProgressBar
         Some(b) => {
             progress.set_message("the collision scene at a deep inhale");
             let deep = b.trace.deep_factor.max(1.0) + b.trace.baseline_sd * 3.0;
-            let inhale = breathing_scene(&scene, &patient_model.placement, &b.field, deep)
-                .map_err(|e| ProcedureError::Plan(format!("the scene at inhale: {e}")))?;
-            let at = |sc: &collision::Scene| sc.min_distance(&robot.q_pre).nearest.distance * 1e3;
-            Some([at(&scene), at(&inhale)])
+            let clearance = |s: f64| {
+                breathing_scene(&scene, &patient_model.placement, &b.field, s)
+                    .map(|sc| patient_clearance(&sc, &robot.q_pre).unwrap_or(f64::INFINITY) * 1e3)
+                    .map_err(|e| ProcedureError::Plan(format!("the scene at breath {s}: {e}")))
+            };
+            Some([clearance(0.0)?, clearance(deep)?])
         }
         None => None,
     };
