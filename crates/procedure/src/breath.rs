@@ -781,7 +781,8 @@ const RECORDING: [(&str, &str, &str, &str); 4] = [
 ];
 
 /// Writes a run's breath as an MCAP file for Foxglove (JSON messages on
-/// [`RECORDING`]'s channels, log time = the modelled time).
+/// the channels `/breathing/surrogate`, `/breathing/gate`, `/breathing/target` and
+/// `/breathing/events`, log time = the modelled time).
 pub fn write_recording(r: &BreathingRecord, path: &std::path::Path) -> Result<(), String> {
     let err = |e: mcap::McapError| format!("{}: {e}", path.display());
     let file = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
