@@ -127,6 +127,7 @@ def summary(runs: list[dict]) -> dict:
         "effective_dose_msv": stat("effective_dose_msv"),
         "duration_s": stat("duration_s"),
         "within_2_7_mm": sum(r["tip_to_target_mm"] <= 2.7 for r in runs) / len(runs),
+        "not_converged": sum(not r.get("converged", True) for r in runs),
     }
 
 
