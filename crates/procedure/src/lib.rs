@@ -8,7 +8,8 @@
 //!   the lung's force on the needle.
 //! - [`robot`]: the calibrated twin placing the needle guide.
 //! - [`host`]: the host's side: deviation, registration update, decisions.
-//! - [`run`]: one procedure end to end, the two sides meeting over DICOM.
+//! - [`run`]: one procedure end to end, the two sides meeting over DICOM; [`record`] what
+//!   it records, [`replay`] its host side again on the kept scans.
 //! - [`display`]: the loop shown in 3D Slicer over OpenIGTLink.
 //! - [`eval`]: localisation against known truth (tests, benchmarks).
 //! - [`surrogate`]: respiratory surrogates from OpenIGTLink, UDP and CSV, monitored.
@@ -19,6 +20,8 @@ pub mod cli;
 pub mod display;
 pub mod eval;
 pub mod host;
+pub mod record;
+pub mod replay;
 pub mod robot;
 pub mod run;
 pub mod scanner;

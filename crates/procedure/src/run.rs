@@ -10,13 +10,15 @@ use crate::breath::{
     Breath, BreathingOptions, BreathingRecord, Correspondence, Embedded, breathing_scene,
     patient_clearance, pleura_depth,
 };
-use crate::host::{Decision, Deviation, Host, Line, Policy};
+use crate::host::{Decision, Host, Line, Policy};
+pub use crate::record::{Checkpoint, ProcedureRecord, ScanRecord};
+pub use crate::replay::{ReplayReport, replay};
 use crate::robot::{GuideRobot, RobotFrame};
 use crate::scanner::{Anatomy, ScanContents, ScannerSettings, check_scan};
 use crate::sim::{Draw, ErrorModel, NeedleTruth, pushed_target, rotation_between};
 use dicom_node::{NodeConfig, NodeHandle, StorageNode, store_files};
 use imaging::io::dicom::{WriteOptions, write_series};
-use imaging::needle::{NeedleDetection, NeedleOptions, NeedlePrior, locate_needle};
+use imaging::needle::{NeedleOptions, NeedlePrior, locate_needle};
 use imaging::plan::PlanOptions;
 use imaging::synth::{SynthCt, mird_ct};
 use imaging::volume::Volume;
@@ -151,129 +153,12 @@ impl Default for Options {
     }
 }
 
-/// A scan's geometry and dose.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct ScanRecord {
-    /// SeriesInstanceUID.
-    pub series_uid: String,
-    /// Slices.
-    pub slices: usize,
-    /// z of the first and last slice centre (mm).
-    pub z_range_mm: [f64; 2],
-    /// Slice thickness (mm).
-    pub slice_mm: f64,
-    /// Scan length (cm): slices x thickness.
-    pub length_cm: f64,
-    /// CTDIvol (mGy).
-    pub ctdi_mgy: f64,
-    /// DLP (mGy cm).
-    pub dlp_mgy_cm: f64,
-    /// Seconds from the first C-STORE to the series handed on by the node.
-    pub transfer_s: f64,
-}
-
-/// One check scan and what followed it.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Checkpoint {
-    /// Depth commanded when the scan was taken (mm).
-    pub commanded_depth_mm: f64,
-    /// Whether this was the confirmation at the final depth.
-    pub confirmation: bool,
-    /// The scan.
-    pub scan: ScanRecord,
-    /// The needle found.
-    pub detection: NeedleDetection,
-    /// The target as found in this scan (LPS mm).
-    pub target_lps_mm: [f64; 3],
-    /// The deviation.
-    pub deviation: Deviation,
-    /// What the host did.
-    pub decision: Decision,
-    /// Truth (simulator): the tip's distance from the target when scanned (mm).
-    pub true_tip_to_target_mm: f64,
-    /// Truth (simulator): the found tip's distance from the real tip (mm).
-    pub true_localisation_error_mm: f64,
-    /// With tracking on a breathing patient: the target's predicted displacement at the
-    /// scan (LPS mm) the host took off the target found (the detection and target above
-    /// are referred back to end-expiration).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub breath_shift_mm: Option<[f64; 3]>,
-    /// With tracking: the displacement taken off the tip found (the target's in the
-    /// lung, the skin hole's in the chest wall; LPS mm).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub tip_shift_mm: Option<[f64; 3]>,
-    /// With tracking: the skin hole's predicted displacement at the scan (LPS mm), taken
-    /// off the skin hole found.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub skin_shift_mm: Option<[f64; 3]>,
-}
-
 /// What the host takes off a scan's findings on a breathing patient (mm).
 #[derive(Clone, Copy, Debug)]
 struct Shifts {
     target: Vector3<f64>,
     tip: Vector3<f64>,
     skin: Vector3<f64>,
-}
-
-/// The result of one procedure (`procedure.json`).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct ProcedureRecord {
-    /// The run's seed.
-    pub seed: u64,
-    /// Whether corrections were made.
-    pub correction: bool,
-    /// Whether the loop accepted a confirmation within [`MAX_CHECK_SCANS`] check scans
-    /// (otherwise it stopped there, the needle where it was).
-    #[serde(default = "yes")]
-    pub converged: bool,
-    /// Truth: the final tip's distance from the (displaced) target centre (mm).
-    pub tip_to_target_mm: f64,
-    /// Check scans taken (intermediate and confirmation; the planning scan not counted).
-    pub check_scans: usize,
-    /// Dose-length product of the planning and the check scans (mGy cm).
-    pub dlp_mgy_cm: f64,
-    /// Effective dose (mSv): DLP x 0.014 (chest).
-    pub effective_dose_msv: f64,
-    /// Modelled procedure time from alignment to the accepted confirmation (s).
-    pub duration_s: f64,
-    /// Computer time of the run (s): rendering, transfer, localisation, decisions.
-    pub compute_s: f64,
-    /// Re-insertions made.
-    pub reinsertions: usize,
-    /// Re-aims made.
-    pub adjustments: usize,
-    /// Guide moves the robot could only make up to a joint limit (the planned pose is at
-    /// the edge of its reach).
-    #[serde(default)]
-    pub moves_at_limit: usize,
-    /// The planned line.
-    pub plan: Line,
-    /// Planned target (LPS mm).
-    pub planned_target_lps_mm: [f64; 3],
-    /// Planned depth (mm).
-    pub planned_depth_mm: f64,
-    /// Nodule radius the host searched with (mm).
-    pub target_radius_mm: f64,
-    /// The host's rules.
-    pub policy: Policy,
-    /// Every checkpoint.
-    pub checkpoints: Vec<Checkpoint>,
-    /// With breathing: the share of the run's time the gate was open.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub gated_duty_cycle: Option<f64>,
-    /// With breathing: time waited for the gate (s).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub time_waited_s: Option<f64>,
-    /// With breathing: the largest lateral force of the moving lung on the needle (N).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub max_lateral_force_n: Option<f64>,
-    /// With breathing: the target's cranio-caudal peak-to-peak during the run (mm).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub target_motion_mm: Option<f64>,
-    /// With breathing: the rest (model, events, compliant hold).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub breathing: Option<BreathingRecord>,
 }
 
 /// The planning scan, its plan, and the anatomy check scans are rendered from: shared by
@@ -1092,10 +977,6 @@ pub fn run_one(
     })
 }
 
-fn yes() -> bool {
-    true
-}
-
 /// Median and 90th percentile of `v` (nearest rank).
 pub fn median_p90(v: &[f64]) -> (f64, f64) {
     let mut s = v.to_vec();
@@ -1105,71 +986,4 @@ pub fn median_p90(v: &[f64]) -> (f64, f64) {
     }
     let rank = |q: f64| s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
     (rank(0.5), rank(0.9))
-}
-
-/// What a replay of a procedure found.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct ReplayReport {
-    /// Checkpoints replayed.
-    pub checkpoints: usize,
-    /// Largest distance between a recorded and a replayed tip (mm).
-    pub max_tip_difference_mm: f64,
-    /// Checkpoints whose replayed decision differs from the recorded one (indices).
-    pub decisions_differing: Vec<usize>,
-    /// Checkpoints whose replayed depth differs from the recorded one (indices).
-    pub depths_differing: Vec<usize>,
-}
-
-/// Replays a procedure from its record and its check scans as the host's node stored
-/// them (`scans/<SeriesInstanceUID>/`): the host's side again (localisation, target,
-/// deviation, decision) on the same scans, with the differences to the record.
-pub fn replay(rec: &ProcedureRecord, scans: &Path) -> Result<ReplayReport> {
-    let mut host = Host::new(
-        rec.plan,
-        Vector3::from(rec.planned_target_lps_mm),
-        rec.target_radius_mm,
-        rec.policy.clone(),
-    );
-    let prior = NeedlePrior {
-        entry_lps_mm: rec.plan.entry,
-        target_lps_mm: rec.planned_target_lps_mm,
-    };
-    let mut report = ReplayReport {
-        checkpoints: 0,
-        max_tip_difference_mm: 0.0,
-        decisions_differing: Vec::new(),
-        depths_differing: Vec::new(),
-    };
-    for (i, c) in rec.checkpoints.iter().enumerate() {
-        let depth = host.next_depths()[0];
-        if (depth - c.commanded_depth_mm).abs() > 1e-6 {
-            report.depths_differing.push(i);
-        }
-        host.depth_mm = c.commanded_depth_mm;
-        let dir = scans.join(&c.scan.series_uid);
-        let scan = load_ct(&dir, None, &ProgressBar::hidden())?;
-        let det = locate_needle(&scan, Some(&prior), &NeedleOptions::default());
-        if !det.found {
-            return Err(ProcedureError::NoNeedle {
-                seed: rec.seed,
-                depth_mm: c.commanded_depth_mm,
-            });
-        }
-        let v = |a: Option<[f64; 3]>| a.map(Vector3::from).unwrap_or_default();
-        let det = if c.breath_shift_mm.is_some() {
-            host.refer_back(&det, &v(c.tip_shift_mm), &v(c.skin_shift_mm))
-        } else {
-            det
-        };
-        host.relocate_target_moved(&scan, &v(c.breath_shift_mm));
-        let dev = host.deviation(&det);
-        let (decision, _) = host.decide(&det, &dev);
-        let d = (Vector3::from(det.tip_lps_mm) - Vector3::from(c.detection.tip_lps_mm)).norm();
-        report.max_tip_difference_mm = report.max_tip_difference_mm.max(d);
-        if decision != c.decision {
-            report.decisions_differing.push(i);
-        }
-        report.checkpoints += 1;
-    }
-    Ok(report)
 }
