@@ -190,7 +190,7 @@ pub fn replay_procedure(record: &Path) -> Result<()> {
             scans.display()
         );
     }
-    let r = crate::run::replay(&rec, &scans)?;
+    let r = crate::replay::replay(&rec, &scans)?;
     println!(
         "replayed {} checkpoint(s) of seed {}: largest tip difference {:.3e} mm, {} decision(s) and {} depth(s) differing",
         r.checkpoints,

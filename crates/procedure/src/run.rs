@@ -12,7 +12,6 @@ use crate::breath::{
 };
 use crate::host::{Decision, Host, Line, Policy};
 pub use crate::record::{Checkpoint, ProcedureRecord, ScanRecord};
-pub use crate::replay::{ReplayReport, replay};
 use crate::robot::{GuideRobot, RobotFrame};
 use crate::scanner::{Anatomy, ScanContents, ScannerSettings, check_scan};
 use crate::sim::{Draw, ErrorModel, NeedleTruth, pushed_target, rotation_between};
