@@ -2,7 +2,10 @@
 
 use crate::breath::BreathingOptions;
 use crate::host::Policy;
-use crate::run::{Options, Patient, ProcedureRecord, Rig, median_p90, prepare, run_one};
+use crate::options::Options;
+use crate::record::ProcedureRecord;
+use crate::run::run_one;
+use crate::setup::{Patient, Rig, prepare};
 use anyhow::{Context, Result, bail};
 use dicom_node::{NodeConfig, NodeEvent, StorageNode};
 use imaging::needle::{NeedleOptions, NeedlePrior, locate_needle};
@@ -669,4 +672,15 @@ pub fn surrogate(a: &SurrogateArgs) -> Result<()> {
             .with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
+}
+
+/// Median and 90th percentile of `v` (nearest rank).
+fn median_p90(v: &[f64]) -> (f64, f64) {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let rank = |q: f64| s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
+    (rank(0.5), rank(0.9))
 }

@@ -8,6 +8,9 @@
 //!   the lung's force on the needle.
 //! - [`robot`]: the calibrated twin placing the needle guide.
 //! - [`host`]: the host's side: deviation, registration update, decisions.
+//! - [`setup`]: what a batch shares: the host's DICOM node, the planning scan, the plan;
+//!   [`options`] what a run is set up with; [`error`] what stops it.
+//! - [`simulator`]: the simulator's side of a run (scanner, patient, robot; the truth).
 //! - [`run`]: one procedure end to end, the two sides meeting over DICOM; [`record`] what
 //!   it records, [`replay`] its host side again on the kept scans.
 //! - [`display`]: the loop shown in 3D Slicer over OpenIGTLink.
@@ -18,12 +21,16 @@
 pub mod breath;
 pub mod cli;
 pub mod display;
+pub mod error;
 pub mod eval;
 pub mod host;
+pub mod options;
 pub mod record;
 pub mod replay;
 pub mod robot;
 pub mod run;
 pub mod scanner;
+pub mod setup;
 pub mod sim;
+pub mod simulator;
 pub mod surrogate;

@@ -4,7 +4,11 @@
 use crate::breath::BreathingRecord;
 use crate::host::{Decision, Deviation, Line, Policy};
 use imaging::needle::NeedleDetection;
+use imaging::volume::Volume;
 use serde::{Deserialize, Serialize};
+
+/// Effective dose per DLP for the chest (mSv per mGy cm).
+pub const CHEST_MSV_PER_MGY_CM: f64 = 0.014;
 
 /// A scan's geometry and dose.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -25,6 +29,28 @@ pub struct ScanRecord {
     pub dlp_mgy_cm: f64,
     /// Seconds from the first C-STORE to the series handed on by the node.
     pub transfer_s: f64,
+}
+
+impl ScanRecord {
+    /// The record of series `uid` scanning `vol` at CTDIvol `ctdi` (mGy), received in
+    /// `transfer_s` seconds.
+    pub fn of(uid: &str, vol: &Volume, ctdi: f64, transfer_s: f64) -> Self {
+        let g = &vol.grid;
+        let length_cm = g.dims[2] as f64 * g.spacing[2] / 10.0;
+        Self {
+            series_uid: uid.into(),
+            slices: g.dims[2],
+            z_range_mm: [
+                g.origin.z,
+                g.origin.z + g.spacing[2] * (g.dims[2] - 1) as f64,
+            ],
+            slice_mm: g.spacing[2],
+            length_cm,
+            ctdi_mgy: ctdi,
+            dlp_mgy_cm: ctdi * length_cm,
+            transfer_s,
+        }
+    }
 }
 
 /// One check scan and what followed it.

@@ -1,8 +1,8 @@
 //! The host's side of a recorded procedure again, on its kept check scans.
 
+use crate::error::{ProcedureError, Result};
 use crate::host::Host;
 use crate::record::ProcedureRecord;
-use crate::run::{ProcedureError, Result};
 use imaging::load_ct;
 use imaging::needle::{NeedleOptions, NeedlePrior, locate_needle};
 use indicatif::ProgressBar;
