@@ -598,7 +598,7 @@ pub struct SurrogateArgs {
     #[arg(long)]
     pub device: Option<String>,
     /// With igtl: the axis the marker's position is projected on (LPS; default anterior).
-    #[arg(long, value_parser = parse_axis, default_value = "0,-1,0")]
+    #[arg(long, value_parser = imaging::cli::parse_point, default_value = "0,-1,0")]
     pub axis: [f64; 3],
     /// Stop after this many seconds (a file ends by itself).
     #[arg(long = "for", default_value_t = 60.0)]
@@ -612,15 +612,6 @@ pub struct SurrogateArgs {
     /// No line per gate change.
     #[arg(long)]
     pub quiet: bool,
-}
-
-fn parse_axis(s: &str) -> std::result::Result<[f64; 3], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f64>())
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|e| format!("{s:?}: {e}"))?;
-    <[f64; 3]>::try_from(v).map_err(|_| format!("{s:?}: three numbers, x,y,z"))
 }
 
 /// Runs `ctbot surrogate`.

@@ -23,6 +23,9 @@ pub enum SurrogateError {
     /// The source's description is not one this module reads.
     #[error("surrogate source {0:?}: expected igtl:HOST:PORT, udp:ADDR:PORT or csv:PATH")]
     Spec(String),
+    /// The axis a marker's position is projected on has no direction.
+    #[error("the marker's axis {0:?} has no direction")]
+    Axis([f64; 3]),
     /// The network.
     #[error("{what}: {source}")]
     Io {
@@ -80,9 +83,7 @@ impl Source {
             "igtl" => {
                 let n = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
                 if !(n.is_finite() && n > 1e-9) {
-                    return Err(SurrogateError::Spec(format!(
-                        "{spec}: the axis {axis:?} has no direction"
-                    )));
+                    return Err(SurrogateError::Axis(axis));
                 }
                 Ok(Source::Igtl {
                     addr: rest.to_string(),
